@@ -1,0 +1,141 @@
+"""The observer's codebook-selection policy: a recurrent actor-critic over 7 actions.
+
+Action ``v`` in 0..6: 0 = no transmission, v >= 1 = quantize the 8 features with the
+``2**v``-word codebook and send 8 v bits.
+Input per step: the unquantized encoder output (64), a one-hot of the robot's last action
+(none / left / right: the robot's actions are fed back), a one-hot of the level it sent last
+step, and the age of information at the robot / 10 (clipped at 1). Its LSTM is the memory of
+what the robot has been told.
+
+Rewards (``agents/rewards.py``): Level A = PSNR of the robot-side reconstruction, Level B =
+-state MSE of the robot-side estimator, Level C = the robot's control reward; each minus
+``beta * v``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from dfc_ros import checkpoint
+from dfc_ros.agents.recurrent import LSTMState, RecurrentActorCritic
+from dfc_ros.agents.robot import AOI_SCALE, FEATURE_DIM, N_LEVELS
+
+INPUT_DIM = FEATURE_DIM + 3 + N_LEVELS + 1
+LEVEL_NAMES = ("A", "B", "C")
+
+
+@dataclass
+class ObserverSpec:
+    level: str = "C"  # which reward it was trained for: A (PSNR), B (state MSE), C (control)
+    beta: float = 0.1  # cost per bit per feature in its reward
+    robot: str = "robust"  # robot variant it was trained with
+    hidden: int = 64  # LSTM size
+
+
+class Observer(nn.Module):
+    def __init__(self, spec: ObserverSpec):
+        super().__init__()
+        if spec.level not in LEVEL_NAMES:
+            raise ValueError(f"observer level must be one of {LEVEL_NAMES}, got {spec.level!r}")
+        self.spec = spec
+        self.net = RecurrentActorCritic(INPUT_DIM, N_LEVELS, spec.hidden)
+
+    @classmethod
+    def load(cls, path: Path) -> "Observer":
+        cfg = checkpoint.load_meta(path).get("config", {})
+        spec = ObserverSpec(
+            level=cfg.get("level", "C"), beta=cfg.get("beta", 0.0), robot=cfg.get("robot", "robust"),
+            hidden=cfg.get("hidden", 64),
+        )
+        obs = cls(spec)
+        checkpoint.load(obs, path)
+        return obs.eval()
+
+
+class ObserverMemory:
+    """What the observer tracks besides its LSTM: the robot's last action, last sent level, AoI."""
+
+    def __init__(self, n: int):
+        self.last_action = torch.zeros(n, dtype=torch.long)  # 0 = none yet, 1 = left, 2 = right
+        self.last_bits = torch.zeros(n, dtype=torch.long)
+        self.aoi = torch.zeros(n)
+
+    def features(self, z: torch.Tensor) -> torch.Tensor:
+        return torch.cat(
+            [
+                z.reshape(len(z), -1),
+                F.one_hot(self.last_action, 3).float(),
+                F.one_hot(self.last_bits, N_LEVELS).float(),
+                (self.aoi / AOI_SCALE).clamp(max=1.0).unsqueeze(1),
+            ],
+            1,
+        )
+
+    def sent(self, bits: torch.Tensor) -> None:
+        self.last_bits = bits.clone()
+        self.aoi = torch.where(bits > 0, torch.zeros_like(self.aoi), self.aoi + 1)
+
+    def robot_acted(self, action: torch.Tensor) -> None:
+        self.last_action = action.long() + 1
+
+    def reset(self, mask: torch.Tensor) -> None:
+        self.last_action[mask] = 0
+        self.last_bits[mask] = 0
+        self.aoi[mask] = 0.0
+
+
+class ObserverRuntime:
+    """An observer choosing codebooks step by step for ``n`` parallel episodes."""
+
+    def __init__(self, observer: Observer, n: int = 1, greedy: bool = True, seed: int = 0):
+        self.observer = observer
+        self.n = n
+        self.greedy = greedy
+        self.memory = ObserverMemory(n)
+        self.state: LSTMState = observer.net.initial_state(n)
+        self.gen = torch.Generator().manual_seed(seed)
+
+    def reset(self, mask: torch.Tensor | None = None) -> None:
+        mask = torch.ones(self.n, dtype=torch.bool) if mask is None else mask
+        self.memory.reset(mask)
+        keep = (~mask).float().view(1, -1, 1)
+        self.state = (self.state[0] * keep, self.state[1] * keep)
+
+    @torch.no_grad()
+    def choose(self, z: torch.Tensor) -> np.ndarray:
+        """Encoder output ``z (N, 8, 8)`` -> codebook bits per env (0 = no transmission)."""
+        logits, _, self.state = self.observer.net.step(self.memory.features(z), self.state)
+        if self.greedy:
+            bits = logits.argmax(-1)
+        else:
+            bits = torch.multinomial(torch.softmax(logits, -1), 1, generator=self.gen).squeeze(1)
+        self.memory.sent(bits)
+        return bits.numpy()
+
+    def robot_acted(self, action: np.ndarray) -> None:
+        self.memory.robot_acted(torch.as_tensor(action))
+
+
+class StaticObserver:
+    """Baseline: the same codebook every step."""
+
+    def __init__(self, bits: int, n: int = 1):
+        if not 0 <= bits <= N_LEVELS - 1:
+            raise ValueError(f"static codebook bits must be in 0..{N_LEVELS - 1}, got {bits}")
+        self.bits = bits
+        self.n = n
+
+    def reset(self, mask: torch.Tensor | None = None) -> None:
+        pass
+
+    def choose(self, z: torch.Tensor) -> np.ndarray:
+        return np.full(len(z), self.bits, dtype=np.int64)
+
+    def robot_acted(self, action: np.ndarray) -> None:
+        pass

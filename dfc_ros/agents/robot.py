@@ -1,0 +1,124 @@
+"""The robot: a recurrent actor-critic acting on the codewords it receives and its memory.
+
+Robot-side memory between messages (``Receiver``): the last received quantized features
+(64 numbers = 8 features x 8 dims) and the age of information (steps since that message).
+On "no transmission" the previous features are fed again, as in the authors' code.
+
+Variants:
+- ``paper``: input = the held 64 features only; trained with 6-bit messages every step.
+- ``robust`` (ours): input = held features + one-hot of this step's codebook bits (0 = none)
+  + AoI/10 (clipped at 1); trained on random coarse and skipped messages, so an observer can
+  save bits without confusing it.
+
+Action space: {0: push left, 1: push right}. The robot never sees the true state.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch import nn
+
+from dfc_ros import checkpoint
+from dfc_ros.agents.recurrent import LSTMState, RecurrentActorCritic
+from dfc_ros.codec.vqvae import EMBED_DIM, MAX_BITS, N_FEATURES
+
+FEATURE_DIM = N_FEATURES * EMBED_DIM
+N_LEVELS = MAX_BITS + 1  # 0 (no transmission) .. 6 bits per feature
+AOI_SCALE = 10.0
+VARIANTS = ("paper", "robust")
+
+
+class Receiver:
+    """Batched robot-side memory of what has been received."""
+
+    def __init__(self, n: int):
+        self.held = torch.zeros(n, FEATURE_DIM)
+        self.bits = torch.zeros(n, dtype=torch.long)  # bits of this step's message (0 = none)
+        self.aoi = torch.zeros(n)
+
+    def receive(self, zq: torch.Tensor, bits: torch.Tensor) -> None:
+        """``zq (N, 64)`` is used where ``bits > 0``; elsewhere the held features stay."""
+        got = bits > 0
+        self.held = torch.where(got.unsqueeze(1), zq, self.held)
+        self.aoi = torch.where(got, torch.zeros_like(self.aoi), self.aoi + 1)
+        self.bits = bits.clone()
+
+    def reset(self, mask: torch.Tensor) -> None:
+        self.held[mask] = 0.0
+        self.bits[mask] = 0
+        self.aoi[mask] = 0.0
+
+    def features(self, with_level: bool) -> torch.Tensor:
+        if not with_level:
+            return self.held
+        onehot = torch.nn.functional.one_hot(self.bits, N_LEVELS).float()
+        aoi = (self.aoi / AOI_SCALE).clamp(max=1.0).unsqueeze(1)
+        return torch.cat([self.held, onehot, aoi], 1)
+
+
+def input_dim(with_level: bool) -> int:
+    return FEATURE_DIM + (N_LEVELS + 1 if with_level else 0)
+
+
+@dataclass
+class RobotSpec:
+    variant: str = "robust"  # "paper" (6-bit trained, features only) or "robust"
+    hidden: int = 64  # LSTM size
+
+    @property
+    def with_level(self) -> bool:
+        return self.variant == "robust"
+
+
+class Robot(nn.Module):
+    def __init__(self, spec: RobotSpec):
+        super().__init__()
+        if spec.variant not in VARIANTS:
+            raise ValueError(f"robot variant must be one of {VARIANTS}, got {spec.variant!r}")
+        self.spec = spec
+        self.net = RecurrentActorCritic(input_dim(spec.with_level), 2, spec.hidden)
+
+    @classmethod
+    def load(cls, path: Path) -> "Robot":
+        meta = checkpoint.load_meta(path)
+        cfg = meta.get("config", {})
+        robot = cls(RobotSpec(variant=cfg.get("variant", "robust"), hidden=cfg.get("hidden", 64)))
+        checkpoint.load(robot, path)
+        return robot.eval()
+
+
+class RobotRuntime:
+    """A robot acting step by step for ``n`` parallel episodes (n = 1 in the robot node)."""
+
+    def __init__(self, robot: Robot, n: int = 1, greedy: bool = True, seed: int = 0):
+        self.robot = robot
+        self.n = n
+        self.greedy = greedy
+        self.receiver = Receiver(n)
+        self.state: LSTMState = robot.net.initial_state(n)
+        self.gen = torch.Generator().manual_seed(seed)
+
+    def reset(self, mask: torch.Tensor | None = None) -> None:
+        mask = torch.ones(self.n, dtype=torch.bool) if mask is None else mask
+        self.receiver.reset(mask)
+        keep = (~mask).float().view(1, -1, 1)
+        self.state = (self.state[0] * keep, self.state[1] * keep)
+
+    @torch.no_grad()
+    def act(self, zq: torch.Tensor, bits: torch.Tensor) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Receive this step's message (``bits == 0``: none) and act.
+
+        Returns (actions, P(right), values) as numpy arrays of length ``n``.
+        """
+        self.receiver.receive(zq, bits)
+        logits, value, self.state = self.robot.net.step(self.receiver.features(self.robot.spec.with_level), self.state)
+        probs = torch.softmax(logits, -1)
+        if self.greedy:
+            action = probs.argmax(-1)
+        else:
+            action = torch.multinomial(probs, 1, generator=self.gen).squeeze(1)
+        return action.numpy(), probs[:, 1].numpy(), value.numpy()

@@ -1,0 +1,205 @@
+"""VQ-VAE with an ensemble of quantizers over one shared encoder (the paper's Table of
+encoder-decoder parameters).
+
+Encoder: ``(N, 2, 160, 360)`` observation -> ``(N, F=8, D=8)`` latent features (a 2 x 4 grid of
+8-dim vectors). Quantizer ``v`` (v = 1..6) has ``2**v`` codewords of dimension D shared by the 8
+positions, so a message quantized with ``v`` is 8 indices of v bits = 8 v bits. The 6-bit
+codebook is trained jointly with the encoder/decoder; the others are fitted afterwards on the
+frozen encoder's latents (``fit_codebook``), as the paper does.
+"""
+
+from __future__ import annotations
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+N_FEATURES = 8
+EMBED_DIM = 8
+MAX_BITS = 6
+LEVELS = tuple(range(1, MAX_BITS + 1))  # codebook bits per feature that can be sent
+
+
+class Residual(nn.Module):
+    def __init__(self, channels: int, hidden: int):
+        super().__init__()
+        self.block = nn.Sequential(
+            nn.ReLU(), nn.Conv2d(channels, hidden, 3, padding=1), nn.ReLU(), nn.Conv2d(hidden, channels, 1)
+        )
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return x + self.block(x)
+
+
+def _residual_stack(channels: int, hidden: int, n: int) -> nn.Sequential:
+    return nn.Sequential(*[Residual(channels, hidden) for _ in range(n)], nn.ReLU())
+
+
+class Encoder(nn.Module):
+    def __init__(self, in_channels: int = 2, hidden: int = 128, res_hidden: int = 32):
+        super().__init__()
+        self.net = nn.Sequential(
+            nn.Conv2d(in_channels, 64, (10, 11), stride=(8, 9), padding=1),  # 160x360 -> 20x40
+            nn.ReLU(),
+            nn.Conv2d(64, hidden, 12, stride=10, padding=1),  # 20x40 -> 2x4
+            nn.ReLU(),
+            nn.Conv2d(hidden, hidden, 3, padding=1),
+            _residual_stack(hidden, res_hidden, 2),
+            nn.Conv2d(hidden, EMBED_DIM, 3, padding=1),
+        )
+
+    def forward(self, obs: torch.Tensor) -> torch.Tensor:
+        """``(N, 2, H, W)`` in [0, 1] -> ``(N, F, D)`` latent features."""
+        z = self.net(obs)  # (N, D, 2, 4)
+        return z.flatten(2).transpose(1, 2)
+
+
+class Decoder(nn.Module):
+    def __init__(self, out_channels: int = 2, hidden: int = 128, res_hidden: int = 32):
+        super().__init__()
+        self.net = nn.Sequential(
+            nn.Conv2d(EMBED_DIM, hidden, 3, padding=1),
+            _residual_stack(hidden, res_hidden, 2),
+            nn.Conv2d(hidden, hidden, 3, padding=1),
+            nn.ReLU(),
+            nn.ConvTranspose2d(hidden, 64, 12, stride=10, padding=1),  # 2x4 -> 20x40
+            nn.ReLU(),
+            nn.ConvTranspose2d(64, out_channels, (10, 11), stride=(8, 9), padding=1),  # -> 160x360
+        )
+
+    def forward(self, z: torch.Tensor) -> torch.Tensor:
+        """``(N, F, D)`` -> ``(N, 2, H, W)`` reconstruction (logits of [0, 1] pixels)."""
+        n = z.shape[0]
+        return self.net(z.transpose(1, 2).reshape(n, EMBED_DIM, 2, 4))
+
+
+class Codebook(nn.Module):
+    """One quantizer: ``K`` codewords of dimension D, EMA-updated while training jointly."""
+
+    def __init__(self, bits: int, decay: float = 0.99, eps: float = 1e-5):
+        super().__init__()
+        self.bits = bits
+        self.decay = decay
+        self.eps = eps
+        k = 2**bits
+        self.register_buffer("embedding", torch.randn(k, EMBED_DIM) * 0.1)
+        self.register_buffer("cluster_size", torch.zeros(k))
+        self.register_buffer("embed_sum", self.embedding.clone())
+
+    @property
+    def size(self) -> int:
+        return self.embedding.shape[0]
+
+    def indices(self, z: torch.Tensor) -> torch.Tensor:
+        """Nearest codeword per feature: ``(N, F, D)`` -> ``(N, F)`` int64."""
+        d = (z.unsqueeze(-2) - self.embedding).pow(2).sum(-1)
+        return d.argmin(-1)
+
+    def lookup(self, idx: torch.Tensor) -> torch.Tensor:
+        return self.embedding[idx]
+
+    @torch.no_grad()
+    def ema_update(self, z: torch.Tensor, idx: torch.Tensor) -> None:
+        flat = z.reshape(-1, EMBED_DIM)
+        onehot = F.one_hot(idx.reshape(-1), self.size).type(flat.dtype)
+        self.cluster_size.mul_(self.decay).add_(onehot.sum(0), alpha=1 - self.decay)
+        self.embed_sum.mul_(self.decay).add_(onehot.T @ flat, alpha=1 - self.decay)
+        n = self.cluster_size.sum()
+        size = (self.cluster_size + self.eps) / (n + self.size * self.eps) * n
+        self.embedding.copy_(self.embed_sum / size.unsqueeze(1))
+
+    @torch.no_grad()
+    def reset_dead(self, z: torch.Tensor, threshold: float = 1e-3) -> int:
+        """Move codewords that are (almost) never chosen onto random latents; returns how many."""
+        dead = self.cluster_size < threshold
+        n_dead = int(dead.sum())
+        if n_dead:
+            flat = z.reshape(-1, EMBED_DIM)
+            pick = flat[torch.randint(0, len(flat), (n_dead,), device=flat.device)]
+            self.embedding[dead] = pick
+            self.embed_sum[dead] = pick
+            self.cluster_size[dead] = 1.0
+        return n_dead
+
+
+class VQVAE(nn.Module):
+    """Shared encoder/decoder and one codebook per level (1..6 bits per feature)."""
+
+    def __init__(self):
+        super().__init__()
+        self.encoder = Encoder()
+        self.decoder = Decoder()
+        self.codebooks = nn.ModuleList([Codebook(b) for b in LEVELS])
+
+    def codebook(self, bits: int) -> Codebook:
+        if not 1 <= bits <= MAX_BITS:
+            raise ValueError(f"codebook bits must be in 1..{MAX_BITS}, got {bits}")
+        return self.codebooks[bits - 1]
+
+    def encode(self, obs: torch.Tensor) -> torch.Tensor:
+        return self.encoder(obs)
+
+    def quantize(self, z: torch.Tensor, bits: int) -> tuple[torch.Tensor, torch.Tensor]:
+        """Returns (indices ``(N, F)``, quantized ``(N, F, D)``) for one codebook."""
+        cb = self.codebook(bits)
+        idx = cb.indices(z)
+        return idx, cb.lookup(idx)
+
+    def quantize_all(self, z: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """All levels at once: indices ``(N, 6, F)`` and quantized ``(N, 6, F, D)``."""
+        idx = torch.stack([cb.indices(z) for cb in self.codebooks], 1)
+        zq = torch.stack([cb.lookup(idx[:, i]) for i, cb in enumerate(self.codebooks)], 1)
+        return idx, zq
+
+    def decode(self, zq: torch.Tensor) -> torch.Tensor:
+        """Quantized features -> reconstructed observation in [0, 1]."""
+        return torch.sigmoid(self.decoder(zq))
+
+    def forward_train(self, obs: torch.Tensor, bits: int = MAX_BITS, commitment: float = 0.25):
+        """Joint training pass through one codebook: returns (recon logits, loss terms, indices)."""
+        z = self.encoder(obs)
+        cb = self.codebook(bits)
+        idx = cb.indices(z.detach())
+        zq = cb.lookup(idx)
+        commit = F.mse_loss(z, zq)
+        zq_st = z + (zq - z).detach()  # straight-through estimator
+        logits = self.decoder(zq_st)
+        return logits, commitment * commit, idx, z
+
+
+def psnr(recon: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+    """Per-sample PSNR in dB for images in [0, 1]: ``(N, ...)`` -> ``(N,)``."""
+    mse = (recon - target).pow(2).flatten(1).mean(1).clamp_min(1e-10)
+    return -10.0 * torch.log10(mse)
+
+
+def perplexity(idx: torch.Tensor, k: int) -> float:
+    """2**H of the codeword usage frequencies (the paper's codebook-usage measure)."""
+    p = torch.bincount(idx.reshape(-1), minlength=k).float()
+    p = p / p.sum()
+    h = -(p[p > 0] * torch.log2(p[p > 0])).sum()
+    return float(2**h)
+
+
+@torch.no_grad()
+def fit_codebook(cb: Codebook, latents: torch.Tensor, iters: int = 50, seed: int = 0) -> None:
+    """Fit a codebook to frozen encoder latents ``(M, D)`` by k-means (k-means++ init).
+
+    This minimises the same objective the EMA update converges to, without the decoder.
+    """
+    g = torch.Generator().manual_seed(seed)
+    k = cb.size
+    centers = latents[torch.randint(0, len(latents), (1,), generator=g)]
+    for _ in range(1, k):
+        d = torch.cdist(latents, centers).min(1).values.pow(2)
+        centers = torch.cat([centers, latents[torch.multinomial(d / d.sum(), 1, generator=g)]])
+    for _ in range(iters):
+        assign = torch.cdist(latents, centers).argmin(1)
+        sums = torch.zeros_like(centers).index_add_(0, assign, latents)
+        counts = torch.bincount(assign, minlength=k).float()
+        empty = counts == 0
+        centers = torch.where(empty.unsqueeze(1), centers, sums / counts.clamp_min(1).unsqueeze(1))
+    assign = torch.cdist(latents, centers).argmin(1)
+    cb.embedding.copy_(centers)
+    cb.embed_sum.copy_(centers)
+    cb.cluster_size.copy_(torch.bincount(assign, minlength=k).float())

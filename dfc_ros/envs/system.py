@@ -1,0 +1,91 @@
+"""The whole remote POMDP in one process, batched: camera -> encoder -> (codebook choice) ->
+quantizer -> robot-side memory -> robot action -> physics.
+
+One step, for every episode slot:
+  1. ``observe()``: encode the current observation -> ``z`` (the observer's input);
+  2. ``transmit(bits, greedy)``: quantize with the chosen codebook (0 = nothing sent), the
+     robot side receives, the Level B estimator and the Level A reconstruction are updated
+     (when enabled), the robot acts, physics steps.
+The per-step measurements (``StepResult``) feed the observer rewards of every level and the
+evaluation metrics, so training and evaluation measure the same thing.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from dfc_ros.agents.estimator import Estimator, EstimatorRuntime
+from dfc_ros.agents.robot import Robot, RobotRuntime
+from dfc_ros.codec.vqvae import VQVAE, psnr
+from dfc_ros.envs.remote_pomdp import CameraCartPole, FeatureLink
+
+
+@dataclass
+class StepResult:
+    bits: np.ndarray  # codebook bits per feature sent this step (0 = none)
+    state: np.ndarray  # (N, 4) true state the observation showed
+    action: np.ndarray  # robot action
+    prob_right: np.ndarray  # robot's P(right)
+    reward: np.ndarray  # control reward of the step
+    terminated: np.ndarray
+    truncated: np.ndarray
+    psnr_db: np.ndarray | None  # robot-side reconstruction vs the observation (Level A)
+    state_mse: np.ndarray | None  # robot-side estimate vs the true state, mean of 4 (Level B)
+
+    @property
+    def done(self) -> np.ndarray:
+        return self.terminated | self.truncated
+
+
+class RemoteSystem:
+    def __init__(self, n: int, seed: int, vqvae: VQVAE, robot: Robot, estimator: Estimator | None = None,
+                 reconstruct: bool = False, robot_greedy: bool = True):
+        self.n = n
+        self.env = CameraCartPole(n, seed)
+        self.vqvae = vqvae.eval()
+        self.link = FeatureLink(vqvae)
+        self.robot = RobotRuntime(robot, n, greedy=robot_greedy, seed=seed)
+        self.estimator = EstimatorRuntime(estimator, n) if estimator is not None else None
+        self.reconstruct = reconstruct
+        self.recon: torch.Tensor | None = None
+        self._obs: torch.Tensor | None = None
+
+    @torch.no_grad()
+    def observe(self) -> torch.Tensor:
+        self._obs = self.env.obs_tensor()
+        self._z = self.link.encode(self._obs)
+        return self._z
+
+    @torch.no_grad()
+    def transmit(self, bits: np.ndarray) -> StepResult:
+        assert self._obs is not None, "observe() first"
+        bits_t = torch.as_tensor(bits, dtype=torch.long)
+        _, zq = self.link.quantize(self._z, bits_t)
+        state = self.env.state.copy()
+        action, prob_right, _ = self.robot.act(zq, bits_t)
+        psnr_db = state_mse = None
+        if self.reconstruct:
+            # The robot side only decodes when something arrives; otherwise it keeps its image.
+            if self.recon is None:
+                self.recon = self.vqvae.decode(self.robot.receiver.held.reshape(self.n, 8, 8))
+            got = bits_t > 0
+            if got.any():
+                self.recon[got] = self.vqvae.decode(zq[got].reshape(-1, 8, 8))
+            psnr_db = psnr(self.recon, self._obs).numpy()
+        if self.estimator is not None:
+            est = self.estimator.estimate(self.robot.receiver).numpy()
+            state_mse = ((est - state) ** 2).mean(1)
+        reward, term, trunc = self.env.step(action)
+        done = term | trunc
+        if done.any():
+            mask = torch.as_tensor(done)
+            self.robot.reset(mask)
+            if self.estimator is not None:
+                self.estimator.reset(mask)
+            if self.recon is not None:
+                self.recon[mask] = self.vqvae.decode(torch.zeros(int(mask.sum()), 8, 8))
+        self._obs = None
+        return StepResult(np.asarray(bits), state, action, prob_right, reward, term, trunc, psnr_db, state_mse)

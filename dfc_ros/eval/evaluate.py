@@ -1,0 +1,99 @@
+"""Greedy evaluation of an observer (or a static codebook) with a robot on fresh episodes.
+
+Runs ``episodes`` episodes as parallel slots of one ``RemoteSystem`` (each slot runs one
+episode and then idles), and reports:
+- ``mean_episode_length`` (steps, max 500) and its standard error;
+- ``avg_bits_per_feature`` over all steps (0 on skipped steps), ``avg_bits_per_step`` = 8 x;
+- ``psnr_db`` of the robot-side reconstruction vs the observation, per step (Level A);
+- ``state_mse`` of the robot-side Level B estimate vs the true state, per step;
+- ``rmsd_angle`` / ``rmsd_position``: true RMS deviation of theta / x from the centre over
+  all steps (the authors' "RMS position" was (sum x)^2; this is sqrt(mean x^2));
+- ``level_histogram``: fraction of steps at each codebook level 0..6.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from dfc_ros import checkpoint
+from dfc_ros.agents.estimator import Estimator
+from dfc_ros.agents.observer import Observer, ObserverRuntime, StaticObserver
+from dfc_ros.agents.robot import Robot
+from dfc_ros.codec.vqvae import MAX_BITS, VQVAE
+from dfc_ros.envs.system import RemoteSystem
+
+
+@dataclass
+class EvalConfig:
+    episodes: int = 100  # test episodes
+    seed: int = 10_000  # episode seed (training uses seeds < 1000)
+    observer: str = ""  # observer checkpoint; empty with static_bits >= 0 for a static codebook
+    static_bits: int = -1  # fixed codebook 0..6 (a static baseline) instead of an observer
+    robot: str = str(checkpoint.MODELS_DIR / "robot_robust")  # robot checkpoint
+    vqvae: str = str(checkpoint.MODELS_DIR / "vqvae")  # VQ-VAE checkpoint
+    estimator: str = str(checkpoint.MODELS_DIR / "estimator")  # Level B estimator ("" = skip MSE)
+    psnr: bool = True  # measure the robot-side reconstruction PSNR (costs a decode per message)
+    threads: int = 2  # torch threads
+
+
+def evaluate(cfg: EvalConfig) -> dict:
+    checkpoint.set_threads(cfg.threads)
+    torch.manual_seed(cfg.seed)
+    vq = VQVAE()
+    checkpoint.load(vq, Path(cfg.vqvae))
+    robot = Robot.load(Path(cfg.robot))
+    est = Estimator.load(Path(cfg.estimator)) if cfg.estimator and Path(cfg.estimator).with_suffix(".safetensors").is_file() else None
+    n = cfg.episodes
+    system = RemoteSystem(n, cfg.seed, vq, robot, est, reconstruct=cfg.psnr)
+    if cfg.static_bits >= 0:
+        chooser = StaticObserver(cfg.static_bits, n)
+    else:
+        chooser = ObserverRuntime(Observer.load(Path(cfg.observer)), n, greedy=True)
+    active = np.ones(n, bool)
+    length = np.zeros(n, np.int64)
+    sums = {"bits": 0.0, "psnr": 0.0, "mse": 0.0, "x2": 0.0, "th2": 0.0}
+    hist = np.zeros(MAX_BITS + 1)
+    steps = 0
+    t0 = time.perf_counter()
+    while active.any():
+        z = system.observe()
+        bits = chooser.choose(z)
+        res = system.transmit(bits)
+        chooser.robot_acted(res.action)
+        a = active
+        k = int(a.sum())
+        steps += k
+        length[a] += 1
+        sums["bits"] += float(res.bits[a].sum())
+        hist += np.bincount(res.bits[a], minlength=MAX_BITS + 1)
+        sums["x2"] += float((res.state[a, 0] ** 2).sum())
+        sums["th2"] += float((res.state[a, 2] ** 2).sum())
+        if res.psnr_db is not None:
+            sums["psnr"] += float(res.psnr_db[a].sum())
+        if res.state_mse is not None:
+            sums["mse"] += float(res.state_mse[a].sum())
+        done = res.done
+        if done.any():
+            chooser.reset(torch.as_tensor(done))
+        active = active & ~done
+    out = {
+        "episodes": n,
+        "seed": cfg.seed,
+        "mean_episode_length": float(length.mean()),
+        "sem_episode_length": float(length.std(ddof=1) / np.sqrt(n)) if n > 1 else 0.0,
+        "avg_bits_per_feature": sums["bits"] / steps,
+        "avg_bits_per_step": 8 * sums["bits"] / steps,
+        "psnr_db": sums["psnr"] / steps if cfg.psnr else None,
+        "state_mse": sums["mse"] / steps if est is not None else None,
+        "rmsd_angle": float(np.sqrt(sums["th2"] / steps)),
+        "rmsd_position": float(np.sqrt(sums["x2"] / steps)),
+        "level_histogram": (hist / hist.sum()).tolist(),
+        "eval_seconds": time.perf_counter() - t0,
+        "config": asdict(cfg),
+    }
+    return out

@@ -1,0 +1,197 @@
+"""``dfc collect``, ``dfc train ...``, ``dfc eval``, ``dfc models``, ``dfc pipeline``."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Annotated, Optional
+
+import typer
+from rich.console import Console
+from rich.table import Table
+
+from dfc_ros import checkpoint
+from dfc_ros.config import ConfigError, apply_overrides
+
+console = Console()
+train_app = typer.Typer(help="Train one model (typed config; override any field with --set key=value).",
+                        no_args_is_help=True)
+
+SetOpt = Annotated[Optional[list[str]], typer.Option("--set", help="config override key=value (repeatable)")]
+
+
+def _configure(cfg, sets):
+    try:
+        return apply_overrides(cfg, sets)
+    except ConfigError as e:
+        raise typer.BadParameter(str(e), param_hint="--set") from None
+
+
+def _print_metrics(metrics: dict) -> None:
+    console.print_json(json.dumps(metrics, default=float))
+
+
+@train_app.command("vqvae")
+def train_vqvae(
+    bag: Annotated[Optional[Path], typer.Option(help="training bag from `dfc collect` (default: collect in memory)")] = None,
+    test_bag: Annotated[Optional[Path], typer.Option(help="held-out bag")] = None,
+    set_: SetOpt = None,
+):
+    """VQ-VAE: encoder/decoder + 6-bit codebook jointly, then 1..5-bit codebooks on the frozen encoder."""
+    from dfc_ros.train import collect, vqvae
+
+    cfg = _configure(vqvae.VQVAEConfig(), set_)
+    data = collect.read_bag(bag) if bag else None
+    test = collect.read_bag(test_bag) if test_bag else None
+    _print_metrics(vqvae.train(cfg, data, test))
+
+
+@train_app.command("robot")
+def train_robot(variant: Annotated[str, typer.Option(help="paper | robust")] = "robust", set_: SetOpt = None):
+    """Robot: recurrent actor-critic on the received codewords (recurrent PPO)."""
+    from dfc_ros.agents.robot import VARIANTS
+    from dfc_ros.train import robot
+
+    if variant not in VARIANTS:
+        raise typer.BadParameter(f"must be one of {VARIANTS}", param_hint="--variant")
+    _print_metrics(robot.train(_configure(robot.RobotConfig(variant=variant), set_)))
+
+
+@train_app.command("estimator")
+def train_estimator(set_: SetOpt = None):
+    """Level B estimator: LSTM from robot-side messages to the state."""
+    from dfc_ros.train import estimator
+
+    _print_metrics(estimator.train(_configure(estimator.EstimatorConfig(), set_)))
+
+
+@train_app.command("observer")
+def train_observer(
+    level: Annotated[str, typer.Option(help="A | B | C")] = "C",
+    beta: Annotated[float, typer.Option(help="cost per bit per feature")] = 0.05,
+    robot: Annotated[str, typer.Option(help="robot variant: paper | robust")] = "robust",
+    set_: SetOpt = None,
+):
+    """Observer: codebook-selection policy for one level and beta (recurrent PPO)."""
+    from dfc_ros.train import observer
+
+    if level not in ("A", "B", "C"):
+        raise typer.BadParameter("must be A, B or C", param_hint="--level")
+    if beta < 0:
+        raise typer.BadParameter("must be >= 0", param_hint="--beta")
+    _print_metrics(observer.train(_configure(observer.ObserverConfig(level=level, beta=beta, robot=robot), set_)))
+
+
+def collect_cmd(
+    out: Annotated[Path, typer.Argument(help="MCAP bag to write")],
+    transitions: Annotated[int, typer.Option(help="steps to collect")] = 50_000,
+    seed: Annotated[int, typer.Option(help="episode seed")] = 1,
+):
+    """Random-policy episodes from random resets, written as a bag of SimState messages."""
+    from dfc_ros.train import collect
+
+    if transitions <= 0:
+        raise typer.BadParameter("must be > 0", param_hint="--transitions")
+    n = collect.write_bag(collect.collect_random(transitions, seed), out)
+    console.print(f"wrote {n} steps to {out}")
+
+
+def eval_cmd(
+    level: Annotated[Optional[str], typer.Option(help="observer level A | B | C")] = None,
+    beta: Annotated[Optional[float], typer.Option(help="observer beta")] = None,
+    static: Annotated[Optional[int], typer.Option(help="fixed codebook bits 0..6 instead of an observer")] = None,
+    robot: Annotated[str, typer.Option(help="robot variant paper | robust")] = "robust",
+    observer: Annotated[Optional[Path], typer.Option(help="observer checkpoint (overrides level/beta)")] = None,
+    episodes: Annotated[int, typer.Option(help="test episodes")] = 100,
+    seed: Annotated[int, typer.Option(help="test seed (training seeds are < 1000)")] = 10_000,
+    psnr: Annotated[bool, typer.Option(help="measure robot-side reconstruction PSNR")] = True,
+    json_path: Annotated[Optional[Path], typer.Option("--json", help="write the metrics here")] = None,
+):
+    """Greedy evaluation: episode length, bits, PSNR, state MSE, RMSDs, level histogram."""
+    from dfc_ros.eval.evaluate import EvalConfig, evaluate
+    from dfc_ros.train.observer import default_path
+
+    if episodes <= 0:
+        raise typer.BadParameter("must be > 0", param_hint="--episodes")
+    if static is not None and not 0 <= static <= 6:
+        raise typer.BadParameter("must be in 0..6", param_hint="--static")
+    cfg = EvalConfig(episodes=episodes, seed=seed, psnr=psnr, robot=str(checkpoint.MODELS_DIR / f"robot_{robot}"))
+    if static is not None:
+        cfg.static_bits = static
+    else:
+        if observer is None:
+            if level is None or beta is None:
+                raise typer.BadParameter("give --level and --beta, --observer, or --static")
+            observer = default_path(level, beta, robot)
+        if not observer.with_suffix(".safetensors").is_file():
+            raise typer.BadParameter(f"no observer model at {observer} (see `dfc models`)")
+        cfg.observer = str(observer)
+    try:
+        result = evaluate(cfg)
+    except checkpoint.CheckpointError as e:
+        console.print(f"[red]error:[/red] {e}")
+        raise typer.Exit(1) from None
+    hist = result.pop("level_histogram")
+    result.pop("config")
+    table = Table("metric", "value")
+    for k, v in result.items():
+        table.add_row(k, "-" if v is None else f"{v:.4g}" if isinstance(v, float) else str(v))
+    table.add_row("levels 0..6", " ".join(f"{h:.2f}" for h in hist))
+    console.print(table)
+    if json_path:
+        json_path.write_text(json.dumps({**result, "level_histogram": hist, "config": vars(cfg)}, indent=2) + "\n")
+
+
+def models_cmd(json_out: Annotated[bool, typer.Option("--json", help="print JSON")] = False):
+    """List every shipped model: kind, level, beta, robot variant, its eval figures."""
+    rows = []
+    for path in sorted(checkpoint.MODELS_DIR.glob("*.safetensors")):
+        meta = checkpoint.load_meta(path)
+        cfg, m = meta.get("config", {}), meta.get("metrics", {})
+        name = path.stem
+        kind = name.split("_")[0]
+        rows.append({
+            "name": name, "kind": kind, "level": cfg.get("level"), "beta": cfg.get("beta"),
+            "robot": cfg.get("robot") or cfg.get("variant"), "size_bytes": path.stat().st_size,
+            "mean_episode_length": m.get("mean_episode_length"), "avg_bits_per_feature": m.get("avg_bits_per_feature"),
+            "psnr_db": m.get("psnr_db") or m.get("psnr_db_6bit"), "state_mse": m.get("state_mse") or m.get("test_state_mse"),
+            "command": meta.get("command"),
+        })
+    if json_out:
+        print(json.dumps(rows, indent=2, default=float))
+        return
+    table = Table("name", "kind", "level", "beta", "robot", "KB", "ep. length", "bits/feat", "PSNR dB", "state MSE")
+    f = lambda v, fmt: "-" if v is None else format(v, fmt)  # noqa: E731
+    for r in rows:
+        table.add_row(r["name"], r["kind"], r["level"] or "-", f(r["beta"], "g"), r["robot"] or "-",
+                      f(r["size_bytes"] / 1024, ".0f"), f(r["mean_episode_length"], ".1f"),
+                      f(r["avg_bits_per_feature"], ".2f"), f(r["psnr_db"], ".2f"), f(r["state_mse"], ".4f"))
+    console.print(table)
+
+
+def pipeline_cmd(
+    quick: Annotated[bool, typer.Option(help="tiny sizes, same code path (CI smoke test)")] = False,
+    out: Annotated[Optional[Path], typer.Option(help="model folder (default: the shipped models, or a temp dir with --quick)")] = None,
+    results: Annotated[Optional[Path], typer.Option(help="results JSON")] = None,
+    seed: Annotated[int, typer.Option(help="base seed")] = 0,
+):
+    """collect -> VQ-VAE -> robots -> estimator -> observers -> eval, printing per-stage times."""
+    import tempfile
+
+    from dfc_ros.train import pipeline
+
+    if quick:
+        out = out or Path(tempfile.mkdtemp(prefix="dfc-quick-"))
+        results = results or out / "eval.json"
+    out = out or checkpoint.MODELS_DIR
+    results = results or pipeline.RESULTS_FILE
+    pipeline.run("quick" if quick else "full", out, results, seed, console)
+    console.print(f"models in {out}, results in {results}")
+
+
+def register(app: typer.Typer) -> None:
+    app.add_typer(train_app, name="train")
+    app.command("collect")(collect_cmd)
+    app.command("eval")(eval_cmd)
+    app.command("models")(models_cmd)
+    app.command("pipeline")(pipeline_cmd)

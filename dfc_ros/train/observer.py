@@ -1,0 +1,131 @@
+"""Train an observer (codebook-selection policy) for one level and beta with recurrent PPO.
+
+The robot (greedy, frozen), the VQ-VAE and, for Level B, the estimator are fixed; every step
+the observer picks 0..6 bits per feature and is rewarded
+  A: PSNR(robot-side reconstruction, observation) [dB]      - beta * bits
+  B: -MSE(robot-side state estimate, true state)             - beta * bits
+  C: the robot's control reward                              - beta * bits
+``reward_scale`` multiplies the whole reward for the optimiser's sake only (it does not change
+the optimal policy); defaults bring the three levels to similar magnitudes.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from dfc_ros import checkpoint
+from dfc_ros.agents.estimator import Estimator
+from dfc_ros.agents.observer import Observer, ObserverMemory, ObserverSpec
+from dfc_ros.agents.robot import Robot
+from dfc_ros.codec.vqvae import VQVAE
+from dfc_ros.envs.system import RemoteSystem, StepResult
+from dfc_ros.train import ppo
+
+DEFAULT_REWARD_SCALE = {"A": 0.1, "B": 10.0, "C": 1.0}
+DEFAULT_GAMMA = {"A": 0.9, "B": 0.9, "C": 0.98}
+
+
+@dataclass
+class ObserverConfig:
+    level: str = "C"  # A (PSNR), B (state MSE) or C (control reward)
+    beta: float = 0.05  # cost per bit per feature
+    robot: str = "robust"  # robot variant the observer works with
+    hidden: int = 64  # LSTM size
+    seed: int = 0  # env / torch seed
+    total_steps: int = 300_000  # environment steps in all
+    reward_scale: float = 0.0  # 0 = the level's default (DEFAULT_REWARD_SCALE)
+    gamma: float = 0.0  # 0 = the level's default (DEFAULT_GAMMA)
+    threads: int = 2  # torch intra-op threads
+    vqvae: str = str(checkpoint.MODELS_DIR / "vqvae")  # VQ-VAE checkpoint
+    robot_path: str = ""  # robot checkpoint; default models/robot_<robot>
+    estimator: str = str(checkpoint.MODELS_DIR / "estimator")  # Level B estimator checkpoint
+    out: str = ""  # checkpoint path; default models/observer_<level>_beta<beta>_<robot>
+    ppo: ppo.PPOConfig = field(default_factory=ppo.PPOConfig)
+
+
+def default_path(level: str, beta: float, robot: str) -> Path:
+    return checkpoint.MODELS_DIR / f"observer_{level}_beta{beta:g}_{robot}"
+
+
+def level_reward(level: str, res: StepResult, beta: float) -> np.ndarray:
+    if level == "A":
+        quality = res.psnr_db
+    elif level == "B":
+        quality = -res.state_mse
+    else:
+        quality = res.reward
+    return quality - beta * res.bits
+
+
+def train(cfg: ObserverConfig) -> dict:
+    checkpoint.set_threads(cfg.threads)
+    torch.manual_seed(cfg.seed)
+    rng = np.random.default_rng(cfg.seed)
+    p = cfg.ppo
+    p.gamma = cfg.gamma or DEFAULT_GAMMA[cfg.level]
+    scale = cfg.reward_scale or DEFAULT_REWARD_SCALE[cfg.level]
+    out = Path(cfg.out or default_path(cfg.level, cfg.beta, cfg.robot))
+    vq = VQVAE()
+    checkpoint.load(vq, Path(cfg.vqvae))
+    robot = Robot.load(Path(cfg.robot_path or checkpoint.MODELS_DIR / f"robot_{cfg.robot}"))
+    est = Estimator.load(Path(cfg.estimator)) if cfg.level == "B" else None
+    system = RemoteSystem(p.num_envs, cfg.seed + 100, vq, robot, est, reconstruct=cfg.level == "A")
+    observer = Observer(ObserverSpec(cfg.level, cfg.beta, cfg.robot, cfg.hidden))
+    net = observer.net
+    opt = torch.optim.Adam(net.parameters(), lr=p.lr, eps=1e-5)
+    memory = ObserverMemory(p.num_envs)
+    gen = torch.Generator().manual_seed(cfg.seed)
+    state = net.initial_state(p.num_envs)
+    first = np.ones(p.num_envs, bool)
+    buf = ppo.Rollout(p.num_steps, p.num_envs, net.trunk.in_dim)
+    n_updates = cfg.total_steps // (p.num_envs * p.num_steps)
+    ep_len = np.zeros(p.num_envs, np.int64)
+    finished: list[int] = []
+    log = []
+    t0 = time.perf_counter()
+    bar = tqdm(range(n_updates), desc=f"observer {cfg.level} beta={cfg.beta:g}", mininterval=10)
+    for update in bar:
+        for g in opt.param_groups:
+            g["lr"] = p.lr * (1 - update / n_updates)
+        state0 = (state[0].clone(), state[1].clone())
+        bits_sum = 0.0
+        for t in range(p.num_steps):
+            x = memory.features(system.observe())
+            action, logprob, value, state = ppo.act(net, x, state, gen)
+            res = system.transmit(action.numpy())
+            memory.sent(action)
+            memory.robot_acted(torch.as_tensor(res.action))
+            reward = level_reward(cfg.level, res, cfg.beta) * scale
+            buf.x[t], buf.actions[t], buf.logprobs[t], buf.values[t] = x, action, logprob, value
+            buf.rewards[t] = torch.as_tensor(reward, dtype=torch.float32)
+            buf.starts[t] = torch.as_tensor(first, dtype=torch.float32)
+            bits_sum += float(res.bits.mean())
+            done = res.done
+            ep_len += 1
+            if done.any():
+                finished.extend(ep_len[done].tolist())
+                ep_len[done] = 0
+                mask = torch.as_tensor(done)
+                memory.reset(mask)
+                keep = (~mask).float().view(1, -1, 1)
+                state = (state[0] * keep, state[1] * keep)
+            first = done
+        with torch.no_grad():
+            _, next_value, _ = net.step(memory.features(system.observe()), state)
+        adv, ret = ppo.advantages(buf, next_value, torch.as_tensor(first, dtype=torch.float32), p)
+        stats = ppo.update(net, opt, buf, state0, adv, ret, p, rng)
+        recent = finished[-100:]
+        mean_len = float(np.mean(recent)) if recent else float(ep_len.mean())
+        log.append({"update": update, "mean_len": mean_len, "avg_bits": bits_sum / p.num_steps,
+                    "mean_reward": float(buf.rewards.mean() / scale), **stats})
+        bar.set_postfix(len=f"{mean_len:.0f}", bits=f"{log[-1]['avg_bits']:.2f}", r=f"{log[-1]['mean_reward']:.3f}")
+    metrics = {"train_seconds": time.perf_counter() - t0, **{k: log[-1][k] for k in ("mean_len", "avg_bits", "mean_reward")}}
+    cfg_dict = {**asdict(cfg), "out": str(out), "gamma": p.gamma, "reward_scale": scale}
+    checkpoint.save(observer, out, cfg_dict, metrics, log=log)
+    return metrics

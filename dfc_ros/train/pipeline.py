@@ -1,0 +1,125 @@
+"""The whole learning pipeline, one stage after another, with per-stage times:
+
+collect (MCAP) -> VQ-VAE -> robots (paper, robust) -> Level B estimator -> observers (every
+level x beta) -> evaluation (dynamic observers and static baselines) -> results JSON.
+
+``full`` is what produced the shipped models; ``quick`` runs the same code path with tiny
+sizes (the CI smoke test), writing to its own folder.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from rich.console import Console
+
+from dfc_ros import checkpoint
+from dfc_ros.eval.evaluate import EvalConfig, evaluate
+from dfc_ros.train import collect, estimator, observer, robot, vqvae
+from dfc_ros.train.ppo import PPOConfig
+
+REPO_ROOT = Path(__file__).resolve().parents[2]
+RESULTS_FILE = REPO_ROOT / "results" / "eval.json"
+
+# The paper's five betas per level where our reward scales match theirs; see README.
+BETAS = {"C": [0.15, 0.1, 0.05, 0.01], "A": [2.0, 1.0, 0.3], "B": [0.01, 0.003, 0.001]}
+
+
+@dataclass
+class Preset:
+    vqvae_transitions: int = 50_000
+    vqvae_steps: int = 2_000
+    robot_steps: dict = field(default_factory=lambda: {"paper": 1_000_000, "robust": 1_500_000})
+    estimator_chunks: int = 40
+    estimator_epochs: int = 30
+    observer_steps: int = 300_000
+    eval_episodes: int = 100
+    betas: dict = field(default_factory=lambda: dict(BETAS))
+    ppo: PPOConfig = field(default_factory=PPOConfig)
+
+
+PRESETS = {
+    "full": Preset(),
+    "quick": Preset(
+        vqvae_transitions=600, vqvae_steps=8, robot_steps={"paper": 2 * 8 * 32, "robust": 2 * 8 * 32},
+        estimator_chunks=2, estimator_epochs=2, observer_steps=2 * 8 * 32, eval_episodes=4,
+        betas={"A": [1.0], "B": [0.005], "C": [0.05]}, ppo=PPOConfig(num_envs=8, num_steps=32),
+    ),
+}
+
+
+def run(preset_name: str, out_dir: Path, results_file: Path, seed: int = 0, console: Console | None = None) -> dict:
+    console = console or Console()
+    pre = PRESETS[preset_name]
+    quick = preset_name == "quick"
+    out_dir.mkdir(parents=True, exist_ok=True)
+    times: dict[str, float] = {}
+
+    def stage(name: str):
+        console.rule(f"[bold]{name}")
+        return time.perf_counter()
+
+    t = stage("collect")
+    bag_dir = out_dir / "bags"
+    train_bag, test_bag = bag_dir / "vqvae_train.mcap", bag_dir / "vqvae_test.mcap"
+    collect.write_bag(collect.collect_random(pre.vqvae_transitions, seed + 1), train_bag)
+    collect.write_bag(collect.collect_random(max(pre.vqvae_transitions // 25, 100), seed + 1001), test_bag)
+    times["collect"] = time.perf_counter() - t
+
+    t = stage("vqvae")
+    vq_cfg = vqvae.VQVAEConfig(seed=seed, n_transitions=pre.vqvae_transitions, steps=pre.vqvae_steps,
+                               out=str(out_dir / "vqvae"))
+    if quick:
+        vq_cfg.warmup_steps, vq_cfg.batch_size, vq_cfg.kmeans_samples, vq_cfg.kmeans_iters = 3, 8, 200, 3
+    vq_metrics = vqvae.train(vq_cfg, collect.read_bag(train_bag), collect.read_bag(test_bag))
+    times["vqvae"] = time.perf_counter() - t
+
+    for variant, steps in pre.robot_steps.items():
+        t = stage(f"robot {variant}")
+        robot.train(robot.RobotConfig(variant=variant, seed=seed, total_steps=steps, vqvae=vq_cfg.out,
+                                      out=str(out_dir / f"robot_{variant}"), ppo=PPOConfig(**vars(pre.ppo))))
+        times[f"robot_{variant}"] = time.perf_counter() - t
+
+    t = stage("estimator")
+    est_cfg = estimator.EstimatorConfig(seed=seed, chunks=pre.estimator_chunks, epochs=pre.estimator_epochs,
+                                        vqvae=vq_cfg.out, robot_path=str(out_dir / "robot_robust"),
+                                        out=str(out_dir / "estimator"))
+    if quick:
+        est_cfg.num_envs, est_cfg.chunk_steps, est_cfg.test_chunks = 4, 16, 1
+    estimator.train(est_cfg)
+    times["estimator"] = time.perf_counter() - t
+
+    observers = []
+    for level, betas in pre.betas.items():
+        for beta in betas:
+            t = stage(f"observer {level} beta={beta:g}")
+            path = out_dir / observer.default_path(level, beta, "robust").name
+            observer.train(observer.ObserverConfig(
+                level=level, beta=beta, seed=seed, total_steps=pre.observer_steps, vqvae=vq_cfg.out,
+                robot_path=str(out_dir / "robot_robust"), estimator=est_cfg.out, out=str(path),
+                ppo=PPOConfig(**vars(pre.ppo))))
+            times[f"observer_{level}_{beta:g}"] = time.perf_counter() - t
+            observers.append((level, beta, path))
+
+    t = stage("eval")
+    common = dict(episodes=pre.eval_episodes, vqvae=vq_cfg.out, estimator=est_cfg.out)
+    results = []
+    for level, beta, path in observers:
+        r = evaluate(EvalConfig(observer=str(path), robot=str(out_dir / "robot_robust"), **common))
+        results.append({"scheme": f"dynamic-{level}", "level": level, "beta": beta, "robot": "robust", **r})
+        checkpoint.update_metrics(path, {k: r[k] for k in r if k != "config"})
+    for variant in pre.robot_steps:
+        for bits in range(1, 7):
+            r = evaluate(EvalConfig(static_bits=bits, robot=str(out_dir / f"robot_{variant}"), **common))
+            results.append({"scheme": "static", "level": None, "beta": None, "robot": variant, "bits": bits, **r})
+    times["eval"] = time.perf_counter() - t
+    times["total"] = sum(times.values())
+    summary = {"preset": preset_name, "seed": seed, "stage_seconds": times, "vqvae": vq_metrics, "results": results}
+    results_file.parent.mkdir(parents=True, exist_ok=True)
+    results_file.write_text(json.dumps(summary, indent=2, default=float) + "\n")
+    for name, secs in times.items():
+        console.print(f"{name:>24s}  {secs:8.1f} s")
+    return summary

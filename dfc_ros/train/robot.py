@@ -1,0 +1,124 @@
+"""Train the robot (recurrent actor-critic) on the frozen VQ-VAE's messages with recurrent PPO.
+
+``paper``: every step carries a 6-bit message (the paper's robot). ``robust``: each episode
+draws a skip probability ``p ~ U(0, max_skip)``; every step is skipped with probability p,
+otherwise sent with a codebook of 1..6 bits drawn uniformly, so the robot learns to act on
+coarse and stale information that a bit-saving observer will give it.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from dfc_ros import checkpoint
+from dfc_ros.agents.robot import Receiver, Robot, RobotSpec
+from dfc_ros.codec.vqvae import MAX_BITS, VQVAE
+from dfc_ros.envs.remote_pomdp import CameraCartPole, FeatureLink
+from dfc_ros.train import ppo
+
+
+@dataclass
+class RobotConfig:
+    variant: str = "robust"  # "paper" (6-bit messages only) or "robust" (random coarse/skipped)
+    hidden: int = 64  # LSTM size
+    seed: int = 0  # env / torch seed
+    total_steps: int = 1_000_000  # environment steps in all
+    max_skip: float = 0.7  # robust: per-episode skip probability drawn from U(0, max_skip)
+    threads: int = 2  # torch intra-op threads
+    vqvae: str = str(checkpoint.MODELS_DIR / "vqvae")  # VQ-VAE checkpoint
+    out: str = ""  # checkpoint path; default models/robot_<variant>
+    ppo: ppo.PPOConfig = field(default_factory=ppo.PPOConfig)
+
+
+class Channel:
+    """The training-time message schedule: which codebook (0 = none) each episode gets."""
+
+    def __init__(self, variant: str, n: int, max_skip: float, rng: np.random.Generator):
+        self.variant, self.n, self.max_skip, self.rng = variant, n, max_skip, rng
+        self.p_skip = rng.uniform(0, max_skip, n)
+
+    def reset(self, done: np.ndarray) -> None:
+        self.p_skip[done] = self.rng.uniform(0, self.max_skip, int(done.sum()))
+
+    def bits(self, first: np.ndarray) -> torch.Tensor:
+        if self.variant == "paper":
+            return torch.full((self.n,), MAX_BITS, dtype=torch.long)
+        b = self.rng.integers(1, MAX_BITS + 1, self.n)
+        skip = (self.rng.random(self.n) < self.p_skip) & ~first  # the first step always informs
+        return torch.as_tensor(np.where(skip, 0, b))
+
+
+def train(cfg: RobotConfig) -> dict:
+    checkpoint.set_threads(cfg.threads)
+    torch.manual_seed(cfg.seed)
+    rng = np.random.default_rng(cfg.seed)
+    out = Path(cfg.out or checkpoint.MODELS_DIR / f"robot_{cfg.variant}")
+    vq = VQVAE()
+    checkpoint.load(vq, Path(cfg.vqvae))
+    link = FeatureLink(vq)
+    p = cfg.ppo
+    robot = Robot(RobotSpec(cfg.variant, cfg.hidden))
+    net = robot.net
+    opt = torch.optim.Adam(net.parameters(), lr=p.lr, eps=1e-5)
+    env = CameraCartPole(p.num_envs, cfg.seed)
+    channel = Channel(cfg.variant, p.num_envs, cfg.max_skip, rng)
+    receiver = Receiver(p.num_envs)
+    gen = torch.Generator().manual_seed(cfg.seed)
+    state = net.initial_state(p.num_envs)
+    first = np.ones(p.num_envs, bool)
+    n_updates = cfg.total_steps // (p.num_envs * p.num_steps)
+    buf = ppo.Rollout(p.num_steps, p.num_envs, net.trunk.in_dim)
+    ep_len = np.zeros(p.num_envs, np.int64)
+    finished: list[int] = []
+    log = []
+    t0 = time.perf_counter()
+    bar = tqdm(range(n_updates), desc=f"robot {cfg.variant}", mininterval=10)
+    for update in bar:
+        for g in opt.param_groups:
+            g["lr"] = p.lr * (1 - update / n_updates)
+        state0 = (state[0].clone(), state[1].clone())
+        for t in range(p.num_steps):
+            z = link.encode(env.obs_tensor())
+            bits = channel.bits(first)
+            _, zq = link.quantize(z, bits)
+            receiver.receive(zq, bits)
+            x = receiver.features(robot.spec.with_level)
+            action, logprob, value, state = ppo.act(net, x, state, gen)
+            reward, term, trunc = env.step(action.numpy())
+            done = term | trunc
+            buf.x[t], buf.actions[t], buf.logprobs[t], buf.values[t] = x, action, logprob, value
+            buf.rewards[t] = torch.as_tensor(reward, dtype=torch.float32)
+            buf.starts[t] = torch.as_tensor(first, dtype=torch.float32)
+            ep_len += 1
+            if done.any():
+                finished.extend(ep_len[done].tolist())
+                ep_len[done] = 0
+                mask = torch.as_tensor(done)
+                receiver.reset(mask)
+                keep = (~mask).float().view(1, -1, 1)
+                state = (state[0] * keep, state[1] * keep)
+                channel.reset(done)
+            first = done
+        with torch.no_grad():
+            z = link.encode(env.obs_tensor())
+            bits = channel.bits(first)
+            _, zq = link.quantize(z, bits)
+            r2 = Receiver(p.num_envs)  # peek at the next value without advancing the real receiver
+            r2.held, r2.aoi = receiver.held.clone(), receiver.aoi.clone()
+            r2.receive(zq, bits)
+            _, next_value, _ = net.step(r2.features(robot.spec.with_level), state)
+        adv, ret = ppo.advantages(buf, next_value, torch.as_tensor(first, dtype=torch.float32), p)
+        stats = ppo.update(net, opt, buf, state0, adv, ret, p, rng)
+        recent = finished[-100:]
+        mean_len = float(np.mean(recent)) if recent else 0.0
+        log.append({"update": update, "steps": (update + 1) * p.num_envs * p.num_steps, "mean_len": mean_len, **stats})
+        bar.set_postfix(len=f"{mean_len:.0f}", ent=f"{stats['entropy']:.2f}")
+    metrics = {"train_seconds": time.perf_counter() - t0, "train_mean_episode_length_last100": log[-1]["mean_len"]}
+    checkpoint.save(robot, out, {**asdict(cfg), "out": str(out)}, metrics, log=log)
+    return metrics

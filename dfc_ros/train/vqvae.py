@@ -1,0 +1,133 @@
+"""Train the VQ-VAE ensemble: encoder + decoder + 6-bit codebook jointly, then the 5-, 4-, 3-,
+2- and 1-bit codebooks on the frozen encoder (k-means on its latents).
+
+Data: frame pairs rendered from the states of random-policy episodes (``train/collect.py``),
+read from an MCAP bag written by ``dfc collect`` or generated from the same seed in memory.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from tqdm import tqdm
+
+from dfc_ros import checkpoint
+from dfc_ros.codec.vqvae import LEVELS, MAX_BITS, VQVAE, fit_codebook, perplexity, psnr
+from dfc_ros.sim.render import DEFAULT_CAMERA, stack_observation
+from dfc_ros.train.collect import Transitions, collect_random
+
+
+@dataclass
+class VQVAEConfig:
+    seed: int = 0  # torch / sampling seed
+    data_seed: int = 1  # seed of the random-policy episodes (when no bag is given)
+    n_transitions: int = 50_000  # frame pairs in the training set (the paper's D)
+    test_transitions: int = 2_000  # held-out frame pairs (collected with data_seed + 1000)
+    steps: int = 2_000  # optimizer steps in all (warm-up + joint 6-bit phase)
+    warmup_steps: int = 300  # first steps train a plain autoencoder (no quantizer), then k-means init
+    batch_size: int = 64  # frame pairs per step
+    lr: float = 1e-3  # Adam learning rate (the paper's alpha_enc), cosine-decayed to 5 %
+    commitment: float = 0.25  # commitment loss weight
+    ema_decay: float = 0.99  # codebook EMA decay
+    dead_reset_every: int = 100  # steps between dead-codeword resets
+    kmeans_samples: int = 20_000  # frame pairs whose latents fit the 1..5-bit codebooks
+    kmeans_iters: int = 60  # Lloyd iterations per codebook
+    threads: int = 2  # torch intra-op threads
+    out: str = str(checkpoint.MODELS_DIR / "vqvae")  # checkpoint path (without suffix)
+
+
+def observations(data: Transitions, idx: np.ndarray) -> torch.Tensor:
+    cam = DEFAULT_CAMERA
+    return torch.from_numpy(stack_observation(cam.render_batch(data.prev_state[idx]), cam.render_batch(data.state[idx])))
+
+
+@torch.no_grad()
+def latents(model: VQVAE, data: Transitions, n: int, batch: int = 256) -> torch.Tensor:
+    out = []
+    for start in range(0, min(n, len(data)), batch):
+        idx = np.arange(start, min(start + batch, n, len(data)))
+        out.append(model.encode(observations(data, idx)))
+    return torch.cat(out)
+
+
+@torch.no_grad()
+def evaluate(model: VQVAE, data: Transitions, batch: int = 256) -> dict:
+    """PSNR (dB) and perplexity of every codebook on ``data``."""
+    metrics: dict = {}
+    sums = {b: 0.0 for b in LEVELS}
+    idx_all = {b: [] for b in LEVELS}
+    for start in range(0, len(data), batch):
+        idx = np.arange(start, min(start + batch, len(data)))
+        obs = observations(data, idx)
+        z = model.encode(obs)
+        for b in LEVELS:
+            ids, zq = model.quantize(z, b)
+            sums[b] += float(psnr(model.decode(zq), obs).sum())
+            idx_all[b].append(ids)
+    for b in LEVELS:
+        metrics[f"psnr_db_{b}bit"] = sums[b] / len(data)
+        metrics[f"perplexity_{b}bit"] = perplexity(torch.cat(idx_all[b]), 2**b)
+    return metrics
+
+
+def train(cfg: VQVAEConfig, data: Transitions | None = None, test: Transitions | None = None) -> dict:
+    checkpoint.set_threads(cfg.threads)
+    torch.manual_seed(cfg.seed)
+    rng = np.random.default_rng(cfg.seed)
+    data = data if data is not None else collect_random(cfg.n_transitions, cfg.data_seed)
+    test = test if test is not None else collect_random(cfg.test_transitions, cfg.data_seed + 1000)
+    model = VQVAE()
+    cb = model.codebook(MAX_BITS)
+    cb.decay = cfg.ema_decay
+    opt = torch.optim.Adam(list(model.encoder.parameters()) + list(model.decoder.parameters()), lr=cfg.lr)
+    sched = torch.optim.lr_scheduler.LambdaLR(
+        opt, lambda s: 0.05 + 0.95 * 0.5 * (1 + math.cos(math.pi * min(s, cfg.steps) / cfg.steps))
+    )
+    t0 = time.perf_counter()
+    bar = tqdm(range(cfg.steps), desc="vqvae 6-bit", mininterval=5)
+    log = []
+    for step in bar:
+        obs = observations(data, rng.integers(0, len(data), cfg.batch_size))
+        if step == cfg.warmup_steps:
+            # Codewords start on the k-means centres of the warmed-up latents: a VQ trained from
+            # scratch on these sparse frames collapses onto two codewords.
+            model.eval()
+            fit_codebook(cb, latents(model, data, 4_000).reshape(-1, 8), 30, seed=cfg.seed)
+            model.train()
+        if step < cfg.warmup_steps:
+            z = model.encode(obs)
+            logits, commit, idx = model.decoder(z), torch.zeros(()), cb.indices(z.detach())
+        else:
+            logits, commit, idx, z = model.forward_train(obs, MAX_BITS, cfg.commitment)
+        # Binary cross-entropy on the [0, 1] pixels: plain MSE on these mostly-black frames
+        # stalls at predicting the background; PSNR (from the MSE) is what is reported.
+        loss = F.binary_cross_entropy_with_logits(logits, obs) + commit
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        opt.step()
+        sched.step()
+        if step >= cfg.warmup_steps:
+            cb.ema_update(z.detach(), idx)
+            if (step + 1) % cfg.dead_reset_every == 0:
+                cb.reset_dead(z.detach())
+        if step % 50 == 0:
+            with torch.no_grad():
+                recon_loss = F.mse_loss(torch.sigmoid(logits), obs)
+            p = float(-10 * torch.log10(recon_loss))
+            log.append({"step": step, "loss": float(loss.detach()), "psnr_db": p, "perplexity": perplexity(idx, cb.size)})
+            bar.set_postfix(psnr=f"{p:.2f}", perp=f"{log[-1]['perplexity']:.1f}")
+    joint_s = time.perf_counter() - t0
+    model.eval()
+    z = latents(model, data, cfg.kmeans_samples).reshape(-1, 8)
+    for b in LEVELS[:-1]:
+        fit_codebook(model.codebook(b), z, cfg.kmeans_iters, seed=cfg.seed + b)
+    metrics = evaluate(model, test)
+    metrics.update(train_seconds=time.perf_counter() - t0, joint_seconds=joint_s)
+    checkpoint.save(model, Path(cfg.out), cfg, metrics, log=log)
+    return metrics
