@@ -1,0 +1,97 @@
+"""Bit packing round trips, VQ-VAE shapes, and one training step lowering the loss."""
+
+import numpy as np
+import pytest
+import torch
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from dfc_ros.codec import wire
+from dfc_ros.codec.vqvae import VQVAE, fit_codebook, perplexity
+from dfc_ros.envs.remote_pomdp import FeatureLink
+from dfc_ros.train.collect import collect_random
+from dfc_ros.train.vqvae import VQVAEConfig, observations, train
+
+
+@given(st.integers(0, 6).flatmap(lambda b: st.tuples(st.just(b), st.lists(st.integers(0, max(0, 2**b - 1)), min_size=8, max_size=8))))
+@settings(max_examples=300, deadline=None)
+def test_pack_round_trip(case):
+    bits, idx = case
+    payload = wire.pack(np.array(idx), bits)
+    assert len(payload) == bits
+    if bits:
+        assert wire.unpack(payload, bits).tolist() == idx
+    else:
+        assert payload == b""
+
+
+@given(st.binary(max_size=10), st.integers(-3, 10))
+@settings(max_examples=300, deadline=None)
+def test_unpack_rejects_or_decodes_any_bytes(payload, bits):
+    try:
+        idx = wire.unpack(payload, bits)
+    except wire.PayloadError:
+        assert not (0 <= bits <= 6 and len(payload) == bits)
+    else:
+        assert 0 <= bits <= 6 and len(payload) == bits
+        assert len(idx) == (8 if bits else 0) and (idx < 2**max(bits, 1)).all()
+
+
+def test_pack_msb_first():
+    assert wire.pack(np.array([1, 0, 0, 0, 0, 0, 0, 0]), 1) == bytes([0b10000000])
+    assert wire.pack(np.array([63, 0, 0, 0, 0, 0, 0, 1]), 6)[0] == 0b11111100
+
+
+def test_pack_rejects_out_of_range():
+    with pytest.raises(wire.PayloadError):
+        wire.pack(np.array([4] * 8), 2)
+    with pytest.raises(wire.PayloadError):
+        wire.pack(np.array([0] * 8), 7)
+
+
+def test_vqvae_shapes_and_link():
+    m = VQVAE().eval()
+    obs = torch.rand(3, 2, 160, 360)
+    z = m.encode(obs)
+    assert z.shape == (3, 8, 8)
+    assert m.decode(m.quantize(z, 6)[1]).shape == (3, 2, 160, 360)
+    idx, zq = FeatureLink(m).quantize(z, torch.tensor([0, 1, 6]))
+    assert (idx[0] == -1).all() and (zq[0] == 0).all()
+    assert idx[1].max() < 2 and idx[2].max() < 64
+    for b in range(1, 7):
+        i = m.quantize(z, b)[0]
+        assert i.max() < 2**b
+
+
+def test_training_step_lowers_loss():
+    torch.manual_seed(0)
+    data = collect_random(64, seed=0)
+    m = VQVAE()
+    opt = torch.optim.Adam(m.parameters(), 1e-3)
+    obs = observations(data, np.arange(16))
+    losses = []
+    for _ in range(5):
+        logits = m.decoder(m.encode(obs))
+        loss = torch.nn.functional.binary_cross_entropy_with_logits(logits, obs)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        losses.append(float(loss.detach()))
+    assert losses[-1] < losses[0]
+
+
+def test_fit_codebook_kmeans():
+    m = VQVAE()
+    centres = torch.randn(4, 8) * 5
+    pts = centres.repeat_interleave(50, 0) + 0.01 * torch.randn(200, 8)
+    cb = m.codebook(2)
+    fit_codebook(cb, pts, iters=20)
+    assert perplexity(cb.indices(pts[None]).reshape(-1), 4) > 3.9
+
+
+def test_vqvae_train_smoke(tmp_path):
+    cfg = VQVAEConfig(n_transitions=200, test_transitions=32, steps=4, warmup_steps=2, batch_size=4,
+                      kmeans_samples=64, kmeans_iters=2, out=str(tmp_path / "vq"))
+    metrics = train(cfg)
+    assert set(f"psnr_db_{b}bit" for b in range(1, 7)) <= set(metrics)
+    assert (tmp_path / "vq.safetensors").is_file() and (tmp_path / "vq.json").is_file()
