@@ -33,11 +33,18 @@ def save(model: nn.Module, path: Path, config: Any, metrics: dict | None = None,
     tmp.replace(path.with_suffix(".safetensors"))
     meta = {
         "config": dataclasses.asdict(config) if dataclasses.is_dataclass(config) else config,
-        "command": " ".join(["dfc", *sys.argv[1:]]) if Path(sys.argv[0]).name == "dfc" else " ".join(sys.argv),
+        "command": _command_line(),
         "metrics": metrics or {},
         **extra,
     }
     path.with_suffix(".json").write_text(json.dumps(meta, indent=2, default=float) + "\n")
+
+
+def _command_line() -> str:
+    prog = Path(sys.argv[0]).name
+    if prog in ("dfc", "cli.py"):
+        return " ".join(["dfc", *sys.argv[1:]])
+    return " ".join(sys.argv)
 
 
 def load(model: nn.Module, path: Path) -> dict:

@@ -174,6 +174,7 @@ def pipeline_cmd(
     out: Annotated[Optional[Path], typer.Option(help="model folder (default: the shipped models, or a temp dir with --quick)")] = None,
     results: Annotated[Optional[Path], typer.Option(help="results JSON")] = None,
     seed: Annotated[int, typer.Option(help="base seed")] = 0,
+    resume: Annotated[bool, typer.Option(help="skip stages whose checkpoint already exists")] = False,
 ):
     """collect -> VQ-VAE -> robots -> estimator -> observers -> eval, printing per-stage times."""
     import tempfile
@@ -185,7 +186,7 @@ def pipeline_cmd(
         results = results or out / "eval.json"
     out = out or checkpoint.MODELS_DIR
     results = results or pipeline.RESULTS_FILE
-    pipeline.run("quick" if quick else "full", out, results, seed, console)
+    pipeline.run("quick" if quick else "full", out, results, seed, console, resume=resume)
     console.print(f"models in {out}, results in {results}")
 
 

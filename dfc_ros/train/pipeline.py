@@ -32,7 +32,7 @@ BETAS = {"C": [0.15, 0.1, 0.05, 0.01], "A": [2.0, 1.0, 0.3], "B": [0.01, 0.003, 
 class Preset:
     vqvae_transitions: int = 50_000
     vqvae_steps: int = 2_000
-    robot_steps: dict = field(default_factory=lambda: {"paper": 1_000_000, "robust": 1_500_000})
+    robot_steps: dict = field(default_factory=lambda: {"robust": 1_500_000, "paper": 1_000_000})
     estimator_chunks: int = 40
     estimator_epochs: int = 30
     observer_steps: int = 300_000
@@ -44,14 +44,21 @@ class Preset:
 PRESETS = {
     "full": Preset(),
     "quick": Preset(
-        vqvae_transitions=600, vqvae_steps=8, robot_steps={"paper": 2 * 8 * 32, "robust": 2 * 8 * 32},
+        vqvae_transitions=600, vqvae_steps=8, robot_steps={"robust": 2 * 8 * 32, "paper": 2 * 8 * 32},
         estimator_chunks=2, estimator_epochs=2, observer_steps=2 * 8 * 32, eval_episodes=4,
         betas={"A": [1.0], "B": [0.005], "C": [0.05]}, ppo=PPOConfig(num_envs=8, num_steps=32),
     ),
 }
 
 
-def run(preset_name: str, out_dir: Path, results_file: Path, seed: int = 0, console: Console | None = None) -> dict:
+def _done(path: Path, resume: bool) -> bool:
+    return resume and path.with_suffix(".safetensors").is_file()
+
+
+def run(preset_name: str, out_dir: Path, results_file: Path, seed: int = 0, console: Console | None = None,
+        resume: bool = False) -> dict:
+    """Run every stage; with ``resume`` a stage whose checkpoint already exists is skipped
+    (long runs survive an interrupted session)."""
     console = console or Console()
     pre = PRESETS[preset_name]
     quick = preset_name == "quick"
@@ -62,48 +69,60 @@ def run(preset_name: str, out_dir: Path, results_file: Path, seed: int = 0, cons
         console.rule(f"[bold]{name}")
         return time.perf_counter()
 
-    t = stage("collect")
-    bag_dir = out_dir / "bags"
-    train_bag, test_bag = bag_dir / "vqvae_train.mcap", bag_dir / "vqvae_test.mcap"
-    collect.write_bag(collect.collect_random(pre.vqvae_transitions, seed + 1), train_bag)
-    collect.write_bag(collect.collect_random(max(pre.vqvae_transitions // 25, 100), seed + 1001), test_bag)
-    times["collect"] = time.perf_counter() - t
-
-    t = stage("vqvae")
     vq_cfg = vqvae.VQVAEConfig(seed=seed, n_transitions=pre.vqvae_transitions, steps=pre.vqvae_steps,
                                out=str(out_dir / "vqvae"))
     if quick:
         vq_cfg.warmup_steps, vq_cfg.batch_size, vq_cfg.kmeans_samples, vq_cfg.kmeans_iters = 3, 8, 200, 3
-    vq_metrics = vqvae.train(vq_cfg, collect.read_bag(train_bag), collect.read_bag(test_bag))
-    times["vqvae"] = time.perf_counter() - t
+        vq_cfg.test_transitions = 100
+    if _done(Path(vq_cfg.out), resume):
+        vq_metrics = checkpoint.load_meta(Path(vq_cfg.out)).get("metrics", {})
+    else:
+        t = stage("collect")
+        bag_dir = out_dir / "bags"
+        train_bag, test_bag = bag_dir / "vqvae_train.mcap", bag_dir / "vqvae_test.mcap"
+        collect.write_bag(collect.collect_random(pre.vqvae_transitions, vq_cfg.data_seed), train_bag)
+        collect.write_bag(collect.collect_random(vq_cfg.test_transitions, vq_cfg.data_seed + 1000), test_bag)
+        times["collect"] = time.perf_counter() - t
+        t = stage("vqvae")
+        vq_metrics = vqvae.train(vq_cfg, collect.read_bag(train_bag), collect.read_bag(test_bag))
+        times["vqvae"] = time.perf_counter() - t
 
-    for variant, steps in pre.robot_steps.items():
+    def train_robot(variant: str) -> None:
+        if _done(out_dir / f"robot_{variant}", resume):
+            return
         t = stage(f"robot {variant}")
-        robot.train(robot.RobotConfig(variant=variant, seed=seed, total_steps=steps, vqvae=vq_cfg.out,
-                                      out=str(out_dir / f"robot_{variant}"), ppo=PPOConfig(**vars(pre.ppo))))
+        robot.train(robot.RobotConfig(variant=variant, seed=seed, total_steps=pre.robot_steps[variant],
+                                      vqvae=vq_cfg.out, out=str(out_dir / f"robot_{variant}"),
+                                      ppo=PPOConfig(**vars(pre.ppo))))
         times[f"robot_{variant}"] = time.perf_counter() - t
 
-    t = stage("estimator")
+    train_robot("robust")  # the estimator and every observer work with it
+
     est_cfg = estimator.EstimatorConfig(seed=seed, chunks=pre.estimator_chunks, epochs=pre.estimator_epochs,
                                         vqvae=vq_cfg.out, robot_path=str(out_dir / "robot_robust"),
                                         out=str(out_dir / "estimator"))
     if quick:
         est_cfg.num_envs, est_cfg.chunk_steps, est_cfg.test_chunks = 4, 16, 1
-    estimator.train(est_cfg)
-    times["estimator"] = time.perf_counter() - t
+    if not _done(Path(est_cfg.out), resume):
+        t = stage("estimator")
+        estimator.train(est_cfg)
+        times["estimator"] = time.perf_counter() - t
 
     observers = []
     for level, betas in pre.betas.items():
         for beta in betas:
-            t = stage(f"observer {level} beta={beta:g}")
             path = out_dir / observer.default_path(level, beta, "robust").name
+            observers.append((level, beta, path))
+            if _done(path, resume):
+                continue
+            t = stage(f"observer {level} beta={beta:g}")
             observer.train(observer.ObserverConfig(
                 level=level, beta=beta, seed=seed, total_steps=pre.observer_steps, vqvae=vq_cfg.out,
                 robot_path=str(out_dir / "robot_robust"), estimator=est_cfg.out, out=str(path),
                 ppo=PPOConfig(**vars(pre.ppo))))
             times[f"observer_{level}_{beta:g}"] = time.perf_counter() - t
-            observers.append((level, beta, path))
 
+    train_robot("paper")  # only the static baselines use it
     t = stage("eval")
     common = dict(episodes=pre.eval_episodes, vqvae=vq_cfg.out, estimator=est_cfg.out)
     results = []

@@ -1,0 +1,77 @@
+"""Topic names, message type names and the QoS profile every dfc node uses.
+
+One place for them so that publishers, subscribers, the recorder and the bag tools agree.
+Importing this module does not import rclpy (bag tools must work without ROS); the QoS
+profile is built on first use.
+"""
+
+from __future__ import annotations
+
+from functools import lru_cache
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:  # pragma: no cover - typing only
+    from rclpy.qos import QoSProfile
+
+TOPIC_SIM_STATE: str = "/dfc/sim_state"
+TOPIC_FEATURES: str = "/dfc/features"
+TOPIC_ACTION: str = "/dfc/action"
+
+# ROS 2 type names (as written in MCAP schemas and by rclpy's get_topic_names_and_types).
+TYPE_SIM_STATE: str = "dfc_msgs/msg/SimState"
+TYPE_FEATURES: str = "dfc_msgs/msg/Features"
+TYPE_ACTION: str = "dfc_msgs/msg/Action"
+
+TOPIC_TYPES: dict[str, str] = {
+    TOPIC_SIM_STATE: TYPE_SIM_STATE,
+    TOPIC_FEATURES: TYPE_FEATURES,
+    TOPIC_ACTION: TYPE_ACTION,
+}
+
+# Depth 1000: lockstep runs as fast as the slowest node, so a deep queue never fills in
+# practice, and a burst (recorder busy flushing a chunk) must not drop messages.
+QOS_DEPTH: int = 1000
+
+
+@lru_cache(maxsize=1)
+def _qos() -> QoSProfile:
+    from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+
+    return QoSProfile(
+        history=HistoryPolicy.KEEP_LAST,
+        depth=QOS_DEPTH,
+        reliability=ReliabilityPolicy.RELIABLE,
+        durability=DurabilityPolicy.VOLATILE,
+    )
+
+
+def qos_profile() -> QoSProfile:
+    """The shared QoS: reliable, volatile, keep_last(1000)."""
+    return _qos()
+
+
+@lru_cache(maxsize=1)
+def recorder_qos_profile() -> QoSProfile:
+    """The recorder's subscriptions: reliable, volatile, KEEP_ALL.
+
+    History is not part of QoS matching, so this matches every dfc publisher. A keep_last
+    reader drops the oldest samples silently when a burst outruns its callback (they were
+    already acknowledged to the writer: measured, 3000 back-to-back messages per topic kept
+    only ~1360 with depth 1000); a keep_all reader stores them all (up to DDS resource limits)
+    or withholds the acknowledgement, so the writer's reliability protocol resends.
+    """
+    from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+
+    return QoSProfile(
+        history=HistoryPolicy.KEEP_ALL,
+        depth=QOS_DEPTH,  # ignored for KEEP_ALL
+        reliability=ReliabilityPolicy.RELIABLE,
+        durability=DurabilityPolicy.VOLATILE,
+    )
+
+
+def __getattr__(name: str) -> object:
+    # `from dfc_ros.nodes.qos import QOS` works too, still without importing rclpy eagerly.
+    if name == "QOS":
+        return _qos()
+    raise AttributeError(name)

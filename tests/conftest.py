@@ -1,0 +1,48 @@
+"""Shared test fixtures. Network safety: every test process and child stays on localhost."""
+
+from __future__ import annotations
+
+import itertools
+import os
+import sys
+from collections.abc import Iterator
+from pathlib import Path
+
+import pytest
+
+# Before anything imports rclpy: DDS discovery must never leave the machine.
+os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
+
+REPO_ROOT: Path = Path(__file__).resolve().parents[1]
+
+# Domains 10..99: pytest's pid spreads concurrent test runs on one host apart, the counter
+# gives each test in a run its own domain (DDS ports of a domain linger briefly after use).
+_DOMAIN_BASE: int = os.getpid() % 90
+_domain_counter = itertools.count()
+
+
+def next_domain_id() -> int:
+    """A fresh ROS_DOMAIN_ID in 10..99 for this test process."""
+    return 10 + (_DOMAIN_BASE + next(_domain_counter)) % 90
+
+
+@pytest.fixture
+def ros_domain(monkeypatch: pytest.MonkeyPatch) -> Iterator[int]:
+    """A unique ROS_DOMAIN_ID for this test, exported (with LOCALHOST discovery) to the
+    environment so that rclpy contexts and child processes of the test use it."""
+    domain = next_domain_id()
+    monkeypatch.setenv("ROS_DOMAIN_ID", str(domain))
+    monkeypatch.setenv("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
+    yield domain
+
+
+@pytest.fixture
+def repo_root() -> Path:
+    """The checkout's root directory."""
+    return REPO_ROOT
+
+
+@pytest.fixture
+def python_exe() -> str:
+    """The interpreter running the tests (the project venv's), for child node processes."""
+    return sys.executable

@@ -1,0 +1,60 @@
+"""The learning pipeline end to end on the quick preset (same code path as the full run),
+then the CLI's eval/models on its output, and config overrides."""
+
+import json
+import subprocess
+import sys
+
+import pytest
+
+from dfc_ros.config import ConfigError, apply_overrides
+from dfc_ros.train import pipeline
+from dfc_ros.train.observer import ObserverConfig
+
+DFC = [sys.executable, "-m", "dfc_ros.cli"]
+
+
+@pytest.mark.slow
+def test_quick_pipeline_end_to_end(tmp_path):
+    results = tmp_path / "eval.json"
+    summary = pipeline.run("quick", tmp_path, results)
+    for name in ("vqvae", "robot_paper", "robot_robust", "estimator", "observer_A_beta1_robust",
+                 "observer_B_beta0.005_robust", "observer_C_beta0.05_robust"):
+        assert (tmp_path / f"{name}.safetensors").is_file(), name
+        meta = json.loads((tmp_path / f"{name}.json").read_text())
+        assert meta["config"] and "command" in meta
+    data = json.loads(results.read_text())
+    assert {"collect", "vqvae", "estimator", "eval", "total"} <= set(data["stage_seconds"])
+    schemes = {r["scheme"] for r in data["results"]}
+    assert schemes == {"dynamic-A", "dynamic-B", "dynamic-C", "static"}
+    for r in data["results"]:
+        assert 0 <= r["avg_bits_per_feature"] <= 6
+        assert 1 <= r["mean_episode_length"] <= 500
+        assert abs(sum(r["level_histogram"]) - 1) < 1e-6
+    static3 = [r for r in data["results"] if r["scheme"] == "static" and r["bits"] == 3][0]
+    assert static3["avg_bits_per_feature"] == 3.0 and static3["level_histogram"][3] == 1.0
+    # Training data went through MCAP and reads back with an independent reader.
+    from rosbags.highlevel import AnyReader
+
+    with AnyReader([tmp_path / "bags" / "vqvae_train.mcap"]) as reader:
+        assert sum(1 for _ in reader.messages()) == 600
+    # Resume skips every finished stage.
+    again = pipeline.run("quick", tmp_path, results, resume=True)
+    assert set(again["stage_seconds"]) == {"eval", "total"}
+
+
+def test_config_overrides():
+    cfg = apply_overrides(ObserverConfig(), ["beta=0.2", "ppo.lr=1e-4", "level=A"])
+    assert cfg.beta == 0.2 and cfg.ppo.lr == 1e-4 and cfg.level == "A"
+    with pytest.raises(ConfigError):
+        apply_overrides(ObserverConfig(), ["nope=1"])
+    with pytest.raises(ConfigError):
+        apply_overrides(ObserverConfig(), ["beta=abc"])
+
+
+@pytest.mark.parametrize("args", [["eval", "--static", "9"], ["eval", "--episodes", "0", "--static", "1"],
+                                  ["train", "observer", "--level", "D"], ["train", "robot", "--set", "bogus=1"]])
+def test_bad_cli_arguments_one_line_error(args):
+    proc = subprocess.run(DFC + args, capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 2
+    assert "Traceback" not in proc.stderr + proc.stdout
