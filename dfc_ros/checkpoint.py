@@ -24,20 +24,44 @@ class CheckpointError(RuntimeError):
     """A checkpoint that is missing, truncated or does not fit the model."""
 
 
+def _stem(path: Path | str) -> str:
+    s = str(path)
+    for ext in (".safetensors", ".json"):
+        if s.endswith(ext):
+            return s[: -len(ext)]
+    return s
+
+
+def weights_path(path: Path | str) -> Path:
+    """``NAME.safetensors`` for a checkpoint named ``NAME`` (with or without the suffix).
+
+    Not ``Path.with_suffix``: it would cut a dotted name ("observer_C_beta0.1" -> "..._beta0").
+    """
+    return Path(_stem(path) + ".safetensors")
+
+
+def meta_path(path: Path | str) -> Path:
+    return Path(_stem(path) + ".json")
+
+
+def exists(path: Path | str) -> bool:
+    return weights_path(path).is_file()
+
+
 def save(model: nn.Module, path: Path, config: Any, metrics: dict | None = None, **extra: Any) -> None:
-    path = Path(path)
+    path = weights_path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     state = {k: v.detach().contiguous().clone() for k, v in model.state_dict().items()}
-    tmp = path.with_suffix(".safetensors.tmp")
+    tmp = Path(str(path) + ".tmp")
     save_file(state, str(tmp))
-    tmp.replace(path.with_suffix(".safetensors"))
+    tmp.replace(path)
     meta = {
         "config": dataclasses.asdict(config) if dataclasses.is_dataclass(config) else config,
         "command": _command_line(),
         "metrics": metrics or {},
         **extra,
     }
-    path.with_suffix(".json").write_text(json.dumps(meta, indent=2, default=float) + "\n")
+    meta_path(path).write_text(json.dumps(meta, indent=2, default=float) + "\n")
 
 
 def _command_line() -> str:
@@ -49,7 +73,7 @@ def _command_line() -> str:
 
 def load(model: nn.Module, path: Path) -> dict:
     """Load weights into ``model``; returns the JSON metadata (``{}`` if there is none)."""
-    path = Path(path).with_suffix(".safetensors")
+    path = weights_path(path)
     if not path.is_file():
         raise CheckpointError(f"checkpoint not found: {path}")
     try:
@@ -61,20 +85,18 @@ def load(model: nn.Module, path: Path) -> dict:
     except RuntimeError as e:
         first = str(e).strip().splitlines()[0]
         raise CheckpointError(f"checkpoint {path} does not fit {type(model).__name__}: {first}") from None
-    meta_path = path.with_suffix(".json")
-    return json.loads(meta_path.read_text()) if meta_path.is_file() else {}
+    return load_meta(path)
 
 
 def load_meta(path: Path) -> dict:
-    meta_path = Path(path).with_suffix(".json")
-    return json.loads(meta_path.read_text()) if meta_path.is_file() else {}
+    m = meta_path(path)
+    return json.loads(m.read_text()) if m.is_file() else {}
 
 
 def update_metrics(path: Path, metrics: dict) -> None:
-    meta_path = Path(path).with_suffix(".json")
     meta = load_meta(path)
     meta.setdefault("metrics", {}).update(metrics)
-    meta_path.write_text(json.dumps(meta, indent=2, default=float) + "\n")
+    meta_path(path).write_text(json.dumps(meta, indent=2, default=float) + "\n")
 
 
 def set_threads(n: int | None) -> None:

@@ -47,7 +47,7 @@ def evaluate(cfg: EvalConfig) -> dict:
     vq = VQVAE()
     checkpoint.load(vq, Path(cfg.vqvae))
     robot = Robot.load(Path(cfg.robot))
-    est = Estimator.load(Path(cfg.estimator)) if cfg.estimator and Path(cfg.estimator).with_suffix(".safetensors").is_file() else None
+    est = Estimator.load(Path(cfg.estimator)) if cfg.estimator and checkpoint.exists(cfg.estimator) else None
     n = cfg.episodes
     system = RemoteSystem(n, cfg.seed, vq, robot, est, reconstruct=cfg.psnr)
     if cfg.static_bits >= 0:

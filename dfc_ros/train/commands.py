@@ -123,7 +123,7 @@ def eval_cmd(
             if level is None or beta is None:
                 raise typer.BadParameter("give --level and --beta, --observer, or --static")
             observer = default_path(level, beta, robot)
-        if not observer.with_suffix(".safetensors").is_file():
+        if not checkpoint.exists(observer):
             raise typer.BadParameter(f"no observer model at {observer} (see `dfc models`)")
         cfg.observer = str(observer)
     try:

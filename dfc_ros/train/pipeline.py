@@ -52,7 +52,7 @@ PRESETS = {
 
 
 def _done(path: Path, resume: bool) -> bool:
-    return resume and path.with_suffix(".safetensors").is_file()
+    return resume and checkpoint.exists(path)
 
 
 def run(preset_name: str, out_dir: Path, results_file: Path, seed: int = 0, console: Console | None = None,

@@ -1,0 +1,201 @@
+"""Lockstep throughput: the multi-process system over DDS vs the same models in one process.
+
+Rows:
+- ``processes``: sim, observer and robot as three OS processes over DDS on loopback
+  (``launch.run_system``, lockstep, no recorder unless ``--with-recorder``; then a second row
+  with the recorder as a fourth process);
+- ``in-process``: one loop calling the very same per-step code the nodes call
+  (Gymnasium CartPole + ``ObserverCore.step`` + ``RobotCore.receive``), no DDS;
+- ``RemoteSystem n=1``: the batched training/evaluation pipeline at batch 1, for reference.
+
+Also the median per-step compute of the observer (render + encode + policy + pack) and of
+the robot (unpack + lookup + act), measured in the in-process loop and inside the nodes.
+Both paths are deterministic (greedy policies, seeds ``seed + episode``), so the episode
+lengths of the process run and the in-process loop must agree.
+
+    .venv/bin/python bench/throughput.py --episodes 20 [--json out.json]
+    .venv/bin/python bench/throughput.py --vqvae-path P --robot-path P --observer-path P
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
+
+import numpy as np  # noqa: E402
+import torch  # noqa: E402
+
+
+def in_process(episodes: int, seed: int, vq_p: Path, rb_p: Path, ob_p: Path | None,
+               level: str, beta: float, robot: str, static_bits: int) -> dict[str, Any]:
+    """The nodes' per-step code in one loop (no ROS)."""
+    from gymnasium.envs.classic_control.cartpole import CartPoleEnv
+
+    from dfc_ros.nodes.observer_node import ObserverCore
+    from dfc_ros.nodes.observer_node import load_models as load_observer
+    from dfc_ros.nodes.robot_node import RobotCore
+    from dfc_ros.nodes.robot_node import load_models as load_robot
+    from dfc_ros.sim import cartpole
+
+    torch.set_num_threads(1)
+    vq, policy, _ = load_observer(level, beta, robot, vq_p, ob_p, static_bits)
+    obs_core = ObserverCore(vq, policy)
+    vq2, rb, _ = load_robot(vq_p, rb_p, robot)
+    rob_core = RobotCore(vq2, rb)
+    env = CartPoleEnv()
+    obs_ms: list[float] = []
+    rob_ms: list[float] = []
+    lengths: list[int] = []
+    steps = 0
+    t0 = time.perf_counter()
+    for e in range(episodes):
+        env.reset(seed=seed + e)
+        t, prev_action = 0, -1
+        while True:
+            s = env.state
+            a = time.perf_counter()
+            bits, payload = obs_core.step(e, t, float(s[0]), float(s[2]), prev_action)
+            b = time.perf_counter()
+            r = rob_core.receive(e, t, bits, payload)
+            c = time.perf_counter()
+            obs_ms.append(1e3 * (b - a))
+            rob_ms.append(1e3 * (c - b))
+            obs_core.robot_acted(e, t, r.action)
+            env.step(r.action)
+            t += 1
+            steps += 1
+            prev_action = r.action
+            state = np.asarray(env.state)
+            if bool(cartpole.terminated(state[None])[0]) or t >= cartpole.MAX_STEPS:
+                break
+        lengths.append(t)
+    wall = time.perf_counter() - t0
+    return {"steps": steps, "wall_s": wall, "steps_per_second": steps / wall, "lengths": lengths,
+            "observer_ms_p50": float(np.median(obs_ms)), "robot_ms_p50": float(np.median(rob_ms)),
+            "observer_ms_p99": float(np.percentile(obs_ms, 99)), "robot_ms_p99": float(np.percentile(rob_ms, 99))}
+
+
+def remote_system(episodes: int, seed: int, vq_p: Path, rb_p: Path, ob_p: Path | None,
+                  static_bits: int) -> dict[str, Any]:
+    """``envs.system.RemoteSystem`` at n = 1 (the training/eval pipeline)."""
+    from dfc_ros import checkpoint
+    from dfc_ros.agents.observer import Observer, ObserverRuntime, StaticObserver
+    from dfc_ros.agents.robot import Robot
+    from dfc_ros.codec.vqvae import VQVAE
+    from dfc_ros.envs.system import RemoteSystem
+
+    torch.set_num_threads(1)
+    vq = VQVAE()
+    checkpoint.load(vq, vq_p)
+    system = RemoteSystem(1, seed, vq, Robot.load(rb_p))
+    policy = StaticObserver(static_bits) if static_bits >= 0 else ObserverRuntime(Observer.load(ob_p))
+    done_eps, steps = 0, 0
+    t0 = time.perf_counter()
+    with torch.inference_mode():
+        while done_eps < episodes:
+            z = system.observe()
+            res = system.transmit(policy.choose(z))
+            policy.robot_acted(res.action)
+            steps += 1
+            if res.done[0]:
+                done_eps += 1
+                policy.reset()
+    wall = time.perf_counter() - t0
+    return {"steps": steps, "wall_s": wall, "steps_per_second": steps / wall}
+
+
+def processes(episodes: int, seed: int, vq_p: Path, rb_p: Path, ob_p: Path | None, level: str,
+              beta: float, robot: str, static_bits: int, record: bool, domain_id: int | None,
+              bag: Path | None) -> dict[str, Any]:
+    from dfc_ros.nodes.launch import run_system
+
+    s = run_system(episodes=episodes, level=level, beta=beta, robot=robot, mode="lockstep",
+                   seed=seed, static_bits=static_bits, domain_id=domain_id, vqvae_path=vq_p,
+                   robot_path=rb_p, observer_path=ob_p, record=record, bag=bag, print_summary=False)
+    return {"steps": s["steps"], "wall_s": s["steps"] / s["steps_per_second"] if s["steps_per_second"] else 0.0,
+            "steps_per_second": s["steps_per_second"], "lengths": s["episode_lengths"],
+            "observer_ms_p50": s["observer_compute_ms"].get("p50", 0.0),
+            "robot_ms_p50": s["robot_compute_ms"].get("p50", 0.0),
+            "latency_ms_p50": s["latency_ms"].get("p50", 0.0),
+            "latency_ms_p99": s["latency_ms"].get("p99", 0.0)}
+
+
+def main(argv: list[str] | None = None) -> int:
+    from dfc_ros import models_registry
+
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--episodes", type=int, default=10)
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--level", default="C")
+    ap.add_argument("--beta", type=float, default=0.1)
+    ap.add_argument("--robot", default="robust")
+    ap.add_argument("--static", type=int, default=-1, dest="static_bits")
+    ap.add_argument("--vqvae-path", type=Path, default=None)
+    ap.add_argument("--robot-path", type=Path, default=None)
+    ap.add_argument("--observer-path", type=Path, default=None)
+    ap.add_argument("--with-recorder", action="store_true", help="also run with the recorder (4 processes)")
+    ap.add_argument("--bag", type=Path, default=None, help="bag path for the --with-recorder run")
+    ap.add_argument("--domain-id", type=int, default=None)
+    ap.add_argument("--json", type=Path, default=None, dest="json_path")
+    a = ap.parse_args(argv)
+    try:
+        vq_p = models_registry.require(a.vqvae_path or models_registry.vqvae_path(), "VQ-VAE")
+        rb_p = models_registry.require(a.robot_path or models_registry.robot_path(a.robot), "robot")
+        ob_p = None if a.static_bits >= 0 else models_registry.require(
+            a.observer_path or models_registry.observer_path(a.level, a.beta, a.robot), "observer")
+    except Exception as e:  # noqa: BLE001 - one line
+        print(f"throughput: error: {e}", file=sys.stderr)
+        return 2
+    common = (a.episodes, a.seed, vq_p, rb_p, ob_p)
+    rows: dict[str, dict[str, Any]] = {}
+    rows["processes (sim+observer+robot)"] = processes(*common, a.level, a.beta, a.robot, a.static_bits,
+                                                       False, a.domain_id, None)
+    if a.with_recorder:
+        rows["processes + recorder"] = processes(*common, a.level, a.beta, a.robot, a.static_bits,
+                                                 True, a.domain_id, a.bag)
+    rows["in-process (same per-step code)"] = in_process(*common, a.level, a.beta, a.robot, a.static_bits)
+    rows["RemoteSystem n=1"] = remote_system(*common, a.static_bits)
+
+    proc = rows["processes (sim+observer+robot)"]
+    inp = rows["in-process (same per-step code)"]
+    result = {
+        "episodes": a.episodes,
+        "models": {"vqvae": str(vq_p), "robot": str(rb_p), "observer": str(ob_p) if ob_p else f"static {a.static_bits}"},
+        "cpu_count": os.cpu_count(),
+        "load_average": os.getloadavg(),
+        "rows": rows,
+        "ratio_processes_to_in_process": proc["steps_per_second"] / inp["steps_per_second"],
+        "same_episode_lengths": proc["lengths"] == inp["lengths"],
+        "observer_ms_p50": inp["observer_ms_p50"],
+        "robot_ms_p50": inp["robot_ms_p50"],
+    }
+    from rich.console import Console
+    from rich.table import Table
+
+    t = Table(title=f"Lockstep throughput, {a.episodes} episodes ({proc['steps']} steps), "
+                    f"load avg {result['load_average'][0]:.2f} on {os.cpu_count()} CPUs")
+    for col in ("setup", "env steps/s", "steps", "observer ms p50", "robot ms p50"):
+        t.add_column(col, justify="left" if col == "setup" else "right")
+    for name, r in rows.items():
+        t.add_row(name, f"{r['steps_per_second']:.0f}", str(r["steps"]),
+                  f"{r['observer_ms_p50']:.3f}" if "observer_ms_p50" in r else "-",
+                  f"{r['robot_ms_p50']:.3f}" if "robot_ms_p50" in r else "-")
+    Console().print(t)
+    print(f"processes / in-process = {result['ratio_processes_to_in_process']:.2f}; "
+          f"same episode lengths: {result['same_episode_lengths']}; "
+          f"state->action latency p50 {proc['latency_ms_p50']:.2f} ms")
+    if a.json_path:
+        a.json_path.parent.mkdir(parents=True, exist_ok=True)
+        a.json_path.write_text(json.dumps(result, indent=2, default=float) + "\n")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

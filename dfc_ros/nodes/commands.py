@@ -1,0 +1,152 @@
+"""``dfc run``, ``dfc replay``, ``dfc replay-robot``, ``dfc bag info``."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Annotated, Optional
+
+import typer
+from rich.console import Console
+
+console = Console()
+bag_app = typer.Typer(help="Inspect recorded MCAP bags.", no_args_is_help=True)
+
+
+def _fail(message: str, code: int = 2) -> typer.Exit:
+    """Print one line on stderr; the caller raises the returned Exit."""
+    typer.echo(f"error: {message}", err=True)
+    return typer.Exit(code)
+
+
+def run_cmd(
+    episodes: Annotated[int, typer.Option(help="episodes to run")] = 1,
+    level: Annotated[str, typer.Option(help="observer level: A | B | C")] = "C",
+    beta: Annotated[float, typer.Option(help="observer cost per bit (picks the shipped observer)")] = 0.1,
+    robot: Annotated[str, typer.Option(help="robot variant: paper | robust")] = "robust",
+    static: Annotated[Optional[int], typer.Option(help="static codebook 0..6 every step instead of the observer policy")] = None,
+    mode: Annotated[str, typer.Option(help="lockstep | realtime (50 Hz)")] = "lockstep",
+    bag: Annotated[Optional[Path], typer.Option(help="MCAP output (default bags/run-<timestamp>.mcap)")] = None,
+    no_bag: Annotated[bool, typer.Option("--no-bag", help="do not record")] = False,
+    json_path: Annotated[Optional[Path], typer.Option("--json", help="write the summary as JSON here")] = None,
+    seed: Annotated[int, typer.Option(help="episode e is reset with seed + e")] = 0,
+    domain_id: Annotated[Optional[int], typer.Option(help="ROS_DOMAIN_ID 0..101 (default: environment, else 0)")] = None,
+    vqvae_path: Annotated[Optional[Path], typer.Option(help="VQ-VAE checkpoint (default: shipped)")] = None,
+    robot_path: Annotated[Optional[Path], typer.Option(help="robot checkpoint (default: shipped of --robot)")] = None,
+    observer_path: Annotated[Optional[Path], typer.Option(help="observer checkpoint (default: shipped of level/beta/robot)")] = None,
+    timeout: Annotated[Optional[float], typer.Option(help="fail if the run takes longer (s)")] = None,
+):
+    """Start sim, observer, robot and recorder as separate processes, run N episodes, report."""
+    from dfc_ros.checkpoint import CheckpointError
+    from dfc_ros.nodes.launch import RunError, run_system
+
+    if episodes < 1:
+        raise typer.BadParameter("must be >= 1", param_hint="--episodes")
+    if level not in ("A", "B", "C"):
+        raise typer.BadParameter("must be A, B or C", param_hint="--level")
+    if robot not in ("paper", "robust"):
+        raise typer.BadParameter("must be paper or robust", param_hint="--robot")
+    if mode not in ("lockstep", "realtime"):
+        raise typer.BadParameter("must be lockstep or realtime", param_hint="--mode")
+    if static is not None and not 0 <= static <= 6:
+        raise typer.BadParameter("must be in 0..6", param_hint="--static")
+    if beta < 0:
+        raise typer.BadParameter("must be >= 0", param_hint="--beta")
+    if domain_id is not None and not 0 <= domain_id <= 101:
+        raise typer.BadParameter("must be in 0..101", param_hint="--domain-id")
+    try:
+        run_system(episodes, level, beta, robot, mode, bag, json_path, seed,
+                   -1 if static is None else static, domain_id, vqvae_path, robot_path,
+                   observer_path, record=not no_bag, timeout_s=timeout)
+    except (CheckpointError, ValueError) as e:
+        raise _fail(str(e), 2) from None
+    except RunError as e:
+        raise _fail(str(e), 1) from None
+
+
+def replay_cmd(
+    bag: Annotated[Path, typer.Argument(help="MCAP bag to republish")],
+    rate: Annotated[float, typer.Option(help="playback speed factor (2 = twice as fast)")] = 1.0,
+    domain_id: Annotated[Optional[int], typer.Option(help="ROS_DOMAIN_ID (default: environment, else 0)")] = None,
+    topic: Annotated[Optional[list[str]], typer.Option(help="only this topic (repeatable)")] = None,
+    wait_subscribers: Annotated[int, typer.Option(help="wait for this many subscribers per topic first")] = 1,
+    match_timeout: Annotated[float, typer.Option(help="stop waiting for subscribers after this (s)")] = 5.0,
+):
+    """Republish a bag's topics on DDS with its timing."""
+    from dfc_ros.nodes.replay import replay_bag
+
+    if not rate > 0:
+        raise typer.BadParameter("must be > 0", param_hint="--rate")
+    if not bag.is_file():
+        raise typer.BadParameter(f"no such file: {bag}", param_hint="BAG")
+    if domain_id is not None and not 0 <= domain_id <= 101:
+        raise typer.BadParameter("must be in 0..101", param_hint="--domain-id")
+    try:
+        out = replay_bag(bag, rate, domain_id, topic, wait_subscribers, match_timeout, log=console.print)
+    except (ValueError, OSError) as e:
+        raise _fail(str(e), 1) from None
+    for t, n in out["topics"].items():
+        console.print(f"{t}: {n} messages")
+    console.print(f"replayed in {out['duration_s']:.2f} s at rate {rate:g}")
+
+
+def replay_robot_cmd(
+    bag: Annotated[Path, typer.Argument(help="MCAP bag recorded by `dfc run`")],
+    robot_path: Annotated[Optional[Path], typer.Option("--robot", help="robot checkpoint (default: shipped of --variant)")] = None,
+    variant: Annotated[str, typer.Option(help="robot variant for the default model: paper | robust")] = "robust",
+    vqvae_path: Annotated[Optional[Path], typer.Option("--vqvae", help="VQ-VAE checkpoint (default: shipped)")] = None,
+    json_out: Annotated[bool, typer.Option("--json", help="print JSON")] = False,
+):
+    """Feed a bag's feature messages to a robot offline; compare with the recorded actions."""
+    from dfc_ros.checkpoint import CheckpointError
+    from dfc_ros.nodes.replay import replay_robot
+
+    if not bag.is_file():
+        raise typer.BadParameter(f"no such file: {bag}", param_hint="BAG")
+    if variant not in ("paper", "robust"):
+        raise typer.BadParameter("must be paper or robust", param_hint="--variant")
+    try:
+        out = replay_robot(bag, robot_path, vqvae_path, variant)
+    except (CheckpointError, ValueError, OSError) as e:
+        raise _fail(str(e), 2) from None
+    if json_out:
+        print(json.dumps(out, indent=2, default=float))
+    else:
+        console.print(
+            f"{out['replayed_actions']} actions replayed from {out['features_messages']} feature messages; "
+            f"{out['matched']} match the {out['recorded_actions']} recorded, {out['mismatched']} differ, "
+            f"{out['missing_recorded']} not recorded; max |dP(right)| {out['max_abs_prob_right_diff']:.2e}"
+        )
+        for m in out["mismatches"]:
+            console.print(f"  episode {m['episode']} step {m['step']}: recorded {m['recorded']}, replayed {m['replayed']}")
+        console.print("[green]exact reproduction[/green]" if out["exact"] else "[red]not reproduced exactly[/red]")
+    if not out["exact"]:
+        raise typer.Exit(1)
+
+
+@bag_app.command("info")
+def bag_info_cmd(
+    bag: Annotated[Path, typer.Argument(help="MCAP bag")],
+    json_out: Annotated[bool, typer.Option("--json", help="print JSON")] = False,
+):
+    """Per topic: messages, bytes, payload bits, rate; per episode: length and bits."""
+    from dfc_ros.bag.info import bag_info, print_bag_info
+
+    if not bag.is_file():
+        raise typer.BadParameter(f"no such file: {bag}", param_hint="BAG")
+    try:
+        info = bag_info(bag)
+    except Exception as e:  # noqa: BLE001 - not an MCAP file / unreadable: one line, no traceback
+        raise _fail(f"cannot read {bag}: {e}", 1) from None
+    if json_out:
+        print(json.dumps(info, indent=2, default=float))
+    else:
+        print_bag_info(info, console)
+
+
+def register(app: typer.Typer) -> None:
+    """Add this module's commands to the ``dfc`` app."""
+    app.command("run")(run_cmd)
+    app.command("replay")(replay_cmd)
+    app.command("replay-robot")(replay_robot_cmd)
+    app.add_typer(bag_app, name="bag")

@@ -1,0 +1,324 @@
+"""dfc observer node: camera -> VQ-VAE encoder -> codebook choice -> bit-packed Features.
+
+Subscribes ``/dfc/sim_state`` (the true state, for the camera) and ``/dfc/action`` (the
+robot's actions fed back into the policy's memory); publishes ``/dfc/features``.
+
+Per non-final SimState (episode e, step t), in :class:`ObserverCore` (a plain class the
+benchmark uses too):
+1. render the frame with ``sim.render.DEFAULT_CAMERA``; the observation is the previous and
+   the current frame (step 0 duplicates its frame, and the policy's memory is reset);
+2. encode (VQ-VAE encoder, batch 1, ``torch.inference_mode``, one thread);
+3. feedback: before choosing for step t the policy is told the robot's action for step t-1.
+   That is the Action (e, t-1) from ``/dfc/action`` if it has already arrived, otherwise the
+   action the SimState says was applied to reach step t (in lockstep the two are the same
+   action by construction; the Action and the next SimState come from different writers, so
+   either may arrive first);
+4. choose the codebook bits v (``ObserverRuntime``, greedy by default, or a
+   ``StaticObserver`` when ``static_bits`` >= 0), quantize with the 2**v-word codebook and
+   ``wire.pack`` the 8 indices into v bytes;
+5. publish Features(e, t, v, payload) stamped with the state's stamp. In ``lockstep`` mode a
+   skipped step (v = 0) is an explicit message with an empty payload; in ``realtime`` mode it
+   is silence (nothing is published).
+Final states (terminated / truncated) get no features: the episode is over.
+
+Start-up gate (no fixed sleeps): the sim_state subscription is created only once the
+features publisher has ``features_subscribers`` matched subscriptions (2: robot + recorder).
+The robot only subscribes to features after its action publisher matched the sim, this
+node and the recorder, so when the sim sees this node's subscription the whole chain is
+ready (see ``sim_node``).
+"""
+
+from __future__ import annotations
+
+# Network safety first: sets ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST before rclpy loads.
+from dfc_ros.nodes.common import ShutdownRequest  # isort: skip
+
+import time
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+from dfc_ros.agents.observer import Observer, ObserverRuntime, StaticObserver
+from dfc_ros.codec import wire
+from dfc_ros.codec.vqvae import MAX_BITS, VQVAE, Encoder
+from dfc_ros.nodes.launch import ACK_TIMEOUT_S, declare_parameters, percentiles, run_node_main, wire_size
+from dfc_ros.nodes.qos import TOPIC_ACTION, TOPIC_FEATURES, TOPIC_SIM_STATE, qos_profile
+from dfc_ros.sim.render import DEFAULT_CAMERA, Camera
+
+NODE_NAME = "dfc_observer"
+MODES = ("lockstep", "realtime")
+
+PARAMETERS: dict[str, tuple[Any, str]] = {
+    "mode": ("lockstep", "lockstep (skips are explicit 0-bit messages) | realtime (skips are silence)"),
+    "level": ("C", "observer level A|B|C (picks the default model)"),
+    "beta": (0.1, "observer cost per bit (picks the default model)"),
+    "robot": ("robust", "robot variant the observer was trained with (picks the default model)"),
+    "observer_path": ("", "observer checkpoint (default: models/observer_<level>_beta<beta>_<robot>)"),
+    "vqvae_path": ("", "VQ-VAE checkpoint (default: the shipped one)"),
+    "static_bits": (-1, "0..6: send this codebook every step (static baseline, no policy); -1 = policy"),
+    "greedy": (True, "greedy policy (deterministic); false = sample with the seed"),
+    "seed": (0, "policy sampling seed (only when not greedy)"),
+    "fast_encoder": (True, "batch-1 encoder with the big strided conv as unfold+matmul (same weights)"),
+    "features_subscribers": (2, "wait for this many /dfc/features subscribers (robot + recorder)"),
+    "match_timeout_s": (60.0, "give up (exit 3) if the subscribers have not matched by then"),
+    "stats_json": ("", "write statistics as JSON here on exit"),
+}
+
+
+class StepEncoder:
+    """The VQ-VAE encoder for one observation, with the same weights.
+
+    Identical to ``Encoder.forward`` except that its second conv (64->128, 12x12, stride 10:
+    a 4.7 MB weight applied at only 8 output positions) runs as unfold + one matmul, which
+    is ~0.3 ms faster at batch 1 on this CPU than the conv kernel. Results agree to float
+    rounding (checked in tests).
+    """
+
+    def __init__(self, encoder: Encoder):
+        net = encoder.net
+        self.conv1 = net[0]
+        conv2: torch.nn.Conv2d = net[2]
+        # (C*k*k, out) so that the product is (positions, C*k*k) @ (C*k*k, out): the faster
+        # operand order for 8 positions on this CPU.
+        self.w2t = conv2.weight.detach().reshape(conv2.out_channels, -1).t().contiguous()
+        self.b2 = conv2.bias.detach().reshape(1, -1).contiguous()
+        self.k2, self.s2, self.p2 = conv2.kernel_size, conv2.stride, conv2.padding
+        self.rest = net[4:]
+
+    def __call__(self, obs: torch.Tensor) -> torch.Tensor:
+        h = torch.relu(self.conv1(obs))
+        _, _, hh, ww = h.shape
+        oh = (hh + 2 * self.p2[0] - self.k2[0]) // self.s2[0] + 1
+        ow = (ww + 2 * self.p2[1] - self.k2[1]) // self.s2[1] + 1
+        cols = F.unfold(h, self.k2, stride=self.s2, padding=self.p2)[0]  # (C*k*k, oh*ow)
+        h2 = torch.relu(torch.addmm(self.b2, cols.t(), self.w2t)).t().reshape(1, -1, oh, ow)
+        return self.rest(h2).flatten(2).transpose(1, 2)
+
+
+class ObserverCore:
+    """Observer-side per-step logic (render, encode, feedback, choose, quantize, pack)."""
+
+    def __init__(self, vqvae: VQVAE, policy: ObserverRuntime | StaticObserver,
+                 camera: Camera = DEFAULT_CAMERA, fast_encoder: bool = True):
+        self.vqvae = vqvae.eval()
+        self.policy = policy
+        self.camera = camera
+        self.encode = StepEncoder(vqvae.encoder) if fast_encoder else vqvae.encode
+        self.obs = torch.zeros(1, 2, camera.height, camera.width)
+        self._obs_np = self.obs.numpy()
+        self.prev = np.zeros((camera.height, camera.width), np.uint8)
+        self.cur = np.zeros_like(self.prev)
+        self._state = np.zeros(4)
+        self._scale = np.float32(1.0 / 255.0)
+        self._action = np.zeros(1, dtype=np.int64)
+        self.episode: int | None = None
+        self.feedback: dict[tuple[int, int], int] = {}
+        self.feedback_from_topic = 0
+        self.feedback_from_state = 0
+        self.bits_hist = np.zeros(MAX_BITS + 1, dtype=np.int64)
+
+    def robot_acted(self, episode: int, step: int, action: int) -> None:
+        """An Action message from the robot (feedback for the next step's choice)."""
+        self.feedback[(episode, step)] = action
+
+    @torch.inference_mode()
+    def step(self, episode: int, step: int, x: float, theta: float, applied_action: int) -> tuple[int, bytes]:
+        """One non-final state -> (codebook bits v, payload of v bytes)."""
+        self._state[0], self._state[2] = x, theta
+        if step == 0 or episode != self.episode:
+            self.policy.reset()
+            self.episode = episode
+            self.camera.render(self._state, self.cur)
+            np.copyto(self.prev, self.cur)
+            self.feedback.clear()
+        else:
+            a = self.feedback.pop((episode, step - 1), None)
+            if a is None:
+                a = applied_action
+                self.feedback_from_state += 1
+            else:
+                self.feedback_from_topic += 1
+            self._action[0] = a
+            self.policy.robot_acted(self._action)
+            if len(self.feedback) > 4:  # drop feedback for steps already past
+                for key in [k for k in self.feedback if k < (episode, step)]:
+                    del self.feedback[key]
+            self.prev, self.cur = self.cur, self.prev
+            self.camera.render(self._state, self.cur)
+        np.multiply(self.prev, self._scale, out=self._obs_np[0, 0])
+        np.multiply(self.cur, self._scale, out=self._obs_np[0, 1])
+        z = self.encode(self.obs)
+        bits = int(self.policy.choose(z)[0])
+        payload = b""
+        if bits:
+            idx = self.vqvae.codebook(bits).indices(z)[0].numpy()
+            payload = wire.pack(idx, bits)
+        self.bits_hist[bits] += 1
+        return bits, payload
+
+
+def load_models(level: str, beta: float, robot: str, vqvae_path: str | Path | None,
+                observer_path: str | Path | None, static_bits: int, greedy: bool = True,
+                seed: int = 0) -> tuple[VQVAE, ObserverRuntime | StaticObserver, dict[str, Any]]:
+    """The VQ-VAE and the codebook policy; empty paths mean the shipped defaults."""
+    from dfc_ros import checkpoint, models_registry
+
+    vq_p = models_registry.require(vqvae_path or models_registry.vqvae_path(), "VQ-VAE")
+    vq = VQVAE()
+    checkpoint.load(vq, vq_p)
+    info: dict[str, Any] = {"vqvae": str(vq_p)}
+    if static_bits >= 0:
+        policy: ObserverRuntime | StaticObserver = StaticObserver(int(static_bits))
+        info["observer"] = f"static {int(static_bits)} bits"
+    else:
+        ob_p = models_registry.require(
+            observer_path or models_registry.observer_path(level, beta, robot),
+            f"observer (level {level}, beta {beta:g}, robot {robot})")
+        policy = ObserverRuntime(Observer.load(ob_p), 1, greedy=greedy, seed=seed)
+        info["observer"] = str(ob_p)
+    return vq.eval(), policy, info
+
+
+def _make_node_class() -> type:
+    from rclpy.node import Node
+    from rclpy.serialization import deserialize_message, serialize_message
+
+    from dfc_msgs.msg import Action, Features, SimState
+    from dfc_ros.bag.traffic import TrafficCounter
+
+    class ObserverNode(Node):
+        """Thin ROS shell over :class:`ObserverCore` (see the module doc)."""
+
+        def __init__(self, parameter_overrides: list[Any] | None = None,
+                     stop: ShutdownRequest | None = None) -> None:
+            super().__init__(NODE_NAME, parameter_overrides=parameter_overrides or [],
+                             start_parameter_services=False)
+            p = declare_parameters(self, PARAMETERS)
+            self.mode = str(p["mode"])
+            if self.mode not in MODES:
+                raise ValueError(f"mode must be one of {MODES}, got {self.mode!r}")
+            self.stop = stop or ShutdownRequest()
+            self.exit_code = 0
+            self.exit_reason: str | None = None
+            torch.set_num_threads(1)
+            vq, policy, self.model_info = load_models(
+                str(p["level"]), float(p["beta"]), str(p["robot"]), p["vqvae_path"], p["observer_path"],
+                int(p["static_bits"]), bool(p["greedy"]), int(p["seed"]))
+            self.core = ObserverCore(vq, policy, fast_encoder=bool(p["fast_encoder"]))
+            self.want_subs = int(p["features_subscribers"])
+            self.match_timeout_s = float(p["match_timeout_s"])
+
+            self.traffic = TrafficCounter()
+            self.received = TrafficCounter()
+            self.core_s: list[float] = []  # render + encode + policy + quantize + pack
+            self.callback_s: list[float] = []  # the whole callback (deserialize .. publish)
+            self.decisions = 0
+            self.sum_bits = 0
+            self.final_states = 0
+            self._msg = Features()
+            self._serialize = serialize_message
+            self._deserialize = deserialize_message
+            self._state_type = SimState
+            self._action_type = Action
+            self._qos = qos_profile()
+            self.features_pub = self.create_publisher(Features, TOPIC_FEATURES, self._qos)
+            self.action_sub = self.create_subscription(Action, TOPIC_ACTION, self._on_action, self._qos, raw=True)
+            self.state_sub = None
+            self._created = time.monotonic()
+            self.matched_after_s: float | None = None
+            self._match_timer = self.create_timer(0.01, self._check_matched)
+            self.get_logger().info(
+                f"{self.mode} mode, observer {self.model_info['observer']}; waiting for "
+                f"{self.want_subs} features subscribers"
+            )
+
+        def _check_matched(self) -> None:
+            subs = self.features_pub.get_subscription_count()
+            if subs >= self.want_subs:
+                self._match_timer.cancel()
+                self.destroy_timer(self._match_timer)
+                self.matched_after_s = time.monotonic() - self._created
+                self.state_sub = self.create_subscription(
+                    self._state_type, TOPIC_SIM_STATE, self._on_state, self._qos, raw=True)
+                self.get_logger().info(f"{subs} features subscribers matched; listening to {TOPIC_SIM_STATE}")
+            elif time.monotonic() - self._created > self.match_timeout_s:
+                self._match_timer.cancel()
+                self.exit_code = 3
+                self.exit_reason = (f"/dfc/features subscribers did not match within "
+                                    f"{self.match_timeout_s:g} s ({subs}/{self.want_subs})")
+                self.get_logger().error(self.exit_reason)
+                self.stop.set()
+
+        def _on_action(self, data: bytes) -> None:
+            self.received.add(TOPIC_ACTION, wire_size(data))
+            m = self._deserialize(data, self._action_type)
+            self.core.robot_acted(int(m.episode), int(m.step), int(m.action))
+
+        def _on_state(self, data: bytes) -> None:
+            t0 = time.perf_counter()
+            self.received.add(TOPIC_SIM_STATE, wire_size(data))
+            s = self._deserialize(data, self._state_type)
+            if s.terminated or s.truncated:
+                self.final_states += 1
+                return
+            t1 = time.perf_counter()
+            bits, payload = self.core.step(int(s.episode), int(s.step), s.x, s.theta, int(s.action))
+            self.core_s.append(time.perf_counter() - t1)
+            self.decisions += 1
+            self.sum_bits += bits
+            if bits or self.mode == "lockstep":
+                m = self._msg
+                m.header.stamp = s.header.stamp
+                m.episode, m.step, m.codebook_bits = s.episode, s.step, bits
+                m.payload = payload
+                out = self._serialize(m)
+                self.features_pub.publish(out)
+                self.traffic.add_features(TOPIC_FEATURES, wire_size(out), bits)
+            self.callback_s.append(time.perf_counter() - t0)
+
+        # -- process contract (launch.run_node_main) ------------------------------------
+        def finished(self) -> bool:
+            return False
+
+        def finalize(self) -> None:
+            from rclpy.duration import Duration
+
+            try:
+                self.features_pub.wait_for_all_acked(Duration(seconds=ACK_TIMEOUT_S))
+            except Exception:  # noqa: BLE001
+                pass
+
+        def stats(self) -> dict[str, Any]:
+            return {
+                "node": NODE_NAME,
+                "mode": self.mode,
+                "models": self.model_info,
+                "decisions": self.decisions,
+                "sum_codebook_bits": self.sum_bits,
+                "avg_bits_per_feature": self.sum_bits / self.decisions if self.decisions else 0.0,
+                "bits_histogram": self.core.bits_hist.tolist(),
+                "final_states": self.final_states,
+                "feedback_from_action_topic": self.core.feedback_from_topic,
+                "feedback_from_sim_state": self.core.feedback_from_state,
+                "compute_ms": percentiles([1e3 * v for v in self.core_s]),
+                "callback_ms": percentiles([1e3 * v for v in self.callback_s]),
+                "matched_after_s": self.matched_after_s,
+                "exit_reason": self.exit_reason,
+                "sent": self.traffic.as_dict(),
+                "received": self.received.as_dict(),
+            }
+
+    return ObserverNode
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Console script ``dfc-observer``."""
+    return run_node_main("dfc-observer", __doc__, PARAMETERS, argv, lambda o, s: _make_node_class()(o, s))
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,301 @@
+"""dfc sim node: Gymnasium's CartPole-v1 physics, published as dfc_msgs/SimState.
+
+Publishes ``/dfc/sim_state``, subscribes ``/dfc/action`` (raw, so received bytes are counted).
+
+Episodes: ``CartPoleEnv`` (unwrapped) reset with ``seed + episode``; the 500-step cap
+(``cartpole.MAX_STEPS``) truncates; reward = ``cartpole.control_reward`` of the new state
+(0 on the step that fails, as in ``envs.remote_pomdp``). SimState step k is the state after
+k actions; an episode of length T publishes states 0..T, the last one with terminated or
+truncated set, immediately followed by step 0 of the next episode.
+
+Modes:
+- ``lockstep``: publish state (e, t), wait for the Action (e, t), step, publish (e, t+1).
+  As fast as the three processes go. Actions for other (e, t) are ignored and counted.
+- ``realtime``: a 50 Hz timer (tau = 0.02 s). State t is published at a tick; the action
+  for step t must arrive before the next tick. If it has not, that is a **deadline miss**:
+  the fallback repeats the previously applied action (push left before any action of the
+  run), the resulting SimState has ``deadline_missed = true`` and the miss is counted. An
+  action that arrives after its tick is discarded (counted as late).
+
+Start-up (no fixed sleeps): the sim does not publish until ``/dfc/sim_state`` has at least
+``state_subscribers`` matched subscriptions (2: observer + recorder) and ``/dfc/action``
+has at least ``action_publishers`` matched publishers (1: the robot). Together with the
+observer's and robot's own gates (see ``observer_node`` / ``robot_node``) this means the
+whole chain is matched before step 0: the robot subscribes to features only once its action
+publisher has matched the sim, the observer and the recorder; the observer subscribes to
+sim states only once its features publisher has matched the robot and the recorder. If the
+peers do not match within ``match_timeout_s`` the node exits with code 3 and says which
+count was short.
+
+``episodes`` > 0: stop after that many episodes, wait until the subscribers acknowledged
+every state, write ``--stats-json`` and exit 0 (0 = run until SIGINT/SIGTERM).
+"""
+
+from __future__ import annotations
+
+# Network safety first: sets ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST before rclpy loads.
+from dfc_ros.nodes.common import ShutdownRequest  # isort: skip
+
+import time
+from collections.abc import Sequence
+from typing import Any
+
+import numpy as np
+
+from dfc_ros.nodes.launch import ACK_TIMEOUT_S, declare_parameters, percentiles, run_node_main, wire_size
+from dfc_ros.nodes.qos import TOPIC_ACTION, TOPIC_SIM_STATE, qos_profile
+from dfc_ros.sim import cartpole
+
+NODE_NAME = "dfc_sim"
+MODES = ("lockstep", "realtime")
+
+PARAMETERS: dict[str, tuple[Any, str]] = {
+    "mode": ("lockstep", "lockstep | realtime"),
+    "episodes": (0, "stop after this many episodes (0 = run until stopped)"),
+    "seed": (0, "episode e is reset with seed + e"),
+    "max_steps": (cartpole.MAX_STEPS, "truncate episodes at this many steps"),
+    "rate_hz": (1.0 / cartpole.TAU, "realtime mode: step rate (50 Hz = tau 0.02 s)"),
+    "state_subscribers": (2, "wait for this many /dfc/sim_state subscribers (observer + recorder)"),
+    "action_publishers": (1, "wait for this many /dfc/action publishers (robot)"),
+    "match_timeout_s": (60.0, "give up (exit 3) if the peers have not matched by then"),
+    "stats_json": ("", "write run statistics as JSON here on exit"),
+}
+
+
+def _make_node_class() -> type:
+    from gymnasium.envs.classic_control.cartpole import CartPoleEnv
+    from rclpy.node import Node
+    from rclpy.serialization import deserialize_message, serialize_message
+
+    from dfc_msgs.msg import Action, SimState
+    from dfc_ros.bag.traffic import TrafficCounter
+
+    class SimNode(Node):
+        """CartPole-v1 stepped by the robot's actions (see the module doc)."""
+
+        def __init__(self, parameter_overrides: list[Any] | None = None,
+                     stop: ShutdownRequest | None = None) -> None:
+            super().__init__(NODE_NAME, parameter_overrides=parameter_overrides or [],
+                             start_parameter_services=False)
+            p = declare_parameters(self, PARAMETERS)
+            self.mode = str(p["mode"])
+            if self.mode not in MODES:
+                raise ValueError(f"mode must be one of {MODES}, got {self.mode!r}")
+            self.episodes_wanted = int(p["episodes"])
+            self.seed = int(p["seed"])
+            self.max_steps = int(p["max_steps"])
+            self.period_s = 1.0 / float(p["rate_hz"])
+            self.want_subs = int(p["state_subscribers"])
+            self.want_pubs = int(p["action_publishers"])
+            self.match_timeout_s = float(p["match_timeout_s"])
+            self.stop = stop or ShutdownRequest()
+            self.exit_code = 0
+            self.exit_reason: str | None = None
+
+            self.env = CartPoleEnv()
+            self.episode = 0
+            self.step_idx = 0
+            self.last_action = 0  # realtime fallback before any action arrived
+            self.pending_action: int | None = None  # realtime: action for the current step
+            self.lengths: list[int] = []
+            self.returns: list[float] = []
+            self.ep_return = 0.0
+            self.total_steps = 0
+            self.deadline_misses = 0
+            self.late_actions = 0
+            self.ignored_actions = 0
+            self.latencies_s: list[float] = []
+            self.publish_t = 0.0  # perf_counter when the current state was published
+            self.t_start: float | None = None
+            self.t_end: float | None = None
+            self.matched_after_s: float | None = None
+            self.done = False
+
+            self.traffic = TrafficCounter()
+            self.received = TrafficCounter()
+            self._msg = SimState()
+            self._serialize = serialize_message
+            self._deserialize = deserialize_message
+            self._action_type = Action
+            qos = qos_profile()
+            self.state_pub = self.create_publisher(SimState, TOPIC_SIM_STATE, qos)
+            self.action_sub = self.create_subscription(Action, TOPIC_ACTION, self._on_action, qos, raw=True)
+            self._created = time.monotonic()
+            self._match_timer = self.create_timer(0.01, self._check_matched)
+            self._tick_timer = None
+            self.get_logger().info(
+                f"{self.mode} mode, {self.episodes_wanted or 'unlimited'} episodes, seed {self.seed}; "
+                f"waiting for {self.want_subs} state subscribers and {self.want_pubs} action publishers"
+            )
+
+        # -- start-up -------------------------------------------------------------------
+        def _check_matched(self) -> None:
+            subs = self.state_pub.get_subscription_count()
+            pubs = self.action_sub.get_publisher_count()
+            if subs >= self.want_subs and pubs >= self.want_pubs:
+                self._match_timer.cancel()
+                self.destroy_timer(self._match_timer)
+                self.matched_after_s = time.monotonic() - self._created
+                self.get_logger().info(
+                    f"matched ({subs} state subscribers, {pubs} action publishers) after "
+                    f"{self.matched_after_s:.2f} s; starting"
+                )
+                self._start()
+            elif time.monotonic() - self._created > self.match_timeout_s:
+                self._match_timer.cancel()
+                self.exit_code = 3
+                self.exit_reason = (
+                    f"peers did not match within {self.match_timeout_s:g} s: /dfc/sim_state has "
+                    f"{subs}/{self.want_subs} subscribers, /dfc/action {pubs}/{self.want_pubs} publishers"
+                )
+                self.get_logger().error(self.exit_reason)
+                self.stop.set()
+
+        def _start(self) -> None:
+            self.t_start = time.perf_counter()
+            self._reset_episode()
+            self._publish_state(-1, 0.0, False, False, False)
+            if self.mode == "realtime":
+                self._tick_timer = self.create_timer(self.period_s, self._tick)
+
+        def _reset_episode(self) -> None:
+            self.env.reset(seed=self.seed + self.episode)
+            self.step_idx = 0
+            self.ep_return = 0.0
+            self.pending_action = None
+
+        # -- stepping -------------------------------------------------------------------
+        def _publish_state(self, action: int, reward: float, terminated: bool, truncated: bool,
+                           missed: bool) -> None:
+            m = self._msg
+            now = time.time_ns()
+            m.header.stamp.sec, m.header.stamp.nanosec = divmod(now, 1_000_000_000)
+            m.episode = self.episode
+            m.step = self.step_idx
+            x, x_dot, theta, theta_dot = (float(v) for v in self.env.state)
+            m.x, m.x_dot, m.theta, m.theta_dot = x, x_dot, theta, theta_dot
+            m.action = int(action)
+            m.reward = float(reward)
+            m.terminated = terminated
+            m.truncated = truncated
+            m.deadline_missed = missed
+            data = self._serialize(m)
+            self.state_pub.publish(data)
+            self.publish_t = time.perf_counter()
+            self.traffic.add(TOPIC_SIM_STATE, wire_size(data))
+
+        def _advance(self, action: int, missed: bool = False) -> None:
+            """Apply ``action`` to the current step, publish the new state, reset if done."""
+            self.env.step(int(action))
+            self.step_idx += 1
+            self.total_steps += 1
+            self.last_action = int(action)
+            state = np.asarray(self.env.state, dtype=np.float64)
+            terminated = bool(cartpole.terminated(state[None])[0])
+            truncated = not terminated and self.step_idx >= self.max_steps
+            reward = 0.0 if terminated else float(cartpole.control_reward(state[None])[0])
+            self.ep_return += reward
+            self._publish_state(action, reward, terminated, truncated, missed)
+            if not (terminated or truncated):
+                self.pending_action = None
+                return
+            self.lengths.append(self.step_idx)
+            self.returns.append(self.ep_return)
+            self.episode += 1
+            if self.episodes_wanted and self.episode >= self.episodes_wanted:
+                self._finish()
+                return
+            self._reset_episode()
+            self._publish_state(-1, 0.0, False, False, False)
+
+        def _finish(self) -> None:
+            self.t_end = time.perf_counter()
+            self.done = True
+            if self._tick_timer is not None:
+                self._tick_timer.cancel()
+            self.get_logger().info(
+                f"{len(self.lengths)} episodes done, mean length {np.mean(self.lengths):.1f}, "
+                f"{self.total_steps} steps in {self.t_end - (self.t_start or self.t_end):.2f} s"
+            )
+
+        def _on_action(self, data: bytes) -> None:
+            t_recv = time.perf_counter()
+            self.received.add(TOPIC_ACTION, wire_size(data))
+            if self.done or self.t_start is None:
+                self.ignored_actions += 1
+                return
+            msg = self._deserialize(data, self._action_type)
+            if msg.episode != self.episode or msg.step != self.step_idx:
+                if self.mode == "realtime" and (msg.episode, msg.step) < (self.episode, self.step_idx):
+                    self.late_actions += 1
+                else:
+                    self.ignored_actions += 1
+                return
+            if self.pending_action is not None:  # a duplicate for this step
+                self.ignored_actions += 1
+                return
+            self.latencies_s.append(t_recv - self.publish_t)
+            if self.mode == "lockstep":
+                self.pending_action = int(msg.action)
+                self._advance(int(msg.action))
+            else:
+                self.pending_action = int(msg.action)
+
+        def _tick(self) -> None:
+            if self.done:
+                return
+            if self.pending_action is None:
+                self.deadline_misses += 1
+                self._advance(self.last_action, missed=True)
+            else:
+                self._advance(self.pending_action)
+
+        # -- process contract (launch.run_node_main) ------------------------------------
+        def finished(self) -> bool:
+            return self.done
+
+        def finalize(self) -> None:
+            """Make sure every published state reached its subscribers before exiting."""
+            from rclpy.duration import Duration
+
+            try:
+                self.state_pub.wait_for_all_acked(Duration(seconds=ACK_TIMEOUT_S))
+            except Exception:  # noqa: BLE001 - context already shut down
+                pass
+
+        def stats(self) -> dict[str, Any]:
+            end = self.t_end or time.perf_counter()
+            wall = end - self.t_start if self.t_start is not None else 0.0
+            lat_ms = [1e3 * v for v in self.latencies_s]
+            return {
+                "node": NODE_NAME,
+                "mode": self.mode,
+                "seed": self.seed,
+                "episodes": len(self.lengths),
+                "lengths": self.lengths,
+                "returns": self.returns,
+                "mean_episode_length": float(np.mean(self.lengths)) if self.lengths else 0.0,
+                "steps": self.total_steps,
+                "wall_s": wall,
+                "steps_per_second": self.total_steps / wall if wall > 0 else 0.0,
+                "deadline_misses": self.deadline_misses,
+                "late_actions": self.late_actions,
+                "ignored_actions": self.ignored_actions,
+                "latency_ms": percentiles(lat_ms),
+                "matched_after_s": self.matched_after_s,
+                "completed": self.done,
+                "exit_reason": self.exit_reason,
+                "sent": self.traffic.as_dict(),
+                "received": self.received.as_dict(),
+            }
+
+    return SimNode
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Console script ``dfc-sim``."""
+    return run_node_main("dfc-sim", __doc__, PARAMETERS, argv, lambda o, s: _make_node_class()(o, s))
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

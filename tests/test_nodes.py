@@ -1,0 +1,208 @@
+"""The robot node as a real process over real DDS (loopback, own domain): malformed Features
+rejected with a reason and counted while valid ones keep being answered; the robot never
+subscribes to the true state. Plus the plain per-step classes the nodes are shells over."""
+
+from __future__ import annotations
+
+import json
+import signal
+import subprocess
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+import torch
+
+from dfc_ros import checkpoint
+from dfc_ros.agents.observer import Observer, ObserverRuntime, ObserverSpec, StaticObserver
+from dfc_ros.agents.robot import Robot, RobotSpec
+from dfc_ros.codec import wire
+from dfc_ros.codec.vqvae import VQVAE
+from dfc_ros.nodes.common import child_env
+from dfc_ros.nodes.qos import TOPIC_ACTION, TOPIC_FEATURES, TOPIC_SIM_STATE, qos_profile
+
+MATCH_TIMEOUT_S = 30.0
+
+
+@pytest.fixture(scope="module")
+def tiny_models(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
+    """Random-weight models (the plumbing does not need trained ones)."""
+    d = tmp_path_factory.mktemp("models")
+    torch.manual_seed(0)
+    paths = {"vqvae": d / "vqvae", "robot": d / "robot_robust", "observer": d / "observer_C"}
+    checkpoint.save(VQVAE(), paths["vqvae"], {})
+    checkpoint.save(Robot(RobotSpec("robust")), paths["robot"], RobotSpec("robust"))
+    checkpoint.save(Observer(ObserverSpec("C", 0.1)), paths["observer"], ObserverSpec("C", 0.1))
+    return paths
+
+
+# -- plain per-step classes ------------------------------------------------------------------
+
+def test_step_encoder_matches_the_encoder(tiny_models: dict[str, Path]) -> None:
+    from dfc_ros.nodes.observer_node import StepEncoder
+
+    vq = VQVAE()
+    checkpoint.load(vq, tiny_models["vqvae"])
+    obs = torch.rand(1, 2, 160, 360)
+    with torch.inference_mode():
+        assert torch.allclose(StepEncoder(vq.encoder)(obs), vq.eval().encode(obs), atol=1e-5)
+
+
+def test_observer_core_packs_what_it_chose(tiny_models: dict[str, Path]) -> None:
+    from dfc_ros.nodes.observer_node import ObserverCore
+
+    vq = VQVAE()
+    checkpoint.load(vq, tiny_models["vqvae"])
+    core = ObserverCore(vq, StaticObserver(3))
+    bits, payload = core.step(0, 0, 0.1, 0.02, -1)
+    assert bits == 3 and len(payload) == 3
+    idx = wire.unpack(payload, 3)
+    assert idx.min() >= 0 and idx.max() < 8
+    policy = ObserverRuntime(Observer.load(tiny_models["observer"]))
+    core = ObserverCore(vq, policy)
+    for t in range(5):
+        core.robot_acted(0, t - 1, t % 2) if t else None
+        bits, payload = core.step(0, t, 0.01 * t, 0.0, (t - 1) % 2 if t else -1)
+        assert 0 <= bits <= 6 and len(payload) == bits
+    assert core.feedback_from_topic == 4 and core.feedback_from_state == 0
+
+
+def test_robot_core_validation(tiny_models: dict[str, Path]) -> None:
+    from dfc_ros.nodes.robot_node import RobotCore
+
+    vq = VQVAE()
+    checkpoint.load(vq, tiny_models["vqvae"])
+    core = RobotCore(vq, Robot.load(tiny_models["robot"]))
+    p3 = wire.pack(np.arange(8) % 8, 3)
+    assert core.reason(0, 0, 3, 3) is None
+    core.receive(0, 0, 3, p3)
+    assert core.reason(0, 1, 7, 7)[0] == "bits_out_of_range"
+    assert core.reason(0, 1, 3, 2)[0] == "payload_length"
+    assert core.reason(0, 0, 3, 3)[0] == "out_of_order"
+    assert core.reason(0, 600, 0, 0)[0] == "step_out_of_range"
+    r = core.receive(0, 3, 0, b"")  # a gap of two steps is bridged as "no transmission"
+    assert (r.step, r.codebook_bits, core.bridged_steps) == (3, 0, 2)
+    core.receive(1, 0, 3, p3)  # a new episode resets the memory
+    assert core.reason(0, 5, 3, 3)[0] == "stale_episode"
+    assert core.episodes_seen == 2
+
+
+# -- the robot node over DDS -----------------------------------------------------------------
+
+def _wait(predicate: Callable[[], bool], timeout: float, proc: subprocess.Popen[bytes],
+          spin: Callable[[], None], what: str) -> None:
+    deadline = time.monotonic() + timeout
+    while not predicate():
+        if proc.poll() is not None:
+            out, _ = proc.communicate()
+            pytest.fail(f"robot exited early rc={proc.returncode}\n{out.decode()}")
+        if time.monotonic() > deadline:
+            pytest.fail(f"timed out waiting for {what}")
+        spin()
+
+
+def test_robot_node_rejects_malformed_features_and_never_sees_the_state(
+    tmp_path: Path, ros_domain: int, python_exe: str, repo_root: Path, tiny_models: dict[str, Path]
+) -> None:
+    import rclpy
+    from rclpy.context import Context
+    from rclpy.duration import Duration
+    from rclpy.executors import SingleThreadedExecutor
+    from rclpy.signals import SignalHandlerOptions
+
+    from dfc_msgs.msg import Action, Features
+
+    stats_path = tmp_path / "robot.json"
+    proc = subprocess.Popen(
+        [python_exe, "-m", "dfc_ros.nodes.robot_node", "--domain-id", str(ros_domain),
+         "--vqvae-path", str(tiny_models["vqvae"]), "--robot-path", str(tiny_models["robot"]),
+         "--action-subscribers", "1", "--stats-json", str(stats_path)],
+        cwd=repo_root, env=child_env(ros_domain), stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+    )
+    ctx = Context()
+    rclpy.init(context=ctx, domain_id=ros_domain, signal_handler_options=SignalHandlerOptions.NO)
+    actions: list[Any] = []
+    try:
+        node = rclpy.create_node("test_peer", context=ctx)
+        executor = SingleThreadedExecutor(context=ctx)
+        executor.add_node(node)
+        spin = lambda: executor.spin_once(timeout_sec=0.02)  # noqa: E731
+        pub = node.create_publisher(Features, TOPIC_FEATURES, qos_profile())
+        node.create_subscription(Action, TOPIC_ACTION, actions.append, qos_profile())
+        # The robot subscribes to features only after its action publisher matched us.
+        _wait(lambda: pub.get_subscription_count() > 0, MATCH_TIMEOUT_S, proc, spin, "the robot")
+
+        # Graph check: the robot's only subscription is the features topic.
+        subs = dict(node.get_subscriber_names_and_types_by_node("dfc_robot", "/"))
+        assert TOPIC_FEATURES in subs
+        assert TOPIC_SIM_STATE not in subs, subs
+        assert all(not t.endswith("sim_state") for t in subs), subs
+        pubs = dict(node.get_publisher_names_and_types_by_node("dfc_robot", "/"))
+        assert TOPIC_ACTION in pubs
+
+        def features(episode: int, step: int, bits: int, payload: bytes) -> Features:
+            m = Features(episode=episode, step=step, codebook_bits=bits)
+            m.payload = payload
+            return m
+
+        good = lambda s: features(0, s, 3, wire.pack(np.arange(8) % 8, 3))  # noqa: E731
+        sequence = [
+            (good(0), True),
+            (features(0, 1, 3, b"\x00\x01"), False),  # payload one byte short for 3 bits
+            (features(0, 1, 7, bytes(7)), False),  # 7 bits per feature does not exist
+            (good(1), True),
+            (good(0), False),  # out of order (step 0 after step 1)
+            (good(1), False),  # duplicate
+            (features(0, 2, 0, b""), True),  # an explicit "no transmission" is valid
+            (good(3), True),
+        ]
+        expected_steps = []
+        for msg, valid in sequence:
+            pub.publish(msg)
+            if valid:
+                expected_steps.append(msg.step)
+                n = len(expected_steps)
+                _wait(lambda: len(actions) >= n, 10.0, proc, spin, f"action {n}")
+        assert pub.wait_for_all_acked(Duration(seconds=5))
+        # Let any (wrong) extra action arrive before judging.
+        end = time.monotonic() + 0.3
+        while time.monotonic() < end:
+            spin()
+        assert [(a.episode, a.step) for a in actions] == [(0, s) for s in expected_steps]
+        assert [a.codebook_bits for a in actions] == [3, 3, 0, 3]
+        assert all(a.action in (0, 1) and 0.0 <= a.prob_right <= 1.0 for a in actions)
+        proc.send_signal(signal.SIGTERM)
+        out, _ = proc.communicate(timeout=30)
+        executor.shutdown()
+        node.destroy_node()
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.communicate()
+        ctx.try_shutdown()
+
+    text = out.decode()
+    assert proc.returncode == 0, text
+    assert "Traceback" not in text, text
+    assert "rejected Features message" in text, text
+    stats = json.loads(stats_path.read_text())
+    assert stats["rejected_messages"] == 4
+    assert stats["rejected_by_reason"] == {"payload_length": 1, "bits_out_of_range": 1, "out_of_order": 2}
+    assert stats["actions"] == 4
+    assert stats["received"][TOPIC_FEATURES]["messages"] == len(sequence)
+    assert stats["sent"][TOPIC_ACTION]["messages"] == 4
+
+
+def test_node_reports_missing_model_in_one_line(python_exe: str, repo_root: Path, tmp_path: Path,
+                                               ros_domain: int) -> None:
+    proc = subprocess.run(
+        [python_exe, "-m", "dfc_ros.nodes.robot_node", "--domain-id", str(ros_domain),
+         "--vqvae-path", str(tmp_path / "nope"), "--robot-path", str(tmp_path / "nope")],
+        cwd=repo_root, env=child_env(ros_domain), capture_output=True, timeout=60,
+    )
+    assert proc.returncode == 2
+    err = proc.stderr.decode()
+    assert "Traceback" not in err and "checkpoint not found" in err, err

@@ -1,0 +1,217 @@
+"""The whole system as four real processes over real DDS (loopback, own domain): a short
+lockstep run with tiny random models, its bag read back by rosbags (independent of our code)
+with nothing lost, the summary JSON, offline robot replay, bag replay, the CLI's errors."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import time
+from pathlib import Path
+from typing import Any
+
+import pytest
+import torch
+from conftest import next_domain_id
+from rosbags.highlevel import AnyReader
+
+from dfc_ros import checkpoint
+from dfc_ros.agents.observer import Observer, ObserverSpec
+from dfc_ros.agents.robot import Robot, RobotSpec
+from dfc_ros.codec.vqvae import VQVAE
+from dfc_ros.nodes.common import child_env
+from dfc_ros.nodes.qos import TOPIC_ACTION, TOPIC_FEATURES, TOPIC_SIM_STATE
+
+JSON_KEYS = {"episodes", "mean_episode_length", "avg_bits_per_feature", "steps_per_second",
+             "rejected_messages", "topics"}
+
+
+@pytest.fixture(scope="module")
+def tiny_models(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
+    d = tmp_path_factory.mktemp("models")
+    torch.manual_seed(1)
+    paths = {"vqvae": d / "vqvae", "robot": d / "robot_robust", "observer": d / "observer_C"}
+    checkpoint.save(VQVAE(), paths["vqvae"], {})
+    checkpoint.save(Robot(RobotSpec("robust")), paths["robot"], RobotSpec("robust"))
+    checkpoint.save(Observer(ObserverSpec("C", 0.1)), paths["observer"], ObserverSpec("C", 0.1))
+    return paths
+
+
+@pytest.fixture(scope="module")
+def run(tmp_path_factory: pytest.TempPathFactory, tiny_models: dict[str, Path]) -> dict[str, Any]:
+    from dfc_ros.nodes.launch import run_system
+
+    d = tmp_path_factory.mktemp("run")
+    summary = run_system(
+        episodes=2, mode="lockstep", bag=d / "run.mcap", json_path=d / "summary.json", seed=3,
+        domain_id=next_domain_id(), vqvae_path=tiny_models["vqvae"], robot_path=tiny_models["robot"],
+        observer_path=tiny_models["observer"], workdir=d / "work", timeout_s=120, print_summary=False,
+    )
+    return {"summary": summary, "bag": d / "run.mcap", "json": d / "summary.json", "dir": d}
+
+
+def test_run_summary(run: dict[str, Any]) -> None:
+    s = run["summary"]
+    on_disk = json.loads(run["json"].read_text())
+    assert JSON_KEYS <= set(on_disk)
+    assert on_disk["episodes"] == s["episodes"] == 2
+    assert all(c == 0 for c in s["exit_codes"].values()), s["exit_codes"]
+    lengths = s["episode_lengths"]
+    assert len(lengths) == 2 and s["mean_episode_length"] == sum(lengths) / 2
+    steps = sum(lengths)
+    assert s["steps"] == steps and s["steps_per_second"] > 0
+    assert s["rejected_messages"] == 0
+    assert 0.0 <= s["avg_bits_per_feature"] <= 6.0
+    topics = on_disk["topics"]
+    assert set(topics) == {TOPIC_SIM_STATE, TOPIC_FEATURES, TOPIC_ACTION}
+    # Lockstep: one Features and one Action per step, T+1 states per episode of length T.
+    assert topics[TOPIC_FEATURES]["messages"] == steps
+    assert topics[TOPIC_ACTION]["messages"] == steps
+    assert topics[TOPIC_SIM_STATE]["messages"] == steps + 2
+    assert all(v["bytes"] > 0 for v in topics.values())
+    # What crossed DDS as the recorder saw it is what the publishers sent.
+    for topic, v in topics.items():
+        assert s["recorded"][topic]["messages"] == v["messages"]
+        assert s["recorded"][topic]["bytes"] == v["bytes"]
+
+
+def test_bag_holds_everything_sent(run: dict[str, Any]) -> None:
+    s = run["summary"]
+    got: dict[str, list[Any]] = {TOPIC_SIM_STATE: [], TOPIC_FEATURES: [], TOPIC_ACTION: []}
+    nbytes = dict.fromkeys(got, 0)
+    with AnyReader([run["bag"]]) as reader:
+        for conn, _t, raw in reader.messages(connections=reader.connections):
+            got[conn.topic].append(reader.deserialize(raw, conn.msgtype))
+            nbytes[conn.topic] += len(raw)
+    assert {t: len(v) for t, v in got.items()} == {t: v["messages"] for t, v in s["topics"].items()}
+    assert nbytes == {t: v["bytes"] for t, v in s["topics"].items()}
+    states = got[TOPIC_SIM_STATE]
+    for e, length in enumerate(s["episode_lengths"]):
+        ep = [m for m in states if m.episode == e]
+        assert [m.step for m in ep] == list(range(length + 1))
+        assert ep[-1].terminated or ep[-1].truncated
+        assert not any(m.terminated or m.truncated for m in ep[:-1])
+        feats = [m for m in got[TOPIC_FEATURES] if m.episode == e]
+        assert [m.step for m in feats] == list(range(length))
+        assert all(len(m.payload) == m.codebook_bits for m in feats)
+        acts = [m for m in got[TOPIC_ACTION] if m.episode == e]
+        assert [m.step for m in acts] == list(range(length))
+        # The sim applied exactly the robot's actions.
+        assert [m.action for m in ep[1:]] == [a.action for a in acts]
+
+
+def test_replay_robot_reproduces_the_recorded_actions(run: dict[str, Any], tiny_models: dict[str, Path]) -> None:
+    from dfc_ros.nodes.replay import replay_robot
+
+    out = replay_robot(run["bag"], tiny_models["robot"], tiny_models["vqvae"])
+    steps = run["summary"]["steps"]
+    assert out["exact"], out
+    assert out["matched"] == out["recorded_actions"] == steps
+    assert out["max_abs_prob_right_diff"] == 0.0
+
+
+def test_cli_errors_are_one_line(tmp_path: Path, python_exe: str, repo_root: Path) -> None:
+    """Bad arguments: exit 2 with a reason, no traceback (through the real `dfc` app)."""
+    import typer
+    from typer.testing import CliRunner
+
+    from dfc_ros.nodes.commands import register
+
+    app = typer.Typer(pretty_exceptions_enable=False)
+    register(app)
+    runner = CliRunner()
+    for args, needle in [
+        (["run", "--level", "D"], "--level"),
+        (["run", "--episodes", "0"], "--episodes"),
+        (["run", "--static", "9"], "--static"),
+        (["replay", str(tmp_path / "missing.mcap")], "no such file"),
+        (["replay-robot", str(tmp_path / "missing.mcap")], "no such file"),
+    ]:
+        res = runner.invoke(app, args)
+        assert res.exit_code == 2, (args, res.output)
+        assert needle in res.output, (args, res.output)
+        assert "Traceback" not in res.output
+    res = runner.invoke(app, ["run", "--vqvae-path", str(tmp_path / "none")])
+    assert res.exit_code == 2 and "checkpoint not found" in res.output, res.output
+
+
+def test_bag_info_and_replay(run: dict[str, Any], python_exe: str, repo_root: Path) -> None:
+    """`dfc bag info` agrees with the run; `dfc replay` republishes every message."""
+    import rclpy
+    from rclpy.context import Context
+    from rclpy.executors import SingleThreadedExecutor
+    from rclpy.signals import SignalHandlerOptions
+
+    from dfc_msgs.msg import Action, Features, SimState
+    from dfc_ros.bag.info import bag_info
+    from dfc_ros.nodes.qos import qos_profile
+
+    info = bag_info(run["bag"])
+    s = run["summary"]
+    assert [e["length"] for e in info["episodes"]] == s["episode_lengths"]
+    assert info["avg_bits_per_feature"] == pytest.approx(s["avg_bits_per_feature"])
+
+    domain = next_domain_id()
+    ctx = Context()
+    rclpy.init(context=ctx, domain_id=domain, signal_handler_options=SignalHandlerOptions.NO)
+    counts = dict.fromkeys((TOPIC_SIM_STATE, TOPIC_FEATURES, TOPIC_ACTION), 0)
+    proc = None
+    try:
+        node = rclpy.create_node("test_listener", context=ctx)
+        for topic, kind in ((TOPIC_SIM_STATE, SimState), (TOPIC_FEATURES, Features), (TOPIC_ACTION, Action)):
+            node.create_subscription(kind, topic, lambda _m, t=topic: counts.__setitem__(t, counts[t] + 1),
+                                     qos_profile())
+        executor = SingleThreadedExecutor(context=ctx)
+        executor.add_node(node)
+        proc = subprocess.Popen(
+            [python_exe, "-c", "import sys; from dfc_ros.cli import main; sys.exit(main(sys.argv[1:]))",
+             "replay", str(run["bag"]), "--rate", "20", "--domain-id", str(domain), "--match-timeout", "30"],
+            cwd=repo_root, env=child_env(domain), stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
+        want = {t: v["messages"] for t, v in s["topics"].items()}
+        deadline = time.monotonic() + 60
+        while counts != want and time.monotonic() < deadline:
+            executor.spin_once(timeout_sec=0.05)
+            if proc.poll() is not None and counts != want:
+                # The replayer waited for acknowledgements before exiting: all is delivered.
+                end = time.monotonic() + 2
+                while counts != want and time.monotonic() < end:
+                    executor.spin_once(timeout_sec=0.05)
+                break
+        out, _ = proc.communicate(timeout=30)
+        assert proc.returncode == 0, out.decode()
+        assert counts == want, out.decode()
+        executor.shutdown()
+        node.destroy_node()
+    finally:
+        if proc is not None and proc.poll() is None:
+            proc.kill()
+            proc.communicate()
+        ctx.try_shutdown()
+
+
+def test_realtime_run_accounts_for_deadlines(tmp_path: Path, tiny_models: dict[str, Path]) -> None:
+    """50 Hz real-time mode: completes, deadline misses in the summary are the states flagged
+    in the bag, latency is within a step, and the robot replays exactly (silence included)."""
+    from dfc_ros.nodes.launch import run_system
+    from dfc_ros.nodes.replay import replay_robot
+
+    bag = tmp_path / "rt.mcap"
+    s = run_system(episodes=2, mode="realtime", bag=bag, seed=5, domain_id=next_domain_id(),
+                   vqvae_path=tiny_models["vqvae"], robot_path=tiny_models["robot"],
+                   observer_path=tiny_models["observer"], workdir=tmp_path / "work", timeout_s=120,
+                   print_summary=False)
+    assert s["episodes"] == 2 and all(c == 0 for c in s["exit_codes"].values())
+    flagged = 0
+    n_states = 0
+    with AnyReader([bag]) as reader:
+        conns = [c for c in reader.connections if c.topic == TOPIC_SIM_STATE]
+        for conn, _t, raw in reader.messages(connections=conns):
+            m = reader.deserialize(raw, conn.msgtype)
+            flagged += int(m.deadline_missed)
+            n_states += 1
+    assert n_states == s["steps"] + 2
+    assert flagged == s["deadline_misses"]
+    assert s["steps_per_second"] == pytest.approx(50.0, rel=0.2)
+    assert 0 < s["latency_ms"]["p50"] < 20.0
+    out = replay_robot(bag, tiny_models["robot"], tiny_models["vqvae"])
+    assert out["exact"], out
