@@ -15,11 +15,13 @@ app = typer.Typer(help="dfc_ros: dynamic feature compression for effective commu
 
 
 def _register() -> None:
+    from dfc_ros.eval import commands as eval_commands
     from dfc_ros.nodes import commands as node_commands
     from dfc_ros.train import commands as train_commands
 
     train_commands.register(app)
     node_commands.register(app)
+    eval_commands.register(app)
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -1,0 +1,598 @@
+"""``dfc report``: the paper's figures, a results table and Pareto statements, all computed from
+a results file (``dfc_ros/train/pipeline.py`` writes ``results/eval.json``), never typed in.
+
+Writes into ``out_dir`` (default ``results/``), each figure with the CSV and JSON behind it:
+
+- ``performance.png``: PSNR (technical), state MSE (semantic, log y) and mean episode length
+  (effective) vs average bits per feature, one series per (scheme, robot), the authors' points
+  (``eval/reference.py``) overlaid dashed with hollow markers as a separate series;
+- ``rmsd.png``: true RMS deviation of the pole angle and cart position from the centre;
+- ``levels.png``: distribution of the chosen codebook level for every dynamic (level, beta);
+- ``policy_maps.png`` (``eval/policy_maps.py``), when the models it needs exist;
+- ``table.md``/``table.csv``, ``pareto.txt``/``pareto.json``, ``README-section.md``, ``report.json``.
+
+and regenerates the README section between ``MARK_START`` and ``MARK_END``.
+
+Results format: the file's ``results`` is a list of rows, one per evaluated configuration, each
+with a ``scheme`` ("dynamic-A/B/C", "static"; the codec baselines will add their own names,
+e.g. "jpeg", "neural-codec", "voi", "dynamic-jpeg"), the ``robot`` variant it drove, the
+configuration knobs (``level``/``beta`` or ``bits``, or a future scheme's own), and the metrics
+of ``eval/evaluate.py``. Any scheme name works: it becomes one series per robot variant.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+import os
+import time
+from collections import defaultdict
+from pathlib import Path
+from typing import Any, Callable, Mapping, Sequence
+
+from dfc_ros.eval import pareto, reference
+
+REPO_ROOT = Path(__file__).resolve().parents[2]
+RESULTS_FILE = REPO_ROOT / "results" / "eval.json"
+MARK_START = "<!-- results:start -->"
+MARK_END = "<!-- results:end -->"
+
+SCHEME_ORDER = ("dynamic-A", "dynamic-B", "dynamic-C", "static", "jpeg", "neural-codec", "voi", "dynamic-jpeg")
+ROBOT_ORDER = ("robust", "paper")
+# (colour, marker) per series label; unknown labels take the next free colour.
+STYLE = {
+    "dynamic-A": ("tab:blue", "o"), "dynamic-B": ("tab:green", "s"), "dynamic-C": ("tab:red", "^"),
+    "static (robot_paper)": ("0.35", "D"), "static (robot_robust)": ("tab:purple", "v"),
+}
+_EXTRA_COLOURS = ("tab:orange", "tab:brown", "tab:pink", "tab:olive", "tab:cyan", "0.6")
+_EXTRA_MARKERS = ("P", "X", "*", "h", "<", ">")
+
+PERFORMANCE_PANELS = (  # (metric key, y label, panel title, log y)
+    ("psnr_db", "PSNR (dB)", "Technical (Level A): PSNR", False),
+    ("state_mse", "state MSE", "Semantic (Level B): state MSE", True),
+    ("mean_episode_length", "mean episode length (steps, max 500)", "Effective (Level C): episode length", False),
+)
+RMSD_PANELS = (
+    ("rmsd_angle", "RMSD of pole angle theta (rad)", "Angular RMSD from the centre", False),
+    ("rmsd_position", "RMSD of cart position x (m)", "Position RMSD from the centre", False),
+)
+SEM_KEYS = {"mean_episode_length": "sem_episode_length"}
+NUMERIC = ("avg_bits_per_feature", "avg_bits_per_step", "mean_episode_length", "episodes")
+
+
+class ResultsError(ValueError):
+    """A results file that is missing or not in the format ``pipeline.py`` writes."""
+
+
+# ----------------------------------------------------------------------------- results
+
+
+def load_results(path: str | Path) -> dict:
+    """Read and check a results file; raises ``ResultsError`` with a one-line reason."""
+    path = Path(path)
+    if not path.is_file():
+        raise ResultsError(f"results file not found: {path} (run `dfc pipeline` or pass --results)")
+    try:
+        data = json.loads(path.read_text())
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
+        raise ResultsError(f"results file {path} is not valid JSON: {str(e).splitlines()[0]}") from None
+    if not isinstance(data, dict) or not isinstance(data.get("results"), list):
+        raise ResultsError(f"results file {path} has no 'results' list")
+    if not data["results"]:
+        raise ResultsError(f"results file {path} has an empty 'results' list")
+    for i, row in enumerate(data["results"]):
+        if not isinstance(row, dict) or not isinstance(row.get("scheme"), str):
+            raise ResultsError(f"results file {path}: row {i} has no 'scheme'")
+        for key in NUMERIC:
+            v = row.get(key)
+            if not isinstance(v, (int, float)) or isinstance(v, bool) or not math.isfinite(v):
+                raise ResultsError(f"results file {path}: row {i} ({row['scheme']}) has no numeric '{key}'")
+    return data
+
+
+def series_label(row: Mapping) -> str:
+    """One series per (scheme, robot): static always names its robot, others only when it is
+    not the robust robot every observer is trained with."""
+    scheme, robot = row["scheme"], row.get("robot")
+    if scheme == "static" or robot not in (None, "robust"):
+        return f"{scheme} (robot_{robot})"
+    return scheme
+
+
+def _order_key(label_scheme_robot: tuple[str, str, str | None]) -> tuple:
+    label, scheme, robot = label_scheme_robot
+    s = SCHEME_ORDER.index(scheme) if scheme in SCHEME_ORDER else len(SCHEME_ORDER)
+    r = ROBOT_ORDER.index(robot) if robot in ROBOT_ORDER else len(ROBOT_ORDER)
+    return (s, scheme, r, str(robot), label)
+
+
+def group_series(rows: Sequence[Mapping]) -> dict[str, list[Mapping]]:
+    """label -> rows sorted by bits, labels in a fixed order (schemes, then robots)."""
+    groups: dict[str, list[Mapping]] = defaultdict(list)
+    keys = {}
+    for r in rows:
+        lbl = series_label(r)
+        groups[lbl].append(r)
+        keys[lbl] = (lbl, r["scheme"], r.get("robot"))
+    ordered = sorted(keys.values(), key=_order_key)
+    return {lbl: sorted(groups[lbl], key=lambda r: (r["avg_bits_per_feature"], _num(r.get("beta"))))
+            for lbl, _, _ in ordered}
+
+
+def _num(v: Any) -> float:
+    return float(v) if isinstance(v, (int, float)) and not isinstance(v, bool) else 0.0
+
+
+def styles(labels: Sequence[str]) -> dict[str, tuple[str, str]]:
+    out, extra = {}, 0
+    for lbl in labels:
+        if lbl in STYLE:
+            out[lbl] = STYLE[lbl]
+        else:
+            out[lbl] = (_EXTRA_COLOURS[extra % len(_EXTRA_COLOURS)], _EXTRA_MARKERS[extra % len(_EXTRA_MARKERS)])
+            extra += 1
+    return out
+
+
+def provenance(data: Mapping) -> dict:
+    """Episodes and seeds behind the numbers, for every caption."""
+    rows = data["results"]
+    eps = sorted({int(r["episodes"]) for r in rows})
+    eval_seeds = sorted({int(r["seed"]) for r in rows if isinstance(r.get("seed"), (int, float))})
+    episodes = str(eps[0]) if len(eps) == 1 else f"{eps[0]}-{eps[-1]}"
+    seeds = ", ".join(str(s) for s in eval_seeds) or "?"
+    train_seed = data.get("seed", "?")
+    preset = data.get("preset", "?")
+    caption = (f"{episodes} episodes per point (episode seed {seeds}); models trained with seed {train_seed}, "
+               f"preset '{preset}'")
+    return {"episodes": eps, "eval_seeds": eval_seeds, "train_seed": train_seed, "preset": preset,
+            "caption": caption}
+
+
+# ----------------------------------------------------------------------------- figures
+
+
+def _plt():
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def _suptitle(fig, title: str, size: float) -> None:
+    """A figure title wrapped to the figure's width (captions carry episodes and seeds)."""
+    import textwrap
+
+    width = max(30, int(fig.get_figwidth() * 72 / (0.6 * size)))
+    fig.suptitle(textwrap.fill(title, width), fontsize=size)
+
+
+def _reference_style(ref: reference.ReferenceSeries, sty: Mapping[str, tuple[str, str]]) -> tuple[str, str]:
+    label = f"{ref.scheme} (robot_{ref.robot})" if ref.scheme == "static" else ref.scheme
+    for cand in (label, ref.scheme):
+        if cand in sty:
+            return sty[cand]
+    return STYLE.get(label, ("0.5", "o"))
+
+
+def _long_rows(series: Mapping[str, Sequence[Mapping]], metrics: Sequence[str], with_reference: bool) -> list[dict]:
+    """One CSV row per (point, metric): ours, then the authors'."""
+    out = []
+    for lbl, rows in series.items():
+        for r in rows:
+            for m in metrics:
+                if r.get(m) is None:
+                    continue
+                out.append({"source": "ours", "series": lbl, "scheme": r["scheme"], "level": r.get("level"),
+                            "beta": r.get("beta"), "robot": r.get("robot"), "bits": r.get("bits"),
+                            "episodes": r["episodes"], "seed": r.get("seed"), "metric": m,
+                            "x_bits_per_feature": r["avg_bits_per_feature"],
+                            "x_bytes_per_step": r["avg_bits_per_step"] / 8.0,
+                            "y": r[m], "y_sem": r.get(SEM_KEYS.get(m, ""), None)})
+    if with_reference:
+        for m in metrics:
+            for ref in reference.series_for(m):
+                for x, y in ref.points:
+                    out.append({"source": ref.source, "series": ref.name, "scheme": ref.scheme, "level": None,
+                                "beta": None, "robot": ref.robot, "bits": None, "episodes": None, "seed": None,
+                                "metric": m, "x_bits_per_feature": x, "x_bytes_per_step": x,  # 8 features x bits / 8
+                                "y": y, "y_sem": None})
+    return out
+
+
+def _write_csv(path: Path, rows: Sequence[Mapping]) -> Path:
+    fields: list[str] = []
+    for r in rows:
+        fields += [k for k in r if k not in fields]
+    with path.open("w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=fields or ["empty"])
+        w.writeheader()
+        for r in rows:
+            w.writerow({k: ("" if r.get(k) is None else r.get(k)) for k in fields})
+    return path
+
+
+def _write_json(path: Path, obj: Any) -> Path:
+    path.write_text(json.dumps(obj, indent=1, default=float) + "\n")
+    return path
+
+
+def metric_figure(series: Mapping[str, Sequence[Mapping]], panels: Sequence[tuple], path: Path, title: str,
+                  with_reference: bool) -> Path:
+    """One panel per metric, y vs bits per feature, ours solid, theirs dashed and hollow."""
+    plt = _plt()
+    sty = styles(list(series))
+    fig, axs = plt.subplots(1, len(panels), figsize=(5.2 * len(panels), 4.4), squeeze=False)
+    handles: dict[str, Any] = {}
+    for ax, (key, ylabel, ptitle, logy) in zip(axs[0], panels):
+        for lbl, rows in series.items():
+            pts = [r for r in rows if r.get(key) is not None]
+            if not pts:
+                continue
+            colour, marker = sty[lbl]
+            x = [r["avg_bits_per_feature"] for r in pts]
+            y = [r[key] for r in pts]
+            sem_key = SEM_KEYS.get(key)
+            yerr = [r.get(sem_key) or 0.0 for r in pts] if sem_key else None
+            h = ax.errorbar(x, y, yerr=yerr, color=colour, marker=marker, ms=6, lw=1.6, capsize=3, label=lbl)
+            handles.setdefault(lbl, h)
+        if with_reference:
+            for ref in reference.series_for(key):
+                colour, marker = _reference_style(ref, sty)
+                xs, ys = zip(*ref.points)
+                lbl = f"{reference.SOURCE}: {ref.scheme}" + (f" (robot {ref.robot})" if ref.robot else "")
+                (h,) = ax.plot(xs, ys, ls="--", lw=1.1, color=colour, marker=marker, ms=6, mfc="none", alpha=0.8,
+                               label=lbl)
+                handles.setdefault(lbl, h)
+        if logy:
+            ax.set_yscale("log")
+        if key == "mean_episode_length":
+            ax.set_ylim(0, 515)
+        ax.set_xlim(-0.15, 6.3)
+        ax.set_xlabel("average bits per feature per step (message = 8 x bits)")
+        ax.set_ylabel(ylabel)
+        ax.set_title(ptitle, fontsize=10)
+        ax.grid(alpha=0.3)
+    ncol = min(4, max(1, len(handles)))
+    fig.legend(list(handles.values()), list(handles), loc="lower center", ncol=ncol, fontsize=8, frameon=False)
+    _suptitle(fig, title, 11)
+    rows_of_legend = math.ceil(len(handles) / ncol)
+    fig.tight_layout(rect=(0, 0.045 * rows_of_legend + 0.02, 1, 1))
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def levels_figure(rows: Sequence[Mapping], path: Path, title: str) -> Path | None:
+    """Grid of bar charts: one row per dynamic scheme, one column per beta (largest first)."""
+    dyn = [r for r in rows if r["scheme"] != "static" and isinstance(r.get("level_histogram"), list)]
+    plt = _plt()
+    by_scheme: dict[str, list[Mapping]] = defaultdict(list)
+    for r in dyn:
+        by_scheme[series_label(r)].append(r)
+    labels = [lbl for lbl in group_series(dyn)] if dyn else []
+    ncols = max((len(by_scheme[lbl]) for lbl in labels), default=1)
+    nrows = max(1, len(labels))
+    fig, axs = plt.subplots(nrows, ncols, figsize=(max(6.0, 2.9 * ncols + 0.6), 2.4 * nrows + 1.1), squeeze=False,
+                            sharey=True)
+    sty = styles(labels)
+    for i, lbl in enumerate(labels):
+        cells = sorted(by_scheme[lbl], key=lambda r: -_num(r.get("beta")))
+        for j in range(ncols):
+            ax = axs[i, j]
+            if j >= len(cells):
+                ax.axis("off")
+                continue
+            r = cells[j]
+            hist = r["level_histogram"]
+            ax.bar(range(len(hist)), hist, color=sty[lbl][0], alpha=0.85)
+            ax.set_xticks(range(len(hist)))
+            ax.set_xticklabels(["skip"] + [str(b) for b in range(1, len(hist))], fontsize=8)
+            ax.set_ylim(0, 1.05)
+            ax.set_title(f"{lbl}, beta={_fmt(r.get('beta'), 'g')}\n{r['avg_bits_per_feature']:.2f} bits/feature",
+                         fontsize=9)
+            if j == 0:
+                ax.set_ylabel("fraction of steps")
+            if i == nrows - 1:
+                ax.set_xlabel("codebook bits per feature")
+    if not labels:
+        axs[0, 0].text(0.5, 0.5, "no dynamic schemes in the results", ha="center", va="center")
+        axs[0, 0].axis("off")
+    _suptitle(fig, title, 10)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+# ----------------------------------------------------------------------------- tables, text
+
+
+def _fmt(v: Any, spec: str) -> str:
+    return "–" if v is None else format(v, spec)
+
+
+def table_rows(series: Mapping[str, Sequence[Mapping]]) -> list[dict]:
+    out = []
+    for lbl, rows in series.items():
+        for r in rows:
+            out.append({"series": lbl, "scheme": r["scheme"], "level": r.get("level"), "beta": r.get("beta"),
+                        "bits": r.get("bits"), "robot": r.get("robot"), "episodes": r["episodes"],
+                        "bits_per_feature": r["avg_bits_per_feature"], "bits_per_step": r["avg_bits_per_step"],
+                        "mean_episode_length": r["mean_episode_length"],
+                        "sem_episode_length": r.get("sem_episode_length"), "psnr_db": r.get("psnr_db"),
+                        "state_mse": r.get("state_mse"), "rmsd_angle": r.get("rmsd_angle"),
+                        "rmsd_position": r.get("rmsd_position")})
+    return out
+
+
+def markdown_table(rows: Sequence[Mapping]) -> str:
+    head = ("| scheme | level | beta / codebook | robot | bits/feature | bits/step | episode length ± sem | PSNR (dB) "
+            "| state MSE | RMSD angle (rad) | RMSD position (m) |")
+    lines = [head, "|" + "---|" * 11]
+    for r in rows:
+        knob = _fmt(r["beta"], "g") if r["beta"] is not None else (f"{r['bits']}-bit" if r["bits"] else "–")
+        lines.append(
+            f"| {r['scheme']} | {r['level'] or '–'} | {knob} | {r['robot'] or '–'} | {r['bits_per_feature']:.2f} "
+            f"| {r['bits_per_step']:.1f} | {r['mean_episode_length']:.1f} ± {_fmt(r['sem_episode_length'], '.1f')} "
+            f"| {_fmt(r['psnr_db'], '.2f')} | {_fmt(r['state_mse'], '.4f')} | {_fmt(r['rmsd_angle'], '.4f')} "
+            f"| {_fmt(r['rmsd_position'], '.3f')} |")
+    return "\n".join(lines)
+
+
+def _rel(path: Path, readme: Path) -> str:
+    return Path(os.path.relpath(Path(path).resolve(), Path(readme).resolve().parent)).as_posix()
+
+
+def section_markdown(data: Mapping, prov: Mapping, table: str, dominance: Mapping[str, Sequence[pareto.Dominance]],
+                     claims: Sequence[Mapping], files: Mapping[str, Mapping[str, str] | None], readme: Path,
+                     results_path: str, notes: Sequence[str]) -> str:
+    """The README results section (without the markers). A pure function of its inputs."""
+    link = {k: {kind: _rel(p, readme) for kind, p in v.items()} for k, v in files.items() if v}
+    out = ["## Results", "",
+           f"Generated by `dfc report` from `{results_path}` — do not edit by hand. {prov['caption']}.", ""]
+    stages = data.get("stage_seconds") or {}
+    if stages:
+        total = stages.get("total")
+        out += [f"Pipeline runtime (from the results file): {total:.0f} s in total "
+                f"({', '.join(f'{k} {v:.0f} s' for k, v in stages.items() if k != 'total')}).", ""]
+
+    def fig(key: str, alt: str, caption: str) -> None:
+        if key not in link:
+            return
+        f = link[key]
+        data_links = " · ".join(f"[{kind.upper()}]({p})" for kind, p in f.items() if kind != "png")
+        out.extend([f"![{alt}]({f['png']})", "", f"*{caption}* Data: {data_links}", ""])
+
+    out += ["### Performance vs bits", ""]
+    fig("performance", "PSNR, state MSE and episode length vs bits per feature",
+        "Technical, semantic and effective performance vs average bits per feature. Dashed, hollow: "
+        f"{reference.SOURCE}, from their plot scripts (their system, not ours).")
+    out += ["### All evaluated configurations", "", table, "",
+            "Static rows: `robot_paper` is trained with 6-bit messages only (the paper's static baseline); "
+            "`robot_robust` is the robot every observer drives. Bits per step = 8 features x bits per feature.", "",
+            "### Pareto dominance (computed)", "",
+            "Scheme x Pareto-dominates scheme y when every configuration of y is dominated by some configuration "
+            "of x (no worse in bits and metric, better in one) — the paper's definition; point estimates, "
+            "no confidence margin.", ""]
+    for level, doms in dominance.items():
+        name = pareto.LEVEL_OBJECTIVES[level][3]
+        out += [f"**Level {level} ({name}: bits/feature vs {pareto.LEVEL_OBJECTIVES[level][2]})**", ""]
+        if not doms:
+            out += ["(fewer than two schemes with this metric)", ""]
+            continue
+        out += [pareto.matrix_markdown(doms), "", "<details><summary>statements</summary>", ""]
+        out += [f"- {d.statement().removeprefix(f'Level {level}: ')}" for d in doms]
+        out += ["", "</details>", ""]
+    if claims:
+        out += ["### The paper's Pareto claims vs our numbers", "",
+                "| level | claim | paper | ours | |", "|---|---|---|---|---|"]
+        for c in claims:
+            out.append(f"| {c['level']} | {c['x']} ≻ {c['y']} | {'yes' if c['paper'] else 'no'} "
+                       f"| {'yes' if c['ours'] else 'no'} | {'agrees' if c['agrees'] else '**disagrees**'} |")
+        out.append("")
+    out += ["### Angular and position RMSD", ""]
+    fig("rmsd", "RMSD of angle and position vs bits",
+        "True RMS deviation from the centre over all steps (sqrt(mean x^2), sqrt(mean theta^2)); the authors' "
+        "\"RMS position\" was (sum x)^2, so no reference points are shown.")
+    out += ["### Chosen codebook levels", ""]
+    fig("levels", "distribution of codebook levels", "Fraction of steps at each codebook (skip = no transmission) "
+        "for every dynamic (level, beta).")
+    out += ["### Policy maps", ""]
+    fig("policy_maps", "policy maps", "Robot P(Right), its action entropy, and the Level A / Level C observers' "
+        "bits per step over (theta, x_dot) and (theta, theta_dot), other state components 0 "
+        "(see `dfc_ros/eval/policy_maps.py` for how each cell is probed).")
+    if notes:
+        out += ["### Notes", ""] + [f"- {n}" for n in notes] + [""]
+    return "\n".join(out).rstrip() + "\n"
+
+
+def replace_section(readme: str | Path, content: str, start: str = MARK_START, end: str = MARK_END) -> bool:
+    """Put ``content`` between the markers of ``readme`` (created if missing; markers appended at
+    the end if absent). Returns whether the file changed. Idempotent."""
+    readme = Path(readme)
+    old = readme.read_text() if readme.is_file() else ""
+    block = f"{start}\n{content.rstrip()}\n{end}"
+    i, j = old.find(start), old.find(end)
+    if (i < 0) != (j < 0) or (i >= 0 and j < i):
+        raise ResultsError(f"{readme}: the results markers are unbalanced ({start} ... {end})")
+    if i >= 0:
+        new = old[:i] + block + old[j + len(end):]
+    else:
+        sep = "" if not old else ("\n" if old.endswith("\n") else "\n\n")
+        new = old + sep + block + "\n"
+    if new != old:
+        readme.parent.mkdir(parents=True, exist_ok=True)
+        readme.write_text(new)
+    return new != old
+
+
+# ----------------------------------------------------------------------------- policy maps
+
+
+def _closest(rows: Sequence[Mapping], level: str, beta: float) -> Mapping | None:
+    cands = [r for r in rows if r["scheme"] == f"dynamic-{level}" and r.get("robot") in (None, "robust")
+             and isinstance((r.get("config") or {}).get("observer"), str)]
+    return min(cands, key=lambda r: abs(math.log(max(_num(r.get("beta")), 1e-9) / beta)), default=None)
+
+
+def _resolve(p: str | None) -> str | None:
+    """A checkpoint path from a results file; where it is gone (another checkout), the shipped
+    checkpoint of the same name."""
+    from dfc_ros import models_registry
+    from dfc_ros.checkpoint import MODELS_DIR
+
+    if not p or models_registry.exists(p):
+        return p
+    shipped = MODELS_DIR / Path(p).name
+    return str(shipped) if models_registry.exists(shipped) else p
+
+
+def policy_map_config(data: Mapping, quick: bool, beta_a: float = 1.0, beta_c: float = 0.1):
+    """The models the maps need, from the results' own configs (the robust robot, the VQ-VAE,
+    the Level A observer with beta closest to ``beta_a``, Level C closest to ``beta_c``).
+    Returns (config, "") or (None, the reason)."""
+    from dfc_ros import models_registry
+    from dfc_ros.eval.policy_maps import PolicyMapConfig
+
+    rows = data["results"]
+    a, c = _closest(rows, "A", beta_a), _closest(rows, "C", beta_c)
+    base = next((r for r in (c, a) if r), None) or next(
+        (r for r in rows if r.get("robot") == "robust" and r.get("config")), None)
+    if base is None:
+        return None, "no result with the robust robot's config"
+    cfg = base["config"]
+    vq, robot = _resolve(cfg.get("vqvae")), _resolve(cfg.get("robot"))
+    for what, p in (("VQ-VAE", vq), ("robot", robot)):
+        if not p or not models_registry.exists(p):
+            return None, f"{what} checkpoint not found: {p}"
+    obs = {}
+    for lvl, r in (("A", a), ("C", c)):
+        p = _resolve((r or {}).get("config", {}).get("observer", ""))
+        obs[lvl] = p if p and models_registry.exists(p) else ""
+    grid, warmup = (7, 3) if quick else (15, 4)
+    mc = PolicyMapConfig(vqvae=vq, robot=robot, observer_a=obs["A"], observer_c=obs["C"], grid=grid, warmup=warmup)
+    return mc, ""
+
+
+# ----------------------------------------------------------------------------- entry point
+
+
+def make_report(results_json: str | Path = RESULTS_FILE, out_dir: str | Path = "results",
+                readme: str | Path = "README.md", quick: bool = False, maps: bool = True,
+                map_config: Any = None, echo: Callable[[str], None] | None = print) -> dict:
+    """Write every figure (+ CSV/JSON), the table, the Pareto statements and the README section.
+
+    ``quick``: CI-sized policy maps (7 x 7 cells, 3 warm-up steps instead of 15 x 15, 4);
+    ``maps=False`` skips them; ``map_config`` (a ``PolicyMapConfig``) overrides the models and
+    grid they use. Returns a summary: paths of everything written, the Pareto results, seconds.
+    """
+    t0 = time.perf_counter()
+    echo = echo or (lambda s: None)
+    results_json, out_dir, readme = Path(results_json), Path(out_dir), Path(readme)
+    data = load_results(results_json)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    rows = data["results"]
+    series = group_series(rows)
+    prov = provenance(data)
+    cap = prov["caption"]
+    files: dict[str, dict[str, str] | None] = {}
+    notes: list[str] = []
+
+    # 1. performance panels
+    png = metric_figure(series, PERFORMANCE_PANELS, out_dir / "performance.png",
+                        f"Performance vs bits — {cap}", with_reference=True)
+    perf_rows = _long_rows(series, [p[0] for p in PERFORMANCE_PANELS], with_reference=True)
+    files["performance"] = {
+        "png": str(png), "csv": str(_write_csv(out_dir / "performance.csv", perf_rows)),
+        "json": str(_write_json(out_dir / "performance.json", {
+            "title": "Performance vs bits", **prov,
+            "reference": [s.as_dict() for m, *_ in PERFORMANCE_PANELS for s in reference.series_for(m)],
+            "points": [r for r in perf_rows if r["source"] == "ours"]}))}
+    # 2. RMSD
+    png = metric_figure(series, RMSD_PANELS, out_dir / "rmsd.png", f"RMSD from the centre vs bits — {cap}",
+                        with_reference=False)
+    rmsd_rows = _long_rows(series, [p[0] for p in RMSD_PANELS], with_reference=False)
+    files["rmsd"] = {"png": str(png), "csv": str(_write_csv(out_dir / "rmsd.csv", rmsd_rows)),
+                     "json": str(_write_json(out_dir / "rmsd.json", {"title": "RMSD vs bits", **prov,
+                                                                     "points": rmsd_rows}))}
+    # 3. codebook levels
+    png = levels_figure(rows, out_dir / "levels.png", f"Chosen codebook levels — {cap}")
+    lvl_rows = [{"series": series_label(r), "scheme": r["scheme"], "level": r.get("level"), "beta": r.get("beta"),
+                 "robot": r.get("robot"), "episodes": r["episodes"], "seed": r.get("seed"),
+                 "bits_per_feature": r["avg_bits_per_feature"],
+                 **{f"frac_level_{k}": v for k, v in enumerate(r["level_histogram"])}}
+                for lbl, rs in group_series([r for r in rows if r["scheme"] != "static"
+                                             and isinstance(r.get("level_histogram"), list)]).items() for r in rs]
+    files["levels"] = {"png": str(png), "csv": str(_write_csv(out_dir / "levels.csv", lvl_rows)),
+                       "json": str(_write_json(out_dir / "levels.json", {"title": "Chosen codebook levels", **prov,
+                                                                         "cells": lvl_rows}))}
+    # 4. policy maps
+    files["policy_maps"] = None
+    map_summary: dict | None = None
+    if maps:
+        from dfc_ros.eval import policy_maps
+
+        mc, why = (map_config, None) if map_config is not None else policy_map_config(data, quick)
+        if mc is None:
+            notes.append(f"Policy maps skipped: {why}.")
+            echo(f"policy maps skipped: {why}")
+        else:
+            try:
+                maps_data = policy_maps.compute(mc)
+            except Exception as e:  # a checkpoint that does not fit must not lose the rest of the report
+                notes.append(f"Policy maps failed: {str(e).splitlines()[0]}.")
+                echo(f"policy maps failed: {e}")
+            else:
+                betas = ", ".join(f"Level {lvl} beta={o['beta']:g}" for lvl, o in maps_data["observers"].items())
+                title = (f"Policy maps ({mc.grid}x{mc.grid} cells, {mc.warmup}-step warm-up per cell"
+                         f"{'; ' + betas if betas else ''}) — models trained with seed {prov['train_seed']}, "
+                         f"preset '{prov['preset']}'")
+                files["policy_maps"] = policy_maps.write(maps_data, out_dir, title)
+                map_summary = {"seconds": maps_data["seconds"], "grid": mc.grid, "warmup": mc.warmup,
+                               "observers": {"A": mc.observer_a, "C": mc.observer_c},
+                               "loaded": maps_data["observers"]}
+                for lvl, p in (("A", mc.observer_a), ("C", mc.observer_c)):
+                    if not p:
+                        notes.append(f"Policy maps: no Level {lvl} observer checkpoint found; its map is empty.")
+    else:
+        notes.append("Policy maps not regenerated in this run (`--no-maps`).")
+
+    # table, Pareto
+    trows = table_rows(series)
+    table = markdown_table(trows)
+    (out_dir / "table.md").write_text(table + "\n")
+    _write_csv(out_dir / "table.csv", trows)
+    dominance = pareto.by_level(series)
+    schemes = {lbl: rs[0]["scheme"] for lbl, rs in series.items()}
+    claims = pareto.check_claims(dominance, schemes)
+    statements = [d.statement() for doms in dominance.values() for d in doms]
+    (out_dir / "pareto.txt").write_text("\n".join(statements) + "\n")
+    _write_json(out_dir / "pareto.json", {"definition": pareto.__doc__.strip(), **prov,
+                                          "statements": [d.as_dict() for ds in dominance.values() for d in ds],
+                                          "paper_claims": claims})
+    for s in statements:
+        echo(s)
+    for c in claims:
+        if not c["agrees"]:
+            echo(f"disagrees with the paper: {c['statement']} (paper: {'yes' if c['paper'] else 'no'})")
+
+    try:
+        results_name = _rel(results_json, readme)
+    except ValueError:  # another drive (Windows)
+        results_name = str(results_json)
+    section = section_markdown(data, prov, table, dominance, claims, files, readme, results_name, notes)
+    (out_dir / "README-section.md").write_text(section)
+    changed = replace_section(readme, section)
+    summary = {"results": str(results_json), "out_dir": str(out_dir), "readme": str(readme),
+               "readme_changed": changed, "section": str(out_dir / "README-section.md"),
+               "figures": files, "table": str(out_dir / "table.md"), "pareto": statements,
+               "paper_claims": claims, "policy_maps": map_summary, "notes": notes,
+               "seconds": time.perf_counter() - t0}
+    _write_json(out_dir / "report.json", summary)
+    echo(f"report written to {out_dir} in {summary['seconds']:.1f} s; README section "
+         f"{'updated' if changed else 'unchanged'}: {readme}")
+    return summary

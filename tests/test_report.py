@@ -1,0 +1,274 @@
+"""`dfc report`: figures + data files, the README section, Pareto dominance, policy maps."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+import typer
+from typer.testing import CliRunner
+
+from dfc_ros import checkpoint
+from dfc_ros.eval import pareto, policy_maps, reference
+from dfc_ros.eval.commands import register
+from dfc_ros.eval.report import MARK_END, MARK_START, ResultsError, load_results, make_report, replace_section
+
+torch.set_num_threads(1)
+
+FIGURES = ("performance", "rmsd", "levels")
+
+
+def _row(scheme, bits_pf, length, psnr, mse, level=None, beta=None, robot="robust", bits=None, models=None):
+    hist = [0.0] * 7
+    lo = int(np.floor(bits_pf))
+    frac = bits_pf - lo
+    hist[lo] += 1 - frac
+    if frac:
+        hist[lo + 1] += frac
+    cfg = {"episodes": 5, "seed": 10_000, "observer": "", "static_bits": bits if bits else -1,
+           "robot": "", "vqvae": "", "estimator": "", "psnr": True, "threads": 1}
+    if models:
+        cfg.update(robot=str(models["robot"]), vqvae=str(models["vqvae"]))
+        if level in ("A", "C"):
+            cfg["observer"] = str(models[f"observer_{level}"])
+    row = {"scheme": scheme, "level": level, "beta": beta, "robot": robot}
+    if bits is not None:
+        row["bits"] = bits
+    row.update({"episodes": 5, "seed": 10_000, "mean_episode_length": length, "sem_episode_length": length / 20,
+                "avg_bits_per_feature": bits_pf, "avg_bits_per_step": 8 * bits_pf, "psnr_db": psnr, "state_mse": mse,
+                "rmsd_angle": 0.02 + 0.01 / (1 + bits_pf), "rmsd_position": 0.3 - 0.02 * bits_pf,
+                "level_histogram": hist, "eval_seconds": 0.1, "config": cfg})
+    return row
+
+
+def synthetic_results(path: Path, models: dict | None = None) -> Path:
+    rows = []
+    for beta, b, length, psnr, mse in ((2.0, 1.2, 90, 27.5, 0.09), (1.0, 2.0, 150, 29.5, 0.05),
+                                       (0.3, 3.5, 260, 31.5, 0.04)):
+        rows.append(_row("dynamic-A", b, length, psnr, mse, "A", beta, models=models))
+    for beta, b, length, psnr, mse in ((0.01, 1.1, 100, 24.0, 0.06), (0.001, 3.0, 300, 26.0, 0.03)):
+        rows.append(_row("dynamic-B", b, length, psnr, mse, "B", beta, models=models))
+    for beta, b, length, psnr, mse in ((0.15, 0.8, 250, 22.0, 0.1), (0.05, 1.6, 420, 24.0, 0.07),
+                                       (0.01, 3.2, 495, 26.0, 0.05)):
+        rows.append(_row("dynamic-C", b, length, psnr, mse, "C", beta, models=models))
+    for robot, scale in (("robust", 1.0), ("paper", 0.8)):
+        for bits in range(1, 7):
+            rows.append(_row("static", float(bits), min(500.0, scale * 80 * bits), 20 + 2 * bits, 0.2 / bits,
+                             robot=robot, bits=bits, models=models))
+    data = {"preset": "synthetic", "seed": 3, "stage_seconds": {"eval": 12.0, "total": 12.0},
+            "vqvae": {"psnr_db_6bit": 32.0}, "results": rows}
+    path.write_text(json.dumps(data, indent=1))
+    return path
+
+
+def tiny_models(d: Path) -> dict:
+    from dfc_ros.agents.observer import Observer, ObserverSpec
+    from dfc_ros.agents.robot import Robot, RobotSpec
+    from dfc_ros.codec.vqvae import VQVAE
+
+    torch.manual_seed(0)
+    paths = {"vqvae": d / "vqvae", "robot": d / "robot_robust", "observer_A": d / "observer_A",
+             "observer_C": d / "observer_C"}
+    checkpoint.save(VQVAE(), paths["vqvae"], {})
+    robot = Robot(RobotSpec("robust"))
+    checkpoint.save(robot, paths["robot"], robot.spec)
+    for lvl in ("A", "C"):
+        obs = Observer(ObserverSpec(lvl, 0.1))
+        checkpoint.save(obs, paths[f"observer_{lvl}"], obs.spec)
+    return paths
+
+
+README = "# Project\n\nintro text\n\n" + MARK_START + "\nold stuff\n" + MARK_END + "\n\n## After\n\nkept\n"
+
+
+# --------------------------------------------------------------------------- report
+
+
+def test_make_report_writes_every_figure_and_the_readme_section(tmp_path: Path):
+    results = synthetic_results(tmp_path / "eval.json")
+    readme = tmp_path / "README.md"
+    readme.write_text(README)
+    out = tmp_path / "results"
+    lines: list[str] = []
+    summary = make_report(results, out, readme, maps=False, echo=lines.append)
+    for name in FIGURES:
+        png = out / f"{name}.png"
+        assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n", name
+        assert len((out / f"{name}.csv").read_text().splitlines()) > 1, name
+        meta = json.loads((out / f"{name}.json").read_text())
+        assert meta["episodes"] == [5] and meta["eval_seeds"] == [10_000] and meta["train_seed"] == 3
+    for f in ("table.md", "table.csv", "pareto.txt", "pareto.json", "README-section.md", "report.json"):
+        assert (out / f).is_file(), f
+    text = readme.read_text()
+    assert text.startswith("# Project\n\nintro text\n\n" + MARK_START)
+    assert text.endswith(MARK_END + "\n\n## After\n\nkept\n")
+    assert "old stuff" not in text
+    section = text[text.index(MARK_START):text.index(MARK_END)]
+    assert "5 episodes per point (episode seed 10000)" in section
+    assert "(results/performance.png)" in section and "(results/levels.png)" in section
+    assert "| dynamic-C | C | 0.15 | robust | 0.80 |" in section
+    assert "| static | – | 6-bit | paper | 6.00 |" in section
+    assert "dynamic-C Pareto-dominates static (robot_paper) on (bits/feature, episode length): yes, 6 of 6" in section
+    assert any(ln.startswith("Level C: dynamic-C Pareto-dominates") for ln in lines)
+    assert (out / "README-section.md").read_text() in text
+    # the authors' points are in the data behind the performance figure, labelled as theirs
+    perf = (out / "performance.csv").read_text()
+    assert reference.SOURCE in perf and "ours" in perf
+    assert summary["figures"]["policy_maps"] is None
+
+    # idempotent: a second run leaves the README byte for byte as it was
+    first = readme.read_bytes()
+    summary2 = make_report(results, out, readme, maps=False, echo=None)
+    assert readme.read_bytes() == first
+    assert summary2["readme_changed"] is False
+
+
+def test_readme_markers_are_appended_when_missing(tmp_path: Path):
+    readme = tmp_path / "README.md"
+    readme.write_text("# Title\nno markers here")
+    assert replace_section(readme, "hello\n")
+    text = readme.read_text()
+    assert text == f"# Title\nno markers here\n\n{MARK_START}\nhello\n{MARK_END}\n"
+    assert not replace_section(readme, "hello\n")
+    assert replace_section(readme, "bye")
+    assert readme.read_text() == f"# Title\nno markers here\n\n{MARK_START}\nbye\n{MARK_END}\n"
+    fresh = tmp_path / "new" / "README.md"
+    replace_section(fresh, "x")
+    assert fresh.read_text() == f"{MARK_START}\nx\n{MARK_END}\n"
+
+
+def test_unbalanced_markers_are_an_error(tmp_path: Path):
+    readme = tmp_path / "README.md"
+    readme.write_text(f"a\n{MARK_START}\nb\n")
+    with pytest.raises(ResultsError, match="unbalanced"):
+        replace_section(readme, "x")
+
+
+def test_bad_results_files(tmp_path: Path):
+    with pytest.raises(ResultsError, match="not found"):
+        load_results(tmp_path / "nope.json")
+    bad = tmp_path / "bad.json"
+    bad.write_text("{not json")
+    with pytest.raises(ResultsError, match="not valid JSON"):
+        load_results(bad)
+    bad.write_text(json.dumps({"results": [{"scheme": "static"}]}))
+    with pytest.raises(ResultsError, match="avg_bits_per_feature"):
+        load_results(bad)
+    bad.write_text(json.dumps({"preset": "x"}))
+    with pytest.raises(ResultsError, match="no 'results' list"):
+        load_results(bad)
+
+
+def test_cli_report(tmp_path: Path):
+    app = typer.Typer()
+    register(app)
+    app.command("noop")(lambda: None)  # keep `report` a named subcommand
+    runner = CliRunner()
+    r = runner.invoke(app, ["report", "--results", str(tmp_path / "missing.json")])
+    assert r.exit_code == 2
+    assert "results file not found" in r.output and len(r.output.strip().splitlines()) == 1
+    results = synthetic_results(tmp_path / "eval.json")
+    readme = tmp_path / "README.md"
+    r = runner.invoke(app, ["report", "--results", str(results), "--out", str(tmp_path / "res"),
+                            "--readme", str(readme), "--quick", "--no-maps"])
+    assert r.exit_code == 0, r.output
+    assert (tmp_path / "res" / "performance.png").is_file()
+    assert MARK_START in readme.read_text()
+
+
+# --------------------------------------------------------------------------- Pareto
+
+
+def test_point_dominance_follows_the_papers_definition():
+    mm = ("min", "max")
+    assert pareto.dominates((1, 10), (2, 10), mm)  # fewer bits, same metric
+    assert pareto.dominates((1, 11), (1, 10), mm)
+    assert not pareto.dominates((1, 10), (1, 10), mm)  # equal: not strictly better anywhere
+    assert not pareto.dominates((1, 9), (2, 10), mm)  # a trade-off
+    assert pareto.dominates((1, 0.1), (2, 0.2), ("min", "min"))  # MSE: lower is better
+    assert not pareto.dominates((1, 0.3), (2, 0.2), ("min", "min"))
+
+
+def test_scheme_dominance_dominating_and_crossing_curves():
+    mm = ("min", "max")
+    better = [(1, 300), (2, 420), (3, 490)]
+    worse = [(1, 100), (2, 300), (3, 400), (4, 450)]
+    d = {x.x + ">" + x.y: x for x in pareto.compare({"better": better, "worse": worse}, mm, ("bits", "len"), "C")}
+    assert d["better>worse"].holds and d["better>worse"].dominated == 4 and d["better>worse"].total == 4
+    assert not d["worse>better"].holds and d["worse>better"].dominated == 0
+    # 4 bits/feature of "worse" (450) is dominated by (3, 490): every point dominated
+    assert d["better>worse"].statement() == (
+        "Level C: better Pareto-dominates worse on (bits, len): yes, 4 of 4 points dominated")
+    # crossing curves: a is better at low bits, b at high bits -> neither dominates
+    a = [(1, 200), (3, 300)]
+    b = [(1, 100), (3, 450)]
+    assert pareto.count_dominated(a, b, mm) == 1 and not pareto.scheme_dominates(a, b, mm)
+    assert pareto.count_dominated(b, a, mm) == 1 and not pareto.scheme_dominates(b, a, mm)
+    assert not pareto.scheme_dominates(a, [], mm) and not pareto.scheme_dominates([], a, mm)
+
+
+def test_by_level_uses_each_levels_metric_and_sense():
+    rows = {
+        "x": [{"avg_bits_per_feature": 1.0, "psnr_db": 30.0, "state_mse": 0.01, "mean_episode_length": 100.0}],
+        "y": [{"avg_bits_per_feature": 2.0, "psnr_db": 25.0, "state_mse": 0.02, "mean_episode_length": 200.0},
+              {"avg_bits_per_feature": 3.0, "psnr_db": None, "state_mse": 0.03, "mean_episode_length": 300.0}],
+    }
+    res = {lvl: {(d.x, d.y): d for d in ds} for lvl, ds in pareto.by_level(rows).items()}
+    assert res["A"][("x", "y")].holds and res["A"][("x", "y")].total == 1  # the None PSNR is left out
+    assert res["B"][("x", "y")].holds and res["B"][("x", "y")].total == 2  # lower MSE is better
+    assert not res["C"][("x", "y")].holds and not res["C"][("y", "x")].holds  # a trade-off
+    claims = pareto.check_claims(pareto.by_level({"dynamic-A": rows["x"], "static (robot_paper)": rows["y"]}),
+                                 {"dynamic-A": "dynamic-A", "static (robot_paper)": "static"})
+    assert {(c["level"], c["x"], c["y"], c["ours"], c["agrees"]) for c in claims} == {
+        ("A", "dynamic-A", "static (robot_paper)", True, True), ("B", "dynamic-A", "static (robot_paper)", True, True)}
+
+
+def test_reference_points_are_theirs():
+    assert all(s.source == reference.SOURCE == "Talli et al. (their code)" for s in reference.REFERENCE)
+    static_c = next(s for s in reference.series_for("mean_episode_length") if s.scheme == "static")
+    assert static_c.points[-1] == (6, 492.2) and static_c.robot == "paper"
+    assert {s.scheme for s in reference.series_for("psnr_db")} == {"static", "dynamic-A"}
+
+
+# --------------------------------------------------------------------------- policy maps
+
+
+def test_policy_maps_on_tiny_random_models(tmp_path: Path):
+    m = tiny_models(tmp_path / "models")
+    cfg = policy_maps.PolicyMapConfig(vqvae=str(m["vqvae"]), robot=str(m["robot"]), observer_a=str(m["observer_A"]),
+                                      observer_c=str(m["observer_C"]), grid=3, warmup=2)
+    maps = policy_maps.compute(cfg)
+    assert set(maps["projections"]) == {"theta_xdot", "theta_thetadot"}
+    for p in maps["projections"].values():
+        assert len(p["theta"]) == len(p["y"]) == 3
+        pr, h = np.asarray(p["p_right"]), np.asarray(p["entropy_bits"])
+        assert pr.shape == h.shape == (3, 3)
+        assert ((pr >= 0) & (pr <= 1)).all() and ((h >= 0) & (h <= 1 + 1e-9)).all()
+        np.testing.assert_allclose(h, policy_maps.binary_entropy(pr))
+        for lvl in ("A", "C"):
+            b = np.asarray(p[f"bits_per_step_{lvl}"])
+            assert b.shape == (3, 3) and ((b >= 0) & (b <= 48)).all()
+    files = policy_maps.write(maps, tmp_path / "out", "tiny maps: 3x3 cells")
+    assert Path(files["png"]).read_bytes()[:4] == b"\x89PNG"
+    assert len(Path(files["csv"]).read_text().splitlines()) == 1 + 2 * 9
+
+
+def test_warmup_trajectory_ends_at_the_state_and_steps_back_one_tau():
+    s = np.array([[0.0, 1.0, 0.1, -2.0]])
+    traj = policy_maps.warmup_trajectories(s, 3)
+    assert traj.shape == (4, 1, 4)
+    np.testing.assert_allclose(traj[-1], s)
+    np.testing.assert_allclose(traj[-2, 0], [-0.02, 1.0, 0.14, -2.0])
+
+
+def test_report_finds_the_maps_models_in_the_results(tmp_path: Path):
+    m = tiny_models(tmp_path / "models")
+    results = synthetic_results(tmp_path / "eval.json", models=m)
+    summary = make_report(results, tmp_path / "results", tmp_path / "README.md", quick=True, echo=None)
+    assert summary["policy_maps"]["grid"] == 7
+    assert summary["policy_maps"]["observers"] == {"A": str(m["observer_A"]), "C": str(m["observer_C"])}
+    assert (tmp_path / "results" / "policy_maps.png").is_file()
+    assert "(results/policy_maps.png)" in (tmp_path / "README.md").read_text()
