@@ -24,7 +24,7 @@ def test_quick_pipeline_end_to_end(tmp_path):
         meta = json.loads((tmp_path / f"{name}.json").read_text())
         assert meta["config"] and "command" in meta
     data = json.loads(results.read_text())
-    assert {"collect", "vqvae", "estimator", "eval", "total"} <= set(data["stage_seconds"])
+    assert {"collect", "vqvae", "estimator", "total"} <= set(data["stage_seconds"])
     schemes = {r["scheme"] for r in data["results"]}
     assert schemes == {"dynamic-A", "dynamic-B", "dynamic-C", "static"}
     for r in data["results"]:
@@ -40,7 +40,7 @@ def test_quick_pipeline_end_to_end(tmp_path):
         assert sum(1 for _ in reader.messages()) == 600
     # Resume skips every finished stage.
     again = pipeline.run("quick", tmp_path, results, resume=True)
-    assert set(again["stage_seconds"]) == {"eval", "total"}
+    assert set(again["stage_seconds"]) == {"total"}
 
 
 def test_config_overrides():

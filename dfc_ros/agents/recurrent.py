@@ -25,18 +25,28 @@ class RecurrentTrunk(nn.Module):
         self.hidden = hidden
         self.lstm = nn.LSTM(in_dim, hidden)
         self.fc = nn.Sequential(_init(nn.Linear(hidden, head), 2**0.5), nn.ReLU())
+        # Fixed input standardisation, set by the trainer from the codebook statistics and saved
+        # with the weights: the VQ-VAE latents are ~0.2 in scale, too small for the LSTM gates.
+        self.register_buffer("in_mean", torch.zeros(in_dim))
+        self.register_buffer("in_std", torch.ones(in_dim))
+
+    def set_input_norm(self, mean: torch.Tensor, std: torch.Tensor) -> None:
+        """Standardise the first ``len(mean)`` input dims (the feature vector)."""
+        self.in_mean[: len(mean)] = mean
+        self.in_std[: len(std)] = std.clamp_min(1e-6)
 
     def initial_state(self, n: int) -> LSTMState:
         return torch.zeros(1, n, self.hidden), torch.zeros(1, n, self.hidden)
 
     def step(self, x: torch.Tensor, state: LSTMState) -> tuple[torch.Tensor, LSTMState]:
         """One step for a batch: ``x (N, in)`` -> features ``(N, head)``."""
-        out, state = self.lstm(x.unsqueeze(0), state)
+        out, state = self.lstm(((x - self.in_mean) / self.in_std).unsqueeze(0), state)
         return self.fc(torch.relu(out[0])), state
 
     def sequence(self, x: torch.Tensor, state: LSTMState, starts: torch.Tensor) -> tuple[torch.Tensor, LSTMState]:
         """``x (T, N, in)``; memory is zeroed where ``starts (T, N)`` is 1 (an episode began)."""
         h, c = state
+        x = (x - self.in_mean) / self.in_std
         outs = []
         for t in range(x.shape[0]):
             keep = (1.0 - starts[t]).view(1, -1, 1)

@@ -70,12 +70,29 @@ class CameraCartPole:
 class FeatureLink:
     """Encoder + quantizer ensemble applied to a batch, with per-episode codebook choice."""
 
-    def __init__(self, vqvae: VQVAE):
+    def __init__(self, vqvae: VQVAE, camera: Camera = DEFAULT_CAMERA):
         self.vqvae = vqvae.eval()
+        self.vqvae_camera = camera
 
     @torch.no_grad()
     def encode(self, obs: torch.Tensor) -> torch.Tensor:
         return self.vqvae.encode(obs)
+
+    @torch.no_grad()
+    def feature_stats(self, n: int = 1024, seed: int = 0, min_std: float = 0.05) -> tuple[torch.Tensor, torch.Tensor]:
+        """Per-dimension mean and std ``(64,)`` of the 6-bit quantized features over
+        random-state frame pairs: the fixed input standardisation of every network fed
+        features (the latents are ~0.2 in scale, too small for the LSTM gates). ``min_std``
+        keeps near-constant dimensions from being blown up."""
+        from dfc_ros.sim.render import stack_observation
+        from dfc_ros.train.collect import collect_random
+
+        data = collect_random(n, seed)
+        cam = self.vqvae_camera
+        obs = stack_observation(cam.render_batch(data.prev_state), cam.render_batch(data.state))
+        zq = torch.cat([self.vqvae.quantize(self.encode(torch.from_numpy(obs[i : i + 256])), MAX_BITS)[1]
+                        for i in range(0, n, 256)]).reshape(n, -1)
+        return zq.mean(0), zq.std(0).clamp_min(min_std)
 
     @torch.no_grad()
     def quantize(self, z: torch.Tensor, bits: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:

@@ -19,6 +19,7 @@ from dfc_ros import checkpoint
 from dfc_ros.agents.estimator import Estimator, EstimatorSpec
 from dfc_ros.agents.robot import Robot
 from dfc_ros.codec.vqvae import VQVAE
+from dfc_ros.envs.remote_pomdp import FeatureLink
 from dfc_ros.envs.system import RemoteSystem
 from dfc_ros.train.robot import Channel
 
@@ -83,6 +84,7 @@ def train(cfg: EstimatorConfig) -> dict:
     x, y, s = collect(cfg, vq, robot, cfg.chunks, cfg.seed)
     tx, ty, ts = collect(cfg, vq, robot, cfg.test_chunks, cfg.seed + 1000)
     est = Estimator(EstimatorSpec(cfg.hidden))
+    est.net.trunk.set_input_norm(*FeatureLink(vq).feature_stats(seed=cfg.seed))
     opt = torch.optim.Adam(est.parameters(), lr=cfg.lr)
     sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, cfg.epochs * len(x))
     log = []

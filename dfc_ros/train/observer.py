@@ -5,8 +5,9 @@ the observer picks 0..6 bits per feature and is rewarded
   A: PSNR(robot-side reconstruction, observation) [dB]      - beta * bits
   B: -MSE(robot-side state estimate, true state)             - beta * bits
   C: the robot's control reward                              - beta * bits
-``reward_scale`` multiplies the whole reward for the optimiser's sake only (it does not change
-the optimal policy); defaults bring the three levels to similar magnitudes.
+The optimiser sees the reward divided by a running std of the return
+(``ppo.RewardNormalizer``), which brings the three levels' units to one scale without
+changing the optimal policy.
 """
 
 from __future__ import annotations
@@ -27,7 +28,6 @@ from dfc_ros.codec.vqvae import VQVAE
 from dfc_ros.envs.system import RemoteSystem, StepResult
 from dfc_ros.train import ppo
 
-DEFAULT_REWARD_SCALE = {"A": 0.1, "B": 10.0, "C": 1.0}
 DEFAULT_GAMMA = {"A": 0.9, "B": 0.9, "C": 0.98}
 
 
@@ -39,7 +39,6 @@ class ObserverConfig:
     hidden: int = 64  # LSTM size
     seed: int = 0  # env / torch seed
     total_steps: int = 300_000  # environment steps in all
-    reward_scale: float = 0.0  # 0 = the level's default (DEFAULT_REWARD_SCALE)
     gamma: float = 0.0  # 0 = the level's default (DEFAULT_GAMMA)
     threads: int = 2  # torch intra-op threads
     vqvae: str = str(checkpoint.MODELS_DIR / "vqvae")  # VQ-VAE checkpoint
@@ -69,7 +68,6 @@ def train(cfg: ObserverConfig) -> dict:
     rng = np.random.default_rng(cfg.seed)
     p = cfg.ppo
     p.gamma = cfg.gamma or DEFAULT_GAMMA[cfg.level]
-    scale = cfg.reward_scale or DEFAULT_REWARD_SCALE[cfg.level]
     out = Path(cfg.out or default_path(cfg.level, cfg.beta, cfg.robot))
     vq = VQVAE()
     checkpoint.load(vq, Path(cfg.vqvae))
@@ -78,6 +76,7 @@ def train(cfg: ObserverConfig) -> dict:
     system = RemoteSystem(p.num_envs, cfg.seed + 100, vq, robot, est, reconstruct=cfg.level == "A")
     observer = Observer(ObserverSpec(cfg.level, cfg.beta, cfg.robot, cfg.hidden))
     net = observer.net
+    net.trunk.set_input_norm(*system.link.feature_stats(seed=cfg.seed))
     opt = torch.optim.Adam(net.parameters(), lr=p.lr, eps=1e-5)
     memory = ObserverMemory(p.num_envs)
     gen = torch.Generator().manual_seed(cfg.seed)
@@ -85,6 +84,7 @@ def train(cfg: ObserverConfig) -> dict:
     first = np.ones(p.num_envs, bool)
     buf = ppo.Rollout(p.num_steps, p.num_envs, net.trunk.in_dim)
     n_updates = cfg.total_steps // (p.num_envs * p.num_steps)
+    normalize = ppo.RewardNormalizer(p.num_envs, p.gamma)
     ep_len = np.zeros(p.num_envs, np.int64)
     finished: list[int] = []
     log = []
@@ -94,16 +94,17 @@ def train(cfg: ObserverConfig) -> dict:
         for g in opt.param_groups:
             g["lr"] = p.lr * (1 - update / n_updates)
         state0 = (state[0].clone(), state[1].clone())
-        bits_sum = 0.0
+        bits_sum = reward_sum = 0.0
         for t in range(p.num_steps):
             x = memory.features(system.observe())
             action, logprob, value, state = ppo.act(net, x, state, gen)
             res = system.transmit(action.numpy())
             memory.sent(action)
             memory.robot_acted(torch.as_tensor(res.action))
-            reward = level_reward(cfg.level, res, cfg.beta) * scale
+            reward = level_reward(cfg.level, res, cfg.beta)
+            reward_sum += float(reward.mean())
             buf.x[t], buf.actions[t], buf.logprobs[t], buf.values[t] = x, action, logprob, value
-            buf.rewards[t] = torch.as_tensor(reward, dtype=torch.float32)
+            buf.rewards[t] = torch.as_tensor(normalize(reward, res.done), dtype=torch.float32)
             buf.starts[t] = torch.as_tensor(first, dtype=torch.float32)
             bits_sum += float(res.bits.mean())
             done = res.done
@@ -123,9 +124,9 @@ def train(cfg: ObserverConfig) -> dict:
         recent = finished[-100:]
         mean_len = float(np.mean(recent)) if recent else float(ep_len.mean())
         log.append({"update": update, "mean_len": mean_len, "avg_bits": bits_sum / p.num_steps,
-                    "mean_reward": float(buf.rewards.mean() / scale), **stats})
+                    "mean_reward": reward_sum / p.num_steps, **stats})
         bar.set_postfix(len=f"{mean_len:.0f}", bits=f"{log[-1]['avg_bits']:.2f}", r=f"{log[-1]['mean_reward']:.3f}")
     metrics = {"train_seconds": time.perf_counter() - t0, **{k: log[-1][k] for k in ("mean_len", "avg_bits", "mean_reward")}}
-    cfg_dict = {**asdict(cfg), "out": str(out), "gamma": p.gamma, "reward_scale": scale}
+    cfg_dict = {**asdict(cfg), "out": str(out), "gamma": p.gamma}
     checkpoint.save(observer, out, cfg_dict, metrics, log=log)
     return metrics

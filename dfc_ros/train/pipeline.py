@@ -108,33 +108,51 @@ def run(preset_name: str, out_dir: Path, results_file: Path, seed: int = 0, cons
         estimator.train(est_cfg)
         times["estimator"] = time.perf_counter() - t
 
-    observers = []
-    for level, betas in pre.betas.items():
-        for beta in betas:
-            path = out_dir / observer.default_path(level, beta, "robust").name
-            observers.append((level, beta, path))
-            if _done(path, resume):
-                continue
-            t = stage(f"observer {level} beta={beta:g}")
-            observer.train(observer.ObserverConfig(
-                level=level, beta=beta, seed=seed, total_steps=pre.observer_steps, vqvae=vq_cfg.out,
-                robot_path=str(out_dir / "robot_robust"), estimator=est_cfg.out, out=str(path),
-                ppo=PPOConfig(**vars(pre.ppo))))
-            times[f"observer_{level}_{beta:g}"] = time.perf_counter() - t
-
-    train_robot("paper")  # only the static baselines use it
-    t = stage("eval")
     common = dict(episodes=pre.eval_episodes, vqvae=vq_cfg.out, estimator=est_cfg.out)
-    results = []
-    for level, beta, path in observers:
-        r = evaluate(EvalConfig(observer=str(path), robot=str(out_dir / "robot_robust"), **common))
-        results.append({"scheme": f"dynamic-{level}", "level": level, "beta": beta, "robot": "robust", **r})
-        checkpoint.update_metrics(path, {k: r[k] for k in r if k != "config"})
-    for variant in pre.robot_steps:
+    eval_dir = out_dir / "eval"
+    results: list[dict] = []
+
+    def evaluated(name: str, cfg: EvalConfig, **labels) -> dict:
+        """Evaluate once per model (cached in eval/NAME.json, so a resumed run re-uses it)."""
+        cache = eval_dir / f"{name}.json"
+        if resume and cache.is_file():
+            r = json.loads(cache.read_text())
+        else:
+            t = stage(f"eval {name}")
+            r = {**labels, **evaluate(cfg)}
+            eval_dir.mkdir(parents=True, exist_ok=True)
+            cache.write_text(json.dumps(r, indent=2, default=float) + "\n")
+            times[f"eval_{name}"] = time.perf_counter() - t
+        results.append(r)
+        return r
+
+    def observers_of(level: str) -> None:
+        for beta in pre.betas.get(level, []):
+            path = out_dir / observer.default_path(level, beta, "robust").name
+            if not _done(path, resume):
+                t = stage(f"observer {level} beta={beta:g}")
+                observer.train(observer.ObserverConfig(
+                    level=level, beta=beta, seed=seed, total_steps=pre.observer_steps, vqvae=vq_cfg.out,
+                    robot_path=str(out_dir / "robot_robust"), estimator=est_cfg.out, out=str(path),
+                    ppo=PPOConfig(**vars(pre.ppo))))
+                times[f"observer_{level}_{beta:g}"] = time.perf_counter() - t
+            r = evaluated(path.name, EvalConfig(observer=str(path), robot=str(out_dir / "robot_robust"), **common),
+                          scheme=f"dynamic-{level}", level=level, beta=beta, robot="robust")
+            checkpoint.update_metrics(path, {k: r[k] for k in r if k != "config"})
+
+    def statics(variant: str) -> None:
         for bits in range(1, 7):
-            r = evaluate(EvalConfig(static_bits=bits, robot=str(out_dir / f"robot_{variant}"), **common))
-            results.append({"scheme": "static", "level": None, "beta": None, "robot": variant, "bits": bits, **r})
-    times["eval"] = time.perf_counter() - t
+            evaluated(f"static{bits}_{variant}",
+                      EvalConfig(static_bits=bits, robot=str(out_dir / f"robot_{variant}"), **common),
+                      scheme="static", level=None, beta=None, robot=variant, bits=bits)
+
+    # Most important first, so an interrupted run has shipped the headline models.
+    observers_of("C")
+    statics("robust")
+    observers_of("A")
+    observers_of("B")
+    train_robot("paper")  # only the static baselines use it
+    statics("paper")
     times["total"] = sum(times.values())
     summary = {"preset": preset_name, "seed": seed, "stage_seconds": times, "vqvae": vq_metrics, "results": results}
     results_file.parent.mkdir(parents=True, exist_ok=True)

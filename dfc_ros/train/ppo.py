@@ -16,17 +16,40 @@ from dfc_ros.agents.recurrent import LSTMState, RecurrentActorCritic
 
 @dataclass
 class PPOConfig:
-    num_envs: int = 32  # parallel episodes per rollout
-    num_steps: int = 128  # steps per episode per rollout
-    lr: float = 3e-4  # Adam learning rate, linearly annealed to 0
+    num_envs: int = 64  # parallel episodes per rollout (wide batches: the encoder dominates a step)
+    num_steps: int = 64  # steps per episode per rollout (the update loops over these in Python)
+    lr: float = 5e-4  # Adam learning rate, linearly annealed to 0
     gamma: float = 0.99  # discount factor
     gae_lambda: float = 0.95  # GAE lambda
     update_epochs: int = 4  # passes over each rollout
-    num_minibatches: int = 4  # minibatches per pass (split by episode slot, sequences kept whole)
+    num_minibatches: int = 8  # minibatches per pass (split by episode slot, sequences kept whole)
     clip_coef: float = 0.2  # PPO ratio clip
     ent_coef: float = 0.01  # entropy bonus
     vf_coef: float = 0.5  # value loss weight
     max_grad_norm: float = 0.5  # gradient clip
+
+
+class RewardNormalizer:
+    """Divides rewards by a running std of the discounted return (as Gymnasium's
+    NormalizeReward does), so the value loss stays O(1) whatever the reward's units (dB, MSE,
+    control reward): with a shared LSTM trunk a large value loss would otherwise dominate the
+    clipped gradient and starve the policy."""
+
+    def __init__(self, n: int, gamma: float, eps: float = 1e-8):
+        self.ret = np.zeros(n)
+        self.gamma = gamma
+        self.eps = eps
+        self.count, self.mean, self.var = 1e-4, 0.0, 1.0
+
+    def __call__(self, reward: np.ndarray, done: np.ndarray) -> np.ndarray:
+        self.ret = self.ret * self.gamma + reward
+        b_mean, b_var, b_n = self.ret.mean(), self.ret.var(), len(self.ret)
+        delta, total = b_mean - self.mean, self.count + b_n
+        self.mean += delta * b_n / total
+        self.var = (self.var * self.count + b_var * b_n + delta**2 * self.count * b_n / total) / total
+        self.count = total
+        self.ret[done] = 0.0
+        return reward / np.sqrt(self.var + self.eps)
 
 
 class Rollout:
@@ -94,9 +117,9 @@ def update(net: RecurrentActorCritic, opt: torch.optim.Optimizer, buf: Rollout, 
             loss.backward()
             nn.utils.clip_grad_norm_(net.parameters(), cfg.max_grad_norm)
             opt.step()
-            stats["pg_loss"] += float(pg_loss)
-            stats["v_loss"] += float(v_loss)
-            stats["entropy"] += float(entropy)
+            stats["pg_loss"] += float(pg_loss.detach())
+            stats["v_loss"] += float(v_loss.detach())
+            stats["entropy"] += float(entropy.detach())
             stats["clipfrac"] += float(((ratio - 1).abs() > cfg.clip_coef).float().mean())
             count += 1
     return {k: v / count for k, v in stats.items()}

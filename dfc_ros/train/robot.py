@@ -1,9 +1,11 @@
 """Train the robot (recurrent actor-critic) on the frozen VQ-VAE's messages with recurrent PPO.
 
 ``paper``: every step carries a 6-bit message (the paper's robot). ``robust``: each episode
-draws a skip probability ``p ~ U(0, max_skip)``; every step is skipped with probability p,
-otherwise sent with a codebook of 1..6 bits drawn uniformly, so the robot learns to act on
-coarse and stale information that a bit-saving observer will give it.
+draws a skip probability ``p ~ U(0, d * max_skip)``; every step is skipped with probability
+p, otherwise sent with a codebook drawn uniformly from 1..6 bits with probability d (else 6
+bits), so the robot learns to act on the coarse and stale information a bit-saving observer
+will give it. The difficulty d rises linearly from 0 to 1 over the first ``curriculum``
+fraction of training: control is learnt first on clean messages, which is much faster.
 """
 
 from __future__ import annotations
@@ -30,6 +32,7 @@ class RobotConfig:
     seed: int = 0  # env / torch seed
     total_steps: int = 1_000_000  # environment steps in all
     max_skip: float = 0.7  # robust: per-episode skip probability drawn from U(0, max_skip)
+    curriculum: float = 0.4  # robust: fraction of training over which the channel gets harder
     threads: int = 2  # torch intra-op threads
     vqvae: str = str(checkpoint.MODELS_DIR / "vqvae")  # VQ-VAE checkpoint
     out: str = ""  # checkpoint path; default models/robot_<variant>
@@ -39,17 +42,19 @@ class RobotConfig:
 class Channel:
     """The training-time message schedule: which codebook (0 = none) each episode gets."""
 
-    def __init__(self, variant: str, n: int, max_skip: float, rng: np.random.Generator):
+    def __init__(self, variant: str, n: int, max_skip: float, rng: np.random.Generator, difficulty: float = 1.0):
         self.variant, self.n, self.max_skip, self.rng = variant, n, max_skip, rng
-        self.p_skip = rng.uniform(0, max_skip, n)
+        self.difficulty = difficulty
+        self.p_skip = rng.uniform(0, max_skip * difficulty, n)
 
     def reset(self, done: np.ndarray) -> None:
-        self.p_skip[done] = self.rng.uniform(0, self.max_skip, int(done.sum()))
+        self.p_skip[done] = self.rng.uniform(0, self.max_skip * self.difficulty, int(done.sum()))
 
     def bits(self, first: np.ndarray) -> torch.Tensor:
         if self.variant == "paper":
             return torch.full((self.n,), MAX_BITS, dtype=torch.long)
-        b = self.rng.integers(1, MAX_BITS + 1, self.n)
+        coarse = self.rng.random(self.n) < self.difficulty
+        b = np.where(coarse, self.rng.integers(1, MAX_BITS + 1, self.n), MAX_BITS)
         skip = (self.rng.random(self.n) < self.p_skip) & ~first  # the first step always informs
         return torch.as_tensor(np.where(skip, 0, b))
 
@@ -65,15 +70,17 @@ def train(cfg: RobotConfig) -> dict:
     p = cfg.ppo
     robot = Robot(RobotSpec(cfg.variant, cfg.hidden))
     net = robot.net
+    net.trunk.set_input_norm(*link.feature_stats(seed=cfg.seed))
     opt = torch.optim.Adam(net.parameters(), lr=p.lr, eps=1e-5)
     env = CameraCartPole(p.num_envs, cfg.seed)
-    channel = Channel(cfg.variant, p.num_envs, cfg.max_skip, rng)
+    channel = Channel(cfg.variant, p.num_envs, cfg.max_skip, rng, difficulty=0.0)
     receiver = Receiver(p.num_envs)
     gen = torch.Generator().manual_seed(cfg.seed)
     state = net.initial_state(p.num_envs)
     first = np.ones(p.num_envs, bool)
     n_updates = cfg.total_steps // (p.num_envs * p.num_steps)
     buf = ppo.Rollout(p.num_steps, p.num_envs, net.trunk.in_dim)
+    normalize = ppo.RewardNormalizer(p.num_envs, p.gamma)
     ep_len = np.zeros(p.num_envs, np.int64)
     finished: list[int] = []
     log = []
@@ -82,6 +89,7 @@ def train(cfg: RobotConfig) -> dict:
     for update in bar:
         for g in opt.param_groups:
             g["lr"] = p.lr * (1 - update / n_updates)
+        channel.difficulty = min(1.0, update / max(1.0, cfg.curriculum * n_updates))
         state0 = (state[0].clone(), state[1].clone())
         for t in range(p.num_steps):
             z = link.encode(env.obs_tensor())
@@ -93,7 +101,7 @@ def train(cfg: RobotConfig) -> dict:
             reward, term, trunc = env.step(action.numpy())
             done = term | trunc
             buf.x[t], buf.actions[t], buf.logprobs[t], buf.values[t] = x, action, logprob, value
-            buf.rewards[t] = torch.as_tensor(reward, dtype=torch.float32)
+            buf.rewards[t] = torch.as_tensor(normalize(reward, done), dtype=torch.float32)
             buf.starts[t] = torch.as_tensor(first, dtype=torch.float32)
             ep_len += 1
             if done.any():
@@ -117,7 +125,8 @@ def train(cfg: RobotConfig) -> dict:
         stats = ppo.update(net, opt, buf, state0, adv, ret, p, rng)
         recent = finished[-100:]
         mean_len = float(np.mean(recent)) if recent else 0.0
-        log.append({"update": update, "steps": (update + 1) * p.num_envs * p.num_steps, "mean_len": mean_len, **stats})
+        log.append({"update": update, "steps": (update + 1) * p.num_envs * p.num_steps, "mean_len": mean_len,
+                    "difficulty": channel.difficulty, **stats})
         bar.set_postfix(len=f"{mean_len:.0f}", ent=f"{stats['entropy']:.2f}")
     metrics = {"train_seconds": time.perf_counter() - t0, "train_mean_episode_length_last100": log[-1]["mean_len"]}
     checkpoint.save(robot, out, {**asdict(cfg), "out": str(out)}, metrics, log=log)
