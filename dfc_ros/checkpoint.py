@@ -90,7 +90,32 @@ def load(model: nn.Module, path: Path) -> dict:
 
 def load_meta(path: Path) -> dict:
     m = meta_path(path)
-    return json.loads(m.read_text()) if m.is_file() else {}
+    if not m.is_file():
+        return {}
+    try:
+        meta = json.loads(m.read_text())
+    except (OSError, ValueError) as e:  # UnicodeDecodeError and JSONDecodeError are ValueErrors
+        raise CheckpointError(f"checkpoint metadata {m} is not valid JSON ({e})") from None
+    if not isinstance(meta, dict) or not isinstance(meta.get("config", {}), dict):
+        raise CheckpointError(f"checkpoint metadata {m} is not a JSON object with a config object")
+    return meta
+
+
+def verify(path: Path | str) -> None:
+    """Cheap check that a checkpoint is readable, without building a model: the weights file
+    has a valid safetensors header covering the file (a pickle or a truncated file fails
+    here; nothing is ever unpickled) and the metadata, if any, is a JSON object."""
+    from safetensors import safe_open
+
+    w = weights_path(path)
+    if not w.is_file():
+        raise CheckpointError(f"checkpoint not found: {w}")
+    try:
+        with safe_open(str(w), framework="pt") as f:
+            f.keys()
+    except (SafetensorError, OSError, ValueError) as e:
+        raise CheckpointError(f"not a valid safetensors checkpoint: {w} ({e})") from None
+    load_meta(w)
 
 
 def update_metrics(path: Path, metrics: dict) -> None:

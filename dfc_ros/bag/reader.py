@@ -15,6 +15,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from mcap.exceptions import McapError
 from mcap.reader import make_reader
 from mcap.records import Channel, Message, Schema
 from mcap.stream_reader import StreamReader
@@ -47,6 +48,20 @@ def is_complete(path: str | os.PathLike[str]) -> bool:
         return f.read(len(MCAP_MAGIC)) == MCAP_MAGIC
 
 
+class BagReadError(ValueError, McapError):
+    """A bag that cannot be read (a ValueError for callers, an McapError for mcap's)."""
+
+
+def check_magic(path: str | os.PathLike[str]) -> None:
+    """Raise ``ValueError`` unless the file starts with MCAP's magic (e.g. a bag from a
+    recorder killed before its first write, or not a bag at all)."""
+    with open(path, "rb") as f:
+        head = f.read(len(MCAP_MAGIC))
+    if head != MCAP_MAGIC:
+        what = "empty file" if not head else "bad magic"
+        raise ValueError(f"{path}: not an MCAP file ({what})")
+
+
 def _topic_filter(topics: Iterable[str] | str | None) -> set[str] | None:
     if topics is None:
         return None
@@ -55,14 +70,21 @@ def _topic_filter(topics: Iterable[str] | str | None) -> set[str] | None:
 
 def _iter_complete(path: Path, wanted: set[str] | None) -> Iterator[RawMessage]:
     with open(path, "rb") as f:
-        reader = make_reader(f, validate_crcs=True)
-        for schema, channel, message in reader.iter_messages(
-            topics=sorted(wanted) if wanted is not None else None, log_time_order=True
-        ):
-            yield _raw(schema, channel, message)
+        try:
+            reader = make_reader(f, validate_crcs=True)
+            for schema, channel, message in reader.iter_messages(
+                topics=sorted(wanted) if wanted is not None else None, log_time_order=True
+            ):
+                yield _raw(schema, channel, message)
+        except Exception as e:  # noqa: BLE001 - mcap, zstd, lz4, struct errors of a damaged file
+            if isinstance(e, BagReadError):
+                raise
+            reason = " ".join(str(e).split()) or type(e).__name__
+            raise BagReadError(f"{path}: damaged MCAP file ({type(e).__name__}: {reason})") from None
 
 
 def _iter_tolerant(path: Path, wanted: set[str] | None) -> Iterator[RawMessage]:
+    check_magic(path)
     schemas: dict[int, Schema] = {}
     channels: dict[int, Channel] = {}
     with open(path, "rb") as f:
@@ -160,13 +182,19 @@ def topic_stats(
 def recover(src: str | os.PathLike[str], dst: str | os.PathLike[str]) -> int:
     """Rewrite what is readable of ``src`` (e.g. a truncated bag) as a complete bag ``dst``.
 
-    Keeps each channel's stored schema text. Returns the number of messages saved.
+    Reads sequentially, record by record (also for a file that has its end but a damaged
+    chunk: everything before the first broken record is saved). Keeps each channel's stored
+    schema text. Returns the number of messages saved. ``ValueError`` if ``src`` is not MCAP.
     """
     from dfc_ros.bag.writer import BagWriter
 
+    src_p = Path(src)
+    check_magic(src_p)
+    if src_p.resolve() == Path(dst).resolve():
+        raise ValueError(f"recover would overwrite its input {src_p}")
     count = 0
     with BagWriter(dst, flush_interval_s=None) as out:
-        for raw in iter_raw(src, None, tolerant=True):
+        for raw in _iter_tolerant(src_p, None):
             if raw.topic not in out.topics:
                 schema = raw.schema.data.decode("utf-8") if raw.schema is not None else None
                 out.add_topic(raw.topic, raw.msgtype, schema=schema)

@@ -1,4 +1,4 @@
-"""``dfc run``, ``dfc replay``, ``dfc replay-robot``, ``dfc bag info``."""
+"""``dfc run``, ``dfc replay``, ``dfc replay-robot``, ``dfc bag info``, ``dfc bag recover``."""
 
 from __future__ import annotations
 
@@ -109,6 +109,8 @@ def replay_robot_cmd(
         out = replay_robot(bag, robot_path, vqvae_path, variant)
     except (CheckpointError, ValueError, OSError) as e:
         raise _fail(str(e), 2) from None
+    if out["features_messages"] == 0 and out["recorded_actions"] == 0:
+        raise _fail(f"{bag}: no Features or Action messages to replay", 2)
     if json_out:
         print(json.dumps(out, indent=2, default=float))
     else:
@@ -133,15 +135,47 @@ def bag_info_cmd(
     from dfc_ros.bag.info import bag_info, print_bag_info
 
     if not bag.is_file():
-        raise typer.BadParameter(f"no such file: {bag}", param_hint="BAG")
+        raise _fail(f"no such file: {bag}", 2)
     try:
         info = bag_info(bag)
     except Exception as e:  # noqa: BLE001 - not an MCAP file / unreadable: one line, no traceback
-        raise _fail(f"cannot read {bag}: {e}", 1) from None
+        raise _fail(_one_line(e, f"cannot read {bag}") + " (`dfc bag recover` saves what is readable)",
+                    2) from None
     if json_out:
         print(json.dumps(info, indent=2, default=float))
     else:
         print_bag_info(info, console)
+
+
+def _one_line(e: BaseException, context: str) -> str:
+    """``context: reason`` on one line (the reason alone when it already names the file)."""
+    text = " ".join(str(e).split()) or type(e).__name__
+    path = context.rsplit(" ", 1)[-1]
+    return text if path in text else f"{context}: {text}"
+
+
+@bag_app.command("recover")
+def bag_recover_cmd(
+    bag: Annotated[Path, typer.Argument(help="MCAP bag, e.g. one left by a killed recorder")],
+    out: Annotated[Optional[Path], typer.Option("-o", "--out", help="output (default BAG with .recovered.mcap)")] = None,
+):
+    """Write a clean copy of a crashed or truncated bag: every message of its complete
+    chunks, with summary and index; prints what was saved per topic."""
+    from dfc_ros.bag.reader import is_complete, recover, topic_stats
+
+    if not bag.is_file():
+        raise _fail(f"no such file: {bag}", 2)
+    dst = out if out is not None else bag.with_name(bag.name.removesuffix(".mcap") + ".recovered.mcap")
+    try:
+        complete = is_complete(bag)
+        n = recover(bag, dst)
+        stats = topic_stats(dst, tolerant=False)
+    except Exception as e:  # noqa: BLE001 - not an MCAP file / unreadable: one line, no traceback
+        raise _fail(_one_line(e, f"cannot recover {bag}"), 2) from None
+    state = "complete" if complete else "truncated (no summary)"
+    console.print(f"{bag}: {state}; {n:,} messages recovered to [bold]{dst}[/bold]")
+    for topic, t in stats.items():
+        console.print(f"  {topic} ({t['type']}): {t['messages']:,} messages, {t['bytes']:,} bytes")
 
 
 def register(app: typer.Typer) -> None:

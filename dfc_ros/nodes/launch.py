@@ -251,6 +251,7 @@ def run_system(
     timeout_s: float | None = None,
     print_summary: bool = True,
     python: str | None = None,
+    action_timeout_s: float = 0.0,
 ) -> dict[str, Any]:
     """Run the four-process system for ``episodes`` episodes; returns the summary dict.
 
@@ -281,6 +282,11 @@ def run_system(
     if static_bits < 0:
         ob_p = models_registry.require(observer_path or models_registry.observer_path(level, beta, robot),
                                        f"observer (level {level}, beta {beta:g}, robot {robot})")
+    from dfc_ros import checkpoint
+
+    for model_path in (vq_p, rb_p, ob_p):  # a corrupt file fails here, in one line
+        if model_path is not None:
+            checkpoint.verify(model_path)
 
     work = Path(workdir) if workdir is not None else Path(tempfile.mkdtemp(prefix="dfc_run_"))
     work.mkdir(parents=True, exist_ok=True)
@@ -304,7 +310,8 @@ def run_system(
                      "seed": seed, "features_subscribers": 1 + n_rec,
                      "stats_json": stats_paths["observer"]},
         "sim": {**common, "mode": mode, "episodes": episodes, "seed": seed,
-                "state_subscribers": 1 + n_rec, "stats_json": stats_paths["sim"]},
+                "state_subscribers": 1 + n_rec, "stats_json": stats_paths["sim"],
+                "action_timeout_s": action_timeout_s or None},
     }
     if record:
         node_args["recorder"] = {"domain_id": domain, "bag_path": bag_path,
@@ -407,6 +414,7 @@ def summarize(stats: dict[str, dict[str, Any] | None], bag: Path | None, wall_s:
         "steps_per_second": float(sim.get("steps_per_second", 0.0)),
         "rejected_messages": int(rob.get("rejected_messages", 0)),
         "deadline_misses": int(sim.get("deadline_misses", 0)),
+        "interrupted_episodes": int(sim.get("interrupted_episodes", 0)),
         "latency_ms": sim.get("latency_ms", {}),
         "observer_compute_ms": obs.get("compute_ms", {}),
         "robot_compute_ms": rob.get("compute_ms", {}),
@@ -442,6 +450,7 @@ def print_run_summary(summary: dict[str, Any], console: Any | None = None) -> No
          f"{lat.get('p50', 0.0):.2f} / {lat.get('p99', 0.0):.2f}"),
         ("deadline misses", f"{summary['deadline_misses']}"),
         ("rejected feature messages", f"{summary['rejected_messages']}"),
+        ("interrupted episodes", f"{summary.get('interrupted_episodes', 0)}"),
     ]
     for k, v in rows:
         t.add_row(k, v)

@@ -41,6 +41,7 @@ from __future__ import annotations
 # Network safety first: sets ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST before rclpy loads.
 from dfc_ros.nodes.common import ShutdownRequest  # isort: skip
 
+import struct
 import time
 from collections import Counter
 from collections.abc import Sequence
@@ -73,6 +74,38 @@ PARAMETERS: dict[str, tuple[Any, str]] = {
     "silence_grace": (0.6, "realtime mode: act on silence this fraction of a step after the expected state time"),
     "stats_json": ("", "write statistics as JSON here on exit"),
 }
+
+
+def features_cdr_problem(data: bytes) -> str | None:
+    """Why serialized Features bytes cannot be a Features message, or None (not a full
+    check: the deserializer still decides). Catches a message too short for its header, or a
+    frame_id / payload length pointing past its end, before the C deserializer sees it:
+    that one prints an unthrottled line to stderr per such message, bypassing the logger.
+
+    Layout (plain CDR, 4-byte encapsulation header, alignment from after it): stamp (8),
+    frame_id (uint32 length L + L bytes), pad to 4, episode, step (uint32), codebook_bits
+    (uint8), pad to 4, payload (uint32 length N + N bytes).
+    """
+    n = len(data)
+    if n < 16:
+        return f"{n} bytes: shorter than a Features header"
+    if data[1] not in (0, 1):  # not plain CDR big/little endian: the deserializer decides
+        return None
+    order = "<" if data[1] == 1 else ">"
+    body = n - 4
+    (strlen,) = struct.unpack_from(order + "I", data, 12)
+    pos = 12 + strlen
+    if pos > body:
+        return f"frame_id length {strlen} exceeds the {n}-byte message"
+    pos += -pos % 4
+    q = pos + 9
+    q += -q % 4
+    if q + 4 > body:
+        return f"{n} bytes: too short for episode, step, bits and payload length"
+    (plen,) = struct.unpack_from(order + "I", data, 4 + q)
+    if q + 4 + plen > body:
+        return f"payload length {plen} exceeds the {n}-byte message"
+    return None
 
 
 @dataclass(frozen=True)
@@ -268,6 +301,10 @@ def _make_node_class() -> type:
         def _on_features(self, data: bytes) -> None:
             t0 = time.perf_counter()
             self.received.add(TOPIC_FEATURES, wire_size(data))
+            problem = features_cdr_problem(data)
+            if problem is not None:
+                self._reject("undecodable", problem)
+                return
             try:
                 msg = self._deserialize(data, self._features_type)
             except Exception as e:  # noqa: BLE001 - any undecodable CDR is a rejected message

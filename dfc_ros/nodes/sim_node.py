@@ -27,7 +27,14 @@ sim states only once its features publisher has matched the robot and the record
 peers do not match within ``match_timeout_s`` the node exits with code 3 and says which
 count was short.
 
-``episodes`` > 0: stop after that many episodes, wait until the subscribers acknowledged
+Robot restarts (lockstep): with ``action_timeout_s`` > 0, an action that has not arrived that
+long after its state was published (the robot died) ends the episode in progress as
+**interrupted**: it gets no final state, is not counted among the completed episodes (nor
+in their lengths) and is listed under ``interrupted`` in the stats JSON; the next episode
+(next episode id, reset with ``seed + id``) starts at once, so a restarted robot picks up at
+its step 0. 0 = wait forever (the default).
+
+``episodes`` > 0: stop after that many completed episodes, wait until the subscribers acknowledged
 every state, write ``--stats-json`` and exit 0 (0 = run until SIGINT/SIGTERM).
 """
 
@@ -58,6 +65,8 @@ PARAMETERS: dict[str, tuple[Any, str]] = {
     "state_subscribers": (2, "wait for this many /dfc/sim_state subscribers (observer + recorder)"),
     "action_publishers": (1, "wait for this many /dfc/action publishers (robot)"),
     "match_timeout_s": (60.0, "give up (exit 3) if the peers have not matched by then"),
+    "action_timeout_s": (0.0, "lockstep: end the episode as interrupted when its action has not "
+                              "arrived after this many seconds (0 = wait forever)"),
     "stats_json": ("", "write run statistics as JSON here on exit"),
 }
 
@@ -88,6 +97,9 @@ def _make_node_class() -> type:
             self.want_subs = int(p["state_subscribers"])
             self.want_pubs = int(p["action_publishers"])
             self.match_timeout_s = float(p["match_timeout_s"])
+            self.action_timeout_s = float(p["action_timeout_s"])
+            self.interrupted: list[dict[str, int]] = []  # {"episode", "step"} of each interrupted one
+            self._watchdog = None
             self.stop = stop or ShutdownRequest()
             self.exit_code = 0
             self.exit_reason: str | None = None
@@ -157,6 +169,22 @@ def _make_node_class() -> type:
             self._publish_state(-1, 0.0, False, False, False)
             if self.mode == "realtime":
                 self._tick_timer = self.create_timer(self.period_s, self._tick)
+            elif self.action_timeout_s > 0:
+                self._watchdog = self.create_timer(min(0.05, self.action_timeout_s / 4),
+                                                   self._check_action_timeout)
+
+        def _check_action_timeout(self) -> None:
+            """Lockstep: the robot has not answered the current state in time: interrupt."""
+            if self.done or time.perf_counter() - self.publish_t < self.action_timeout_s:
+                return
+            self.interrupted.append({"episode": self.episode, "step": self.step_idx})
+            self.get_logger().warning(
+                f"no action for episode {self.episode} step {self.step_idx} within "
+                f"{self.action_timeout_s:g} s: episode interrupted; starting episode {self.episode + 1}"
+            )
+            self.episode += 1
+            self._reset_episode()
+            self._publish_state(-1, 0.0, False, False, False)
 
         def _reset_episode(self) -> None:
             self.env.reset(seed=self.seed + self.episode)
@@ -202,7 +230,7 @@ def _make_node_class() -> type:
             self.lengths.append(self.step_idx)
             self.returns.append(self.ep_return)
             self.episode += 1
-            if self.episodes_wanted and self.episode >= self.episodes_wanted:
+            if self.episodes_wanted and len(self.lengths) >= self.episodes_wanted:
                 self._finish()
                 return
             self._reset_episode()
@@ -211,8 +239,9 @@ def _make_node_class() -> type:
         def _finish(self) -> None:
             self.t_end = time.perf_counter()
             self.done = True
-            if self._tick_timer is not None:
-                self._tick_timer.cancel()
+            for timer in (self._tick_timer, self._watchdog):
+                if timer is not None:
+                    timer.cancel()
             self.get_logger().info(
                 f"{len(self.lengths)} episodes done, mean length {np.mean(self.lengths):.1f}, "
                 f"{self.total_steps} steps in {self.t_end - (self.t_start or self.t_end):.2f} s"
@@ -281,6 +310,8 @@ def _make_node_class() -> type:
                 "deadline_misses": self.deadline_misses,
                 "late_actions": self.late_actions,
                 "ignored_actions": self.ignored_actions,
+                "interrupted_episodes": len(self.interrupted),
+                "interrupted": self.interrupted,
                 "latency_ms": percentiles(lat_ms),
                 "matched_after_s": self.matched_after_s,
                 "completed": self.done,

@@ -175,6 +175,7 @@ def pipeline_cmd(
     results: Annotated[Optional[Path], typer.Option(help="results JSON")] = None,
     seed: Annotated[int, typer.Option(help="base seed")] = 0,
     resume: Annotated[bool, typer.Option(help="skip stages whose checkpoint already exists")] = False,
+    assemble_only: Annotated[bool, typer.Option(help="train/evaluate nothing; write the results file from finished evaluations")] = False,
 ):
     """collect -> VQ-VAE -> robots -> estimator -> observers -> eval, printing per-stage times."""
     import tempfile
@@ -186,7 +187,7 @@ def pipeline_cmd(
         results = results or out / "eval.json"
     out = out or checkpoint.MODELS_DIR
     results = results or pipeline.RESULTS_FILE
-    pipeline.run("quick" if quick else "full", out, results, seed, console, resume=resume)
+    pipeline.run("quick" if quick else "full", out, results, seed, console, resume=resume, assemble_only=assemble_only)
     console.print(f"models in {out}, results in {results}")
 
 

@@ -56,9 +56,11 @@ def _done(path: Path, resume: bool) -> bool:
 
 
 def run(preset_name: str, out_dir: Path, results_file: Path, seed: int = 0, console: Console | None = None,
-        resume: bool = False) -> dict:
+        resume: bool = False, assemble_only: bool = False) -> dict:
     """Run every stage; with ``resume`` a stage whose checkpoint already exists is skipped
-    (long runs survive an interrupted session)."""
+    (long runs survive an interrupted session). ``assemble_only`` trains and evaluates
+    nothing: it writes the results file from the evaluations already made."""
+    resume = resume or assemble_only
     console = console or Console()
     pre = PRESETS[preset_name]
     quick = preset_name == "quick"
@@ -88,7 +90,7 @@ def run(preset_name: str, out_dir: Path, results_file: Path, seed: int = 0, cons
         times["vqvae"] = time.perf_counter() - t
 
     def train_robot(variant: str) -> None:
-        if _done(out_dir / f"robot_{variant}", resume):
+        if _done(out_dir / f"robot_{variant}", resume) or assemble_only:
             return
         t = stage(f"robot {variant}")
         robot.train(robot.RobotConfig(variant=variant, seed=seed, total_steps=pre.robot_steps[variant],
@@ -103,7 +105,7 @@ def run(preset_name: str, out_dir: Path, results_file: Path, seed: int = 0, cons
                                         out=str(out_dir / "estimator"))
     if quick:
         est_cfg.num_envs, est_cfg.chunk_steps, est_cfg.test_chunks = 4, 16, 1
-    if not _done(Path(est_cfg.out), resume):
+    if not _done(Path(est_cfg.out), resume) and not assemble_only:
         t = stage("estimator")
         estimator.train(est_cfg)
         times["estimator"] = time.perf_counter() - t
@@ -117,6 +119,8 @@ def run(preset_name: str, out_dir: Path, results_file: Path, seed: int = 0, cons
         cache = eval_dir / f"{name}.json"
         if resume and cache.is_file():
             r = json.loads(cache.read_text())
+        elif assemble_only:
+            return {}
         else:
             t = stage(f"eval {name}")
             r = {**labels, **evaluate(cfg)}
@@ -124,11 +128,24 @@ def run(preset_name: str, out_dir: Path, results_file: Path, seed: int = 0, cons
             cache.write_text(json.dumps(r, indent=2, default=float) + "\n")
             times[f"eval_{name}"] = time.perf_counter() - t
         results.append(r)
+        write_results()
         return r
+
+    def write_results() -> dict:
+        # Per-model training time from the checkpoints, so a resumed run still reports every stage.
+        trained = {str(p.name).removesuffix(".safetensors"): checkpoint.load_meta(p).get("metrics", {}).get("train_seconds")
+                   for p in sorted(out_dir.glob("*.safetensors"))}
+        summary = {"preset": preset_name, "seed": seed, "stage_seconds": {**times, "total": sum(times.values())},
+                   "train_seconds_by_model": trained, "vqvae": vq_metrics, "results": results}
+        results_file.parent.mkdir(parents=True, exist_ok=True)
+        results_file.write_text(json.dumps(summary, indent=2, default=float) + "\n")
+        return summary
 
     def observers_of(level: str) -> None:
         for beta in pre.betas.get(level, []):
             path = out_dir / observer.default_path(level, beta, "robust").name
+            if assemble_only and not _done(path, resume):
+                continue
             if not _done(path, resume):
                 t = stage(f"observer {level} beta={beta:g}")
                 observer.train(observer.ObserverConfig(
@@ -138,9 +155,12 @@ def run(preset_name: str, out_dir: Path, results_file: Path, seed: int = 0, cons
                 times[f"observer_{level}_{beta:g}"] = time.perf_counter() - t
             r = evaluated(path.name, EvalConfig(observer=str(path), robot=str(out_dir / "robot_robust"), **common),
                           scheme=f"dynamic-{level}", level=level, beta=beta, robot="robust")
-            checkpoint.update_metrics(path, {k: r[k] for k in r if k != "config"})
+            if r:
+                checkpoint.update_metrics(path, {k: r[k] for k in r if k != "config"})
 
     def statics(variant: str) -> None:
+        if not _done(out_dir / f"robot_{variant}", resume):
+            return
         for bits in range(1, 7):
             evaluated(f"static{bits}_{variant}",
                       EvalConfig(static_bits=bits, robot=str(out_dir / f"robot_{variant}"), **common),
@@ -153,10 +173,7 @@ def run(preset_name: str, out_dir: Path, results_file: Path, seed: int = 0, cons
     observers_of("B")
     train_robot("paper")  # only the static baselines use it
     statics("paper")
-    times["total"] = sum(times.values())
-    summary = {"preset": preset_name, "seed": seed, "stage_seconds": times, "vqvae": vq_metrics, "results": results}
-    results_file.parent.mkdir(parents=True, exist_ok=True)
-    results_file.write_text(json.dumps(summary, indent=2, default=float) + "\n")
+    summary = write_results()
     for name, secs in times.items():
         console.print(f"{name:>24s}  {secs:8.1f} s")
     return summary

@@ -1,0 +1,290 @@
+"""Faults in the running system, as real node processes over real DDS (loopback, own domain,
+tiny random models): kill -9 of the recorder (bag readable, `dfc bag recover`), kill -9 and
+restart of the robot mid-episode (the sim waits, interrupts the episode, the new robot takes
+over), nodes that cannot match their peers (exit 3, no hang), start order independence."""
+
+from __future__ import annotations
+
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import pytest
+from conftest import next_domain_id
+from node_procs import NodeProc, Peer, make_tiny_models, stop_all, stop_together, wait_until
+from rosbags.highlevel import AnyReader
+
+from dfc_ros.bag.reader import is_complete, iter_raw, read_messages
+from dfc_ros.nodes.qos import TOPIC_ACTION, TOPIC_FEATURES, TOPIC_SIM_STATE, qos_profile
+
+TOPICS = (TOPIC_SIM_STATE, TOPIC_FEATURES, TOPIC_ACTION)
+UP_S = 60.0  # start-up (imports + discovery) on a loaded 2-core machine
+
+
+@pytest.fixture(scope="module")
+def models(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
+    return make_tiny_models(tmp_path_factory.mktemp("models"), seed=2)
+
+
+def _dfc(*args: str, timeout: float = 60.0) -> subprocess.CompletedProcess[str]:
+    """The real `dfc` command line in a child process (its exit code and all its output)."""
+    return subprocess.run([sys.executable, "-m", "dfc_ros.cli", *args], capture_output=True,
+                          text=True, timeout=timeout)
+
+
+def _node_args(models: dict[str, Path], record: bool) -> dict[str, dict[str, Any]]:
+    n_rec = int(record)
+    return {
+        "robot": {"robot_path": models["robot"], "vqvae_path": models["vqvae"],
+                  "action_subscribers": 2 + n_rec, "match_timeout_s": UP_S},
+        "observer": {"observer_path": models["observer"], "vqvae_path": models["vqvae"],
+                     "features_subscribers": 1 + n_rec, "match_timeout_s": UP_S},
+        "sim": {"state_subscribers": 1 + n_rec, "match_timeout_s": UP_S},
+    }
+
+
+def _per_topic_sent(*stats: dict[str, Any]) -> dict[str, int]:
+    out: dict[str, int] = {}
+    for s in stats:
+        for topic, v in s["sent"].items():
+            out[topic] = out.get(topic, 0) + int(v["messages"])
+    return out
+
+
+# -- kill -9 of the recorder -----------------------------------------------------------------
+
+def test_recorder_kill9_leaves_a_recoverable_bag(tmp_path: Path, ros_domain: int,
+                                                 models: dict[str, Path]) -> None:
+    bag = tmp_path / "crash.mcap"
+    args = _node_args(models, record=True)
+    procs: list[NodeProc] = []
+    try:
+        rec = NodeProc("recorder", ros_domain, tmp_path, bag_path=bag, flush_interval_s=0.2,
+                       chunk_size=16 * 1024)
+        procs.append(rec)
+        for name in ("robot", "observer", "sim"):
+            procs.append(NodeProc(name, ros_domain, tmp_path, **args[name]))
+        robot, observer, sim = procs[1:]
+        sim.wait_log("matched", UP_S)
+
+        # Some chunks on disk (the file grows while the run goes on: read it tolerantly).
+        def on_disk() -> int:
+            try:
+                return sum(1 for _ in iter_raw(bag))
+            except ValueError:  # not even the magic written yet
+                return 0
+
+        wait_until(lambda: on_disk() >= 300, 60.0, "300 recorded messages on disk", procs)
+        rec.kill9()
+        assert rec.proc.returncode == -signal.SIGKILL
+        # The others do not depend on the recorder once running: they go on.
+        n_before = on_disk()
+        time.sleep(0.5)
+        assert robot.alive() and observer.alive() and sim.alive()
+        codes = stop_together([sim, observer, robot])
+        assert codes == {"sim": 0, "observer": 0, "robot": 0}, codes
+    finally:
+        stop_all(procs)
+
+    sent = _per_topic_sent(sim.stats(), observer.stats(), robot.stats())
+    assert not is_complete(bag)  # no summary: the recorder never closed it
+    # Our tolerant reader: every message of the complete chunks, per topic a prefix of what
+    # the publisher sent (DDS sequence numbers 1..k with no gap), never more than was sent.
+    got: dict[str, list[int]] = {t: [] for t in TOPICS}
+    for raw in iter_raw(bag):
+        got[raw.topic].append(raw.sequence)
+    counts = {t: len(v) for t, v in got.items()}
+    assert sum(counts.values()) == n_before
+    for t in TOPICS:
+        assert 0 < counts[t] <= sent[t], (t, counts, sent)
+        assert got[t] == list(range(1, counts[t] + 1)), t
+    # Decoded, the state stream is a run of whole episodes plus the start of one.
+    states = [(m.episode, m.step) for _t, _ns, m in read_messages(bag, TOPIC_SIM_STATE)]
+    for (e0, s0), (e1, s1) in zip(states, states[1:]):
+        assert (e1, s1) in ((e0, s0 + 1), (e0 + 1, 0)), (e0, s0, e1, s1)
+
+    # `dfc bag info` reads it as a truncated bag; `dfc bag recover` writes a complete copy.
+    info = _dfc("bag", "info", str(bag))
+    assert info.returncode == 0 and "TRUNCATED" in info.stdout, info.stdout + info.stderr
+    fixed = tmp_path / "fixed.mcap"
+    res = _dfc("bag", "recover", str(bag), "-o", str(fixed))
+    assert res.returncode == 0, res.stdout + res.stderr
+    assert f"{n_before:,} messages recovered" in " ".join(res.stdout.split())
+    assert "Traceback" not in res.stdout + res.stderr
+    assert is_complete(fixed)
+    # rosbags, independent of our code, reads the recovered bag: the same messages.
+    rb: dict[str, int] = dict.fromkeys(TOPICS, 0)
+    with AnyReader([fixed]) as reader:
+        for conn, _t, raw in reader.messages(connections=reader.connections):
+            reader.deserialize(raw, conn.msgtype)
+            rb[conn.topic] += 1
+    assert rb == counts
+
+
+# -- kill -9 and restart of the robot --------------------------------------------------------
+
+def test_robot_kill9_and_restart_resumes(tmp_path: Path, ros_domain: int,
+                                         models: dict[str, Path]) -> None:
+    """No recorder; the test's peer listens to the states and actions instead (it counts as
+    the third action subscriber and the second state subscriber)."""
+    from dfc_msgs.msg import Action, SimState
+    from dfc_ros.nodes.launch import summarize
+
+    episodes = 6
+    timeout_s = 1.5
+    args = _node_args(models, record=False)
+    args["robot"]["action_subscribers"] = 3  # sim, observer, peer
+    args["sim"]["state_subscribers"] = 2  # observer, peer
+    peer = Peer(ros_domain)
+    # (sim's publish stamp ns, episode, step, final): stamps, not receipt times, since the
+    # peer may process its queue late.
+    states: list[tuple[int, int, int, bool]] = []
+    actions: list[tuple[int, int]] = []
+    peer.node.create_subscription(
+        SimState, TOPIC_SIM_STATE,
+        lambda m: states.append((m.header.stamp.sec * 10**9 + m.header.stamp.nanosec, m.episode,
+                                 m.step, m.terminated or m.truncated)),
+        qos_profile())
+    peer.node.create_subscription(Action, TOPIC_ACTION, lambda m: actions.append((m.episode, m.step)),
+                                  qos_profile())
+    procs: list[NodeProc] = []
+    try:
+        robot1 = NodeProc("robot", ros_domain, tmp_path, tag="robot1", **args["robot"])
+        observer = NodeProc("observer", ros_domain, tmp_path, **args["observer"])
+        sim = NodeProc("sim", ros_domain, tmp_path, episodes=episodes, action_timeout_s=timeout_s,
+                       **args["sim"])
+        procs += [robot1, observer, sim]
+        # Kill the robot in the middle of the second episode.
+        wait_until(lambda: any(e == 1 and s >= 2 for _t, e, s, _f in states), UP_S,
+                   "episode 1 under way", procs, peer.spin)
+        t_kill = time.time_ns()
+        robot1.kill9()
+        robot2 = NodeProc("robot", ros_domain, tmp_path, tag="robot2", **args["robot"])
+        procs.append(robot2)
+        wait_until(lambda: "action subscribers matched" in robot2.text(), UP_S, "the new robot",
+                   [robot2, observer, sim], peer.spin)
+        t_up = time.time_ns()
+        assert sim.wait(120) == 0, sim.text()[-3000:]
+        peer.spin_for(0.5)
+        codes = stop_together([observer, robot2])
+        assert codes == {"observer": 0, "robot2": 0}, codes
+    finally:
+        stop_all(procs)
+        peer.close()
+
+    s = sim.stats()
+    assert s["episodes"] == episodes and len(s["lengths"]) == episodes
+    assert s["interrupted_episodes"] >= 1
+    interrupted = {i["episode"] for i in s["interrupted"]}
+    stamp = {(e, st): t for t, e, st, _f in states}
+    # While no robot answers, lockstep waits: after the kill and before the new robot is up,
+    # the sim publishes at most the state answering an action sent just before the kill (plus
+    # the next episode's step 0 if that one ended it), then only the step 0 of each episode it
+    # starts after interrupting one, each a full timeout after the state left unanswered.
+    down = [(e, st) for t, e, st, _f in states if t_kill < t < t_up]
+    assert len([1 for e, st in down if st != 0]) <= 1, down
+    before = [(e, st) for t, e, st, _f in states if t < t_kill][-1]
+    first = s["interrupted"][0]
+    assert (first["episode"], first["step"]) in (before, (before[0], before[1] + 1), (before[0] + 1, 0))
+    for i in s["interrupted"]:
+        waited = stamp[(i["episode"] + 1, 0)] - stamp[(i["episode"], i["step"])]
+        assert waited >= 0.9 * timeout_s * 1e9, (i, waited)
+        assert i["step"] == max(st for _t, e, st, _f in states if e == i["episode"])
+    # Completed episodes: whole (states 0..T with the final flag on T), one action per step;
+    # interrupted ones have no final state. Episode ids run on without gaps.
+    by_ep: dict[int, list[tuple[int, bool]]] = {}
+    for _t, e, st, final in states:
+        by_ep.setdefault(e, []).append((st, final))
+    completed = sorted(set(by_ep) - interrupted)
+    assert sorted(by_ep) == list(range(max(by_ep) + 1))
+    assert len(completed) == episodes
+    for e, length in zip(completed, s["lengths"]):
+        assert [st for st, _f in by_ep[e]] == list(range(length + 1)), e
+        assert by_ep[e][-1][1] and not any(f for _st, f in by_ep[e][:-1])
+        assert sorted(st for ae, st in actions if ae == e) == list(range(length)), e
+    for e in interrupted:
+        assert not any(f for _st, f in by_ep[e])
+    # Later episodes are normal: served by the restarted robot alone, nothing rejected.
+    r2 = robot2.stats()
+    later = [e for e in completed if e > max(interrupted)]
+    assert later, (completed, interrupted)
+    assert r2["rejected_messages"] == 0
+    assert r2["actions"] == sum(len(by_ep[e]) - 1 for e in later)
+    assert "Traceback" not in sim.text() + observer.text() + robot2.text()
+    assert "interrupted" in sim.text()
+    summary = summarize({"sim": s, "observer": observer.stats(), "robot": r2}, None, 0.0, {}, {})
+    assert summary["interrupted_episodes"] == s["interrupted_episodes"]
+    assert summary["episodes"] == episodes
+
+
+# -- peers that never come -------------------------------------------------------------------
+
+def test_unmatched_nodes_exit_with_a_clear_message(tmp_path: Path, ros_domain: int,
+                                                   models: dict[str, Path]) -> None:
+    """Each node alone on its domain, with a 2 s match timeout: exit code 3, a line saying
+    which peers are missing, no traceback, no hang."""
+    args = _node_args(models, record=True)
+    for a in args.values():
+        a["match_timeout_s"] = 2.0
+    t0 = time.monotonic()
+    # Each on a domain of its own (together, the robot's action publisher would match the
+    # sim's subscription, and so on).
+    procs = [NodeProc(name, ros_domain if name == "sim" else next_domain_id(), tmp_path, **a)
+             for name, a in args.items()]
+    try:
+        codes = {p.name: p.wait(UP_S) for p in procs}
+    finally:
+        stop_all(procs)
+    assert time.monotonic() - t0 < UP_S
+    assert codes == {"robot": 3, "observer": 3, "sim": 3}
+    needles = {"robot": "/dfc/action subscribers did not match within 2 s (0/3)",
+               "observer": "/dfc/features subscribers did not match within 2 s (0/2)",
+               "sim": "peers did not match within 2 s: /dfc/sim_state has 0/2 subscribers, "
+                      "/dfc/action 0/1 publishers"}
+    for p in procs:
+        text = p.text()
+        assert needles[p.name] in text, text
+        assert "Traceback" not in text, text
+        assert p.stats()["exit_code"] == 3
+
+
+# -- start order -----------------------------------------------------------------------------
+
+@pytest.mark.parametrize("order", [("sim", "observer", "robot", "recorder"),
+                                   ("recorder", "robot", "sim", "observer")],
+                         ids=["reverse", "observer-last"])
+def test_start_order_does_not_matter(tmp_path: Path, models: dict[str, Path],
+                                     order: tuple[str, ...]) -> None:
+    """Each node is started once the previous one is up and waiting; the run completes its
+    episodes and the bag holds everything sent."""
+    domain = next_domain_id()
+    episodes = 3
+    bag = tmp_path / "order.mcap"
+    args = _node_args(models, record=True)
+    args["sim"]["episodes"] = episodes
+    args["recorder"] = {"bag_path": bag}
+    ready = {"recorder": "recording", "robot": "waiting for", "observer": "waiting for",
+             "sim": "waiting for"}
+    procs: dict[str, NodeProc] = {}
+    try:
+        for name in order:
+            procs[name] = NodeProc(name, domain, tmp_path, **args[name])
+            procs[name].wait_log(ready[name], UP_S)
+        assert procs["sim"].wait(120) == 0, procs["sim"].text()[-3000:]
+        codes = stop_together([procs["robot"], procs["observer"]])
+        codes.update(stop_together([procs["recorder"]]))
+        assert codes == {"robot": 0, "observer": 0, "recorder": 0}, codes
+    finally:
+        stop_all(list(procs.values()))
+    s = procs["sim"].stats()
+    assert s["episodes"] == episodes and s["interrupted_episodes"] == 0
+    sent = _per_topic_sent(s, procs["observer"].stats(), procs["robot"].stats())
+    steps = sum(s["lengths"])
+    assert sent == {TOPIC_SIM_STATE: steps + episodes, TOPIC_FEATURES: steps, TOPIC_ACTION: steps}
+    rec = procs["recorder"].stats()
+    assert {t: v["messages"] for t, v in rec["topics"].items()} == sent
+    assert is_complete(bag)
+    assert all("Traceback" not in p.text() for p in procs.values())
