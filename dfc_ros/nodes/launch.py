@@ -40,6 +40,7 @@ os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
 # on first transmission can only be repaired after one, so the wait covers one period; it
 # returns as soon as everything is acknowledged.
 ACK_TIMEOUT_S: float = 3.5
+MODES: tuple[str, ...] = ("lockstep", "realtime")
 
 
 def _bool(text: str) -> bool:
@@ -84,6 +85,15 @@ def declare_parameters(node: Any, parameters: dict[str, tuple[Any, str]]) -> dic
     for name, (default, _help) in parameters.items():
         node.declare_parameter(name, default)
     return {name: node.get_parameter(name).value for name in parameters}
+
+
+def declare_node_parameters(node: Any, parameters: dict[str, tuple[Any, str]]) -> dict[str, Any]:
+    """The start every dfc node shares: declare its ROS parameters and check its ``mode``."""
+    p = declare_parameters(node, parameters)
+    node.mode = str(p["mode"])
+    if node.mode not in MODES:
+        raise ValueError(f"mode must be one of {MODES}, got {node.mode!r}")
+    return p
 
 
 def wire_size(serialized: bytes) -> int:
@@ -177,7 +187,6 @@ def run_node_main(prog: str, doc: str | None, parameters: dict[str, tuple[Any, s
 # ---------------------------------------------------------------------------------------
 
 NODES = ("recorder", "robot", "observer", "sim")
-MODES = ("lockstep", "realtime")
 
 
 class RunError(RuntimeError):

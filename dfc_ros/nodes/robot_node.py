@@ -54,12 +54,11 @@ import torch
 from dfc_ros.agents.robot import FEATURE_DIM, Robot, RobotRuntime
 from dfc_ros.codec import wire
 from dfc_ros.codec.vqvae import MAX_BITS, VQVAE
-from dfc_ros.nodes.launch import ACK_TIMEOUT_S, declare_parameters, percentiles, run_node_main, wire_size
+from dfc_ros.nodes.launch import ACK_TIMEOUT_S, declare_node_parameters, percentiles, run_node_main, wire_size
 from dfc_ros.nodes.qos import TOPIC_ACTION, TOPIC_FEATURES, qos_profile
 from dfc_ros.sim.cartpole import MAX_STEPS, TAU
 
 NODE_NAME = "dfc_robot"
-MODES = ("lockstep", "realtime")
 
 PARAMETERS: dict[str, tuple[Any, str]] = {
     "mode": ("lockstep", "lockstep | realtime"),
@@ -221,10 +220,7 @@ def _make_node_class() -> type:
                      stop: ShutdownRequest | None = None) -> None:
             super().__init__(NODE_NAME, parameter_overrides=parameter_overrides or [],
                              start_parameter_services=False)
-            p = declare_parameters(self, PARAMETERS)
-            self.mode = str(p["mode"])
-            if self.mode not in MODES:
-                raise ValueError(f"mode must be one of {MODES}, got {self.mode!r}")
+            p = declare_node_parameters(self, PARAMETERS)
             self.stop = stop or ShutdownRequest()
             self.exit_code = 0
             self.exit_reason: str | None = None

@@ -49,12 +49,11 @@ from typing import Any
 
 import numpy as np
 
-from dfc_ros.nodes.launch import ACK_TIMEOUT_S, declare_parameters, percentiles, run_node_main, wire_size
+from dfc_ros.nodes.launch import ACK_TIMEOUT_S, declare_node_parameters, percentiles, run_node_main, wire_size
 from dfc_ros.nodes.qos import TOPIC_ACTION, TOPIC_SIM_STATE, qos_profile
 from dfc_ros.sim import cartpole
 
 NODE_NAME = "dfc_sim"
-MODES = ("lockstep", "realtime")
 
 PARAMETERS: dict[str, tuple[Any, str]] = {
     "mode": ("lockstep", "lockstep | realtime"),
@@ -86,10 +85,7 @@ def _make_node_class() -> type:
                      stop: ShutdownRequest | None = None) -> None:
             super().__init__(NODE_NAME, parameter_overrides=parameter_overrides or [],
                              start_parameter_services=False)
-            p = declare_parameters(self, PARAMETERS)
-            self.mode = str(p["mode"])
-            if self.mode not in MODES:
-                raise ValueError(f"mode must be one of {MODES}, got {self.mode!r}")
+            p = declare_node_parameters(self, PARAMETERS)
             self.episodes_wanted = int(p["episodes"])
             self.seed = int(p["seed"])
             self.max_steps = int(p["max_steps"])

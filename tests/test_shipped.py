@@ -1,0 +1,49 @@
+"""The shipped trained models: the README's main job on a few episodes (four real processes
+over DDS, bag read back by rosbags), and the shipped Level C observer doing better than
+silence with the shipped robot."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+from conftest import next_domain_id
+from rosbags.highlevel import AnyReader
+
+from dfc_ros import checkpoint, models_registry
+from dfc_ros.eval.evaluate import EvalConfig, evaluate
+from dfc_ros.nodes.qos import TOPIC_FEATURES
+
+OBSERVER = models_registry.observer_path("C", 0.1, "robust")
+ROBOT = models_registry.robot_path("robust")
+
+pytestmark = pytest.mark.skipif(not checkpoint.exists(OBSERVER), reason="shipped Level C observer missing")
+
+
+@pytest.mark.slow
+def test_main_job_with_shipped_models(tmp_path):
+    from dfc_ros.nodes.launch import run_system
+
+    summary = run_system(episodes=3, level="C", beta=0.1, robot="robust", mode="lockstep",
+                         bag=tmp_path / "run.mcap", json_path=tmp_path / "s.json", seed=0,
+                         domain_id=next_domain_id(), workdir=tmp_path / "work", timeout_s=240,
+                         print_summary=False)
+    assert summary["episodes"] == 3
+    assert all(c == 0 for c in summary["exit_codes"].values()), summary["exit_codes"]
+    assert summary["rejected_messages"] == 0
+    on_disk = json.loads((tmp_path / "s.json").read_text())
+    assert 0 <= on_disk["avg_bits_per_feature"] <= 6
+    steps = sum(summary["episode_lengths"])
+    with AnyReader([tmp_path / "run.mcap"]) as reader:
+        feats = [c for c in reader.connections if c.topic == TOPIC_FEATURES]
+        n_features = sum(1 for _ in reader.messages(connections=feats))
+    assert n_features == steps  # lockstep: one Features message per step, skips included
+
+
+@pytest.mark.slow
+def test_shipped_level_c_observer_beats_silence():
+    common = dict(episodes=20, seed=777, robot=str(ROBOT), psnr=False, estimator="")
+    dynamic = evaluate(EvalConfig(observer=str(OBSERVER), **common))
+    silent = evaluate(EvalConfig(static_bits=0, **common))
+    assert dynamic["mean_episode_length"] > silent["mean_episode_length"]
+    assert dynamic["avg_bits_per_feature"] > 0
