@@ -159,7 +159,7 @@ def run(preset_name: str, out_dir: Path, results_file: Path, seed: int = 0, cons
                 checkpoint.update_metrics(path, {k: r[k] for k in r if k != "config"})
 
     def statics(variant: str) -> None:
-        if not _done(out_dir / f"robot_{variant}", resume):
+        if not checkpoint.exists(out_dir / f"robot_{variant}"):  # assemble-only before it was trained
             return
         for bits in range(1, 7):
             evaluated(f"static{bits}_{variant}",
