@@ -169,8 +169,8 @@ def run(preset_name: str, out_dir: Path, results_file: Path, seed: int = 0, cons
     # Most important first, so an interrupted run has shipped the headline models.
     observers_of("C")
     statics("robust")
-    observers_of("A")
     observers_of("B")
+    observers_of("A")  # the slowest: a decode per message for the robot-side image
     train_robot("paper")  # only the static baselines use it
     statics("paper")
     summary = write_results()
