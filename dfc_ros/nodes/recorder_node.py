@@ -157,21 +157,9 @@ def _make_node_class() -> type:
 
 def parse_args(argv: Sequence[str] | None) -> tuple[argparse.Namespace, list[str]]:
     """CLI flags (each maps onto the ROS parameter of the same name) + leftover ROS args."""
-    parser = argparse.ArgumentParser(prog="dfc-recorder", description=__doc__,
-                                     formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--domain-id", type=int, default=None,
-                        help="ROS_DOMAIN_ID (default: environment, else 0)")
-    for name, (default, help_text) in PARAMETERS.items():
-        parser.add_argument(f"--{name.replace('_', '-')}", dest=name, type=type(default),
-                            default=None, help=f"{help_text} (default {default!r})")
-    raw = list(sys.argv[1:] if argv is None else argv)
-    # Everything from --ros-args on belongs to rclpy.
-    if "--ros-args" in raw:
-        cut = raw.index("--ros-args")
-        raw, ros_args = raw[:cut], raw[cut:]
-    else:
-        ros_args = []
-    return parser.parse_args(raw), ros_args
+    from dfc_ros.nodes.launch import parse_node_args
+
+    return parse_node_args("dfc-recorder", __doc__, PARAMETERS, argv)
 
 
 def main(argv: Sequence[str] | None = None) -> int:
