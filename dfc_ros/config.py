@@ -39,15 +39,3 @@ def apply_overrides(cfg: Any, sets: list[str] | None) -> Any:
             raise ConfigError(f"unknown config key {key!r} (known: {', '.join(sorted(names))})")
         setattr(target, name, _convert(value, getattr(target, name)))
     return cfg
-
-
-def describe(cfg_type: type) -> str:
-    """One line per field: name = default  # help (from the source comments)."""
-    import inspect
-
-    lines = []
-    for line in inspect.getsource(cfg_type).splitlines()[1:]:
-        line = line.strip()
-        if ":" in line and "=" in line and not line.startswith(("#", '"')):
-            lines.append(line)
-    return "\n".join(lines)

@@ -7,7 +7,7 @@ Input per step: the unquantized encoder output (64), a one-hot of the robot's la
 step, and the age of information at the robot / 10 (clipped at 1). Its LSTM is the memory of
 what the robot has been told.
 
-Rewards (``agents/rewards.py``): Level A = PSNR of the robot-side reconstruction, Level B =
+Rewards (``train/observer.py: level_reward``): Level A = PSNR of the robot-side reconstruction, Level B =
 -state MSE of the robot-side estimator, Level C = the robot's control reward; each minus
 ``beta * v``.
 """
