@@ -162,6 +162,10 @@ def test_robot_kill9_and_restart_resumes(tmp_path: Path, ros_domain: int,
                    "episode 1 under way", procs, peer.spin)
         t_kill = time.time_ns()
         robot1.kill9()
+        # Start the new robot only once the sim has given up on the dead one, so the
+        # interruption does not depend on how fast a restarted robot can match.
+        wait_until(lambda: "episode interrupted" in sim.text(), UP_S, "the sim's interruption",
+                   [observer, sim], peer.spin)
         robot2 = NodeProc("robot", ros_domain, tmp_path, tag="robot2", **args["robot"])
         procs.append(robot2)
         wait_until(lambda: "action subscribers matched" in robot2.text(), UP_S, "the new robot",
