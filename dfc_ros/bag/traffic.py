@@ -14,7 +14,7 @@ import threading
 from collections.abc import Iterable
 from dataclasses import dataclass
 
-from dfc_ros.nodes.qos import TOPIC_FEATURES
+from dfc_ros.nodes.qos import TOPIC_FEATURES, TOPIC_FEATURES_RX
 
 N_FEATURES: int = 8  # features per message (the VQ-VAE's 2x4 grid); payload bits = 8 * v
 
@@ -54,7 +54,7 @@ def features_codebook_bits(cdr: bytes) -> int:
 class TrafficCounter:
     """Messages / bytes (/ payload bits on feature topics) per topic; thread safe."""
 
-    def __init__(self, feature_topics: Iterable[str] = (TOPIC_FEATURES,)) -> None:
+    def __init__(self, feature_topics: Iterable[str] = (TOPIC_FEATURES, TOPIC_FEATURES_RX)) -> None:
         self.feature_topics: frozenset[str] = frozenset(feature_topics)
         self._topics: dict[str, TopicTraffic] = {}
         self._lock = threading.Lock()

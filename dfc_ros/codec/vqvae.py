@@ -156,15 +156,15 @@ class VQVAE(nn.Module):
         return torch.sigmoid(self.decoder(zq))
 
     def forward_train(self, obs: torch.Tensor, bits: int = MAX_BITS, commitment: float = 0.25):
-        """Joint training pass through one codebook: returns (recon logits, loss terms, indices)."""
+        """Joint training pass through one codebook: returns (straight-through quantized features,
+        commitment loss, indices, unquantized latents); decode the first for the reconstruction."""
         z = self.encoder(obs)
         cb = self.codebook(bits)
         idx = cb.indices(z.detach())
         zq = cb.lookup(idx)
         commit = F.mse_loss(z, zq)
         zq_st = z + (zq - z).detach()  # straight-through estimator
-        logits = self.decoder(zq_st)
-        return logits, commitment * commit, idx, z
+        return zq_st, commitment * commit, idx, z
 
 
 def psnr(recon: torch.Tensor, target: torch.Tensor) -> torch.Tensor:

@@ -8,6 +8,13 @@ One step, for every episode slot:
      (when enabled), the robot acts, physics steps.
 The per-step measurements (``StepResult``) feed the observer rewards of every level and the
 evaluation metrics, so training and evaluation measure the same thing.
+
+Channel: with ``loss > 0`` each sent message is erased independently with that probability
+(the bits are paid all the same); the robot side treats an erasure exactly like "no
+transmission". The observer is not told (there is no acknowledgement), so its memory of what
+the robot knows can be wrong, as on a real link. A message late for the robot's deadline is an
+erasure too (the real-time robot node acts on silence and drops it), so the step-level model
+has no separate delay; the ROS-level relay (``nodes/channel_node.py``) adds real delay and jitter.
 """
 
 from __future__ import annotations
@@ -26,6 +33,7 @@ from dfc_ros.envs.remote_pomdp import CameraCartPole, FeatureLink
 @dataclass
 class StepResult:
     bits: np.ndarray  # codebook bits per feature sent this step (0 = none)
+    delivered_bits: np.ndarray  # what reached the robot: ``bits``, or 0 where the channel erased it
     state: np.ndarray  # (N, 4) true state the observation showed
     action: np.ndarray  # robot action
     prob_right: np.ndarray  # robot's P(right)
@@ -42,8 +50,12 @@ class StepResult:
 
 class RemoteSystem:
     def __init__(self, n: int, seed: int, vqvae: VQVAE, robot: Robot, estimator: Estimator | None = None,
-                 reconstruct: bool = False, robot_greedy: bool = True):
+                 reconstruct: bool = False, robot_greedy: bool = True, loss: float = 0.0):
+        if not 0.0 <= loss <= 1.0:
+            raise ValueError(f"channel loss probability must be in [0, 1], got {loss}")
         self.n = n
+        self.loss = loss
+        self._channel_rng = np.random.default_rng([seed, 0xC4A7])  # its own stream: loss 0 changes nothing
         self.env = CameraCartPole(n, seed)
         self.vqvae = vqvae.eval()
         self.link = FeatureLink(vqvae)
@@ -62,7 +74,11 @@ class RemoteSystem:
     @torch.no_grad()
     def transmit(self, bits: np.ndarray) -> StepResult:
         assert self._obs is not None, "observe() first"
-        bits_t = torch.as_tensor(bits, dtype=torch.long)
+        sent = np.asarray(bits)
+        delivered = sent
+        if self.loss > 0:
+            delivered = np.where(self._channel_rng.random(self.n) < self.loss, 0, sent)
+        bits_t = torch.as_tensor(delivered, dtype=torch.long)  # what the robot side gets
         _, zq = self.link.quantize(self._z, bits_t)
         state = self.env.state.copy()
         action, prob_right, _ = self.robot.act(zq, bits_t)
@@ -88,4 +104,4 @@ class RemoteSystem:
             if self.recon is not None:
                 self.recon[mask] = self.vqvae.decode(torch.zeros(int(mask.sum()), 8, 8))
         self._obs = None
-        return StepResult(np.asarray(bits), state, action, prob_right, reward, term, trunc, psnr_db, state_mse)
+        return StepResult(sent, delivered, state, action, prob_right, reward, term, trunc, psnr_db, state_mse)

@@ -33,5 +33,35 @@ def report_cmd(
         raise typer.Exit(2) from None
 
 
+def channel_sweep_cmd(
+    losses: Annotated[str, typer.Option(help="comma-separated erasure probabilities")] = "0,0.05,0.1,0.3",
+    episodes: Annotated[int, typer.Option(help="episodes per point")] = 50,
+    seed: Annotated[int, typer.Option(help="episode seed")] = 20_000,
+    robot: Annotated[str, typer.Option(help="robot variant paper | robust")] = "robust",
+    out: Annotated[Path, typer.Option(help="folder for channel_sweep.json / .md and channel_loss.png")] = Path("results"),
+):
+    """Mean episode length and bits vs channel erasure probability, static and dynamic schemes."""
+    from dfc_ros.checkpoint import CheckpointError
+    from dfc_ros.eval import channel_sweep
+
+    try:
+        values = [float(x) for x in losses.split(",") if x.strip()]
+    except ValueError:
+        raise typer.BadParameter(f"not a list of numbers: {losses!r}", param_hint="--losses") from None
+    if not values or not all(0.0 <= x <= 1.0 for x in values):
+        raise typer.BadParameter("each loss must be in 0..1", param_hint="--losses")
+    if episodes <= 0:
+        raise typer.BadParameter("must be > 0", param_hint="--episodes")
+    try:
+        result = channel_sweep.sweep(values, episodes, seed, robot, echo=typer.echo)
+    except CheckpointError as e:
+        typer.echo(f"error: {e}", err=True)
+        raise typer.Exit(2) from None
+    js, png = channel_sweep.write(result, out)
+    typer.echo(channel_sweep.markdown_table(result))
+    typer.echo(f"wrote {js} and {png} ({result['seconds']:.0f} s)")
+
+
 def register(app: typer.Typer) -> None:
     app.command("report")(report_cmd)
+    app.command("channel-sweep")(channel_sweep_cmd)

@@ -8,7 +8,8 @@ episode and then idles), and reports:
 - ``state_mse`` of the robot-side Level B estimate vs the true state, per step;
 - ``rmsd_angle`` / ``rmsd_position``: true RMS deviation of theta / x from the centre over
   all steps (the authors' "RMS position" was (sum x)^2; this is sqrt(mean x^2));
-- ``level_histogram``: fraction of steps at each codebook level 0..6.
+- ``level_histogram``: fraction of steps at each codebook level 0..6;
+- ``delivered_fraction``: of the messages sent, the fraction the channel delivered (``loss``).
 """
 
 from __future__ import annotations
@@ -38,6 +39,7 @@ class EvalConfig:
     vqvae: str = str(checkpoint.MODELS_DIR / "vqvae")  # VQ-VAE checkpoint
     estimator: str = str(checkpoint.MODELS_DIR / "estimator")  # Level B estimator ("" = skip MSE)
     psnr: bool = True  # measure the robot-side reconstruction PSNR (costs a decode per message)
+    loss: float = 0.0  # channel erasure probability per sent message (see envs/system.py)
     threads: int = 2  # torch threads
 
 
@@ -49,14 +51,14 @@ def evaluate(cfg: EvalConfig) -> dict:
     robot = Robot.load(Path(cfg.robot))
     est = Estimator.load(Path(cfg.estimator)) if cfg.estimator and checkpoint.exists(cfg.estimator) else None
     n = cfg.episodes
-    system = RemoteSystem(n, cfg.seed, vq, robot, est, reconstruct=cfg.psnr)
+    system = RemoteSystem(n, cfg.seed, vq, robot, est, reconstruct=cfg.psnr, loss=cfg.loss)
     if cfg.static_bits >= 0:
         chooser = StaticObserver(cfg.static_bits, n)
     else:
         chooser = ObserverRuntime(Observer.load(Path(cfg.observer)), n, greedy=True)
     active = np.ones(n, bool)
     length = np.zeros(n, np.int64)
-    sums = {"bits": 0.0, "psnr": 0.0, "mse": 0.0, "x2": 0.0, "th2": 0.0}
+    sums = {"bits": 0.0, "psnr": 0.0, "mse": 0.0, "x2": 0.0, "th2": 0.0, "sent": 0, "delivered": 0}
     hist = np.zeros(MAX_BITS + 1)
     steps = 0
     t0 = time.perf_counter()
@@ -71,6 +73,8 @@ def evaluate(cfg: EvalConfig) -> dict:
         length[a] += 1
         sums["bits"] += float(res.bits[a].sum())
         hist += np.bincount(res.bits[a], minlength=MAX_BITS + 1)
+        sums["sent"] += int((res.bits[a] > 0).sum())
+        sums["delivered"] += int((res.delivered_bits[a] > 0).sum())
         sums["x2"] += float((res.state[a, 0] ** 2).sum())
         sums["th2"] += float((res.state[a, 2] ** 2).sum())
         if res.psnr_db is not None:
@@ -93,6 +97,8 @@ def evaluate(cfg: EvalConfig) -> dict:
         "rmsd_angle": float(np.sqrt(sums["th2"] / steps)),
         "rmsd_position": float(np.sqrt(sums["x2"] / steps)),
         "level_histogram": (hist / hist.sum()).tolist(),
+        "loss": cfg.loss,
+        "delivered_fraction": sums["delivered"] / sums["sent"] if sums["sent"] else 1.0,
         "eval_seconds": time.perf_counter() - t0,
         "config": asdict(cfg),
     }

@@ -35,8 +35,13 @@ def run_cmd(
     robot_path: Annotated[Optional[Path], typer.Option(help="robot checkpoint (default: shipped of --robot)")] = None,
     observer_path: Annotated[Optional[Path], typer.Option(help="observer checkpoint (default: shipped of level/beta/robot)")] = None,
     timeout: Annotated[Optional[float], typer.Option(help="fail if the run takes longer (s)")] = None,
+    channel_loss: Annotated[float, typer.Option(help="channel relay: erasure probability per message, 0..1")] = 0.0,
+    channel_delay_ms: Annotated[float, typer.Option(help="channel relay: one-way delay (ms)")] = 0.0,
+    channel_jitter_ms: Annotated[float, typer.Option(help="channel relay: extra uniform delay 0..J ms")] = 0.0,
 ):
-    """Start sim, observer, robot and recorder as separate processes, run N episodes, report."""
+    """Start sim, observer, robot and recorder as separate processes, run N episodes, report.
+
+    Any --channel-* option puts a channel relay process between observer and robot."""
     from dfc_ros.checkpoint import CheckpointError
     from dfc_ros.nodes.launch import RunError, run_system
 
@@ -57,7 +62,8 @@ def run_cmd(
     try:
         run_system(episodes, level, beta, robot, mode, bag, json_path, seed,
                    -1 if static is None else static, domain_id, vqvae_path, robot_path,
-                   observer_path, record=not no_bag, timeout_s=timeout)
+                   observer_path, record=not no_bag, timeout_s=timeout, channel_loss=channel_loss,
+                   channel_delay_ms=channel_delay_ms, channel_jitter_ms=channel_jitter_ms)
     except (CheckpointError, ValueError) as e:
         raise _fail(str(e), 2) from None
     except RunError as e:

@@ -186,7 +186,7 @@ def run_node_main(prog: str, doc: str | None, parameters: dict[str, tuple[Any, s
 # The orchestrator
 # ---------------------------------------------------------------------------------------
 
-NODES = ("recorder", "robot", "observer", "sim")
+NODES = ("recorder", "robot", "channel", "observer", "sim")
 
 
 class RunError(RuntimeError):
@@ -261,8 +261,16 @@ def run_system(
     print_summary: bool = True,
     python: str | None = None,
     action_timeout_s: float = 0.0,
+    channel_loss: float = 0.0,
+    channel_delay_ms: float = 0.0,
+    channel_jitter_ms: float = 0.0,
+    channel_seed: int = 0,
 ) -> dict[str, Any]:
     """Run the four-process system for ``episodes`` episodes; returns the summary dict.
+
+    With any ``channel_*`` setting non-zero a fifth process, the channel relay
+    (``channel_node``), sits between observer and robot: the robot then acts on
+    ``/dfc/features_rx`` and the bag records both sides of the link.
 
     Raises :class:`RunError` (after stopping every process) when a node fails; the summary
     then is in ``err.summary`` if one could be built.
@@ -280,6 +288,11 @@ def run_system(
         raise ValueError(f"robot must be one of {models_registry.ROBOT_VARIANTS}, got {robot!r}")
     if not -1 <= static_bits <= 6:
         raise ValueError(f"static codebook bits must be in 0..6, got {static_bits}")
+    from dfc_ros.nodes.channel_node import check_channel
+    from dfc_ros.nodes.qos import TOPIC_FEATURES_RX
+
+    check_channel(channel_loss, channel_delay_ms, channel_jitter_ms)
+    use_channel = channel_loss > 0 or channel_delay_ms > 0 or channel_jitter_ms > 0
     domain = _default_domain() if domain_id is None else int(domain_id)
     if not 0 <= domain <= 101:
         raise ValueError(f"ROS domain id must be in 0..101, got {domain}")
@@ -306,14 +319,16 @@ def run_system(
         bag_path = Path(bag) if bag is not None else default_bag_path()
         bag_path.parent.mkdir(parents=True, exist_ok=True)
 
-    stats_paths = {n: work / f"{n}.json" for n in NODES}
+    nodes = [n for n in NODES if (n != "recorder" or record) and (n != "channel" or use_channel)]
+    stats_paths = {n: work / f"{n}.json" for n in nodes}
     for p in stats_paths.values():
         p.unlink(missing_ok=True)
     n_rec = 1 if record else 0
     common = {"domain_id": domain, "match_timeout_s": match_timeout_s}
     node_args: dict[str, dict[str, Any]] = {
         "robot": {**common, "mode": mode, "robot": robot, "robot_path": rb_p, "vqvae_path": vq_p,
-                  "action_subscribers": 2 + n_rec, "stats_json": stats_paths["robot"]},
+                  "action_subscribers": 2 + n_rec, "stats_json": stats_paths["robot"],
+                  "features_topic": TOPIC_FEATURES_RX if use_channel else None},
         "observer": {**common, "mode": mode, "level": level, "beta": beta, "robot": robot,
                      "vqvae_path": vq_p, "observer_path": ob_p, "static_bits": static_bits,
                      "seed": seed, "features_subscribers": 1 + n_rec,
@@ -322,18 +337,20 @@ def run_system(
                 "state_subscribers": 1 + n_rec, "stats_json": stats_paths["sim"],
                 "action_timeout_s": action_timeout_s or None},
     }
+    if use_channel:
+        node_args["channel"] = {**common, "mode": mode, "loss": channel_loss, "delay_ms": channel_delay_ms,
+                                "jitter_ms": channel_jitter_ms, "seed": channel_seed,
+                                "output_subscribers": 1 + n_rec, "stats_json": stats_paths["channel"]}
     if record:
-        node_args["recorder"] = {"domain_id": domain, "bag_path": bag_path,
-                                 "stats_json": stats_paths["recorder"]}
+        node_args["recorder"] = {"domain_id": domain, "bag_path": bag_path, "stats_json": stats_paths["recorder"],
+                                 "received_features_topic": TOPIC_FEATURES_RX if use_channel else None}
     env = child_env(domain)
     procs: dict[str, subprocess.Popen[bytes]] = {}
     logs: dict[str, Path] = {}
     t0 = time.monotonic()
     failure: str | None = None
     try:
-        for name in NODES:
-            if name not in node_args:
-                continue
+        for name in nodes:
             logs[name] = work / f"{name}.log"
             with open(logs[name], "wb") as log:
                 procs[name] = subprocess.Popen(
@@ -379,6 +396,10 @@ def run_system(
         if failure is None and stats.get(name) is None:
             failure = f"{name} node wrote no stats ({stats_paths[name]})"
     summary = summarize(stats, bag_path, wall, codes, logs)
+    if use_channel:
+        ch = stats.get("channel") or {}
+        summary["channel"] = {**(ch.get("channel") or {}), "erased": ch.get("erased", 0),
+                              "passed": ch.get("passed", 0), "held_ms": ch.get("held_ms", {})}
     summary.update({"mode": mode, "level": level, "beta": beta, "robot": robot, "seed": seed,
                     "static_bits": static_bits, "domain_id": domain, "workdir": str(work),
                     "models": {"vqvae": str(vq_p), "robot": str(rb_p),
@@ -407,7 +428,7 @@ def summarize(stats: dict[str, dict[str, Any] | None], bag: Path | None, wall_s:
     rob = stats.get("robot") or {}
     rec = stats.get("recorder") or {}
     topics: dict[str, dict[str, int]] = {}
-    for node in (sim, obs, rob):  # what each topic's publisher sent
+    for node in (sim, obs, rob, stats.get("channel") or {}):  # what each topic's publisher sent
         for topic, v in (node.get("sent") or {}).items():
             topics[topic] = dict(v)
     decisions = int(obs.get("decisions", 0))
@@ -461,6 +482,11 @@ def print_run_summary(summary: dict[str, Any], console: Any | None = None) -> No
         ("rejected feature messages", f"{summary['rejected_messages']}"),
         ("interrupted episodes", f"{summary.get('interrupted_episodes', 0)}"),
     ]
+    ch = summary.get("channel")
+    if ch:
+        rows.append(("channel loss / delay / jitter",
+                     f"{ch.get('loss', 0):g} / {ch.get('delay_ms', 0):g} ms / {ch.get('jitter_ms', 0):g} ms"))
+        rows.append(("channel erased / passed", f"{ch.get('erased', 0)} / {ch.get('passed', 0)}"))
     for k, v in rows:
         t.add_row(k, v)
     console.print(t)

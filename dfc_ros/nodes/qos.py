@@ -16,6 +16,8 @@ if TYPE_CHECKING:  # pragma: no cover - typing only
 TOPIC_SIM_STATE: str = "/dfc/sim_state"
 TOPIC_FEATURES: str = "/dfc/features"
 TOPIC_ACTION: str = "/dfc/action"
+# What the robot receives when a channel relay (nodes/channel_node.py) sits on the link.
+TOPIC_FEATURES_RX: str = "/dfc/features_rx"
 
 # ROS 2 type names (as written in MCAP schemas and by rclpy's get_topic_names_and_types).
 TYPE_SIM_STATE: str = "dfc_msgs/msg/SimState"
@@ -26,6 +28,7 @@ TOPIC_TYPES: dict[str, str] = {
     TOPIC_SIM_STATE: TYPE_SIM_STATE,
     TOPIC_FEATURES: TYPE_FEATURES,
     TOPIC_ACTION: TYPE_ACTION,
+    TOPIC_FEATURES_RX: TYPE_FEATURES,
 }
 
 # Depth 1000: lockstep runs as fast as the slowest node, so a deep queue never fills in

@@ -56,6 +56,7 @@ PARAMETERS: dict[str, tuple[Any, str]] = {
     "sim_state_topic": (TOPIC_SIM_STATE, "SimState topic to record"),
     "features_topic": (TOPIC_FEATURES, "Features topic to record"),
     "action_topic": (TOPIC_ACTION, "Action topic to record"),
+    "received_features_topic": ("", "also record this Features topic (the robot side of a channel relay)"),
     "bag_path": ("", "output .mcap (default bags/run-<timestamp>.mcap)"),
     "stats_json": ("", "write per-topic counts as JSON here on exit"),
     "flush_interval_s": (1.0, "close the open chunk after this many seconds"),
@@ -108,6 +109,8 @@ def _make_node_class() -> type:
                 str(p["features_topic"]): TYPE_FEATURES,
                 str(p["action_topic"]): TYPE_ACTION,
             }
+            if p["received_features_topic"]:
+                self.topics[str(p["received_features_topic"])] = TYPE_FEATURES
             qos = recorder_qos_profile()
             for topic, msgtype in self.topics.items():
                 self.writer.add_topic(topic, msgtype)

@@ -67,6 +67,7 @@ PARAMETERS: dict[str, tuple[Any, str]] = {
     "vqvae_path": ("", "VQ-VAE checkpoint for the codebooks (default: the shipped one)"),
     "greedy": (True, "act greedily (deterministic); false = sample with the seed"),
     "seed": (0, "sampling seed (only when not greedy)"),
+    "features_topic": (TOPIC_FEATURES, "Features topic to act on (/dfc/features_rx behind a channel relay)"),
     "action_subscribers": (3, "wait for this many /dfc/action subscribers (sim, observer, recorder)"),
     "match_timeout_s": (60.0, "give up (exit 3) if the subscribers have not matched by then"),
     "rate_hz": (1.0 / TAU, "realtime mode: the sim's step rate"),
@@ -231,6 +232,7 @@ def _make_node_class() -> type:
             self.grace_ns = int(float(p["silence_grace"]) * self.period_ns)
             self.want_subs = int(p["action_subscribers"])
             self.match_timeout_s = float(p["match_timeout_s"])
+            self.features_topic = str(p["features_topic"])
 
             self.traffic = TrafficCounter()
             self.received = TrafficCounter(feature_topics=())  # bytes only: payloads may be malformed
@@ -265,10 +267,10 @@ def _make_node_class() -> type:
                 self.destroy_timer(self._match_timer)
                 self.matched_after_s = time.monotonic() - self._created
                 self.features_sub = self.create_subscription(
-                    self._features_type, TOPIC_FEATURES, self._on_features, self._qos, raw=True)
+                    self._features_type, self.features_topic, self._on_features, self._qos, raw=True)
                 if self.mode == "realtime":
                     self._silence_timer = self.create_timer(self.period_ns / 8e9, self._check_silence)
-                self.get_logger().info(f"{subs} action subscribers matched; listening to {TOPIC_FEATURES}")
+                self.get_logger().info(f"{subs} action subscribers matched; listening to {self.features_topic}")
             elif time.monotonic() - self._created > self.match_timeout_s:
                 self._match_timer.cancel()
                 self.exit_code = 3
@@ -296,7 +298,7 @@ def _make_node_class() -> type:
 
         def _on_features(self, data: bytes) -> None:
             t0 = time.perf_counter()
-            self.received.add(TOPIC_FEATURES, wire_size(data))
+            self.received.add(self.features_topic, wire_size(data))
             problem = features_cdr_problem(data)
             if problem is not None:
                 self._reject("undecodable", problem)

@@ -34,6 +34,10 @@ class Camera:
     cart_height_m: float = 0.3
     pole_width_m: float = 0.1
     track_row_frac: float = 0.8  # track line at this fraction of the height from the top
+    track_value: int = 60  # grey levels (background 0)
+    cart_value: int = 255
+    pole_value: int = 160
+    axle_value: int = 100
 
     @property
     def scale(self) -> float:
@@ -53,8 +57,8 @@ class Camera:
         cart = np.array(
             [[cx - hw, track_y - hh], [cx + hw, track_y - hh], [cx + hw, track_y + hh], [cx - hw, track_y + hh]]
         )
-        cv2.line(out, (0, int(track_y)), (self.width - 1, int(track_y)), 60, 1)
-        cv2.fillConvexPoly(out, np.round(cart * _ONE).astype(np.int32), 255, cv2.LINE_8, _SHIFT)
+        cv2.line(out, (0, int(track_y)), (self.width - 1, int(track_y)), self.track_value, 1)
+        cv2.fillConvexPoly(out, np.round(cart * _ONE).astype(np.int32), self.cart_value, cv2.LINE_8, _SHIFT)
         # Pole: a rotated rectangle from the axle (top of the cart), theta measured from vertical.
         length = 2 * POLE_HALF_LENGTH * s
         pw = self.pole_width_m * s / 2
@@ -69,8 +73,8 @@ class Camera:
                 [ax - nx * pw + ux * length, ay - ny * pw + uy * length],
             ]
         )
-        cv2.fillConvexPoly(out, np.round(pole * _ONE).astype(np.int32), 160, cv2.LINE_8, _SHIFT)
-        cv2.circle(out, (int(round(ax * _ONE)), int(round(ay * _ONE))), int(pw * _ONE), 100, -1, cv2.LINE_8, _SHIFT)
+        cv2.fillConvexPoly(out, np.round(pole * _ONE).astype(np.int32), self.pole_value, cv2.LINE_8, _SHIFT)
+        cv2.circle(out, (int(round(ax * _ONE)), int(round(ay * _ONE))), int(pw * _ONE), self.axle_value, -1, cv2.LINE_8, _SHIFT)
         return out
 
     def render_batch(self, states: np.ndarray) -> np.ndarray:

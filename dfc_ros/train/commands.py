@@ -105,6 +105,7 @@ def eval_cmd(
     episodes: Annotated[int, typer.Option(help="test episodes")] = 100,
     seed: Annotated[int, typer.Option(help="test seed (training seeds are < 1000)")] = 10_000,
     psnr: Annotated[bool, typer.Option(help="measure robot-side reconstruction PSNR")] = True,
+    loss: Annotated[float, typer.Option(help="channel erasure probability per message, 0..1")] = 0.0,
     json_path: Annotated[Optional[Path], typer.Option("--json", help="write the metrics here")] = None,
 ):
     """Greedy evaluation: episode length, bits, PSNR, state MSE, RMSDs, level histogram."""
@@ -115,7 +116,10 @@ def eval_cmd(
         raise typer.BadParameter("must be > 0", param_hint="--episodes")
     if static is not None and not 0 <= static <= 6:
         raise typer.BadParameter("must be in 0..6", param_hint="--static")
-    cfg = EvalConfig(episodes=episodes, seed=seed, psnr=psnr, robot=str(checkpoint.MODELS_DIR / f"robot_{robot}"))
+    if not 0.0 <= loss <= 1.0:
+        raise typer.BadParameter("must be in 0..1", param_hint="--loss")
+    cfg = EvalConfig(episodes=episodes, seed=seed, psnr=psnr, loss=loss,
+                     robot=str(checkpoint.MODELS_DIR / f"robot_{robot}"))
     if static is not None:
         cfg.static_bits = static
     else:

@@ -34,6 +34,9 @@ class VQVAEConfig:
     batch_size: int = 64  # frame pairs per step
     lr: float = 1e-3  # Adam learning rate (the paper's alpha_enc), cosine-decayed to 5 %
     commitment: float = 0.25  # commitment loss weight
+    fg_weight: float = 0.0  # extra loss weight on cart/pole pixels (0 = the paper's plain loss)
+    state_weight: float = 1.0  # weight of the auxiliary state regression from the quantized features (0 = paper)
+    dead_threshold: float = 0.05  # codewords whose EMA usage per step falls below this are reset
     ema_decay: float = 0.99  # codebook EMA decay
     dead_reset_every: int = 100  # steps between dead-codeword resets
     kmeans_samples: int = 20_000  # frame pairs whose latents fit the 1..5-bit codebooks
@@ -76,6 +79,42 @@ def evaluate(model: VQVAE, data: Transitions, batch: int = 256) -> dict:
     return metrics
 
 
+class StateHead(torch.nn.Module):
+    """Training aid only: regresses the standardised state from the 64 quantized feature numbers.
+
+    Reconstruction alone, at the few epochs this CPU affords (the paper: 100 epochs of 50k
+    pairs), leaves the pole angle out of the quantized code (bench/latent_probe.py: R^2 of theta
+    ~0.2 at 6 bits), and a robot cannot balance on x alone. The gradient of this head pushes
+    the angle and the velocities into the codewords; the head itself is not shipped.
+    """
+
+    def __init__(self, hidden: int = 128):
+        super().__init__()
+        self.net = torch.nn.Sequential(torch.nn.Linear(64, hidden), torch.nn.ReLU(), torch.nn.Linear(hidden, 4))
+
+    def forward(self, zq: torch.Tensor) -> torch.Tensor:
+        return self.net(zq.flatten(1))
+
+
+FOREGROUND_LEVEL = 0.3  # pixels above this are cart or pole (the track line is 60/255)
+
+
+def reconstruction_loss(logits: torch.Tensor, obs: torch.Tensor, fg_weight: float = 0.0) -> torch.Tensor:
+    """Binary cross-entropy on the [0, 1] pixels, cart and pole pixels weighted ``1 + fg_weight``.
+
+    Plain MSE on these mostly-black frames stalls at predicting the background, and even BCE
+    leaves the pole (~1 % of the pixels) out of the code: the decoder draws it upright whatever
+    the angle. Weighting the pixels that are foreground in the target *or* in the reconstruction
+    makes the angle worth encoding (weighting the target alone pays for painting every angle).
+    """
+    if fg_weight == 0.0:
+        return F.binary_cross_entropy_with_logits(logits, obs)
+    level = math.log(FOREGROUND_LEVEL / (1 - FOREGROUND_LEVEL))
+    fg = (obs > FOREGROUND_LEVEL) | (logits.detach() > level)
+    weight = 1.0 + fg_weight * fg.float()
+    return F.binary_cross_entropy_with_logits(logits, obs, weight=weight) / weight.mean()
+
+
 def train(cfg: VQVAEConfig, data: Transitions | None = None, test: Transitions | None = None) -> dict:
     checkpoint.set_threads(cfg.threads)
     torch.manual_seed(cfg.seed)
@@ -85,7 +124,11 @@ def train(cfg: VQVAEConfig, data: Transitions | None = None, test: Transitions |
     model = VQVAE()
     cb = model.codebook(MAX_BITS)
     cb.decay = cfg.ema_decay
-    opt = torch.optim.Adam(list(model.encoder.parameters()) + list(model.decoder.parameters()), lr=cfg.lr)
+    state_head = StateHead()
+    state_mean = torch.as_tensor(data.state.mean(0), dtype=torch.float32)
+    state_std = torch.as_tensor(data.state.std(0), dtype=torch.float32)
+    params = [*model.encoder.parameters(), *model.decoder.parameters(), *state_head.parameters()]
+    opt = torch.optim.Adam(params, lr=cfg.lr)
     sched = torch.optim.lr_scheduler.LambdaLR(
         opt, lambda s: 0.05 + 0.95 * 0.5 * (1 + math.cos(math.pi * min(s, cfg.steps) / cfg.steps))
     )
@@ -93,7 +136,8 @@ def train(cfg: VQVAEConfig, data: Transitions | None = None, test: Transitions |
     bar = tqdm(range(cfg.steps), desc="vqvae 6-bit", mininterval=5)
     log = []
     for step in bar:
-        obs = observations(data, rng.integers(0, len(data), cfg.batch_size))
+        batch = rng.integers(0, len(data), cfg.batch_size)
+        obs = observations(data, batch)
         if step == cfg.warmup_steps:
             # Codewords start on the k-means centres of the warmed-up latents: a VQ trained from
             # scratch on these sparse frames collapses onto two codewords.
@@ -102,12 +146,15 @@ def train(cfg: VQVAEConfig, data: Transitions | None = None, test: Transitions |
             model.train()
         if step < cfg.warmup_steps:
             z = model.encode(obs)
-            logits, commit, idx = model.decoder(z), torch.zeros(()), cb.indices(z.detach())
+            zq_st, commit, idx = z, torch.zeros(()), cb.indices(z.detach())
         else:
-            logits, commit, idx, z = model.forward_train(obs, MAX_BITS, cfg.commitment)
-        # Binary cross-entropy on the [0, 1] pixels: plain MSE on these mostly-black frames
-        # stalls at predicting the background; PSNR (from the MSE) is what is reported.
-        loss = F.binary_cross_entropy_with_logits(logits, obs) + commit
+            zq_st, commit, idx, z = model.forward_train(obs, MAX_BITS, cfg.commitment)
+        logits = model.decoder(zq_st)
+        loss = reconstruction_loss(logits, obs, cfg.fg_weight) + commit
+        if cfg.state_weight > 0:
+            target = (torch.as_tensor(data.state[batch], dtype=torch.float32) - state_mean) / state_std
+            state_loss = F.mse_loss(state_head(zq_st), target)
+            loss = loss + cfg.state_weight * state_loss
         opt.zero_grad(set_to_none=True)
         loss.backward()
         opt.step()
@@ -115,13 +162,15 @@ def train(cfg: VQVAEConfig, data: Transitions | None = None, test: Transitions |
         if step >= cfg.warmup_steps:
             cb.ema_update(z.detach(), idx)
             if (step + 1) % cfg.dead_reset_every == 0:
-                cb.reset_dead(z.detach())
+                cb.reset_dead(z.detach(), cfg.dead_threshold)
         if step % 50 == 0:
             with torch.no_grad():
                 recon_loss = F.mse_loss(torch.sigmoid(logits), obs)
             p = float(-10 * torch.log10(recon_loss))
-            log.append({"step": step, "loss": float(loss.detach()), "psnr_db": p, "perplexity": perplexity(idx, cb.size)})
-            bar.set_postfix(psnr=f"{p:.2f}", perp=f"{log[-1]['perplexity']:.1f}")
+            sl = float(state_loss.detach()) if cfg.state_weight > 0 else None
+            log.append({"step": step, "loss": float(loss.detach()), "psnr_db": p, "perplexity": perplexity(idx, cb.size),
+                        "state_loss": sl})
+            bar.set_postfix(psnr=f"{p:.2f}", perp=f"{log[-1]['perplexity']:.1f}", state=f"{sl or 0:.3f}")
     joint_s = time.perf_counter() - t0
     model.eval()
     z = latents(model, data, cfg.kmeans_samples).reshape(-1, 8)
