@@ -44,7 +44,7 @@ class NodeProc:
     """One node process (``python -m dfc_ros.nodes.<node>_node``) with its log and stats files."""
 
     def __init__(self, node: str, domain: int, workdir: Path, tag: str | None = None,
-                 **params: Any) -> None:
+                 netns: str | None = None, env: dict[str, str] | None = None, **params: Any) -> None:
         from dfc_ros.nodes.common import child_env
         from dfc_ros.nodes.launch import node_command
 
@@ -55,8 +55,10 @@ class NodeProc:
         self.stats_path.unlink(missing_ok=True)
         params = {"domain_id": domain, "stats_json": self.stats_path, **params}
         self.cmd = node_command(node, params, sys.executable)
+        if netns is not None:  # a "host" of the test's own (tests/netns.py)
+            self.cmd = ["ip", "netns", "exec", netns, *self.cmd]
         with open(self.log, "wb") as log:
-            self.proc = subprocess.Popen(self.cmd, cwd=REPO_ROOT, env=child_env(domain),
+            self.proc = subprocess.Popen(self.cmd, cwd=REPO_ROOT, env={**child_env(domain), **(env or {})},
                                          stdout=log, stderr=subprocess.STDOUT,
                                          stdin=subprocess.DEVNULL, start_new_session=True)
 

@@ -1,0 +1,80 @@
+"""Two hosts on one machine: network namespaces the test creates, joined by a veth link with
+random packet drops both ways and a delaying relay; the observer on one side, sim + robot +
+relay + recorder on the other. DDS discovery stays inside the two namespaces (see
+``dfc_ros/net/two_hosts.py``). The run must complete with every count intact, and the
+captured wire bytes per topic must match the system's own accounting."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+from conftest import next_domain_id
+from node_procs import make_tiny_models
+from rosbags.highlevel import AnyReader
+
+from dfc_ros.net import capture, two_hosts
+from dfc_ros.nodes.qos import TOPIC_ACTION, TOPIC_FEATURES, TOPIC_FEATURES_RX, TOPIC_SIM_STATE
+
+WHY_NOT = two_hosts.missing_tools()
+
+
+def test_rtps_parsing_of_a_synthetic_frame():
+    """A hand-built Ethernet/IPv4/UDP/RTPS frame with one DATA submessage parses to its parts."""
+    import struct
+
+    prefix = bytes(range(12))
+    writer = bytes.fromhex("00000703")
+    payload = b"\x00\x01\x00\x00" + b"abcd"
+    body = struct.pack("<HH", 0, 16) + b"\x00" * 4 + writer + struct.pack("<iI", 0, 7) + payload
+    rtps = b"RTPS\x02\x03\x01\x0f" + prefix + bytes([capture.DATA, 0x05]) + struct.pack("<H", len(body)) + body
+    udp = struct.pack("!HHHH", 7411, 7413, 8 + len(rtps), 0) + rtps
+    ip = bytes([0x45, 0]) + struct.pack("!H", 20 + len(udp)) + b"\x00" * 5 + bytes([17]) + b"\x00" * 10
+    frame = b"\x00" * 12 + b"\x08\x00" + ip + udp
+    assert capture.udp_payload(frame) == rtps
+    (got_prefix, sid, flags, got_body), = list(capture.submessages(rtps))
+    assert got_prefix == prefix and sid == capture.DATA and got_body == body
+    assert capture.data_fields(sid, flags, got_body) == (writer, 7, payload)
+    acct = capture.WireAccounting()
+    acct.feed(frame, outgoing=True)
+    (name, counts), = acct.report()["by_topic"].items()
+    assert name == f"writer {(prefix + writer).hex()}" and counts["out"]["unique_payload_bytes"] == 8
+
+
+def _bag_counts(bag: Path) -> dict[str, int]:
+    with AnyReader([bag]) as reader:
+        counts = {c.topic: 0 for c in reader.connections}
+        for conn, _t, _raw in reader.messages():
+            counts[conn.topic] += 1
+    return counts
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(WHY_NOT is not None, reason=f"two-host test: {WHY_NOT}")
+def test_two_hosts_lossy_link(tmp_path: Path):
+    models = make_tiny_models(tmp_path / "models")
+    with two_hosts.two_hosts() as hosts:
+        r = two_hosts.run(hosts, tmp_path / "work", episodes=2, seed=4, static_bits=3, drop_percent=8.0,
+                          delay_ms=3.0, jitter_ms=2.0, domain_id=next_domain_id(), models=models)
+    assert all(c == 0 for c in r["exit_codes"].values()), r["exit_codes"]
+    assert sum(r["dropped_packets"].values()) > 0  # the link really lost packets
+    nodes = r["nodes"]
+    steps = nodes["sim"]["steps"]
+    assert nodes["sim"]["episodes"] == 2 and steps > 0
+    # Reliable QoS repaired every loss: each step's message made it across and through the relay.
+    sent = nodes["observer"]["sent"][TOPIC_FEATURES]
+    assert sent["messages"] == steps == nodes["channel"]["passed"]
+    assert nodes["robot"]["received"][TOPIC_FEATURES_RX]["messages"] == steps
+    assert nodes["robot"]["rejected_messages"] == 0
+    assert nodes["channel"]["held_ms"]["p50"] >= 3.0
+    counts = _bag_counts(tmp_path / "work" / "run.mcap")
+    assert counts[TOPIC_FEATURES] == counts[TOPIC_FEATURES_RX] == steps
+    assert counts[TOPIC_ACTION] == nodes["robot"]["actions"]
+    assert counts[TOPIC_SIM_STATE] == nodes["sim"]["sent"][TOPIC_SIM_STATE]["messages"]
+    # The wire: every features sample crossed the observer's link, with exactly the CDR bytes
+    # the observer counted; framing and reliability traffic come on top.
+    wire = r["wire"]["by_topic"]["rt/dfc/features"]["out"]
+    assert wire["unique_samples"] == steps
+    assert wire["unique_payload_bytes"] == sent["bytes"]
+    assert wire["frame_bytes"] > sent["bytes"]
+    assert r["wire"]["by_topic"]["rt/dfc/sim_state"]["in"]["unique_samples"] == nodes["sim"]["sent"][TOPIC_SIM_STATE]["messages"]
