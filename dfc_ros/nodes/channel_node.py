@@ -32,7 +32,14 @@ from typing import Any
 
 import numpy as np
 
-from dfc_ros.nodes.launch import ACK_TIMEOUT_S, declare_node_parameters, percentiles, run_node_main, wire_size
+from dfc_ros.nodes.launch import (
+    ACK_TIMEOUT_S,
+    SampleWindow,
+    declare_node_parameters,
+    percentiles,
+    run_node_main,
+    wire_size,
+)
 from dfc_ros.nodes.qos import TOPIC_FEATURES, TOPIC_FEATURES_RX, qos_profile
 
 NODE_NAME = "dfc_channel"
@@ -108,7 +115,7 @@ def _make_node_class() -> type:
             self.received = TrafficCounter(feature_topics=(self.input_topic,))
             self.sent = TrafficCounter(feature_topics=(self.output_topic,))
             self.unparsed = 0
-            self.held_s: list[float] = []  # receipt -> republish, measured
+            self.held_s = SampleWindow()  # receipt -> republish, measured
             self._queue: list[tuple[float, int, bytes, float]] = []  # (due, seq, cdr, received_at)
             self._seq = 0
             self._qos = qos_profile()
@@ -193,7 +200,7 @@ def _make_node_class() -> type:
                 "passed": self.core.passed,
                 "unparsed": self.unparsed,
                 "still_queued": len(self._queue),
-                "held_ms": percentiles([1e3 * v for v in self.held_s]),
+                "held_ms": percentiles(1e3 * self.held_s.values()),
                 "matched_after_s": self.matched_after_s,
                 "exit_reason": self.exit_reason,
                 "sent": self.sent.as_dict(),

@@ -128,6 +128,32 @@ def percentiles(samples: Sequence[float], qs: Sequence[float] = (50, 99)) -> dic
     return out
 
 
+class SampleWindow:
+    """The last ``capacity`` timing samples in a preallocated ring buffer.
+
+    A node that runs for days must not grow: plain lists of per-step timings did (32 bytes a
+    sample, per list). Percentiles in the stats are then over the most recent samples;
+    ``count`` is the number ever added.
+    """
+
+    def __init__(self, capacity: int = 100_000) -> None:
+        import numpy as np
+
+        self._buf = np.zeros(capacity, dtype=np.float64)
+        self.count = 0
+
+    def append(self, value: float) -> None:
+        self._buf[self.count % len(self._buf)] = value
+        self.count += 1
+
+    def values(self) -> Any:
+        """The retained samples (unordered once the buffer has wrapped)."""
+        return self._buf[: min(self.count, len(self._buf))]
+
+    def __len__(self) -> int:
+        return min(self.count, len(self._buf))
+
+
 def run_node_main(prog: str, doc: str | None, parameters: dict[str, tuple[Any, str]],
                   argv: Sequence[str] | None, make_node: Callable[[list[Any], Any], Any]) -> int:
     """The ``main`` of a node process.

@@ -45,7 +45,14 @@ import torch.nn.functional as F
 from dfc_ros.agents.observer import Observer, ObserverRuntime, StaticObserver
 from dfc_ros.codec import wire
 from dfc_ros.codec.vqvae import MAX_BITS, VQVAE, Encoder
-from dfc_ros.nodes.launch import ACK_TIMEOUT_S, declare_node_parameters, percentiles, run_node_main, wire_size
+from dfc_ros.nodes.launch import (
+    ACK_TIMEOUT_S,
+    SampleWindow,
+    declare_node_parameters,
+    percentiles,
+    run_node_main,
+    wire_size,
+)
 from dfc_ros.nodes.qos import TOPIC_ACTION, TOPIC_FEATURES, TOPIC_SIM_STATE, qos_profile
 from dfc_ros.sim.render import DEFAULT_CAMERA, Camera
 
@@ -210,8 +217,8 @@ def _make_node_class() -> type:
 
             self.traffic = TrafficCounter()
             self.received = TrafficCounter()
-            self.core_s: list[float] = []  # render + encode + policy + quantize + pack
-            self.callback_s: list[float] = []  # the whole callback (deserialize .. publish)
+            self.core_s = SampleWindow()  # render + encode + policy + quantize + pack
+            self.callback_s = SampleWindow()  # the whole callback (deserialize .. publish)
             self.decisions = 0
             self.sum_bits = 0
             self.final_states = 0
@@ -300,8 +307,8 @@ def _make_node_class() -> type:
                 "final_states": self.final_states,
                 "feedback_from_action_topic": self.core.feedback_from_topic,
                 "feedback_from_sim_state": self.core.feedback_from_state,
-                "compute_ms": percentiles([1e3 * v for v in self.core_s]),
-                "callback_ms": percentiles([1e3 * v for v in self.callback_s]),
+                "compute_ms": percentiles(1e3 * self.core_s.values()),
+                "callback_ms": percentiles(1e3 * self.callback_s.values()),
                 "matched_after_s": self.matched_after_s,
                 "exit_reason": self.exit_reason,
                 "sent": self.traffic.as_dict(),

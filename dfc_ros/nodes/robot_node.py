@@ -54,7 +54,14 @@ import torch
 from dfc_ros.agents.robot import FEATURE_DIM, Robot, RobotRuntime
 from dfc_ros.codec import wire
 from dfc_ros.codec.vqvae import MAX_BITS, VQVAE
-from dfc_ros.nodes.launch import ACK_TIMEOUT_S, declare_node_parameters, percentiles, run_node_main, wire_size
+from dfc_ros.nodes.launch import (
+    ACK_TIMEOUT_S,
+    SampleWindow,
+    declare_node_parameters,
+    percentiles,
+    run_node_main,
+    wire_size,
+)
 from dfc_ros.nodes.qos import TOPIC_ACTION, TOPIC_FEATURES, qos_profile
 from dfc_ros.sim.cartpole import MAX_STEPS, TAU
 
@@ -239,8 +246,8 @@ def _make_node_class() -> type:
             self.rejected: Counter[str] = Counter()
             self.late = 0
             self.silence_actions = 0
-            self.core_s: list[float] = []  # unpack + lookup + act
-            self.callback_s: list[float] = []  # the whole callback (deserialize .. publish)
+            self.core_s = SampleWindow()  # unpack + lookup + act
+            self.callback_s = SampleWindow()  # the whole callback (deserialize .. publish)
             self._msg = Action()
             self._serialize = serialize_message
             self._deserialize = deserialize_message
@@ -369,8 +376,8 @@ def _make_node_class() -> type:
                 "late_messages": self.late,
                 "silence_actions": self.silence_actions,
                 "bridged_steps": self.core.bridged_steps,
-                "compute_ms": percentiles([1e3 * v for v in self.core_s]),
-                "callback_ms": percentiles([1e3 * v for v in self.callback_s]),
+                "compute_ms": percentiles(1e3 * self.core_s.values()),
+                "callback_ms": percentiles(1e3 * self.callback_s.values()),
                 "matched_after_s": self.matched_after_s,
                 "exit_reason": self.exit_reason,
                 "sent": self.traffic.as_dict(),

@@ -49,7 +49,14 @@ from typing import Any
 
 import numpy as np
 
-from dfc_ros.nodes.launch import ACK_TIMEOUT_S, declare_node_parameters, percentiles, run_node_main, wire_size
+from dfc_ros.nodes.launch import (
+    ACK_TIMEOUT_S,
+    SampleWindow,
+    declare_node_parameters,
+    percentiles,
+    run_node_main,
+    wire_size,
+)
 from dfc_ros.nodes.qos import TOPIC_ACTION, TOPIC_SIM_STATE, qos_profile
 from dfc_ros.sim import cartpole
 
@@ -112,7 +119,7 @@ def _make_node_class() -> type:
             self.deadline_misses = 0
             self.late_actions = 0
             self.ignored_actions = 0
-            self.latencies_s: list[float] = []
+            self.latencies_s = SampleWindow()
             self.publish_t = 0.0  # perf_counter when the current state was published
             self.t_start: float | None = None
             self.t_end: float | None = None
@@ -291,7 +298,7 @@ def _make_node_class() -> type:
         def stats(self) -> dict[str, Any]:
             end = self.t_end or time.perf_counter()
             wall = end - self.t_start if self.t_start is not None else 0.0
-            lat_ms = [1e3 * v for v in self.latencies_s]
+            lat_ms = 1e3 * self.latencies_s.values()
             return {
                 "node": NODE_NAME,
                 "mode": self.mode,

@@ -1,0 +1,72 @@
+"""Resident memory of a run's node processes, sampled from /proc (Linux), for soak runs.
+
+The node processes of one run are found by module name and ``--domain-id`` (every run has its
+own domain), so no process bookkeeping is needed from the orchestrator.
+"""
+
+from __future__ import annotations
+
+import os
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+
+from dfc_ros.nodes.launch import NODES
+
+
+def node_pids(domain: int) -> dict[str, int]:
+    """PIDs of this run's node processes (found by module name and ``--domain-id``)."""
+    out = {}
+    for entry in os.listdir("/proc"):
+        if not entry.isdigit():
+            continue
+        try:
+            args = Path(f"/proc/{entry}/cmdline").read_bytes().split(b"\0")
+        except OSError:
+            continue
+        args = [a.decode(errors="replace") for a in args]
+        if "--domain-id" not in args or args[args.index("--domain-id") + 1] != str(domain):
+            continue
+        for name in NODES:
+            if f"dfc_ros.nodes.{name}_node" in args:
+                out[name] = int(entry)
+    return out
+
+
+def rss_mb(pid: int) -> float | None:
+    try:
+        for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+            if line.startswith("VmRSS:"):
+                return int(line.split()[1]) / 1024
+    except OSError:
+        return None
+    return None
+
+
+class RssSampler(threading.Thread):
+    def __init__(self, domain: int, period_s: float = 1.0):
+        super().__init__(daemon=True)
+        self.domain, self.period_s = domain, period_s
+        self.samples: dict[str, list[tuple[float, float]]] = {}
+        self.stop = threading.Event()
+        self.t0 = time.monotonic()
+
+    def run(self) -> None:
+        while not self.stop.wait(self.period_s):
+            for name, pid in node_pids(self.domain).items():
+                mb = rss_mb(pid)
+                if mb is not None:
+                    self.samples.setdefault(name, []).append((time.monotonic() - self.t0, mb))
+
+
+def growth(samples: list[tuple[float, float]], wall_s: float, steps: int) -> dict[str, float]:
+    t = np.array([s[0] for s in samples])
+    mb = np.array([s[1] for s in samples])
+    half = t >= 0.5 * t.max()  # the first half holds model loading and DDS discovery
+    slope = float(np.polyfit(t[half], mb[half], 1)[0]) if half.sum() >= 3 else 0.0  # MB/s
+    steps_per_s = steps / wall_s if wall_s > 0 else 0.0
+    return {"rss_mid_mb": float(mb[half][0]) if half.any() else 0.0, "rss_end_mb": float(mb[-1]),
+            "rss_peak_mb": float(mb.max()), "mb_per_1000_steps": 1000 * slope / steps_per_s if steps_per_s else 0.0,
+            "samples": len(mb)}

@@ -1,0 +1,44 @@
+"""A CI-sized soak: a few hundred lockstep episodes of the four-process system (tiny models):
+every node's memory flat over the second half (RSS sampled from /proc), nothing lost in the bag,
+no rejected messages. The long soak with the shipped models is ``bench/soak.py``."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+from conftest import next_domain_id
+from node_procs import make_tiny_models
+
+from dfc_ros.nodes.launch import SampleWindow, run_system
+from dfc_ros.nodes.monitor import RssSampler, growth
+
+
+def test_sample_window_is_bounded():
+    w = SampleWindow(capacity=4)
+    for v in range(10):
+        w.append(float(v))
+    assert w.count == 10 and len(w) == 4 and sorted(w.values()) == [6.0, 7.0, 8.0, 9.0]
+
+
+@pytest.mark.slow
+def test_soak_memory_flat_and_counts_equal(tmp_path: Path):
+    models = make_tiny_models(tmp_path / "models")
+    domain = next_domain_id()
+    sampler = RssSampler(domain, period_s=0.5)
+    sampler.start()
+    try:
+        s = run_system(episodes=300, mode="lockstep", static_bits=3, bag=tmp_path / "soak.mcap", seed=1,
+                       domain_id=domain, vqvae_path=models["vqvae"], robot_path=models["robot"],
+                       workdir=tmp_path / "work", timeout_s=400, print_summary=False)
+    finally:
+        sampler.stop.set()
+        sampler.join()
+    assert s["episodes"] == 300 and s["rejected_messages"] == 0
+    for topic, sent in s["topics"].items():
+        assert s["recorded"][topic]["messages"] == sent["messages"], topic
+    assert set(sampler.samples) == {"recorder", "robot", "observer", "sim"}
+    for node, samples in sampler.samples.items():
+        g = growth(samples, s["wall_s"], s["steps"])
+        # A leak of one message object per step (~1 KB) would be ~1 MB per 1000 steps.
+        assert g["mb_per_1000_steps"] < 0.5, (node, g)
