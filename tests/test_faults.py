@@ -1,7 +1,7 @@
 """Faults in the running system, as real node processes over real DDS (loopback, own domain,
 tiny random models): kill -9 of the recorder (bag readable, `dfc bag recover`), kill -9 and
 restart of the robot mid-episode (the sim waits, interrupts the episode, the new robot takes
-over), nodes that cannot match their peers (exit 3, no hang), start order independence."""
+over), kill -9 and restart of the sim (a new run the robot recognises), nodes that cannot match their peers (exit 3, no hang), start order independence."""
 
 from __future__ import annotations
 
@@ -225,6 +225,55 @@ def test_robot_kill9_and_restart_resumes(tmp_path: Path, ros_domain: int,
 
 
 # -- peers that never come -------------------------------------------------------------------
+
+@pytest.mark.slow
+def test_sim_kill9_and_restart_starts_a_new_run(tmp_path: Path, ros_domain: int,
+                                                models: dict[str, Path]) -> None:
+    """The restarted sim numbers its episodes from 0 again: the robot recognises the new run
+    (step 0 after a silent gap) instead of rejecting it as stale, the observer resets, and
+    every state of the new run gets its action."""
+    from dfc_msgs.msg import Action, SimState
+
+    args = _node_args(models, record=False)
+    args["robot"]["action_subscribers"] = 3  # sim, observer, peer
+    args["sim"]["state_subscribers"] = 2  # observer, peer
+    peer = Peer(ros_domain)
+    states: list[tuple[int, int, int, bool]] = []  # (sim generation, episode, step, final)
+    actions: list[tuple[int, int]] = []
+    generation = [1]
+    peer.node.create_subscription(
+        SimState, TOPIC_SIM_STATE,
+        lambda m: states.append((generation[0], m.episode, m.step, m.terminated or m.truncated)), qos_profile())
+    peer.node.create_subscription(Action, TOPIC_ACTION, lambda m: actions.append((m.episode, m.step)),
+                                  qos_profile())
+    procs: list[NodeProc] = []
+    try:
+        robot = NodeProc("robot", ros_domain, tmp_path, **args["robot"])
+        observer = NodeProc("observer", ros_domain, tmp_path, **args["observer"])
+        sim1 = NodeProc("sim", ros_domain, tmp_path, tag="sim1", episodes=1000, **args["sim"])
+        procs += [robot, observer, sim1]
+        wait_until(lambda: any(e >= 2 and st >= 2 for _g, e, st, _f in states), UP_S, "episode 2 under way",
+                   procs, peer.spin)
+        sim1.kill9()
+        peer.spin_for(0.5)
+        n_before = len(actions)
+        generation[0] = 2
+        sim2 = NodeProc("sim", ros_domain, tmp_path, tag="sim2", episodes=3, **args["sim"])
+        procs.append(sim2)
+        assert sim2.wait(120) == 0, sim2.text()[-3000:]
+        peer.spin_for(0.5)
+        codes = stop_together([observer, robot])
+        assert codes == {"observer": 0, "robot": 0}, codes
+    finally:
+        stop_all(procs)
+        peer.close()
+    s2, rs = sim2.stats(), robot.stats()
+    assert s2["episodes"] == 3 and s2["interrupted_episodes"] == 0
+    assert rs["sim_restarts"] == 1 and rs["rejected_messages"] == 0, rs
+    new_run = [(e, st) for g, e, st, final in states if g == 2 and not final]
+    assert {e for e, _st in new_run} == {0, 1, 2}
+    assert set(new_run) <= set(actions[n_before:])  # every state of the new run was answered
+
 
 def test_unmatched_nodes_exit_with_a_clear_message(tmp_path: Path, ros_domain: int,
                                                    models: dict[str, Path]) -> None:

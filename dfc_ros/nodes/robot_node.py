@@ -132,7 +132,10 @@ class RobotCore:
     work per step (codebooks are copied once; bit widths are preallocated tensors)."""
 
     def __init__(self, vqvae: VQVAE, robot: Robot, greedy: bool = True, seed: int = 0,
-                 max_steps: int = MAX_STEPS):
+                 max_steps: int = MAX_STEPS, restart_gap_s: float = 2.0):
+        self.restart_gap_s = restart_gap_s
+        self.last_valid_t: float | None = None  # time.monotonic() of the last accepted message
+        self.restarts = 0  # sim restarts recognised (see reason())
         self.runtime = RobotRuntime(robot.eval(), 1, greedy=greedy, seed=seed)
         # (2**v, D) codeword tables, index 0 unused (no transmission).
         self.tables: list[torch.Tensor | None] = [None] + [
@@ -145,6 +148,19 @@ class RobotCore:
         self.last_step = -1
         self.bridged_steps = 0  # "no transmission" steps inserted for gaps
         self.episodes_seen = 0
+
+    def check_restart(self, episode: int, step: int, now: float) -> bool:
+        """A restarted sim numbers its episodes from 0 again. A message that would be stale or
+        out of order is taken as the start of a new run (memory reset, counted in
+        ``restarts``) when it is step 0 and nothing was accepted for ``restart_gap_s``."""
+        if (self.episode is None or step != 0 or self.last_valid_t is None
+                or now - self.last_valid_t < self.restart_gap_s
+                or (episode, step) > (self.episode, self.last_step)):
+            return False
+        self.restarts += 1
+        self.episode = None  # the next receive() begins the new run's episode
+        self.last_step = -1
+        return True
 
     def reason(self, episode: int, step: int, bits: int, payload_len: int) -> tuple[str, str] | None:
         """``(kind, message)`` if the message must be rejected, else None."""
@@ -319,6 +335,9 @@ def _make_node_class() -> type:
             episode, step = int(msg.episode), int(msg.step)
             payload = bytes(msg.payload)
             core = self.core
+            now = time.monotonic()
+            if 0 <= bits <= MAX_BITS and len(payload) == bits:
+                core.check_restart(episode, step, now)
             if (self.mode == "realtime" and core.episode == episode and step <= core.last_step
                     and 0 <= bits <= MAX_BITS):
                 self.late += 1
@@ -327,6 +346,7 @@ def _make_node_class() -> type:
             if why is not None:
                 self._reject(*why)
                 return
+            core.last_valid_t = now
             t1 = time.perf_counter()
             r = core.receive(episode, step, bits, payload)
             self.core_s.append(time.perf_counter() - t1)
@@ -376,6 +396,7 @@ def _make_node_class() -> type:
                 "late_messages": self.late,
                 "silence_actions": self.silence_actions,
                 "bridged_steps": self.core.bridged_steps,
+                "sim_restarts": self.core.restarts,
                 "compute_ms": percentiles(1e3 * self.core_s.values()),
                 "callback_ms": percentiles(1e3 * self.callback_s.values()),
                 "matched_after_s": self.matched_after_s,
