@@ -16,6 +16,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 import torch
@@ -24,7 +25,10 @@ from torch import nn
 
 from dfc_ros import checkpoint
 from dfc_ros.agents.recurrent import LSTMState, RecurrentActorCritic
-from dfc_ros.agents.robot import AOI_SCALE, FEATURE_DIM, N_LEVELS
+from dfc_ros.agents.robot import AOI_SCALE, FEATURE_DIM, N_LEVELS, Receiver, Robot, RobotRuntime
+
+if TYPE_CHECKING:  # pragma: no cover - typing only
+    from dfc_ros.envs.remote_pomdp import FeatureLink
 
 INPUT_DIM = FEATURE_DIM + 3 + N_LEVELS + 1
 LEVEL_NAMES = ("A", "B", "C")
@@ -136,6 +140,54 @@ class StaticObserver:
 
     def choose(self, z: torch.Tensor) -> np.ndarray:
         return np.full(len(z), self.bits, dtype=np.int64)
+
+    def robot_acted(self, action: np.ndarray) -> None:
+        pass
+
+
+class VoIObserver:
+    """Baseline without learning: message length follows the value of information.
+
+    The paper remarks that the learnt policies send long messages when the information changes
+    what the robot does. This observer does exactly that by construction: it runs a replica of
+    the robot (the observer knows the robot's policy and what it has sent it) and, each step,
+    predicts the robot's P(right) after each possible message (0 = none .. 6 bits). It sends the
+    cheapest level whose predicted P(right) is within ``threshold`` of the 6-bit one, so nothing
+    is sent when silence leaves the robot's action distribution (nearly) unchanged. One knob:
+    ``threshold`` in [0, 1]. On a lossy channel the replica can drift from the real robot (no
+    acknowledgements), as any open-loop estimate would.
+    """
+
+    def __init__(self, robot: Robot, link: FeatureLink, n: int, threshold: float):
+        if not 0.0 <= threshold <= 1.0:
+            raise ValueError(f"VoI threshold must be in [0, 1], got {threshold}")
+        self.replica = RobotRuntime(robot, n, greedy=True)
+        self.link = link
+        self.n = n
+        self.threshold = threshold
+
+    def reset(self, mask: torch.Tensor | None = None) -> None:
+        self.replica.reset(mask)
+
+    @torch.no_grad()
+    def choose(self, z: torch.Tensor) -> np.ndarray:
+        n, rep = len(z), self.replica
+        levels = torch.arange(N_LEVELS).repeat_interleave(n)  # (7n,): level-major
+        _, zq = self.link.quantize(z.repeat(N_LEVELS, 1, 1), levels)
+        what_if = Receiver(N_LEVELS * n)
+        what_if.held = rep.receiver.held.repeat(N_LEVELS, 1)
+        what_if.aoi = rep.receiver.aoi.repeat(N_LEVELS)
+        what_if.receive(zq, levels)
+        state = (rep.state[0].repeat(1, N_LEVELS, 1), rep.state[1].repeat(1, N_LEVELS, 1))
+        logits, _, new_state = rep.robot.net.step(what_if.features(rep.robot.spec.with_level), state)
+        p_right = torch.softmax(logits, -1)[:, 1].view(N_LEVELS, n)
+        close = (p_right - p_right[-1]).abs() <= self.threshold  # (7, n); level 6 always qualifies
+        bits = close.float().argmax(0)  # the first (cheapest) qualifying level
+        rows = bits * n + torch.arange(n)
+        rep.receiver.held, rep.receiver.aoi = what_if.held[rows], what_if.aoi[rows]
+        rep.receiver.bits = bits.clone()
+        rep.state = (new_state[0][:, rows], new_state[1][:, rows])
+        return bits.numpy()
 
     def robot_acted(self, action: np.ndarray) -> None:
         pass

@@ -1,6 +1,6 @@
 """Control over a lossy channel: mean episode length and bits vs erasure probability.
 
-Every scheme (static codebooks and the shipped dynamic observers) is evaluated with the same
+Every scheme (static codebooks, the value-of-information baseline and the shipped dynamic observers) is evaluated with the same
 robot, episodes and seeds at each loss probability (``envs/system.py``: i.i.d. erasures the
 observer is not told about; the robot treats an erasure as "no transmission"). Writes
 ``channel_sweep.json`` (with the eval config of every point) and ``channel_loss.png``.
@@ -19,12 +19,14 @@ from dfc_ros.eval.evaluate import EvalConfig, evaluate
 
 LOSSES = (0.0, 0.05, 0.1, 0.3)
 STATIC_BITS = (2, 4, 6)
+VOI_THRESHOLD = 0.1
 
 
 def schemes(models_dir: Path = checkpoint.MODELS_DIR, robot: str = "robust",
             static_bits: Sequence[int] = STATIC_BITS) -> list[dict[str, Any]]:
-    """The static codebooks plus every shipped Level C observer for ``robot``."""
+    """The static codebooks, the VoI baseline and every shipped Level C observer for ``robot``."""
     out: list[dict[str, Any]] = [{"scheme": f"static-{b}", "static_bits": b} for b in static_bits]
+    out.append({"scheme": f"voi threshold={VOI_THRESHOLD:g}", "voi_threshold": VOI_THRESHOLD})
     for path in sorted(models_dir.glob(f"observer_C_beta*_{robot}.safetensors")):
         beta = float(checkpoint.load_meta(path).get("config", {}).get("beta"))
         out.append({"scheme": f"dynamic-C beta={beta:g}", "observer": str(path.parent / path.name.removesuffix(".safetensors")),
@@ -42,7 +44,7 @@ def sweep(losses: Sequence[float] = LOSSES, episodes: int = 50, seed: int = 20_0
         for loss in losses:
             cfg = EvalConfig(episodes=episodes, seed=seed, robot=str(robot_p), vqvae=str(vq_p), estimator="",
                              psnr=False, loss=loss, observer=sch.get("observer", ""),
-                             static_bits=sch.get("static_bits", -1))
+                             static_bits=sch.get("static_bits", -1), voi_threshold=sch.get("voi_threshold", -1.0))
             r = evaluate(cfg)
             rows.append({**sch, "loss": loss, **{k: r[k] for k in (
                 "mean_episode_length", "sem_episode_length", "avg_bits_per_feature", "delivered_fraction",

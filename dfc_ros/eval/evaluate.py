@@ -23,7 +23,7 @@ import torch
 
 from dfc_ros import checkpoint
 from dfc_ros.agents.estimator import Estimator
-from dfc_ros.agents.observer import Observer, ObserverRuntime, StaticObserver
+from dfc_ros.agents.observer import Observer, ObserverRuntime, StaticObserver, VoIObserver
 from dfc_ros.agents.robot import Robot
 from dfc_ros.codec.vqvae import MAX_BITS, VQVAE
 from dfc_ros.envs.system import RemoteSystem
@@ -35,6 +35,7 @@ class EvalConfig:
     seed: int = 10_000  # episode seed (training uses seeds < 1000)
     observer: str = ""  # observer checkpoint; empty with static_bits >= 0 for a static codebook
     static_bits: int = -1  # fixed codebook 0..6 (a static baseline) instead of an observer
+    voi_threshold: float = -1.0  # >= 0: the value-of-information baseline (agents/observer.py: VoIObserver)
     robot: str = str(checkpoint.MODELS_DIR / "robot_robust")  # robot checkpoint
     vqvae: str = str(checkpoint.MODELS_DIR / "vqvae")  # VQ-VAE checkpoint
     estimator: str = str(checkpoint.MODELS_DIR / "estimator")  # Level B estimator ("" = skip MSE)
@@ -52,7 +53,9 @@ def evaluate(cfg: EvalConfig) -> dict:
     est = Estimator.load(Path(cfg.estimator)) if cfg.estimator and checkpoint.exists(cfg.estimator) else None
     n = cfg.episodes
     system = RemoteSystem(n, cfg.seed, vq, robot, est, reconstruct=cfg.psnr, loss=cfg.loss)
-    if cfg.static_bits >= 0:
+    if cfg.voi_threshold >= 0:
+        chooser = VoIObserver(robot, system.link, n, cfg.voi_threshold)
+    elif cfg.static_bits >= 0:
         chooser = StaticObserver(cfg.static_bits, n)
     else:
         chooser = ObserverRuntime(Observer.load(Path(cfg.observer)), n, greedy=True)

@@ -320,7 +320,8 @@ def table_rows(series: Mapping[str, Sequence[Mapping]]) -> list[dict]:
     for lbl, rows in series.items():
         for r in rows:
             out.append({"series": lbl, "scheme": r["scheme"], "level": r.get("level"), "beta": r.get("beta"),
-                        "bits": r.get("bits"), "robot": r.get("robot"), "episodes": r["episodes"],
+                        "bits": r.get("bits"), "threshold": r.get("threshold"), "robot": r.get("robot"),
+                        "episodes": r["episodes"],
                         "bits_per_feature": r["avg_bits_per_feature"], "bits_per_step": r["avg_bits_per_step"],
                         "mean_episode_length": r["mean_episode_length"],
                         "sem_episode_length": r.get("sem_episode_length"), "psnr_db": r.get("psnr_db"),
@@ -334,7 +335,12 @@ def markdown_table(rows: Sequence[Mapping]) -> str:
             "| state MSE | RMSD angle (rad) | RMSD position (m) |")
     lines = [head, "|" + "---|" * 11]
     for r in rows:
-        knob = _fmt(r["beta"], "g") if r["beta"] is not None else (f"{r['bits']}-bit" if r["bits"] else "–")
+        if r["beta"] is not None:
+            knob = _fmt(r["beta"], "g")
+        elif r.get("threshold") is not None:
+            knob = f"threshold {r['threshold']:g}"
+        else:
+            knob = f"{r['bits']}-bit" if r["bits"] else "–"
         lines.append(
             f"| {r['scheme']} | {r['level'] or '–'} | {knob} | {r['robot'] or '–'} | {r['bits_per_feature']:.2f} "
             f"| {r['bits_per_step']:.1f} | {r['mean_episode_length']:.1f} ± {_fmt(r['sem_episode_length'], '.1f')} "

@@ -100,6 +100,7 @@ def eval_cmd(
     level: Annotated[Optional[str], typer.Option(help="observer level A | B | C")] = None,
     beta: Annotated[Optional[float], typer.Option(help="observer beta")] = None,
     static: Annotated[Optional[int], typer.Option(help="fixed codebook bits 0..6 instead of an observer")] = None,
+    voi: Annotated[Optional[float], typer.Option(help="value-of-information baseline with this threshold 0..1")] = None,
     robot: Annotated[str, typer.Option(help="robot variant paper | robust")] = "robust",
     observer: Annotated[Optional[Path], typer.Option(help="observer checkpoint (overrides level/beta)")] = None,
     episodes: Annotated[int, typer.Option(help="test episodes")] = 100,
@@ -120,7 +121,11 @@ def eval_cmd(
         raise typer.BadParameter("must be in 0..1", param_hint="--loss")
     cfg = EvalConfig(episodes=episodes, seed=seed, psnr=psnr, loss=loss,
                      robot=str(checkpoint.MODELS_DIR / f"robot_{robot}"))
-    if static is not None:
+    if voi is not None:
+        if not 0.0 <= voi <= 1.0:
+            raise typer.BadParameter("must be in 0..1", param_hint="--voi")
+        cfg.voi_threshold = voi
+    elif static is not None:
         cfg.static_bits = static
     else:
         if observer is None:

@@ -26,6 +26,8 @@ RESULTS_FILE = REPO_ROOT / "results" / "eval.json"
 
 # The paper's five betas per level where our reward scales match theirs; see README.
 BETAS = {"C": [0.15, 0.1, 0.05, 0.01], "A": [2.0, 1.0, 0.3], "B": [0.01, 0.003, 0.001]}
+# The value-of-information baseline's one knob (agents/observer.py: VoIObserver), largest first.
+VOI_THRESHOLDS = [0.3, 0.1, 0.03, 0.01]
 
 
 @dataclass
@@ -38,6 +40,7 @@ class Preset:
     observer_steps: int = 300_000
     eval_episodes: int = 100
     betas: dict = field(default_factory=lambda: dict(BETAS))
+    voi_thresholds: list = field(default_factory=lambda: list(VOI_THRESHOLDS))
     ppo: PPOConfig = field(default_factory=PPOConfig)
 
 
@@ -46,7 +49,7 @@ PRESETS = {
     "quick": Preset(
         vqvae_transitions=600, vqvae_steps=8, robot_steps={"robust": 2 * 8 * 32, "paper": 2 * 8 * 32},
         estimator_chunks=2, estimator_epochs=2, observer_steps=2 * 8 * 32, eval_episodes=4,
-        betas={"A": [1.0], "B": [0.005], "C": [0.05]}, ppo=PPOConfig(num_envs=8, num_steps=32),
+        betas={"A": [1.0], "B": [0.005], "C": [0.05]}, voi_thresholds=[0.1], ppo=PPOConfig(num_envs=8, num_steps=32),
     ),
 }
 
@@ -166,9 +169,16 @@ def run(preset_name: str, out_dir: Path, results_file: Path, seed: int = 0, cons
                       EvalConfig(static_bits=bits, robot=str(out_dir / f"robot_{variant}"), **common),
                       scheme="static", level=None, beta=None, robot=variant, bits=bits)
 
+    def voi(variant: str) -> None:
+        for th in pre.voi_thresholds:
+            evaluated(f"voi{th:g}_{variant}",
+                      EvalConfig(voi_threshold=th, robot=str(out_dir / f"robot_{variant}"), **common),
+                      scheme="voi", level=None, beta=None, robot=variant, threshold=th)
+
     # Most important first, so an interrupted run has shipped the headline models.
     observers_of("C")
     statics("robust")
+    voi("robust")
     observers_of("B")
     observers_of("A")  # the slowest: a decode per message for the robot-side image
     train_robot("paper")  # only the static baselines use it

@@ -1,0 +1,48 @@
+"""The value-of-information baseline (no learning): its robot replica stays in step with the
+real robot, and its one threshold spans silence to always-6-bit."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from dfc_ros.agents.observer import VoIObserver
+from dfc_ros.agents.robot import Robot, RobotSpec
+from dfc_ros.codec.vqvae import VQVAE
+from dfc_ros.envs.system import RemoteSystem
+
+
+def _run(threshold: float, steps: int = 25, n: int = 4):
+    torch.manual_seed(0)
+    robot = Robot(RobotSpec("robust"))
+    system = RemoteSystem(n, seed=2, vqvae=VQVAE(), robot=robot)
+    mean, std = system.link.feature_stats(n=64)
+    robot.net.trunk.set_input_norm(mean, std * 0.01)  # an untrained robot that reacts to its messages
+    voi = VoIObserver(robot, system.link, n, threshold)
+    chosen = []
+    for _ in range(steps):
+        bits = voi.choose(system.observe())
+        res = system.transmit(bits)
+        if res.done.any():
+            voi.reset(torch.as_tensor(res.done))
+        chosen.append(bits)
+        # The replica saw exactly what the robot received and is reset with it.
+        assert torch.allclose(voi.replica.state[0], system.robot.state[0], atol=1e-6)
+        assert torch.equal(voi.replica.receiver.held, system.robot.receiver.held)
+    return np.array(chosen)
+
+
+def test_voi_threshold_spans_silence_to_full():
+    assert (_run(1.0) == 0).all()  # any message is "close enough" to the 6-bit one: silence
+    full = _run(0.0)
+    assert (full == 6).mean() > 0.9  # only exact ties choose less
+    mid = _run(0.001)  # this untrained robot's P(right) moves by ~1e-3 with its messages
+    assert 0 < mid.mean() < 6 and len(np.unique(mid)) > 1
+
+
+def test_voi_rejects_bad_threshold():
+    robot = Robot(RobotSpec("robust"))
+    system = RemoteSystem(1, seed=0, vqvae=VQVAE(), robot=robot)
+    with pytest.raises(ValueError):
+        VoIObserver(robot, system.link, 1, 1.5)
