@@ -185,6 +185,7 @@ def pipeline_cmd(
     seed: Annotated[int, typer.Option(help="base seed")] = 0,
     resume: Annotated[bool, typer.Option(help="skip stages whose checkpoint already exists")] = False,
     assemble_only: Annotated[bool, typer.Option(help="train/evaluate nothing; write the results file from finished evaluations")] = False,
+    no_train: Annotated[bool, typer.Option(help="train nothing; evaluate the trained models and baselines not yet evaluated")] = False,
 ):
     """collect -> VQ-VAE -> robots -> estimator -> observers -> eval, printing per-stage times."""
     import tempfile
@@ -196,7 +197,8 @@ def pipeline_cmd(
         results = results or out / "eval.json"
     out = out or checkpoint.MODELS_DIR
     results = results or pipeline.RESULTS_FILE
-    pipeline.run("quick" if quick else "full", out, results, seed, console, resume=resume, assemble_only=assemble_only)
+    pipeline.run("quick" if quick else "full", out, results, seed, console, resume=resume, assemble_only=assemble_only,
+                 no_train=no_train)
     console.print(f"models in {out}, results in {results}")
 
 

@@ -59,11 +59,12 @@ def _done(path: Path, resume: bool) -> bool:
 
 
 def run(preset_name: str, out_dir: Path, results_file: Path, seed: int = 0, console: Console | None = None,
-        resume: bool = False, assemble_only: bool = False) -> dict:
+        resume: bool = False, assemble_only: bool = False, no_train: bool = False) -> dict:
     """Run every stage; with ``resume`` a stage whose checkpoint already exists is skipped
-    (long runs survive an interrupted session). ``assemble_only`` trains and evaluates
-    nothing: it writes the results file from the evaluations already made."""
-    resume = resume or assemble_only
+    (long runs survive an interrupted session). ``no_train`` trains nothing and evaluates
+    what is trained and not yet evaluated (the baselines included). ``assemble_only`` trains
+    and evaluates nothing: it writes the results file from the evaluations already made."""
+    resume = resume or assemble_only or no_train
     console = console or Console()
     pre = PRESETS[preset_name]
     quick = preset_name == "quick"
@@ -93,7 +94,7 @@ def run(preset_name: str, out_dir: Path, results_file: Path, seed: int = 0, cons
         times["vqvae"] = time.perf_counter() - t
 
     def train_robot(variant: str) -> None:
-        if _done(out_dir / f"robot_{variant}", resume) or assemble_only:
+        if _done(out_dir / f"robot_{variant}", resume) or assemble_only or no_train:
             return
         t = stage(f"robot {variant}")
         robot.train(robot.RobotConfig(variant=variant, seed=seed, total_steps=pre.robot_steps[variant],
@@ -108,7 +109,7 @@ def run(preset_name: str, out_dir: Path, results_file: Path, seed: int = 0, cons
                                         out=str(out_dir / "estimator"))
     if quick:
         est_cfg.num_envs, est_cfg.chunk_steps, est_cfg.test_chunks = 4, 16, 1
-    if not _done(Path(est_cfg.out), resume) and not assemble_only:
+    if not _done(Path(est_cfg.out), resume) and not assemble_only and not no_train:
         t = stage("estimator")
         estimator.train(est_cfg)
         times["estimator"] = time.perf_counter() - t
@@ -147,7 +148,7 @@ def run(preset_name: str, out_dir: Path, results_file: Path, seed: int = 0, cons
     def observers_of(level: str) -> None:
         for beta in pre.betas.get(level, []):
             path = out_dir / observer.default_path(level, beta, "robust").name
-            if assemble_only and not _done(path, resume):
+            if (assemble_only or no_train) and not _done(path, resume):
                 continue
             if not _done(path, resume):
                 t = stage(f"observer {level} beta={beta:g}")
@@ -164,7 +165,7 @@ def run(preset_name: str, out_dir: Path, results_file: Path, seed: int = 0, cons
     def statics(variant: str) -> None:
         if not checkpoint.exists(out_dir / f"robot_{variant}"):  # assemble-only before it was trained
             return
-        for bits in range(1, 7):
+        for bits in range(6, 0, -1):  # the paper's 6-bit baseline first
             evaluated(f"static{bits}_{variant}",
                       EvalConfig(static_bits=bits, robot=str(out_dir / f"robot_{variant}"), **common),
                       scheme="static", level=None, beta=None, robot=variant, bits=bits)
