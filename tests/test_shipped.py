@@ -1,6 +1,6 @@
 """The shipped trained models: the README's main job on a few episodes (four real processes
 over DDS, bag read back by rosbags), and the shipped Level C observer doing better than
-silence with the shipped robot."""
+silence with the shipped robot (and balancing for hundreds of steps)."""
 
 from __future__ import annotations
 
@@ -41,9 +41,12 @@ def test_main_job_with_shipped_models(tmp_path):
 
 
 @pytest.mark.slow
-def test_shipped_level_c_observer_beats_silence():
+def test_shipped_level_c_observer_balances():
     common = dict(episodes=20, seed=777, robot=str(ROBOT), psnr=False, estimator="")
     dynamic = evaluate(EvalConfig(observer=str(OBSERVER), **common))
     silent = evaluate(EvalConfig(static_bits=0, **common))
     assert dynamic["mean_episode_length"] > silent["mean_episode_length"]
     assert dynamic["avg_bits_per_feature"] > 0
+    # The issue's target is >= 450 steps; the shipped pair measures ~400 over 100 episodes
+    # (README results). This guards against regressions to the pre-fix ~30 steps.
+    assert dynamic["mean_episode_length"] >= 300, dynamic["mean_episode_length"]
