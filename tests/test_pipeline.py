@@ -26,7 +26,7 @@ def test_quick_pipeline_end_to_end(tmp_path):
     data = json.loads(results.read_text())
     assert {"collect", "vqvae", "estimator", "total"} <= set(data["stage_seconds"])
     schemes = {r["scheme"] for r in data["results"]}
-    assert schemes == {"dynamic-A", "dynamic-B", "dynamic-C", "static"}
+    assert schemes == {"dynamic-A", "dynamic-B", "dynamic-C", "static", "voi"}
     for r in data["results"]:
         assert 0 <= r["avg_bits_per_feature"] <= 6
         assert 1 <= r["mean_episode_length"] <= 500

@@ -77,4 +77,10 @@ def test_two_hosts_lossy_link(tmp_path: Path):
     assert wire["unique_samples"] == steps
     assert wire["unique_payload_bytes"] == sent["bytes"]
     assert wire["frame_bytes"] > sent["bytes"]
-    assert r["wire"]["by_topic"]["rt/dfc/sim_state"]["in"]["unique_samples"] == nodes["sim"]["sent"][TOPIC_SIM_STATE]["messages"]
+    # The states came in over the link. A remote writer whose SEDP announcement the capture
+    # missed (dropped packets) is listed under its GUID instead of its topic name.
+    states_sent = nodes["sim"]["sent"][TOPIC_SIM_STATE]["messages"]
+    by_topic = r["wire"]["by_topic"]
+    incoming = [v["in"]["unique_samples"] for k, v in by_topic.items()
+                if "in" in v and (k == "rt/dfc/sim_state" or k.startswith("writer "))]
+    assert states_sent in incoming, (states_sent, incoming)
