@@ -125,9 +125,13 @@ def _spawn(cmd: list[str], log: Path, env: dict[str, str]) -> subprocess.Popen[b
 
 def run(hosts: Hosts, workdir: Path, episodes: int = 2, seed: int = 0, static_bits: int = 3,
         drop_percent: float = 5.0, delay_ms: float = 3.0, jitter_ms: float = 2.0, domain_id: int = 42,
-        models: dict[str, Path] | None = None, timeout_s: float = 240.0) -> dict[str, Any]:
+        models: dict[str, Path] | None = None, timeout_s: float = 240.0, settle_s: float = 8.0) -> dict[str, Any]:
     """Run ``episodes`` lockstep episodes across the link; returns every node's stats, the
-    recorder's counts, the capture's per-topic wire bytes and the drop counters."""
+    recorder's counts, the capture's per-topic wire bytes and the drop counters.
+
+    ``settle_s``: after the sim is done, the nodes keep running this long before they are
+    stopped. On a lossy link a sample lost to one reader (the far recorder) is only repaired
+    after the writer's next heartbeats (~3 s each); stopping at once loses it from the bag."""
     from dfc_ros import models_registry
     from dfc_ros.nodes.common import child_env
     from dfc_ros.nodes.launch import node_command
@@ -178,6 +182,7 @@ def run(hosts: Hosts, workdir: Path, episodes: int = 2, seed: int = 0, static_bi
                 raise RuntimeError(f"sim did not finish: {(workdir / 'sim.log').read_text()[-1500:]}")
             time.sleep(0.1)
         wall = time.monotonic() - t0
+        time.sleep(settle_s)
     finally:
         for group in (["robot", "channel", "observer"], ["sim"], ["recorder"]):
             for name in group:
