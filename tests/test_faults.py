@@ -133,7 +133,9 @@ def test_robot_kill9_and_restart_resumes(tmp_path: Path, ros_domain: int,
     from dfc_msgs.msg import Action, SimState
     from dfc_ros.nodes.launch import summarize
 
-    episodes = 6
+    # Tiny random models drop the pole in ~10 steps: enough episodes that the run outlasts
+    # the kill and the restart (6 took 0.25 s on a fast machine, over before the kill).
+    episodes = 40
     timeout_s = 1.5
     args = _node_args(models, record=False)
     args["robot"]["action_subscribers"] = 3  # sim, observer, peer
@@ -171,7 +173,9 @@ def test_robot_kill9_and_restart_resumes(tmp_path: Path, ros_domain: int,
         wait_until(lambda: "action subscribers matched" in robot2.text(), UP_S, "the new robot",
                    [robot2, observer, sim], peer.spin)
         t_up = time.time_ns()
-        assert sim.wait(120) == 0, sim.text()[-3000:]
+        # Spin the peer meanwhile: its queue of states and actions must not overflow.
+        wait_until(lambda: not sim.alive(), 120, "the sim's end", [robot2, observer], peer.spin)
+        assert sim.wait(5) == 0, sim.text()[-3000:]
         peer.spin_for(0.5)
         codes = stop_together([observer, robot2])
         assert codes == {"observer": 0, "robot2": 0}, codes
@@ -260,7 +264,8 @@ def test_sim_kill9_and_restart_starts_a_new_run(tmp_path: Path, ros_domain: int,
         generation[0] = 2
         sim2 = NodeProc("sim", ros_domain, tmp_path, tag="sim2", episodes=3, **args["sim"])
         procs.append(sim2)
-        assert sim2.wait(120) == 0, sim2.text()[-3000:]
+        wait_until(lambda: not sim2.alive(), 120, "the new sim's end", [robot, observer], peer.spin)
+        assert sim2.wait(5) == 0, sim2.text()[-3000:]
         peer.spin_for(0.5)
         codes = stop_together([observer, robot])
         assert codes == {"observer": 0, "robot": 0}, codes

@@ -90,6 +90,34 @@ def test_robot_core_validation(tiny_models: dict[str, Path]) -> None:
     assert core.episodes_seen == 2
 
 
+def test_robot_core_recognises_a_restarted_sim(tiny_models: dict[str, Path]) -> None:
+    """Step 0 of an old episode id is a new run when its stamp is newer than the last accepted
+    message's (however soon the sim came back) or after a silent gap; an old message (older
+    stamp, no gap) stays stale."""
+    from dfc_ros.nodes.robot_node import RobotCore
+
+    vq = VQVAE()
+    checkpoint.load(vq, tiny_models["vqvae"])
+    core = RobotCore(vq, Robot.load(tiny_models["robot"]), restart_gap_s=2.0)
+    p3 = wire.pack(np.arange(8) % 8, 3)
+    for ep in range(3):
+        core.receive(ep, 0, 3, p3)
+        core.receive(ep, 1, 3, p3)
+    core.last_valid_t, core.last_valid_stamp_ns = 100.0, 5_000
+    assert not core.check_restart(0, 0, 4_000, 100.1)  # a delayed old message
+    assert not core.check_restart(2, 2, 6_000, 100.1)  # in order: no restart needed
+    assert not core.check_restart(1, 3, 6_000, 100.1)  # not a step 0
+    assert core.reason(0, 0, 3, 3)[0] == "stale_episode"
+    assert core.check_restart(0, 0, 5_001, 100.1)  # the new sim, 0.1 s after the old one
+    assert core.reason(0, 0, 3, 3) is None and core.restarts == 1
+    core.receive(0, 0, 3, p3)
+    core.receive(0, 1, 3, p3)
+    core.last_valid_t, core.last_valid_stamp_ns = 100.0, 9_000
+    core.episode = 4
+    assert core.check_restart(0, 0, 1_000, 102.5)  # a clock behind, but a silent gap
+    assert core.restarts == 2
+
+
 # -- the robot node over DDS -----------------------------------------------------------------
 
 def _wait(predicate: Callable[[], bool], timeout: float, proc: subprocess.Popen[bytes],

@@ -135,6 +135,7 @@ class RobotCore:
                  max_steps: int = MAX_STEPS, restart_gap_s: float = 2.0):
         self.restart_gap_s = restart_gap_s
         self.last_valid_t: float | None = None  # time.monotonic() of the last accepted message
+        self.last_valid_stamp_ns = 0  # header stamp of the last accepted message
         self.restarts = 0  # sim restarts recognised (see reason())
         self.runtime = RobotRuntime(robot.eval(), 1, greedy=greedy, seed=seed)
         # (2**v, D) codeword tables, index 0 unused (no transmission).
@@ -149,13 +150,17 @@ class RobotCore:
         self.bridged_steps = 0  # "no transmission" steps inserted for gaps
         self.episodes_seen = 0
 
-    def check_restart(self, episode: int, step: int, now: float) -> bool:
+    def check_restart(self, episode: int, step: int, stamp_ns: int, now: float) -> bool:
         """A restarted sim numbers its episodes from 0 again. A message that would be stale or
         out of order is taken as the start of a new run (memory reset, counted in
-        ``restarts``) when it is step 0 and nothing was accepted for ``restart_gap_s``."""
+        ``restarts``) when it is step 0 and either its stamp (the sim's wall clock) is later
+        than that of the last accepted message -- a delayed or duplicated old message carries
+        an older stamp -- or nothing was accepted for ``restart_gap_s`` (a sim whose clock is
+        behind, e.g. a replayed bag)."""
         if (self.episode is None or step != 0 or self.last_valid_t is None
-                or now - self.last_valid_t < self.restart_gap_s
                 or (episode, step) > (self.episode, self.last_step)):
+            return False
+        if stamp_ns <= self.last_valid_stamp_ns and now - self.last_valid_t < self.restart_gap_s:
             return False
         self.restarts += 1
         self.episode = None  # the next receive() begins the new run's episode
@@ -336,8 +341,9 @@ def _make_node_class() -> type:
             payload = bytes(msg.payload)
             core = self.core
             now = time.monotonic()
+            stamp_ns = msg.header.stamp.sec * 1_000_000_000 + msg.header.stamp.nanosec
             if 0 <= bits <= MAX_BITS and len(payload) == bits:
-                core.check_restart(episode, step, now)
+                core.check_restart(episode, step, stamp_ns, now)
             if (self.mode == "realtime" and core.episode == episode and step <= core.last_step
                     and 0 <= bits <= MAX_BITS):
                 self.late += 1
@@ -347,6 +353,7 @@ def _make_node_class() -> type:
                 self._reject(*why)
                 return
             core.last_valid_t = now
+            core.last_valid_stamp_ns = stamp_ns
             t1 = time.perf_counter()
             r = core.receive(episode, step, bits, payload)
             self.core_s.append(time.perf_counter() - t1)
