@@ -31,7 +31,7 @@ class Estimator(nn.Module):
     def __init__(self, spec: EstimatorSpec):
         super().__init__()
         self.spec = spec
-        self.net = RecurrentRegressor(input_dim(True), 4, spec.hidden)
+        self.net = RecurrentRegressor(input_dim("robust"), 4, spec.hidden)
 
     def step(self, x: torch.Tensor, state: LSTMState) -> tuple[torch.Tensor, LSTMState]:
         out, state = self.net.step(x, state)

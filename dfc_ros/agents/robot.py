@@ -9,6 +9,10 @@ Variants:
 - ``robust`` (ours): input = held features + one-hot of this step's codebook bits (0 = none)
   + AoI/10 (clipped at 1); trained on random coarse and skipped messages, so an observer can
   save bits without confusing it.
+- ``jpeg`` (the digital-compression baseline, ``envs/jpeg_link.py``): input = the frozen
+  VQ-VAE encoder's 64 unquantized features of the two last decoded JPEG frames + the JPEG
+  setting (``codec/jpeg.py: JpegSetting.descriptor``); trained on the decoded frames of random
+  grid settings.
 
 Action space: {0: push left, 1: push right}. The robot never sees the true state.
 """
@@ -29,7 +33,8 @@ from dfc_ros.codec.vqvae import EMBED_DIM, MAX_BITS, N_FEATURES
 FEATURE_DIM = N_FEATURES * EMBED_DIM
 N_LEVELS = MAX_BITS + 1  # 0 (no transmission) .. 6 bits per feature
 AOI_SCALE = 10.0
-VARIANTS = ("paper", "robust")
+VARIANTS = ("paper", "robust", "jpeg")
+JPEG_SETTING_DIM = 3  # codec/jpeg.py: JpegSetting.descriptor()
 
 
 class Receiver:
@@ -60,13 +65,14 @@ class Receiver:
         return torch.cat([self.held, onehot, aoi], 1)
 
 
-def input_dim(with_level: bool) -> int:
-    return FEATURE_DIM + (N_LEVELS + 1 if with_level else 0)
+def input_dim(variant: str) -> int:
+    extra = {"paper": 0, "robust": N_LEVELS + 1, "jpeg": JPEG_SETTING_DIM}
+    return FEATURE_DIM + extra[variant]
 
 
 @dataclass
 class RobotSpec:
-    variant: str = "robust"  # "paper" (6-bit trained, features only) or "robust"
+    variant: str = "robust"  # "paper" (6-bit trained, features only), "robust" or "jpeg"
     hidden: int = 64  # LSTM size
 
     @property
@@ -80,7 +86,7 @@ class Robot(nn.Module):
         if spec.variant not in VARIANTS:
             raise ValueError(f"robot variant must be one of {VARIANTS}, got {spec.variant!r}")
         self.spec = spec
-        self.net = RecurrentActorCritic(input_dim(spec.with_level), 2, spec.hidden)
+        self.net = RecurrentActorCritic(input_dim(spec.variant), 2, spec.hidden)
 
     @classmethod
     def load(cls, path: Path) -> "Robot":

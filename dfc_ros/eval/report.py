@@ -9,6 +9,8 @@ Writes into ``out_dir`` (default ``results/``), each figure with the CSV and JSO
 - ``rmsd.png``: true RMS deviation of the pole angle and cart position from the centre;
 - ``levels.png``: distribution of the chosen codebook level for every dynamic (level, beta);
 - ``policy_maps.png`` (``eval/policy_maps.py``), when the models it needs exist;
+- ``codecs.png``: mean episode length and PSNR vs bytes per step (log x) for every scheme, the
+  image codecs (JPEG, ``eval/jpeg_baseline.py``) beside the VQ schemes' payload bytes;
 - ``table.md``/``table.csv``, ``pareto.txt``/``pareto.json``, ``README-section.md``, ``report.json``.
 
 and regenerates the README section between ``MARK_START`` and ``MARK_END``.
@@ -58,6 +60,14 @@ RMSD_PANELS = (
     ("rmsd_position", "RMSD of cart position x (m)", "Position RMSD from the centre", False),
 )
 SEM_KEYS = {"mean_episode_length": "sem_episode_length"}
+# Schemes that send images rather than codewords: hundreds of bytes a step, so they are shown
+# against bytes per step (codecs.png), not in the bits-per-feature panels. Their rows carry
+# avg_bits_per_feature = bits per step / 8 (the VQ schemes' scale) for the Pareto statements.
+IMAGE_CODECS = ("jpeg", "neural-codec", "dynamic-jpeg")
+CODEC_PANELS = (
+    ("mean_episode_length", "mean episode length (steps, max 500)", "Control vs bytes"),
+    ("psnr_db", "PSNR of the robot-side image (dB)", "Image quality vs bytes"),
+)
 NUMERIC = ("avg_bits_per_feature", "avg_bits_per_step", "mean_episode_length", "episodes")
 
 
@@ -266,6 +276,51 @@ def metric_figure(series: Mapping[str, Sequence[Mapping]], panels: Sequence[tupl
     return path
 
 
+def bytes_per_step(row: Mapping) -> float:
+    """Payload bytes per step: the JPEG size for the image codecs, bits / 8 for the VQ schemes."""
+    return float(row["bytes_per_step"]) if row.get("bytes_per_step") is not None else row["avg_bits_per_step"] / 8.0
+
+
+def codecs_figure(series: Mapping[str, Sequence[Mapping]], path: Path, title: str) -> tuple[Path, list[dict]]:
+    """Control and image quality vs bytes per step (log x), every scheme; image codecs as
+    scatter (a grid, not a curve), the others as curves."""
+    plt = _plt()
+    sty = styles(list(series))
+    fig, axs = plt.subplots(1, len(CODEC_PANELS), figsize=(5.6 * len(CODEC_PANELS), 4.4), squeeze=False)
+    points: list[dict] = []
+    handles: dict[str, Any] = {}
+    for ax, (key, ylabel, ptitle) in zip(axs[0], CODEC_PANELS):
+        for lbl, rows in series.items():
+            pts = sorted((r for r in rows if r.get(key) is not None and bytes_per_step(r) > 0), key=bytes_per_step)
+            if not pts:
+                continue
+            colour, marker = sty[lbl]
+            x = [bytes_per_step(r) for r in pts]
+            y = [r[key] for r in pts]
+            image = pts[0]["scheme"] in IMAGE_CODECS
+            h = ax.plot(x, y, ls="none" if image else "-", color=colour, marker=marker, ms=6, lw=1.4, label=lbl)[0]
+            handles.setdefault(lbl, h)
+            if key == CODEC_PANELS[0][0]:
+                points += [{"series": lbl, "scheme": r["scheme"], "setting": r.get("setting"), "beta": r.get("beta"),
+                            "bits": r.get("bits"), "episodes": r["episodes"], "seed": r.get("seed"),
+                            "bytes_per_step": bytes_per_step(r), "mean_episode_length": r["mean_episode_length"],
+                            "psnr_db": r.get("psnr_db")} for r in pts]
+        ax.set_xscale("log")
+        if key == "mean_episode_length":
+            ax.set_ylim(0, 515)
+        ax.set_xlabel("payload bytes per step (log; the ROS message header adds the same ~40 B to each)")
+        ax.set_ylabel(ylabel)
+        ax.set_title(ptitle, fontsize=10)
+        ax.grid(alpha=0.3, which="both")
+    ncol = min(4, max(1, len(handles)))
+    fig.legend(list(handles.values()), list(handles), loc="lower center", ncol=ncol, fontsize=8, frameon=False)
+    _suptitle(fig, title, 11)
+    fig.tight_layout(rect=(0, 0.045 * math.ceil(len(handles) / ncol) + 0.02, 1, 1))
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path, points
+
+
 def levels_figure(rows: Sequence[Mapping], path: Path, title: str) -> Path | None:
     """Grid of bar charts: one row per dynamic scheme, one column per beta (largest first)."""
     dyn = [r for r in rows if r["scheme"] != "static" and isinstance(r.get("level_histogram"), list)]
@@ -320,7 +375,8 @@ def table_rows(series: Mapping[str, Sequence[Mapping]]) -> list[dict]:
     for lbl, rows in series.items():
         for r in rows:
             out.append({"series": lbl, "scheme": r["scheme"], "level": r.get("level"), "beta": r.get("beta"),
-                        "bits": r.get("bits"), "threshold": r.get("threshold"), "robot": r.get("robot"),
+                        "bits": r.get("bits"), "threshold": r.get("threshold"), "setting": r.get("setting"),
+                        "robot": r.get("robot"),
                         "episodes": r["episodes"],
                         "bits_per_feature": r["avg_bits_per_feature"], "bits_per_step": r["avg_bits_per_step"],
                         "mean_episode_length": r["mean_episode_length"],
@@ -339,6 +395,8 @@ def markdown_table(rows: Sequence[Mapping]) -> str:
             knob = _fmt(r["beta"], "g")
         elif r.get("threshold") is not None:
             knob = f"threshold {r['threshold']:g}"
+        elif r.get("setting"):
+            knob = r["setting"]
         else:
             knob = f"{r['bits']}-bit" if r["bits"] else "–"
         lines.append(
@@ -412,6 +470,11 @@ def section_markdown(data: Mapping, prov: Mapping, table: str, dominance: Mappin
     out += ["### Chosen codebook levels", ""]
     fig("levels", "distribution of codebook levels", "Fraction of steps at each codebook (skip = no transmission) "
         "for every dynamic (level, beta).")
+    out += ["### Comparison with image codecs", ""]
+    fig("codecs", "episode length and PSNR vs bytes per step", "Every scheme against the payload bytes it sends "
+        "per step: the VQ schemes' bit-packed codewords (bits / 8) and the real encoded JPEG sizes (OpenCV, "
+        "headers included) over a grid of resize factor x quality x gray levels, driven by a robot trained on "
+        "the decoded frames (`robot_jpeg`). Image-codec rows carry bits/feature = bits per step / 8 in the table.")
     out += ["### Policy maps", ""]
     fig("policy_maps", "policy maps", "Robot P(Right), its action entropy, and the Level A / Level C observers' "
         "bits per step over (theta, x_dot) and (theta, theta_dot), other state components 0 "
@@ -513,10 +576,11 @@ def make_report(results_json: str | Path = RESULTS_FILE, out_dir: str | Path = "
     files: dict[str, dict[str, str] | None] = {}
     notes: list[str] = []
 
+    vq_series = {lbl: rs for lbl, rs in series.items() if rs[0]["scheme"] not in IMAGE_CODECS}
     # 1. performance panels
-    png = metric_figure(series, PERFORMANCE_PANELS, out_dir / "performance.png",
+    png = metric_figure(vq_series, PERFORMANCE_PANELS, out_dir / "performance.png",
                         f"Performance vs bits — {cap}", with_reference=True)
-    perf_rows = _long_rows(series, [p[0] for p in PERFORMANCE_PANELS], with_reference=True)
+    perf_rows = _long_rows(vq_series, [p[0] for p in PERFORMANCE_PANELS], with_reference=True)
     files["performance"] = {
         "png": str(png), "csv": str(_write_csv(out_dir / "performance.csv", perf_rows)),
         "json": str(_write_json(out_dir / "performance.json", {
@@ -524,9 +588,9 @@ def make_report(results_json: str | Path = RESULTS_FILE, out_dir: str | Path = "
             "reference": [s.as_dict() for m, *_ in PERFORMANCE_PANELS for s in reference.series_for(m)],
             "points": [r for r in perf_rows if r["source"] == "ours"]}))}
     # 2. RMSD
-    png = metric_figure(series, RMSD_PANELS, out_dir / "rmsd.png", f"RMSD from the centre vs bits — {cap}",
+    png = metric_figure(vq_series, RMSD_PANELS, out_dir / "rmsd.png", f"RMSD from the centre vs bits — {cap}",
                         with_reference=False)
-    rmsd_rows = _long_rows(series, [p[0] for p in RMSD_PANELS], with_reference=False)
+    rmsd_rows = _long_rows(vq_series, [p[0] for p in RMSD_PANELS], with_reference=False)
     files["rmsd"] = {"png": str(png), "csv": str(_write_csv(out_dir / "rmsd.csv", rmsd_rows)),
                      "json": str(_write_json(out_dir / "rmsd.json", {"title": "RMSD vs bits", **prov,
                                                                      "points": rmsd_rows}))}
@@ -571,6 +635,12 @@ def make_report(results_json: str | Path = RESULTS_FILE, out_dir: str | Path = "
                         notes.append(f"Policy maps: no Level {lvl} observer checkpoint found; its map is empty.")
     else:
         notes.append("Policy maps not regenerated in this run (`--no-maps`).")
+
+    # 6. codec comparison (bytes per step)
+    png, codec_points = codecs_figure(series, out_dir / "codecs.png", f"Control and image quality vs bytes — {cap}")
+    files["codecs"] = {"png": str(png), "csv": str(_write_csv(out_dir / "codecs.csv", codec_points)),
+                       "json": str(_write_json(out_dir / "codecs.json", {"title": "Codec comparison", **prov,
+                                                                         "points": codec_points}))}
 
     # table, Pareto
     trows = table_rows(series)

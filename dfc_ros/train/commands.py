@@ -47,7 +47,7 @@ def train_vqvae(
 
 
 @train_app.command("robot")
-def train_robot(variant: Annotated[str, typer.Option(help="paper | robust")] = "robust", set_: SetOpt = None):
+def train_robot(variant: Annotated[str, typer.Option(help="paper | robust | jpeg")] = "robust", set_: SetOpt = None):
     """Robot: recurrent actor-critic on the received codewords (recurrent PPO)."""
     from dfc_ros.agents.robot import VARIANTS
     from dfc_ros.train import robot
@@ -101,6 +101,8 @@ def eval_cmd(
     beta: Annotated[Optional[float], typer.Option(help="observer beta")] = None,
     static: Annotated[Optional[int], typer.Option(help="fixed codebook bits 0..6 instead of an observer")] = None,
     voi: Annotated[Optional[float], typer.Option(help="value-of-information baseline with this threshold 0..1")] = None,
+    jpeg: Annotated[Optional[str], typer.Option(
+        help="JPEG baseline SCALE,QUALITY,GRAY_LEVELS (e.g. 0.25,30,256) with robot_jpeg")] = None,
     robot: Annotated[str, typer.Option(help="robot variant paper | robust")] = "robust",
     observer: Annotated[Optional[Path], typer.Option(help="observer checkpoint (overrides level/beta)")] = None,
     episodes: Annotated[int, typer.Option(help="test episodes")] = 100,
@@ -119,6 +121,9 @@ def eval_cmd(
         raise typer.BadParameter("must be in 0..6", param_hint="--static")
     if not 0.0 <= loss <= 1.0:
         raise typer.BadParameter("must be in 0..1", param_hint="--loss")
+    if jpeg is not None:
+        _eval_jpeg(jpeg, episodes, seed, json_path)
+        return
     cfg = EvalConfig(episodes=episodes, seed=seed, psnr=psnr, loss=loss,
                      robot=str(checkpoint.MODELS_DIR / f"robot_{robot}"))
     if voi is not None:
@@ -149,6 +154,29 @@ def eval_cmd(
     console.print(table)
     if json_path:
         json_path.write_text(json.dumps({**result, "level_histogram": hist, "config": vars(cfg)}, indent=2) + "\n")
+
+
+def _eval_jpeg(spec: str, episodes: int, seed: int, json_path: Path | None) -> None:
+    from dfc_ros.codec.jpeg import JpegSetting
+    from dfc_ros.eval.jpeg_baseline import JpegEvalConfig, evaluate_jpeg
+
+    try:
+        scale, quality, levels = spec.split(",")
+        setting = JpegSetting(float(scale), int(quality), int(levels))
+    except ValueError as e:
+        why = str(e) if "must be" in str(e) else "expected SCALE,QUALITY,GRAY_LEVELS, e.g. 0.25,30,256"
+        raise typer.BadParameter(why, param_hint="--jpeg") from None
+    cfg = JpegEvalConfig(setting.scale, setting.quality, setting.gray_levels, episodes=episodes, seed=seed)
+    if not checkpoint.exists(cfg.robot):
+        raise typer.BadParameter(f"no JPEG robot at {cfg.robot} (`dfc train robot --variant jpeg`)", param_hint="--jpeg")
+    result = evaluate_jpeg(cfg)
+    table = Table("metric", "value")
+    for k, v in result.items():
+        if k != "config":
+            table.add_row(k, "-" if v is None else f"{v:.4g}" if isinstance(v, float) else str(v))
+    console.print(table)
+    if json_path:
+        json_path.write_text(json.dumps(result, indent=2) + "\n")
 
 
 def models_cmd(json_out: Annotated[bool, typer.Option("--json", help="print JSON")] = False):

@@ -17,7 +17,9 @@ from pathlib import Path
 from rich.console import Console
 
 from dfc_ros import checkpoint
+from dfc_ros.codec import jpeg
 from dfc_ros.eval.evaluate import EvalConfig, evaluate
+from dfc_ros.eval.jpeg_baseline import JpegEvalConfig, evaluate_jpeg
 from dfc_ros.train import collect, estimator, observer, robot, vqvae
 from dfc_ros.train.ppo import PPOConfig
 
@@ -34,22 +36,25 @@ VOI_THRESHOLDS = [0.3, 0.1, 0.03, 0.01]
 class Preset:
     vqvae_transitions: int = 50_000
     vqvae_steps: int = 2_000
-    robot_steps: dict = field(default_factory=lambda: {"robust": 1_500_000, "paper": 1_000_000})
+    robot_steps: dict = field(default_factory=lambda: {"robust": 1_500_000, "paper": 1_000_000, "jpeg": 1_000_000})
     estimator_chunks: int = 40
     estimator_epochs: int = 30
     observer_steps: int = 300_000
     eval_episodes: int = 100
     betas: dict = field(default_factory=lambda: dict(BETAS))
     voi_thresholds: list = field(default_factory=lambda: list(VOI_THRESHOLDS))
+    jpeg_grid: tuple = jpeg.GRID  # JPEG baseline settings (codec/jpeg.py)
+    jpeg_episodes: int = 30  # per JPEG setting (18 settings: fewer episodes than the VQ schemes)
     ppo: PPOConfig = field(default_factory=PPOConfig)
 
 
 PRESETS = {
     "full": Preset(),
     "quick": Preset(
-        vqvae_transitions=600, vqvae_steps=8, robot_steps={"robust": 2 * 8 * 32, "paper": 2 * 8 * 32},
+        vqvae_transitions=600, vqvae_steps=8, robot_steps={"robust": 2 * 8 * 32, "paper": 2 * 8 * 32, "jpeg": 8 * 32},
         estimator_chunks=2, estimator_epochs=2, observer_steps=2 * 8 * 32, eval_episodes=4,
         betas={"A": [1.0], "B": [0.005], "C": [0.05]}, voi_thresholds=[0.1], ppo=PPOConfig(num_envs=8, num_steps=32),
+        jpeg_grid=(jpeg.JpegSetting(0.25, 30, 256),), jpeg_episodes=4,
     ),
 }
 
@@ -118,7 +123,7 @@ def run(preset_name: str, out_dir: Path, results_file: Path, seed: int = 0, cons
     eval_dir = out_dir / "eval"
     results: list[dict] = []
 
-    def evaluated(name: str, cfg: EvalConfig, **labels) -> dict:
+    def evaluated(name: str, cfg: EvalConfig | JpegEvalConfig, **labels) -> dict:
         """Evaluate once per model (cached in eval/NAME.json, so a resumed run re-uses it)."""
         cache = eval_dir / f"{name}.json"
         if resume and cache.is_file():
@@ -127,7 +132,7 @@ def run(preset_name: str, out_dir: Path, results_file: Path, seed: int = 0, cons
             return {}
         else:
             t = stage(f"eval {name}")
-            r = {**labels, **evaluate(cfg)}
+            r = {**labels, **(evaluate_jpeg(cfg) if isinstance(cfg, JpegEvalConfig) else evaluate(cfg))}
             eval_dir.mkdir(parents=True, exist_ok=True)
             cache.write_text(json.dumps(r, indent=2, default=float) + "\n")
             times[f"eval_{name}"] = time.perf_counter() - t
@@ -176,6 +181,14 @@ def run(preset_name: str, out_dir: Path, results_file: Path, seed: int = 0, cons
                       EvalConfig(voi_threshold=th, robot=str(out_dir / f"robot_{variant}"), **common),
                       scheme="voi", level=None, beta=None, robot=variant, threshold=th)
 
+    def jpeg_baseline() -> None:
+        if not checkpoint.exists(out_dir / "robot_jpeg"):
+            return
+        for st in pre.jpeg_grid:
+            evaluated(st.name, JpegEvalConfig(st.scale, st.quality, st.gray_levels, episodes=pre.jpeg_episodes,
+                                              robot=str(out_dir / "robot_jpeg"), vqvae=vq_cfg.out),
+                      scheme="jpeg", level=None, beta=None, robot="jpeg")
+
     # Most important first, so an interrupted run has shipped the headline models.
     observers_of("C")
     statics("robust")
@@ -184,6 +197,8 @@ def run(preset_name: str, out_dir: Path, results_file: Path, seed: int = 0, cons
     observers_of("A")  # the slowest: a decode per message for the robot-side image
     train_robot("paper")  # only the static baselines use it
     statics("paper")
+    train_robot("jpeg")  # the digital-compression baseline
+    jpeg_baseline()
     summary = write_results()
     for name, secs in times.items():
         console.print(f"{name:>24s}  {secs:8.1f} s")

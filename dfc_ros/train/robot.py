@@ -6,6 +6,10 @@ p, otherwise sent with a codebook drawn uniformly from 1..6 bits with probabilit
 bits), so the robot learns to act on the coarse and stale information a bit-saving observer
 will give it. The difficulty d rises linearly from 0 to 1 over the first ``curriculum``
 fraction of training: control is learnt first on clean messages, which is much faster.
+
+``jpeg`` (the digital-compression baseline): every step carries the current frame as a JPEG
+with a per-episode setting drawn uniformly from ``codec/jpeg.py: GRID``; the robot perceives
+the decoded frames through the frozen VQ-VAE encoder (``envs/jpeg_link.py``).
 """
 
 from __future__ import annotations
@@ -19,15 +23,17 @@ import torch
 from tqdm import tqdm
 
 from dfc_ros import checkpoint
-from dfc_ros.agents.robot import Receiver, Robot, RobotSpec
+from dfc_ros.agents.robot import JPEG_SETTING_DIM, Receiver, Robot, RobotSpec
+from dfc_ros.codec import jpeg
 from dfc_ros.codec.vqvae import MAX_BITS, VQVAE
+from dfc_ros.envs.jpeg_link import JpegLink
 from dfc_ros.envs.remote_pomdp import CameraCartPole, FeatureLink
 from dfc_ros.train import ppo
 
 
 @dataclass
 class RobotConfig:
-    variant: str = "robust"  # "paper" (6-bit messages only) or "robust" (random coarse/skipped)
+    variant: str = "robust"  # "paper" (6-bit only), "robust" (random coarse/skipped) or "jpeg"
     hidden: int = 64  # LSTM size
     seed: int = 0  # env / torch seed
     total_steps: int = 1_000_000  # environment steps in all
@@ -59,6 +65,50 @@ class Channel:
         return torch.as_tensor(np.where(skip, 0, b))
 
 
+class VQMessages:
+    """What the robot gets each step over the VQ-VAE link, under the training ``Channel``."""
+
+    def __init__(self, link: FeatureLink, channel: Channel, n: int, with_level: bool):
+        self.link, self.channel, self.with_level = link, channel, with_level
+        self.receiver = Receiver(n)
+
+    def step(self, env: CameraCartPole, first: np.ndarray, commit: bool = True) -> torch.Tensor:
+        z = self.link.encode(env.obs_tensor())
+        bits = self.channel.bits(first)
+        _, zq = self.link.quantize(z, bits)
+        receiver = self.receiver
+        if not commit:  # look ahead without advancing the real receiver
+            receiver = Receiver(len(z))
+            receiver.held, receiver.aoi = self.receiver.held.clone(), self.receiver.aoi.clone()
+        receiver.receive(zq, bits)
+        return receiver.features(self.with_level)
+
+    def reset(self, done: np.ndarray) -> None:
+        self.receiver.reset(torch.as_tensor(done))
+        self.channel.reset(done)
+
+    def set_difficulty(self, d: float) -> None:
+        self.channel.difficulty = d
+
+
+class JpegMessages:
+    """What the robot gets each step over the JPEG link: one setting per episode."""
+
+    def __init__(self, link: JpegLink, n: int, rng: np.random.Generator,
+                 grid: tuple[jpeg.JpegSetting, ...] = jpeg.GRID):
+        self.link, self.rng, self.grid = link, rng, grid
+        self.choice = rng.integers(len(grid), size=n)
+
+    def step(self, env: CameraCartPole, first: np.ndarray, commit: bool = True) -> torch.Tensor:
+        return self.link.receive(env.frame, first, [self.grid[i] for i in self.choice], commit)
+
+    def reset(self, done: np.ndarray) -> None:
+        self.choice[done] = self.rng.integers(len(self.grid), size=int(done.sum()))
+
+    def set_difficulty(self, d: float) -> None:
+        pass  # every setting from the start
+
+
 def train(cfg: RobotConfig) -> dict:
     checkpoint.set_threads(cfg.threads)
     torch.manual_seed(cfg.seed)
@@ -70,11 +120,18 @@ def train(cfg: RobotConfig) -> dict:
     p = cfg.ppo
     robot = Robot(RobotSpec(cfg.variant, cfg.hidden))
     net = robot.net
-    net.trunk.set_input_norm(*link.feature_stats(seed=cfg.seed))
-    opt = torch.optim.Adam(net.parameters(), lr=p.lr, eps=1e-5)
+    mean, std = link.feature_stats(seed=cfg.seed)
     env = CameraCartPole(p.num_envs, cfg.seed)
-    channel = Channel(cfg.variant, p.num_envs, cfg.max_skip, rng, difficulty=0.0)
-    receiver = Receiver(p.num_envs)
+    if cfg.variant == "jpeg":
+        # The setting descriptor is already in [0, 1]: no standardisation for it.
+        mean = torch.cat([mean, torch.zeros(JPEG_SETTING_DIM)])
+        std = torch.cat([std, torch.ones(JPEG_SETTING_DIM)])
+        messages = JpegMessages(JpegLink(vq, p.num_envs, env.camera.height, env.camera.width), p.num_envs, rng)
+    else:
+        channel = Channel(cfg.variant, p.num_envs, cfg.max_skip, rng, difficulty=0.0)
+        messages = VQMessages(link, channel, p.num_envs, robot.spec.with_level)
+    net.trunk.set_input_norm(mean, std)
+    opt = torch.optim.Adam(net.parameters(), lr=p.lr, eps=1e-5)
     gen = torch.Generator().manual_seed(cfg.seed)
     state = net.initial_state(p.num_envs)
     first = np.ones(p.num_envs, bool)
@@ -89,14 +146,11 @@ def train(cfg: RobotConfig) -> dict:
     for update in bar:
         for g in opt.param_groups:
             g["lr"] = p.lr * (1 - update / n_updates)
-        channel.difficulty = min(1.0, update / max(1.0, cfg.curriculum * n_updates))
+        difficulty = min(1.0, update / max(1.0, cfg.curriculum * n_updates))
+        messages.set_difficulty(difficulty)
         state0 = (state[0].clone(), state[1].clone())
         for t in range(p.num_steps):
-            z = link.encode(env.obs_tensor())
-            bits = channel.bits(first)
-            _, zq = link.quantize(z, bits)
-            receiver.receive(zq, bits)
-            x = receiver.features(robot.spec.with_level)
+            x = messages.step(env, first)
             action, logprob, value, state = ppo.act(net, x, state, gen)
             reward, term, trunc = env.step(action.numpy())
             done = term | trunc
@@ -107,26 +161,18 @@ def train(cfg: RobotConfig) -> dict:
             if done.any():
                 finished.extend(ep_len[done].tolist())
                 ep_len[done] = 0
-                mask = torch.as_tensor(done)
-                receiver.reset(mask)
-                keep = (~mask).float().view(1, -1, 1)
+                messages.reset(done)
+                keep = torch.as_tensor(~done).float().view(1, -1, 1)
                 state = (state[0] * keep, state[1] * keep)
-                channel.reset(done)
             first = done
         with torch.no_grad():
-            z = link.encode(env.obs_tensor())
-            bits = channel.bits(first)
-            _, zq = link.quantize(z, bits)
-            r2 = Receiver(p.num_envs)  # peek at the next value without advancing the real receiver
-            r2.held, r2.aoi = receiver.held.clone(), receiver.aoi.clone()
-            r2.receive(zq, bits)
-            _, next_value, _ = net.step(r2.features(robot.spec.with_level), state)
+            _, next_value, _ = net.step(messages.step(env, first, commit=False), state)
         adv, ret = ppo.advantages(buf, next_value, torch.as_tensor(first, dtype=torch.float32), p)
         stats = ppo.update(net, opt, buf, state0, adv, ret, p, rng)
         recent = finished[-100:]
         mean_len = float(np.mean(recent)) if recent else 0.0
         log.append({"update": update, "steps": (update + 1) * p.num_envs * p.num_steps, "mean_len": mean_len,
-                    "difficulty": channel.difficulty, **stats})
+                    "difficulty": difficulty, **stats})
         bar.set_postfix(len=f"{mean_len:.0f}", ent=f"{stats['entropy']:.2f}")
     metrics = {"train_seconds": time.perf_counter() - t0, "train_mean_episode_length_last100": log[-1]["mean_len"]}
     checkpoint.save(robot, out, {**asdict(cfg), "out": str(out)}, metrics, log=log)

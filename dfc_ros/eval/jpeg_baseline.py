@@ -1,0 +1,97 @@
+"""Greedy evaluation of the JPEG baseline: the ``jpeg`` robot on decoded JPEG frames of one
+setting (``codec/jpeg.py``), on the same fresh episodes as ``evaluate.py``.
+
+Reports the same control figures as ``evaluate.py`` (``mean_episode_length``, RMSDs) plus
+``bytes_per_step`` (the real JPEG sizes; one frame per step) and ``psnr_db`` of the decoded
+frame vs the camera frame. ``avg_bits_per_step`` = 8 x bytes and ``avg_bits_per_feature`` =
+bits per step / 8, the VQ schemes' scale (a VQ message is 8 features x bits), so JPEG sits on
+the same axes as they do in the table and the Pareto statements.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from dfc_ros import checkpoint
+from dfc_ros.agents.robot import Robot
+from dfc_ros.codec import jpeg
+from dfc_ros.codec.vqvae import VQVAE
+from dfc_ros.envs.jpeg_link import JpegLink
+from dfc_ros.envs.remote_pomdp import CameraCartPole
+
+
+@dataclass
+class JpegEvalConfig:
+    scale: float = 0.25  # resize factor per side
+    quality: int = 30  # JPEG quality 1..100
+    gray_levels: int = 256  # gray levels kept before encoding
+    episodes: int = 100  # test episodes
+    seed: int = 10_000  # episode seed (training uses seeds < 1000)
+    robot: str = str(checkpoint.MODELS_DIR / "robot_jpeg")  # robot trained on decoded JPEG frames
+    vqvae: str = str(checkpoint.MODELS_DIR / "vqvae")  # its (frozen) perception encoder
+    threads: int = 2  # torch threads
+
+
+def evaluate_jpeg(cfg: JpegEvalConfig) -> dict:
+    setting = jpeg.JpegSetting(cfg.scale, cfg.quality, cfg.gray_levels)
+    checkpoint.set_threads(cfg.threads)
+    torch.manual_seed(cfg.seed)
+    vq = VQVAE()
+    checkpoint.load(vq, Path(cfg.vqvae))
+    robot = Robot.load(Path(cfg.robot))
+    if robot.spec.variant != "jpeg":
+        raise ValueError(f"{cfg.robot} is a {robot.spec.variant!r} robot; the JPEG baseline needs a 'jpeg' one")
+    n = cfg.episodes
+    env = CameraCartPole(n, cfg.seed)
+    link = JpegLink(vq, n, env.camera.height, env.camera.width)
+    settings = [setting] * n
+    state = robot.net.initial_state(n)
+    first = np.ones(n, bool)
+    active = np.ones(n, bool)
+    length = np.zeros(n, np.int64)
+    sums = {"bytes": 0.0, "psnr": 0.0, "x2": 0.0, "th2": 0.0}
+    steps = 0
+    t0 = time.perf_counter()
+    with torch.no_grad():
+        while active.any():
+            frame = env.frame.copy()
+            x = link.receive(frame, first, settings)
+            logits, _value, state = robot.net.step(x, state)
+            action = logits.argmax(-1).numpy()
+            a = active
+            err = (link.last[a].astype(np.float32) - frame[a]) / 255.0
+            mse = np.maximum((err * err).reshape(int(a.sum()), -1).mean(1), 1e-10)
+            sums["psnr"] += float((-10.0 * np.log10(mse)).sum())
+            sums["bytes"] += float(link.sizes[a].sum())
+            sums["x2"] += float((env.state[a, 0] ** 2).sum())
+            sums["th2"] += float((env.state[a, 2] ** 2).sum())
+            steps += int(a.sum())
+            length[a] += 1
+            _reward, term, trunc = env.step(action)
+            done = term | trunc
+            keep = torch.as_tensor(~done).float().view(1, -1, 1)
+            state = (state[0] * keep, state[1] * keep)
+            first = done
+            active = active & ~done
+    bytes_per_step = sums["bytes"] / steps
+    return {
+        "scheme": "jpeg",
+        "setting": setting.name,
+        "episodes": n,
+        "seed": cfg.seed,
+        "mean_episode_length": float(length.mean()),
+        "sem_episode_length": float(length.std(ddof=1) / np.sqrt(n)) if n > 1 else 0.0,
+        "bytes_per_step": bytes_per_step,
+        "avg_bits_per_step": 8 * bytes_per_step,
+        "avg_bits_per_feature": bytes_per_step,  # bits per step / 8: the VQ schemes' scale
+        "psnr_db": sums["psnr"] / steps,
+        "rmsd_angle": float(np.sqrt(sums["th2"] / steps)),
+        "rmsd_position": float(np.sqrt(sums["x2"] / steps)),
+        "eval_seconds": time.perf_counter() - t0,
+        "config": asdict(cfg),
+    }
