@@ -28,8 +28,8 @@ def _run(threshold: float, steps: int = 25, n: int = 4):
             voi.reset(torch.as_tensor(res.done))
         chosen.append(bits)
         # The replica saw exactly what the robot received and is reset with it.
-        assert torch.allclose(voi.replica.state[0], system.robot.state[0], atol=1e-6)
-        assert torch.equal(voi.replica.receiver.held, system.robot.receiver.held)
+        assert torch.allclose(voi.replica.runtime.state[0], system.robot.state[0], atol=1e-6)
+        assert torch.equal(voi.replica.runtime.receiver.held, system.robot.receiver.held)
     return np.array(chosen)
 
 
@@ -46,3 +46,40 @@ def test_voi_rejects_bad_threshold():
     system = RemoteSystem(1, seed=0, vqvae=VQVAE(), robot=robot)
     with pytest.raises(ValueError):
         VoIObserver(robot, system.link, 1, 1.5)
+
+
+def test_replica_observer_sees_what_its_messages_would_do(tmp_path) -> None:
+    """An observer trained with a robot replica: its extra input is the replica's what-if
+    prediction, the replica follows the real robot, it needs a replica to run, and it
+    round-trips through a checkpoint (and trains) with it."""
+    from dfc_ros import checkpoint
+    from dfc_ros.agents.observer import (INPUT_DIM, Observer, ObserverRuntime, ObserverSpec, RobotReplica,
+                                         input_dim, what_if_features)
+
+    torch.manual_seed(0)
+    n = 4
+    robot = Robot(RobotSpec("robust"))
+    system = RemoteSystem(n, seed=2, vqvae=VQVAE(), robot=robot)
+    mean, std = system.link.feature_stats(n=64)
+    robot.net.trunk.set_input_norm(mean, std * 0.01)
+    observer = Observer(ObserverSpec("C", 0.1, replica=True))
+    assert observer.net.trunk.in_dim == input_dim(True) == INPUT_DIM + 7
+    with pytest.raises(ValueError, match="replica"):
+        ObserverRuntime(observer, n)
+    replica = RobotReplica(robot, system.link, n)
+    rt = ObserverRuntime(observer, n, replica=replica)
+    for _ in range(12):
+        z = system.observe()
+        p_right = replica.predict(z)
+        feats = what_if_features(p_right)
+        assert feats.shape == (n, 7) and torch.equal(feats[:, 6], p_right[6])
+        assert torch.allclose(feats[:, :6], (p_right[:6] - p_right[6]).abs().T)
+        bits = rt.choose(z)  # predicts again (same state) and commits the choice
+        res = system.transmit(bits)
+        # The replica's P(right) for the level sent is what the real robot then did.
+        np.testing.assert_allclose(p_right[torch.as_tensor(bits), torch.arange(n)].numpy(), res.prob_right, atol=1e-6)
+        if res.done.any():
+            rt.reset(torch.as_tensor(res.done))
+        assert torch.allclose(replica.runtime.state[0], system.robot.state[0], atol=1e-6)
+    checkpoint.save(observer, tmp_path / "obs", ObserverSpec("C", 0.1, replica=True))
+    assert Observer.load(tmp_path / "obs").spec.replica

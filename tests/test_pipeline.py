@@ -18,18 +18,21 @@ DFC = [sys.executable, "-m", "dfc_ros.cli"]
 def test_quick_pipeline_end_to_end(tmp_path):
     results = tmp_path / "eval.json"
     summary = pipeline.run("quick", tmp_path, results)
-    for name in ("vqvae", "robot_paper", "robot_robust", "estimator", "observer_A_beta1_robust",
-                 "observer_B_beta0.005_robust", "observer_C_beta0.05_robust"):
+    for name in ("vqvae", "robot_paper", "robot_robust", "robot_jpeg", "estimator", "observer_A_beta1_robust",
+                 "observer_B_beta0.005_robust", "observer_C_beta0.05_robust", "observer_C_beta0.05_robust_replica"):
         assert (tmp_path / f"{name}.safetensors").is_file(), name
         meta = json.loads((tmp_path / f"{name}.json").read_text())
         assert meta["config"] and "command" in meta
     data = json.loads(results.read_text())
     assert {"collect", "vqvae", "estimator", "total"} <= set(data["stage_seconds"])
     schemes = {r["scheme"] for r in data["results"]}
-    assert schemes == {"dynamic-A", "dynamic-B", "dynamic-C", "static", "voi"}
+    assert schemes == {"dynamic-A", "dynamic-B", "dynamic-C", "dynamic-C-replica", "static", "voi", "jpeg"}
     for r in data["results"]:
-        assert 0 <= r["avg_bits_per_feature"] <= 6
         assert 1 <= r["mean_episode_length"] <= 500
+        if r["scheme"] == "jpeg":  # real JPEG sizes: hundreds of bytes a step
+            assert r["robot"] == "jpeg" and 100 < r["bytes_per_step"] < 5000
+            continue
+        assert 0 <= r["avg_bits_per_feature"] <= 6
         assert abs(sum(r["level_histogram"]) - 1) < 1e-6
     static3 = [r for r in data["results"] if r["scheme"] == "static" and r["bits"] == 3][0]
     assert static3["avg_bits_per_feature"] == 3.0 and static3["level_histogram"][3] == 1.0

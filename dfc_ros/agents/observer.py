@@ -7,6 +7,12 @@ Input per step: the unquantized encoder output (64), a one-hot of the robot's la
 step, and the age of information at the robot / 10 (clipped at 1). Its LSTM is the memory of
 what the robot has been told.
 
+With ``replica`` (ours, beyond the paper): the observer also runs a copy of the robot
+(``RobotReplica``: it knows the robot's policy and what it has sent it) and its input gains
+what the replica predicts each possible message would do: |P(right | v) - P(right | 6 bits)|
+for v = 0..5 and P(right | 6 bits). The policy can then learn when a message changes the
+robot's action, the quantity the paper's analysis finds the learnt policies track.
+
 Rewards (``train/observer.py: level_reward``): Level A = PSNR of the robot-side reconstruction, Level B =
 -state MSE of the robot-side estimator, Level C = the robot's control reward; each minus
 ``beta * v``.
@@ -31,7 +37,12 @@ if TYPE_CHECKING:  # pragma: no cover - typing only
     from dfc_ros.envs.remote_pomdp import FeatureLink
 
 INPUT_DIM = FEATURE_DIM + 3 + N_LEVELS + 1
+REPLICA_DIM = N_LEVELS  # what-if features of the robot replica
 LEVEL_NAMES = ("A", "B", "C")
+
+
+def input_dim(replica: bool) -> int:
+    return INPUT_DIM + (REPLICA_DIM if replica else 0)
 
 
 @dataclass
@@ -40,6 +51,7 @@ class ObserverSpec:
     beta: float = 0.1  # cost per bit per feature in its reward
     robot: str = "robust"  # robot variant it was trained with
     hidden: int = 64  # LSTM size
+    replica: bool = False  # input includes its robot replica's what-if predictions (ours)
 
 
 class Observer(nn.Module):
@@ -48,14 +60,14 @@ class Observer(nn.Module):
         if spec.level not in LEVEL_NAMES:
             raise ValueError(f"observer level must be one of {LEVEL_NAMES}, got {spec.level!r}")
         self.spec = spec
-        self.net = RecurrentActorCritic(INPUT_DIM, N_LEVELS, spec.hidden)
+        self.net = RecurrentActorCritic(input_dim(spec.replica), N_LEVELS, spec.hidden)
 
     @classmethod
     def load(cls, path: Path) -> "Observer":
         cfg = checkpoint.load_meta(path).get("config", {})
         spec = ObserverSpec(
             level=cfg.get("level", "C"), beta=cfg.get("beta", 0.0), robot=cfg.get("robot", "robust"),
-            hidden=cfg.get("hidden", 64),
+            hidden=cfg.get("hidden", 64), replica=bool(cfg.get("replica", False)),
         )
         obs = cls(spec)
         checkpoint.load(obs, path)
@@ -70,16 +82,16 @@ class ObserverMemory:
         self.last_bits = torch.zeros(n, dtype=torch.long)
         self.aoi = torch.zeros(n)
 
-    def features(self, z: torch.Tensor) -> torch.Tensor:
-        return torch.cat(
-            [
-                z.reshape(len(z), -1),
-                F.one_hot(self.last_action, 3).float(),
-                F.one_hot(self.last_bits, N_LEVELS).float(),
-                (self.aoi / AOI_SCALE).clamp(max=1.0).unsqueeze(1),
-            ],
-            1,
-        )
+    def features(self, z: torch.Tensor, what_if: torch.Tensor | None = None) -> torch.Tensor:
+        parts = [
+            z.reshape(len(z), -1),
+            F.one_hot(self.last_action, 3).float(),
+            F.one_hot(self.last_bits, N_LEVELS).float(),
+            (self.aoi / AOI_SCALE).clamp(max=1.0).unsqueeze(1),
+        ]
+        if what_if is not None:
+            parts.append(what_if)
+        return torch.cat(parts, 1)
 
     def sent(self, bits: torch.Tensor) -> None:
         self.last_bits = bits.clone()
@@ -94,13 +106,69 @@ class ObserverMemory:
         self.aoi[mask] = 0.0
 
 
-class ObserverRuntime:
-    """An observer choosing codebooks step by step for ``n`` parallel episodes."""
+class RobotReplica:
+    """The observer's copy of the robot (greedy, the same weights), fed what was sent.
 
-    def __init__(self, observer: Observer, n: int = 1, greedy: bool = True, seed: int = 0):
+    ``predict(z)`` gives the robot's P(right) after each possible message of this step
+    (level 0 = none .. 6 bits), ``(7, N)``, without advancing the copy; ``commit(bits)`` then
+    advances it with the message actually sent. With no acknowledgements, on a lossy channel
+    the copy can drift from the real robot, as any open-loop estimate would.
+    """
+
+    def __init__(self, robot: Robot, link: FeatureLink, n: int):
+        self.runtime = RobotRuntime(robot, n, greedy=True)
+        self.link = link
+        self.n = n
+        self._pending: tuple[Receiver, LSTMState] | None = None
+
+    def reset(self, mask: torch.Tensor | None = None) -> None:
+        self.runtime.reset(mask)
+        self._pending = None
+
+    @torch.no_grad()
+    def predict(self, z: torch.Tensor) -> torch.Tensor:
+        n, rt = len(z), self.runtime
+        levels = torch.arange(N_LEVELS).repeat_interleave(n)  # (7n,): level-major
+        _, zq = self.link.quantize(z.repeat(N_LEVELS, 1, 1), levels)
+        what_if = Receiver(N_LEVELS * n)
+        what_if.held = rt.receiver.held.repeat(N_LEVELS, 1)
+        what_if.aoi = rt.receiver.aoi.repeat(N_LEVELS)
+        what_if.receive(zq, levels)
+        state = (rt.state[0].repeat(1, N_LEVELS, 1), rt.state[1].repeat(1, N_LEVELS, 1))
+        logits, _, new_state = rt.robot.net.step(what_if.features(rt.robot.spec.with_level), state)
+        self._pending = (what_if, new_state)
+        return torch.softmax(logits, -1)[:, 1].view(N_LEVELS, n)
+
+    def commit(self, bits: torch.Tensor) -> None:
+        assert self._pending is not None, "predict() first"
+        what_if, new_state = self._pending
+        rt = self.runtime
+        rows = bits.long() * self.n + torch.arange(self.n)
+        rt.receiver.held, rt.receiver.aoi = what_if.held[rows], what_if.aoi[rows]
+        rt.receiver.bits = bits.long().clone()
+        rt.state = (new_state[0][:, rows], new_state[1][:, rows])
+        self._pending = None
+
+
+def what_if_features(p_right: torch.Tensor) -> torch.Tensor:
+    """``(7, N)`` replica predictions -> the observer's ``(N, 7)`` input: the gap of each
+    cheaper level to the 6-bit prediction, and the 6-bit prediction itself."""
+    gaps = (p_right[:-1] - p_right[-1]).abs()
+    return torch.cat([gaps, p_right[-1:]], 0).T
+
+
+class ObserverRuntime:
+    """An observer choosing codebooks step by step for ``n`` parallel episodes. An observer
+    trained with a replica needs one (``RobotReplica`` of the robot it drives)."""
+
+    def __init__(self, observer: Observer, n: int = 1, greedy: bool = True, seed: int = 0,
+                 replica: RobotReplica | None = None):
+        if observer.spec.replica and replica is None:
+            raise ValueError("this observer was trained with a robot replica: pass replica=RobotReplica(...)")
         self.observer = observer
         self.n = n
         self.greedy = greedy
+        self.replica = replica if observer.spec.replica else None
         self.memory = ObserverMemory(n)
         self.state: LSTMState = observer.net.initial_state(n)
         self.gen = torch.Generator().manual_seed(seed)
@@ -108,18 +176,23 @@ class ObserverRuntime:
     def reset(self, mask: torch.Tensor | None = None) -> None:
         mask = torch.ones(self.n, dtype=torch.bool) if mask is None else mask
         self.memory.reset(mask)
+        if self.replica is not None:
+            self.replica.reset(mask)
         keep = (~mask).float().view(1, -1, 1)
         self.state = (self.state[0] * keep, self.state[1] * keep)
 
     @torch.no_grad()
     def choose(self, z: torch.Tensor) -> np.ndarray:
         """Encoder output ``z (N, 8, 8)`` -> codebook bits per env (0 = no transmission)."""
-        logits, _, self.state = self.observer.net.step(self.memory.features(z), self.state)
+        what_if = what_if_features(self.replica.predict(z)) if self.replica is not None else None
+        logits, _, self.state = self.observer.net.step(self.memory.features(z, what_if), self.state)
         if self.greedy:
             bits = logits.argmax(-1)
         else:
             bits = torch.multinomial(torch.softmax(logits, -1), 1, generator=self.gen).squeeze(1)
         self.memory.sent(bits)
+        if self.replica is not None:
+            self.replica.commit(bits)
         return bits.numpy()
 
     def robot_acted(self, action: np.ndarray) -> None:
@@ -161,8 +234,7 @@ class VoIObserver:
     def __init__(self, robot: Robot, link: FeatureLink, n: int, threshold: float):
         if not 0.0 <= threshold <= 1.0:
             raise ValueError(f"VoI threshold must be in [0, 1], got {threshold}")
-        self.replica = RobotRuntime(robot, n, greedy=True)
-        self.link = link
+        self.replica = RobotReplica(robot, link, n)
         self.n = n
         self.threshold = threshold
 
@@ -171,22 +243,10 @@ class VoIObserver:
 
     @torch.no_grad()
     def choose(self, z: torch.Tensor) -> np.ndarray:
-        n, rep = len(z), self.replica
-        levels = torch.arange(N_LEVELS).repeat_interleave(n)  # (7n,): level-major
-        _, zq = self.link.quantize(z.repeat(N_LEVELS, 1, 1), levels)
-        what_if = Receiver(N_LEVELS * n)
-        what_if.held = rep.receiver.held.repeat(N_LEVELS, 1)
-        what_if.aoi = rep.receiver.aoi.repeat(N_LEVELS)
-        what_if.receive(zq, levels)
-        state = (rep.state[0].repeat(1, N_LEVELS, 1), rep.state[1].repeat(1, N_LEVELS, 1))
-        logits, _, new_state = rep.robot.net.step(what_if.features(rep.robot.spec.with_level), state)
-        p_right = torch.softmax(logits, -1)[:, 1].view(N_LEVELS, n)
+        p_right = self.replica.predict(z)
         close = (p_right - p_right[-1]).abs() <= self.threshold  # (7, n); level 6 always qualifies
         bits = close.float().argmax(0)  # the first (cheapest) qualifying level
-        rows = bits * n + torch.arange(n)
-        rep.receiver.held, rep.receiver.aoi = what_if.held[rows], what_if.aoi[rows]
-        rep.receiver.bits = bits.clone()
-        rep.state = (new_state[0][:, rows], new_state[1][:, rows])
+        self.replica.commit(bits)
         return bits.numpy()
 
     def robot_acted(self, action: np.ndarray) -> None:

@@ -23,7 +23,7 @@ import torch
 
 from dfc_ros import checkpoint
 from dfc_ros.agents.estimator import Estimator
-from dfc_ros.agents.observer import Observer, ObserverRuntime, StaticObserver, VoIObserver
+from dfc_ros.agents.observer import Observer, ObserverRuntime, RobotReplica, StaticObserver, VoIObserver
 from dfc_ros.agents.robot import Robot
 from dfc_ros.codec.vqvae import MAX_BITS, VQVAE
 from dfc_ros.envs.system import RemoteSystem
@@ -58,7 +58,9 @@ def evaluate(cfg: EvalConfig) -> dict:
     elif cfg.static_bits >= 0:
         chooser = StaticObserver(cfg.static_bits, n)
     else:
-        chooser = ObserverRuntime(Observer.load(Path(cfg.observer)), n, greedy=True)
+        observer = Observer.load(Path(cfg.observer))
+        replica = RobotReplica(robot, system.link, n) if observer.spec.replica else None
+        chooser = ObserverRuntime(observer, n, greedy=True, replica=replica)
     active = np.ones(n, bool)
     length = np.zeros(n, np.int64)
     sums = {"bits": 0.0, "psnr": 0.0, "mse": 0.0, "x2": 0.0, "th2": 0.0, "sent": 0, "delivered": 0}

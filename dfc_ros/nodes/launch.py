@@ -357,6 +357,7 @@ def run_system(
                   "features_topic": TOPIC_FEATURES_RX if use_channel else None},
         "observer": {**common, "mode": mode, "level": level, "beta": beta, "robot": robot,
                      "vqvae_path": vq_p, "observer_path": ob_p, "static_bits": static_bits,
+                     "robot_path": rb_p,  # a replica-trained observer predicts this robot
                      "seed": seed, "features_subscribers": 1 + n_rec,
                      "stats_json": stats_paths["observer"]},
         "sim": {**common, "mode": mode, "episodes": episodes, "seed": seed,

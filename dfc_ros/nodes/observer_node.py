@@ -42,7 +42,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from dfc_ros.agents.observer import Observer, ObserverRuntime, StaticObserver
+from dfc_ros.agents.observer import Observer, ObserverRuntime, RobotReplica, StaticObserver
 from dfc_ros.codec import wire
 from dfc_ros.codec.vqvae import MAX_BITS, VQVAE, Encoder
 from dfc_ros.nodes.launch import (
@@ -65,6 +65,7 @@ PARAMETERS: dict[str, tuple[Any, str]] = {
     "robot": ("robust", "robot variant the observer was trained with (picks the default model)"),
     "observer_path": ("", "observer checkpoint (default: models/observer_<level>_beta<beta>_<robot>)"),
     "vqvae_path": ("", "VQ-VAE checkpoint (default: the shipped one)"),
+    "robot_path": ("", "robot checkpoint for an observer trained with a robot replica (default: the shipped robot_<robot>)"),
     "static_bits": (-1, "0..6: send this codebook every step (static baseline, no policy); -1 = policy"),
     "greedy": (True, "greedy policy (deterministic); false = sample with the seed"),
     "seed": (0, "policy sampling seed (only when not greedy)"),
@@ -169,8 +170,10 @@ class ObserverCore:
 
 def load_models(level: str, beta: float, robot: str, vqvae_path: str | Path | None,
                 observer_path: str | Path | None, static_bits: int, greedy: bool = True,
-                seed: int = 0) -> tuple[VQVAE, ObserverRuntime | StaticObserver, dict[str, Any]]:
-    """The VQ-VAE and the codebook policy; empty paths mean the shipped defaults."""
+                seed: int = 0, robot_path: str | Path | None = None
+                ) -> tuple[VQVAE, ObserverRuntime | StaticObserver, dict[str, Any]]:
+    """The VQ-VAE and the codebook policy; empty paths mean the shipped defaults. An observer
+    trained with a robot replica also loads the robot it predicts."""
     from dfc_ros import checkpoint, models_registry
 
     vq_p = models_registry.require(vqvae_path or models_registry.vqvae_path(), "VQ-VAE")
@@ -184,7 +187,17 @@ def load_models(level: str, beta: float, robot: str, vqvae_path: str | Path | No
         ob_p = models_registry.require(
             observer_path or models_registry.observer_path(level, beta, robot),
             f"observer (level {level}, beta {beta:g}, robot {robot})")
-        policy = ObserverRuntime(Observer.load(ob_p), 1, greedy=greedy, seed=seed)
+        observer = Observer.load(ob_p)
+        replica = None
+        if observer.spec.replica:
+            from dfc_ros.agents.robot import Robot
+            from dfc_ros.envs.remote_pomdp import FeatureLink
+
+            rb_p = models_registry.require(robot_path or models_registry.robot_path(observer.spec.robot),
+                                           f"robot {observer.spec.robot} (the observer's replica)")
+            replica = RobotReplica(Robot.load(rb_p), FeatureLink(vq), 1)
+            info["replica_robot"] = str(rb_p)
+        policy = ObserverRuntime(observer, 1, greedy=greedy, seed=seed, replica=replica)
         info["observer"] = str(ob_p)
     return vq.eval(), policy, info
 
@@ -210,7 +223,7 @@ def _make_node_class() -> type:
             torch.set_num_threads(1)
             vq, policy, self.model_info = load_models(
                 str(p["level"]), float(p["beta"]), str(p["robot"]), p["vqvae_path"], p["observer_path"],
-                int(p["static_bits"]), bool(p["greedy"]), int(p["seed"]))
+                int(p["static_bits"]), bool(p["greedy"]), int(p["seed"]), p["robot_path"])
             self.core = ObserverCore(vq, policy, fast_encoder=bool(p["fast_encoder"]))
             self.want_subs = int(p["features_subscribers"])
             self.match_timeout_s = float(p["match_timeout_s"])

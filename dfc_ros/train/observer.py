@@ -22,7 +22,7 @@ from tqdm import tqdm
 
 from dfc_ros import checkpoint
 from dfc_ros.agents.estimator import Estimator
-from dfc_ros.agents.observer import Observer, ObserverMemory, ObserverSpec
+from dfc_ros.agents.observer import Observer, ObserverMemory, ObserverSpec, RobotReplica, what_if_features
 from dfc_ros.agents.robot import Robot
 from dfc_ros.codec.vqvae import VQVAE
 from dfc_ros.envs.system import RemoteSystem, StepResult
@@ -37,6 +37,7 @@ class ObserverConfig:
     beta: float = 0.05  # cost per bit per feature
     robot: str = "robust"  # robot variant the observer works with
     hidden: int = 64  # LSTM size
+    replica: bool = False  # observer input includes a robot replica's what-if predictions (ours)
     seed: int = 0  # env / torch seed
     total_steps: int = 300_000  # environment steps in all
     gamma: float = 0.0  # 0 = the level's default (DEFAULT_GAMMA)
@@ -48,8 +49,8 @@ class ObserverConfig:
     ppo: ppo.PPOConfig = field(default_factory=ppo.PPOConfig)
 
 
-def default_path(level: str, beta: float, robot: str) -> Path:
-    return checkpoint.MODELS_DIR / f"observer_{level}_beta{beta:g}_{robot}"
+def default_path(level: str, beta: float, robot: str, replica: bool = False) -> Path:
+    return checkpoint.MODELS_DIR / f"observer_{level}_beta{beta:g}_{robot}{'_replica' if replica else ''}"
 
 
 def level_reward(level: str, res: StepResult, beta: float) -> np.ndarray:
@@ -68,13 +69,18 @@ def train(cfg: ObserverConfig) -> dict:
     rng = np.random.default_rng(cfg.seed)
     p = cfg.ppo
     p.gamma = cfg.gamma or DEFAULT_GAMMA[cfg.level]
-    out = Path(cfg.out or default_path(cfg.level, cfg.beta, cfg.robot))
+    out = Path(cfg.out or default_path(cfg.level, cfg.beta, cfg.robot, cfg.replica))
     vq = VQVAE()
     checkpoint.load(vq, Path(cfg.vqvae))
     robot = Robot.load(Path(cfg.robot_path or checkpoint.MODELS_DIR / f"robot_{cfg.robot}"))
     est = Estimator.load(Path(cfg.estimator)) if cfg.level == "B" else None
     system = RemoteSystem(p.num_envs, cfg.seed + 100, vq, robot, est, reconstruct=cfg.level == "A")
-    observer = Observer(ObserverSpec(cfg.level, cfg.beta, cfg.robot, cfg.hidden))
+    observer = Observer(ObserverSpec(cfg.level, cfg.beta, cfg.robot, cfg.hidden, cfg.replica))
+    replica = RobotReplica(robot, system.link, p.num_envs) if cfg.replica else None
+
+    def observation(z: torch.Tensor) -> torch.Tensor:
+        return memory.features(z, what_if_features(replica.predict(z)) if replica is not None else None)
+
     net = observer.net
     net.trunk.set_input_norm(*system.link.feature_stats(seed=cfg.seed))
     opt = torch.optim.Adam(net.parameters(), lr=p.lr, eps=1e-5)
@@ -96,10 +102,12 @@ def train(cfg: ObserverConfig) -> dict:
         state0 = (state[0].clone(), state[1].clone())
         bits_sum = reward_sum = 0.0
         for t in range(p.num_steps):
-            x = memory.features(system.observe())
+            x = observation(system.observe())
             action, logprob, value, state = ppo.act(net, x, state, gen)
             res = system.transmit(action.numpy())
             memory.sent(action)
+            if replica is not None:
+                replica.commit(action)
             memory.robot_acted(torch.as_tensor(res.action))
             reward = level_reward(cfg.level, res, cfg.beta)
             reward_sum += float(reward.mean())
@@ -114,11 +122,13 @@ def train(cfg: ObserverConfig) -> dict:
                 ep_len[done] = 0
                 mask = torch.as_tensor(done)
                 memory.reset(mask)
+                if replica is not None:
+                    replica.reset(mask)
                 keep = (~mask).float().view(1, -1, 1)
                 state = (state[0] * keep, state[1] * keep)
             first = done
         with torch.no_grad():
-            _, next_value, _ = net.step(memory.features(system.observe()), state)
+            _, next_value, _ = net.step(observation(system.observe()), state)
         adv, ret = ppo.advantages(buf, next_value, torch.as_tensor(first, dtype=torch.float32), p)
         stats = ppo.update(net, opt, buf, state0, adv, ret, p, rng)
         recent = finished[-100:]

@@ -28,8 +28,10 @@ RESULTS_FILE = REPO_ROOT / "results" / "eval.json"
 
 # The paper's five betas per level where our reward scales match theirs; see README.
 BETAS = {"C": [0.15, 0.1, 0.05, 0.01], "A": [2.0, 1.0, 0.3], "B": [0.01, 0.003, 0.001]}
+# Observers that also run a robot replica (agents/observer.py, ours): Level C only.
+REPLICA_BETAS = {"C": [0.1, 0.05]}
 # The value-of-information baseline's one knob (agents/observer.py: VoIObserver), largest first.
-VOI_THRESHOLDS = [0.3, 0.1, 0.03, 0.01]
+VOI_THRESHOLDS = [0.5, 0.3, 0.2, 0.1]
 
 
 @dataclass
@@ -42,6 +44,7 @@ class Preset:
     observer_steps: int = 300_000
     eval_episodes: int = 100
     betas: dict = field(default_factory=lambda: dict(BETAS))
+    replica_betas: dict = field(default_factory=lambda: dict(REPLICA_BETAS))
     voi_thresholds: list = field(default_factory=lambda: list(VOI_THRESHOLDS))
     jpeg_grid: tuple = jpeg.GRID  # JPEG baseline settings (codec/jpeg.py)
     jpeg_episodes: int = 30  # per JPEG setting (18 settings: fewer episodes than the VQ schemes)
@@ -53,7 +56,7 @@ PRESETS = {
     "quick": Preset(
         vqvae_transitions=600, vqvae_steps=8, robot_steps={"robust": 2 * 8 * 32, "paper": 2 * 8 * 32, "jpeg": 8 * 32},
         estimator_chunks=2, estimator_epochs=2, observer_steps=2 * 8 * 32, eval_episodes=4,
-        betas={"A": [1.0], "B": [0.005], "C": [0.05]}, voi_thresholds=[0.1], ppo=PPOConfig(num_envs=8, num_steps=32),
+        betas={"A": [1.0], "B": [0.005], "C": [0.05]}, replica_betas={"C": [0.05]}, voi_thresholds=[0.1], ppo=PPOConfig(num_envs=8, num_steps=32),
         jpeg_grid=(jpeg.JpegSetting(0.25, 30, 256),), jpeg_episodes=4,
     ),
 }
@@ -150,20 +153,21 @@ def run(preset_name: str, out_dir: Path, results_file: Path, seed: int = 0, cons
         results_file.write_text(json.dumps(summary, indent=2, default=float) + "\n")
         return summary
 
-    def observers_of(level: str) -> None:
-        for beta in pre.betas.get(level, []):
-            path = out_dir / observer.default_path(level, beta, "robust").name
+    def observers_of(level: str, replica: bool = False) -> None:
+        for beta in (pre.replica_betas if replica else pre.betas).get(level, []):
+            path = out_dir / observer.default_path(level, beta, "robust", replica).name
             if (assemble_only or no_train) and not _done(path, resume):
                 continue
             if not _done(path, resume):
                 t = stage(f"observer {level} beta={beta:g}")
                 observer.train(observer.ObserverConfig(
-                    level=level, beta=beta, seed=seed, total_steps=pre.observer_steps, vqvae=vq_cfg.out,
+                    level=level, beta=beta, replica=replica, seed=seed, total_steps=pre.observer_steps, vqvae=vq_cfg.out,
                     robot_path=str(out_dir / "robot_robust"), estimator=est_cfg.out, out=str(path),
                     ppo=PPOConfig(**vars(pre.ppo))))
-                times[f"observer_{level}_{beta:g}"] = time.perf_counter() - t
+                times[path.name] = time.perf_counter() - t
             r = evaluated(path.name, EvalConfig(observer=str(path), robot=str(out_dir / "robot_robust"), **common),
-                          scheme=f"dynamic-{level}", level=level, beta=beta, robot="robust")
+                          scheme=f"dynamic-{level}{'-replica' if replica else ''}", level=level, beta=beta,
+                          robot="robust")
             if r:
                 checkpoint.update_metrics(path, {k: r[k] for k in r if k != "config"})
 
@@ -194,11 +198,12 @@ def run(preset_name: str, out_dir: Path, results_file: Path, seed: int = 0, cons
     statics("robust")
     voi("robust")
     observers_of("B")
+    observers_of("C", replica=True)
     observers_of("A")  # the slowest: a decode per message for the robot-side image
-    train_robot("paper")  # only the static baselines use it
-    statics("paper")
     train_robot("jpeg")  # the digital-compression baseline
     jpeg_baseline()
+    train_robot("paper")  # only the static baselines use it
+    statics("paper")
     summary = write_results()
     for name, secs in times.items():
         console.print(f"{name:>24s}  {secs:8.1f} s")
