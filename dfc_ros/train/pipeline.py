@@ -31,7 +31,7 @@ BETAS = {"C": [0.15, 0.1, 0.05, 0.01], "A": [2.0, 1.0, 0.3], "B": [0.01, 0.003, 
 # Observers that also run a robot replica (agents/observer.py, ours): Level C only.
 REPLICA_BETAS = {"C": [0.1, 0.05]}
 # The value-of-information baseline's one knob (agents/observer.py: VoIObserver), largest first.
-VOI_THRESHOLDS = [0.5, 0.3, 0.2, 0.1]
+VOI_THRESHOLDS = [0.5, 0.3, 0.2, 0.1, 0.03]
 
 
 @dataclass
