@@ -93,6 +93,7 @@ REQUIREMENTS=(
     mcap-ros2-support
     rosbags
     safetensors
+    constriction
     typer
     rich
     tqdm
