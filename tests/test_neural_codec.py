@@ -68,3 +68,16 @@ def test_training_steps_lower_the_rate_distortion_loss() -> None:
         opt.step()
         losses.append(loss.item())
     assert np.mean(losses[-5:]) < 0.7 * np.mean(losses[:5])
+
+
+def test_train_command_writes_a_loadable_checkpoint(tmp_path) -> None:
+    from dfc_ros.train import neural_codec
+
+    cfg = neural_codec.NeuralCodecConfig(steps=3, n_frames=64, test_frames=4, batch_size=2, channels=8, latent=8,
+                                         out=str(tmp_path / "codec"), threads=1)
+    metrics = neural_codec.train(cfg)
+    assert metrics["bytes_per_frame"] > 0 and 0 < metrics["psnr_db"] < 60
+    codec = neural_codec.load(tmp_path / "codec")
+    assert codec.spec.latent == 8
+    decoded, sizes = codec.roundtrip_batch(_frames(2))
+    assert decoded.shape == (2, 160, 360) and (sizes > 0).all()

@@ -57,6 +57,19 @@ def train_robot(variant: Annotated[str, typer.Option(help="paper | robust | jpeg
     _print_metrics(robot.train(_configure(robot.RobotConfig(variant=variant), set_)))
 
 
+@train_app.command("neural-codec")
+def train_neural_codec(
+    lmbda: Annotated[float, typer.Option(help="distortion weight (larger = more bytes, better images)")] = 0.004,
+    set_: SetOpt = None,
+):
+    """Neural image codec baseline: factorized-prior autoencoder with a range-coded bitstream."""
+    from dfc_ros.train import neural_codec
+
+    if lmbda <= 0:
+        raise typer.BadParameter("must be > 0", param_hint="--lmbda")
+    _print_metrics(neural_codec.train(_configure(neural_codec.NeuralCodecConfig(lmbda=lmbda), set_)))
+
+
 @train_app.command("estimator")
 def train_estimator(set_: SetOpt = None):
     """Level B estimator: LSTM from robot-side messages to the state."""
