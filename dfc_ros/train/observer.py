@@ -8,6 +8,12 @@ the observer picks 0..6 bits per feature and is rewarded
 The optimiser sees the reward divided by a running std of the return
 (``ppo.RewardNormalizer``), which brings the three levels' units to one scale without
 changing the optimal policy.
+
+Warm start (replica observers, ``imitate_steps > 0``): for the first ``imitate_steps`` the
+rollouts are driven by the value-of-information rule on the replica's predictions (the
+cheapest level within ``imitate_threshold`` of the 6-bit P(right); ``agents/observer.py:
+VoIObserver``) and the policy is fitted to it by cross-entropy; then PPO on the level's reward
+takes over. From scratch, PPO settles on "1 bit every step" and never finds silence.
 """
 
 from __future__ import annotations
@@ -38,6 +44,8 @@ class ObserverConfig:
     robot: str = "robust"  # robot variant the observer works with
     hidden: int = 64  # LSTM size
     replica: bool = False  # observer input includes a robot replica's what-if predictions (ours)
+    imitate_steps: int = 0  # replica only: first env steps imitate the VoI rule (0 = PPO from scratch)
+    imitate_threshold: float = 0.2  # the VoI rule's threshold on |P(right | v) - P(right | 6 bits)|
     seed: int = 0  # env / torch seed
     total_steps: int = 300_000  # environment steps in all
     gamma: float = 0.0  # 0 = the level's default (DEFAULT_GAMMA)
@@ -77,9 +85,17 @@ def train(cfg: ObserverConfig) -> dict:
     system = RemoteSystem(p.num_envs, cfg.seed + 100, vq, robot, est, reconstruct=cfg.level == "A")
     observer = Observer(ObserverSpec(cfg.level, cfg.beta, cfg.robot, cfg.hidden, cfg.replica))
     replica = RobotReplica(robot, system.link, p.num_envs) if cfg.replica else None
+    if cfg.imitate_steps and replica is None:
+        raise ValueError("imitate_steps needs replica=True (the VoI rule reads the replica's predictions)")
+    expert = torch.zeros(p.num_envs, dtype=torch.long)
 
     def observation(z: torch.Tensor) -> torch.Tensor:
-        return memory.features(z, what_if_features(replica.predict(z)) if replica is not None else None)
+        if replica is None:
+            return memory.features(z)
+        p_right = replica.predict(z)
+        close = (p_right - p_right[-1]).abs() <= cfg.imitate_threshold
+        expert.copy_(close.float().argmax(0))  # the VoI rule's choice, used while imitating
+        return memory.features(z, what_if_features(p_right))
 
     net = observer.net
     net.trunk.set_input_norm(*system.link.feature_stats(seed=cfg.seed))
@@ -101,9 +117,12 @@ def train(cfg: ObserverConfig) -> dict:
             g["lr"] = p.lr * (1 - update / n_updates)
         state0 = (state[0].clone(), state[1].clone())
         bits_sum = reward_sum = 0.0
+        imitate = update * p.num_envs * p.num_steps < cfg.imitate_steps
         for t in range(p.num_steps):
             x = observation(system.observe())
             action, logprob, value, state = ppo.act(net, x, state, gen)
+            if imitate:
+                action = expert.clone()
             res = system.transmit(action.numpy())
             memory.sent(action)
             if replica is not None:
@@ -130,10 +149,10 @@ def train(cfg: ObserverConfig) -> dict:
         with torch.no_grad():
             _, next_value, _ = net.step(observation(system.observe()), state)
         adv, ret = ppo.advantages(buf, next_value, torch.as_tensor(first, dtype=torch.float32), p)
-        stats = ppo.update(net, opt, buf, state0, adv, ret, p, rng)
+        stats = ppo.update(net, opt, buf, state0, adv, ret, p, rng, imitate=imitate)
         recent = finished[-100:]
         mean_len = float(np.mean(recent)) if recent else float(ep_len.mean())
-        log.append({"update": update, "mean_len": mean_len, "avg_bits": bits_sum / p.num_steps,
+        log.append({"update": update, "imitate": imitate, "mean_len": mean_len, "avg_bits": bits_sum / p.num_steps,
                     "mean_reward": reward_sum / p.num_steps, **stats})
         bar.set_postfix(len=f"{mean_len:.0f}", bits=f"{log[-1]['avg_bits']:.2f}", r=f"{log[-1]['mean_reward']:.3f}")
     metrics = {"train_seconds": time.perf_counter() - t0, **{k: log[-1][k] for k in ("mean_len", "avg_bits", "mean_reward")}}

@@ -45,6 +45,7 @@ class Preset:
     eval_episodes: int = 100
     betas: dict = field(default_factory=lambda: dict(BETAS))
     replica_betas: dict = field(default_factory=lambda: dict(REPLICA_BETAS))
+    replica_imitate_steps: int = 100_000  # replica observers: VoI warm start (train/observer.py)
     voi_thresholds: list = field(default_factory=lambda: list(VOI_THRESHOLDS))
     jpeg_grid: tuple = jpeg.GRID  # JPEG baseline settings (codec/jpeg.py)
     jpeg_episodes: int = 30  # per JPEG setting (18 settings: fewer episodes than the VQ schemes)
@@ -56,7 +57,8 @@ PRESETS = {
     "quick": Preset(
         vqvae_transitions=600, vqvae_steps=8, robot_steps={"robust": 2 * 8 * 32, "paper": 2 * 8 * 32, "jpeg": 8 * 32},
         estimator_chunks=2, estimator_epochs=2, observer_steps=2 * 8 * 32, eval_episodes=4,
-        betas={"A": [1.0], "B": [0.005], "C": [0.05]}, replica_betas={"C": [0.05]}, voi_thresholds=[0.1], ppo=PPOConfig(num_envs=8, num_steps=32),
+        betas={"A": [1.0], "B": [0.005], "C": [0.05]}, replica_betas={"C": [0.05]}, replica_imitate_steps=8 * 32,
+        voi_thresholds=[0.1], ppo=PPOConfig(num_envs=8, num_steps=32),
         jpeg_grid=(jpeg.JpegSetting(0.25, 30, 256),), jpeg_episodes=4,
     ),
 }
@@ -161,7 +163,8 @@ def run(preset_name: str, out_dir: Path, results_file: Path, seed: int = 0, cons
             if not _done(path, resume):
                 t = stage(f"observer {level} beta={beta:g}")
                 observer.train(observer.ObserverConfig(
-                    level=level, beta=beta, replica=replica, seed=seed, total_steps=pre.observer_steps, vqvae=vq_cfg.out,
+                    level=level, beta=beta, replica=replica, imitate_steps=pre.replica_imitate_steps if replica else 0,
+                    seed=seed, total_steps=pre.observer_steps, vqvae=vq_cfg.out,
                     robot_path=str(out_dir / "robot_robust"), estimator=est_cfg.out, out=str(path),
                     ppo=PPOConfig(**vars(pre.ppo))))
                 times[path.name] = time.perf_counter() - t
@@ -199,9 +202,9 @@ def run(preset_name: str, out_dir: Path, results_file: Path, seed: int = 0, cons
     voi("robust")
     observers_of("B")
     observers_of("C", replica=True)
-    observers_of("A")  # the slowest: a decode per message for the robot-side image
     train_robot("jpeg")  # the digital-compression baseline
     jpeg_baseline()
+    observers_of("A")  # the slowest: a decode per message for the robot-side image
     train_robot("paper")  # only the static baselines use it
     statics("paper")
     summary = write_results()

@@ -94,7 +94,10 @@ def advantages(buf: Rollout, next_value: torch.Tensor, next_start: torch.Tensor,
 
 
 def update(net: RecurrentActorCritic, opt: torch.optim.Optimizer, buf: Rollout, state0: LSTMState,
-           adv: torch.Tensor, returns: torch.Tensor, cfg: PPOConfig, rng: np.random.Generator) -> dict:
+           adv: torch.Tensor, returns: torch.Tensor, cfg: PPOConfig, rng: np.random.Generator,
+           imitate: bool = False) -> dict:
+    """One PPO update. ``imitate``: the rollout's actions came from an expert, and the policy
+    loss is their cross-entropy instead (behaviour cloning; the critic learns as usual)."""
     n = buf.x.shape[1]
     per_mb = max(1, n // cfg.num_minibatches)
     stats = {"pg_loss": 0.0, "v_loss": 0.0, "entropy": 0.0, "clipfrac": 0.0}
@@ -110,7 +113,10 @@ def update(net: RecurrentActorCritic, opt: torch.optim.Optimizer, buf: Rollout, 
             ratio = (logp - buf.logprobs[:, mb]).exp()
             a = adv[:, mb]
             a = (a - a.mean()) / (a.std() + 1e-8)
-            pg_loss = torch.max(-a * ratio, -a * ratio.clamp(1 - cfg.clip_coef, 1 + cfg.clip_coef)).mean()
+            if imitate:
+                pg_loss = -logp.mean()
+            else:
+                pg_loss = torch.max(-a * ratio, -a * ratio.clamp(1 - cfg.clip_coef, 1 + cfg.clip_coef)).mean()
             v_loss = 0.5 * (values - returns[:, mb]).pow(2).mean()
             loss = pg_loss + cfg.vf_coef * v_loss - cfg.ent_coef * entropy
             opt.zero_grad(set_to_none=True)
