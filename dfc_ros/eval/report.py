@@ -309,7 +309,7 @@ def codecs_figure(series: Mapping[str, Sequence[Mapping]], path: Path, title: st
         ax.set_xscale("log")
         if key == "mean_episode_length":
             ax.set_ylim(0, 515)
-        ax.set_xlabel("payload bytes per step (log; the ROS message header adds the same ~40 B to each)")
+        ax.set_xlabel("payload bytes per step (log scale)")
         ax.set_ylabel(ylabel)
         ax.set_title(ptitle, fontsize=10)
         ax.grid(alpha=0.3, which="both")
@@ -475,7 +475,8 @@ def section_markdown(data: Mapping, prov: Mapping, table: str, dominance: Mappin
     fig("codecs", "episode length and PSNR vs bytes per step", "Every scheme against the payload bytes it sends "
         "per step: the VQ schemes' bit-packed codewords (bits / 8) and the real encoded JPEG sizes (OpenCV, "
         "headers included) over a grid of resize factor x quality x gray levels, driven by a robot trained on "
-        "the decoded frames (`robot_jpeg`). Image-codec rows carry bits/feature = bits per step / 8 in the table.")
+        "the decoded frames (`robot_jpeg`). Every scheme's ROS message adds the same fixed header on top. "
+        "Image-codec rows carry bits/feature = bits per step / 8 in the table.")
     out += ["### Policy maps", ""]
     fig("policy_maps", "policy maps", "Robot P(Right), its action entropy, and the Level A / Level C observers' "
         "bits per step over (theta, x_dot) and (theta, theta_dot), other state components 0 "
