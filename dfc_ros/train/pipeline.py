@@ -46,6 +46,7 @@ class Preset:
     betas: dict = field(default_factory=lambda: dict(BETAS))
     replica_betas: dict = field(default_factory=lambda: dict(REPLICA_BETAS))
     replica_imitate_steps: int = 100_000  # replica observers: VoI warm start (train/observer.py)
+    replica_gamma: float = 0.995  # replica observers' discount: 0.98 traded episode length for bits
     voi_thresholds: list = field(default_factory=lambda: list(VOI_THRESHOLDS))
     jpeg_grid: tuple = jpeg.GRID  # JPEG baseline settings (codec/jpeg.py)
     jpeg_episodes: int = 30  # per JPEG setting (18 settings: fewer episodes than the VQ schemes)
@@ -164,7 +165,8 @@ def run(preset_name: str, out_dir: Path, results_file: Path, seed: int = 0, cons
                 t = stage(f"observer {level} beta={beta:g}")
                 observer.train(observer.ObserverConfig(
                     level=level, beta=beta, replica=replica, imitate_steps=pre.replica_imitate_steps if replica else 0,
-                    seed=seed, total_steps=pre.observer_steps, vqvae=vq_cfg.out,
+                    gamma=pre.replica_gamma if replica else 0.0, seed=seed, total_steps=pre.observer_steps,
+                    vqvae=vq_cfg.out,
                     robot_path=str(out_dir / "robot_robust"), estimator=est_cfg.out, out=str(path),
                     ppo=PPOConfig(**vars(pre.ppo))))
                 times[path.name] = time.perf_counter() - t
