@@ -162,7 +162,7 @@ def run(preset_name: str, out_dir: Path, results_file: Path, seed: int = 0, cons
             if (assemble_only or no_train) and not _done(path, resume):
                 continue
             if not _done(path, resume):
-                t = stage(f"observer {level} beta={beta:g}")
+                t = stage(f"observer {path.name}")
                 observer.train(observer.ObserverConfig(
                     level=level, beta=beta, replica=replica, imitate_steps=pre.replica_imitate_steps if replica else 0,
                     gamma=pre.replica_gamma if replica else 0.0, seed=seed, total_steps=pre.observer_steps,
