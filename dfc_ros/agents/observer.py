@@ -150,6 +150,14 @@ class RobotReplica:
         self._pending = None
 
 
+def voi_choice(p_right: torch.Tensor, threshold: float) -> torch.Tensor:
+    """The value-of-information rule on ``(7, N)`` replica predictions: per episode, the
+    cheapest level whose P(right) is within ``threshold`` of the 6-bit one (which always
+    qualifies)."""
+    close = (p_right - p_right[-1]).abs() <= threshold
+    return close.float().argmax(0)
+
+
 def what_if_features(p_right: torch.Tensor) -> torch.Tensor:
     """``(7, N)`` replica predictions -> the observer's ``(N, 7)`` input: the gap of each
     cheaper level to the 6-bit prediction, and the 6-bit prediction itself."""
@@ -243,9 +251,7 @@ class VoIObserver:
 
     @torch.no_grad()
     def choose(self, z: torch.Tensor) -> np.ndarray:
-        p_right = self.replica.predict(z)
-        close = (p_right - p_right[-1]).abs() <= self.threshold  # (7, n); level 6 always qualifies
-        bits = close.float().argmax(0)  # the first (cheapest) qualifying level
+        bits = voi_choice(self.replica.predict(z), self.threshold)
         self.replica.commit(bits)
         return bits.numpy()
 

@@ -20,7 +20,7 @@ import torch
 from dfc_ros import checkpoint
 from dfc_ros.agents.robot import Robot
 from dfc_ros.codec import jpeg
-from dfc_ros.codec.vqvae import VQVAE
+from dfc_ros.codec.vqvae import VQVAE, psnr
 from dfc_ros.envs.jpeg_link import JpegLink
 from dfc_ros.envs.remote_pomdp import CameraCartPole
 
@@ -35,6 +35,10 @@ class JpegEvalConfig:
     robot: str = str(checkpoint.MODELS_DIR / "robot_jpeg")  # robot trained on decoded JPEG frames
     vqvae: str = str(checkpoint.MODELS_DIR / "vqvae")  # its (frozen) perception encoder
     threads: int = 2  # torch threads
+
+
+def _unit(frames: np.ndarray) -> torch.Tensor:
+    return torch.from_numpy(frames).float().mul_(1.0 / 255.0)
 
 
 def evaluate_jpeg(cfg: JpegEvalConfig) -> dict:
@@ -59,14 +63,12 @@ def evaluate_jpeg(cfg: JpegEvalConfig) -> dict:
     t0 = time.perf_counter()
     with torch.no_grad():
         while active.any():
-            frame = env.frame.copy()
+            frame = env.frame  # env.step renders into a new array
             x = link.receive(frame, first, settings)
             logits, _value, state = robot.net.step(x, state)
             action = logits.argmax(-1).numpy()
             a = active
-            err = (link.last[a].astype(np.float32) - frame[a]) / 255.0
-            mse = np.maximum((err * err).reshape(int(a.sum()), -1).mean(1), 1e-10)
-            sums["psnr"] += float((-10.0 * np.log10(mse)).sum())
+            sums["psnr"] += float(psnr(_unit(link.last[a]), _unit(frame[a])).sum())
             sums["bytes"] += float(link.sizes[a].sum())
             sums["x2"] += float((env.state[a, 0] ** 2).sum())
             sums["th2"] += float((env.state[a, 2] ** 2).sum())

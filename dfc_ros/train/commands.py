@@ -160,13 +160,18 @@ def eval_cmd(
         raise typer.Exit(1) from None
     hist = result.pop("level_histogram")
     result.pop("config")
-    table = Table("metric", "value")
-    for k, v in result.items():
-        table.add_row(k, "-" if v is None else f"{v:.4g}" if isinstance(v, float) else str(v))
+    table = _metrics_table(result)
     table.add_row("levels 0..6", " ".join(f"{h:.2f}" for h in hist))
     console.print(table)
     if json_path:
         json_path.write_text(json.dumps({**result, "level_histogram": hist, "config": vars(cfg)}, indent=2) + "\n")
+
+
+def _metrics_table(result: dict) -> Table:
+    table = Table("metric", "value")
+    for k, v in result.items():
+        table.add_row(k, "-" if v is None else f"{v:.4g}" if isinstance(v, float) else str(v))
+    return table
 
 
 def _eval_jpeg(spec: str, episodes: int, seed: int, json_path: Path | None) -> None:
@@ -183,11 +188,7 @@ def _eval_jpeg(spec: str, episodes: int, seed: int, json_path: Path | None) -> N
     if not checkpoint.exists(cfg.robot):
         raise typer.BadParameter(f"no JPEG robot at {cfg.robot} (`dfc train robot --variant jpeg`)", param_hint="--jpeg")
     result = evaluate_jpeg(cfg)
-    table = Table("metric", "value")
-    for k, v in result.items():
-        if k != "config":
-            table.add_row(k, "-" if v is None else f"{v:.4g}" if isinstance(v, float) else str(v))
-    console.print(table)
+    console.print(_metrics_table({k: v for k, v in result.items() if k != "config"}))
     if json_path:
         json_path.write_text(json.dumps(result, indent=2) + "\n")
 

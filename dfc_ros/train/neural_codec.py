@@ -22,6 +22,7 @@ from tqdm import tqdm
 
 from dfc_ros import checkpoint
 from dfc_ros.codec.neural import NeuralCodec, NeuralCodecSpec
+from dfc_ros.codec.vqvae import psnr
 from dfc_ros.sim.render import DEFAULT_CAMERA
 from dfc_ros.train.collect import Transitions, collect_random
 
@@ -76,9 +77,8 @@ def crops(data: Transitions, idx: np.ndarray, size: tuple[int, int], object_frac
 def evaluate_codec(codec: NeuralCodec, test: np.ndarray) -> dict:
     codec.eval()
     decoded, sizes = codec.roundtrip_batch(test)
-    err = (decoded.astype(np.float64) - test) / 255.0
-    mse = np.maximum((err * err).reshape(len(test), -1).mean(1), 1e-10)
-    return {"bytes_per_frame": float(sizes.mean()), "psnr_db": float((-10 * np.log10(mse)).mean())}
+    unit = [torch.from_numpy(f).float().mul_(1.0 / 255.0) for f in (decoded, test)]
+    return {"bytes_per_frame": float(sizes.mean()), "psnr_db": float(psnr(*unit).mean())}
 
 
 def train(cfg: NeuralCodecConfig, data: Transitions | None = None, test: Transitions | None = None) -> dict:

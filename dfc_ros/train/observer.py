@@ -28,7 +28,8 @@ from tqdm import tqdm
 
 from dfc_ros import checkpoint
 from dfc_ros.agents.estimator import Estimator
-from dfc_ros.agents.observer import Observer, ObserverMemory, ObserverSpec, RobotReplica, what_if_features
+from dfc_ros.agents.observer import (Observer, ObserverMemory, ObserverSpec, RobotReplica, voi_choice,
+                                     what_if_features)
 from dfc_ros.agents.robot import Robot
 from dfc_ros.codec.vqvae import VQVAE
 from dfc_ros.envs.system import RemoteSystem, StepResult
@@ -93,8 +94,7 @@ def train(cfg: ObserverConfig) -> dict:
         if replica is None:
             return memory.features(z)
         p_right = replica.predict(z)
-        close = (p_right - p_right[-1]).abs() <= cfg.imitate_threshold
-        expert.copy_(close.float().argmax(0))  # the VoI rule's choice, used while imitating
+        expert.copy_(voi_choice(p_right, cfg.imitate_threshold))  # used while imitating
         return memory.features(z, what_if_features(p_right))
 
     net = observer.net
