@@ -12,7 +12,7 @@ import typer
 from typer.testing import CliRunner
 
 from dfc_ros import checkpoint
-from dfc_ros.eval import pareto, policy_maps, reference
+from dfc_ros.eval import aoi_entropy, pareto, policy_maps, reference
 from dfc_ros.eval.commands import register
 from dfc_ros.eval.report import MARK_END, MARK_START, ResultsError, load_results, make_report, replace_section
 
@@ -272,3 +272,34 @@ def test_report_finds_the_maps_models_in_the_results(tmp_path: Path):
     assert summary["policy_maps"]["observers"] == {"A": str(m["observer_A"]), "C": str(m["observer_C"])}
     assert (tmp_path / "results" / "policy_maps.png").is_file()
     assert "(results/policy_maps.png)" in (tmp_path / "README.md").read_text()
+    # the AoI figure: Level C closest to 0.15 (0.1 resolves to the same checkpoint: once) and Level A
+    ae = json.loads((tmp_path / "results" / "aoi_entropy.json").read_text())
+    assert set(ae["observers"]) == {"C beta=0.15", "A beta=1"}
+    assert ae["config"]["episodes"] == 3
+    assert "(results/aoi_entropy.png)" in (tmp_path / "README.md").read_text()
+
+
+@pytest.mark.parametrize("static_bits", [0, 6])
+def test_aoi_entropy_probe_counts_every_step_at_its_age(tmp_path: Path, static_bits: int):
+    """Static observers make the AoI known: 6 bits every step = AoI 0 always; nothing ever sent =
+    AoI k at step k. Every step but an episode's first is counted, at the level sent."""
+    from dfc_ros.eval.evaluate import EvalConfig, evaluate
+
+    m = tiny_models(tmp_path / "models")
+    probe = aoi_entropy.AoiEntropyProbe(max_aoi=4, entropy_bins=5)
+    n = 6
+    ev = evaluate(EvalConfig(episodes=n, seed=3, static_bits=static_bits, robot=str(m["robot"]), vqvae=str(m["vqvae"]),
+                             estimator="", psnr=False, threads=1), probe)
+    counts = probe.counts
+    assert counts.shape == (5, 5, 7)
+    assert counts[..., [lv for lv in range(7) if lv != static_bits]].sum() == 0
+    total = round(ev["mean_episode_length"] * n)
+    if static_bits == 6:
+        assert counts[0].sum() == total - n and counts[1:].sum() == 0
+    else:
+        assert counts[0].sum() == 0 and 0 < counts.sum() <= total - n
+        assert counts[1].sum() == n  # every episode lives past step 1 (CartPole cannot fall in 2 steps)
+    cond = aoi_entropy.conditional(counts)
+    filled = counts.sum(-1) > 0
+    np.testing.assert_allclose(cond[filled].sum(-1), 1.0)
+    assert np.isnan(cond[~filled]).all()

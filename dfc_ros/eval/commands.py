@@ -12,8 +12,8 @@ def report_cmd(
     results: Annotated[Path, typer.Option(help="results JSON written by `dfc pipeline`")] = Path("results/eval.json"),
     out: Annotated[Path, typer.Option(help="folder for the figures and the data behind them")] = Path("results"),
     readme: Annotated[Path, typer.Option(help="README whose results section is regenerated")] = Path("README.md"),
-    quick: Annotated[bool, typer.Option("--quick", help="CI-sized run: small policy maps")] = False,
-    no_maps: Annotated[bool, typer.Option("--no-maps", help="skip the policy maps")] = False,
+    quick: Annotated[bool, typer.Option("--quick", help="CI-sized run: small policy maps, 3 episodes per observer for the AoI figure")] = False,
+    no_maps: Annotated[bool, typer.Option("--no-maps", help="skip the figures that run models (policy maps, AoI / entropy)")] = False,
 ):
     """Regenerate the paper's figures, the results table and the Pareto statements from a results file."""
     import torch

@@ -17,6 +17,7 @@ from __future__ import annotations
 import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
+from typing import Protocol
 
 import numpy as np
 import torch
@@ -26,7 +27,7 @@ from dfc_ros.agents.estimator import Estimator
 from dfc_ros.agents.observer import Observer, ObserverRuntime, RobotReplica, StaticObserver, VoIObserver
 from dfc_ros.agents.robot import Robot
 from dfc_ros.codec.vqvae import MAX_BITS, VQVAE
-from dfc_ros.envs.system import RemoteSystem
+from dfc_ros.envs.system import RemoteSystem, StepResult
 
 
 @dataclass
@@ -44,7 +45,17 @@ class EvalConfig:
     threads: int = 2  # torch threads
 
 
-def evaluate(cfg: EvalConfig) -> dict:
+class StepProbe(Protocol):
+    """Extra per-step measurements taken inside ``evaluate`` (e.g. ``eval/aoi_entropy.py``)."""
+
+    def attach(self, system: RemoteSystem) -> None: ...  # once, before the first step
+
+    def step(self, z: torch.Tensor, res: StepResult, active: np.ndarray) -> None: ...  # after each step
+
+    def reset(self, done: np.ndarray) -> None: ...  # episodes that just ended
+
+
+def evaluate(cfg: EvalConfig, probe: StepProbe | None = None) -> dict:
     checkpoint.set_threads(cfg.threads)
     torch.manual_seed(cfg.seed)
     vq = VQVAE()
@@ -61,6 +72,8 @@ def evaluate(cfg: EvalConfig) -> dict:
         observer = Observer.load(Path(cfg.observer))
         replica = RobotReplica(robot, system.link, n) if observer.spec.replica else None
         chooser = ObserverRuntime(observer, n, greedy=True, replica=replica)
+    if probe is not None:
+        probe.attach(system)
     active = np.ones(n, bool)
     length = np.zeros(n, np.int64)
     sums = {"bits": 0.0, "psnr": 0.0, "mse": 0.0, "x2": 0.0, "th2": 0.0, "sent": 0, "delivered": 0}
@@ -73,6 +86,8 @@ def evaluate(cfg: EvalConfig) -> dict:
         res = system.transmit(bits)
         chooser.robot_acted(res.action)
         a = active
+        if probe is not None:
+            probe.step(z, res, a)
         k = int(a.sum())
         steps += k
         length[a] += 1
@@ -89,6 +104,8 @@ def evaluate(cfg: EvalConfig) -> dict:
         done = res.done
         if done.any():
             chooser.reset(torch.as_tensor(done))
+            if probe is not None:
+                probe.reset(done)
         active = active & ~done
     out = {
         "episodes": n,

@@ -9,6 +9,9 @@ Writes into ``out_dir`` (default ``results/``), each figure with the CSV and JSO
 - ``rmsd.png``: true RMS deviation of the pole angle and cart position from the centre;
 - ``levels.png``: distribution of the chosen codebook level for every dynamic (level, beta);
 - ``policy_maps.png`` (``eval/policy_maps.py``), when the models it needs exist;
+- ``aoi_entropy.png`` (``eval/aoi_entropy.py``): the observers' choice vs the robot's action
+  entropy by age of information, for Level C at the paper's two betas (and our replica
+  observer) and Level A at beta 1, from fresh episodes;
 - ``codecs.png``: mean episode length and PSNR vs bytes per step (log x) for every scheme, the
   image codecs (JPEG, ``eval/jpeg_baseline.py``) beside the VQ schemes' payload bytes;
 - ``table.md``/``table.csv``, ``pareto.txt``/``pareto.json``, ``README-section.md``, ``report.json``.
@@ -481,6 +484,11 @@ def section_markdown(data: Mapping, prov: Mapping, table: str, dominance: Mappin
     fig("policy_maps", "policy maps", "Robot P(Right), its action entropy, and the Level A / Level C observers' "
         "bits per step over (theta, x_dot) and (theta, theta_dot), other state components 0 "
         "(see `dfc_ros/eval/policy_maps.py` for how each cell is probed).")
+    out += ["### Observer choice vs robot action entropy, by age of information", ""]
+    fig("aoi_entropy", "observer choice vs robot action entropy by AoI",
+        "Each column: the distribution of the chosen level given the robot's action entropy (with a 6-bit "
+        "message of the current observation) and the age of information at the decision (AoI 0 = sent the "
+        "step before); see `dfc_ros/eval/aoi_entropy.py`.")
     if notes:
         out += ["### Notes", ""] + [f"- {n}" for n in notes] + [""]
     return "\n".join(out).rstrip() + "\n"
@@ -509,8 +517,9 @@ def replace_section(readme: str | Path, content: str, start: str = MARK_START, e
 # ----------------------------------------------------------------------------- policy maps
 
 
-def _closest(rows: Sequence[Mapping], level: str, beta: float) -> Mapping | None:
-    cands = [r for r in rows if r["scheme"] == f"dynamic-{level}" and r.get("robot") in (None, "robust")
+def _closest(rows: Sequence[Mapping], level: str, beta: float, scheme: str = "") -> Mapping | None:
+    scheme = scheme or f"dynamic-{level}"
+    cands = [r for r in rows if r["scheme"] == scheme and r.get("robot") in (None, "robust")
              and isinstance((r.get("config") or {}).get("observer"), str)]
     return min(cands, key=lambda r: abs(math.log(max(_num(r.get("beta")), 1e-9) / beta)), default=None)
 
@@ -552,6 +561,36 @@ def policy_map_config(data: Mapping, quick: bool, beta_a: float = 1.0, beta_c: f
     grid, warmup = (7, 3) if quick else (15, 4)
     mc = PolicyMapConfig(vqvae=vq, robot=robot, observer_a=obs["A"], observer_c=obs["C"], grid=grid, warmup=warmup)
     return mc, ""
+
+
+# The paper's Figs. "H_vs_dist": Level C at beta 0.15 and 0.1, Level A at beta 1 (similar bit
+# rate to C at 0.15); plus our replica observer. (scheme, level, beta)
+AOI_OBSERVERS = (("dynamic-C", "C", 0.15), ("dynamic-C", "C", 0.1), ("dynamic-C-replica", "C", 0.1),
+                 ("dynamic-A", "A", 1.0))
+
+
+def aoi_entropy_config(data: Mapping, quick: bool):
+    """The observers of ``AOI_OBSERVERS`` found in the results (closest beta, checkpoint present)
+    and their robot; (config, "") or (None, the reason)."""
+    from dfc_ros import models_registry
+    from dfc_ros.eval.aoi_entropy import AoiEntropyConfig
+
+    rows = data["results"]
+    found: dict[str, Mapping] = {}
+    for scheme, level, beta in AOI_OBSERVERS:
+        r = _closest(rows, level, beta, scheme)
+        p = _resolve((r or {}).get("config", {}).get("observer", ""))
+        if r is not None and p and models_registry.exists(p) and p not in {v["path"] for v in found.values()}:
+            found[f"{scheme.removeprefix('dynamic-')} beta={_num(r.get('beta')):g}"] = {"path": p, "row": r}
+    if not found:
+        return None, "no dynamic observer checkpoint in the results"
+    cfg = next(iter(found.values()))["row"]["config"]
+    vq, robot = _resolve(cfg.get("vqvae")), _resolve(cfg.get("robot"))
+    for what, p in (("VQ-VAE", vq), ("robot", robot)):
+        if not p or not models_registry.exists(p):
+            return None, f"{what} checkpoint not found: {p}"
+    return AoiEntropyConfig(observers={k: v["path"] for k, v in found.items()}, robot=robot, vqvae=vq,
+                            episodes=3 if quick else 30), ""
 
 
 # ----------------------------------------------------------------------------- entry point
@@ -637,6 +676,25 @@ def make_report(results_json: str | Path = RESULTS_FILE, out_dir: str | Path = "
                         notes.append(f"Policy maps: no Level {lvl} observer checkpoint found; its map is empty.")
     else:
         notes.append("Policy maps not regenerated in this run (`--no-maps`).")
+
+    # 5. observer choice vs robot entropy by AoI
+    files["aoi_entropy"] = None
+    if maps:
+        from dfc_ros.eval import aoi_entropy
+
+        ac, why = aoi_entropy_config(data, quick)
+        if ac is None:
+            notes.append(f"AoI / entropy figure skipped: {why}.")
+        else:
+            try:
+                ae = aoi_entropy.compute(ac)
+            except Exception as e:  # as for the maps: keep the rest of the report
+                notes.append(f"AoI / entropy figure failed: {str(e).splitlines()[0]}.")
+                echo(f"AoI / entropy figure failed: {e}")
+            else:
+                title = (f"Observer choice vs robot action entropy by AoI — {ac.episodes} episodes per observer, "
+                         f"seed {ac.seed}")
+                files["aoi_entropy"] = aoi_entropy.write(ae, out_dir, title)
 
     # 6. codec comparison (bytes per step)
     png, codec_points = codecs_figure(series, out_dir / "codecs.png", f"Control and image quality vs bytes — {cap}")
