@@ -16,7 +16,7 @@ from dfc_ros import checkpoint
 from dfc_ros.agents.robot import Robot, RobotSpec, input_dim
 from dfc_ros.codec import jpeg
 from dfc_ros.codec.vqvae import VQVAE
-from dfc_ros.envs.jpeg_link import JpegLink
+from dfc_ros.envs.image_link import ImageLink
 from dfc_ros.envs.remote_pomdp import CameraCartPole
 
 
@@ -78,7 +78,7 @@ def test_link_stacks_the_last_decoded_frame(frames: np.ndarray) -> None:
     torch.manual_seed(0)
     vq = VQVAE()
     n = len(frames)
-    link = JpegLink(vq, n, 160, 360)
+    link = ImageLink(vq, n, 160, 360)
     settings = [jpeg.GRID[i] for i in range(n)]
     first = np.ones(n, bool)
     x0 = link.receive(frames, first, settings)
@@ -99,7 +99,7 @@ def test_link_stacks_the_last_decoded_frame(frames: np.ndarray) -> None:
 
 
 def test_jpeg_robot_trains_and_evaluates(tmp_path: Path) -> None:
-    from dfc_ros.eval.jpeg_baseline import JpegEvalConfig, evaluate_jpeg
+    from dfc_ros.eval.image_codecs import ImageEvalConfig, evaluate_image_codec
     from dfc_ros.train import robot as robot_train
     from dfc_ros.train.ppo import PPOConfig
 
@@ -111,9 +111,9 @@ def test_jpeg_robot_trains_and_evaluates(tmp_path: Path) -> None:
     assert metrics["train_seconds"] > 0
     robot = Robot.load(tmp_path / "robot_jpeg")
     assert robot.spec.variant == "jpeg" and robot.net.trunk.in_dim == input_dim("jpeg")
-    cfg = JpegEvalConfig(0.25, 30, 256, episodes=3, seed=5, robot=str(tmp_path / "robot_jpeg"),
+    cfg = ImageEvalConfig(0.25, 30, 256, episodes=3, seed=5, robot=str(tmp_path / "robot_jpeg"),
                          vqvae=str(tmp_path / "vqvae"), threads=1)
-    r = evaluate_jpeg(cfg)
+    r = evaluate_image_codec(cfg)
     assert r["scheme"] == "jpeg" and r["setting"] == "jpeg_s0.25_q30_g256" and r["episodes"] == 3
     assert 1 <= r["mean_episode_length"] <= 500
     # The bytes are those of this setting's JPEGs of these episodes' frames (hundreds of bytes).
@@ -121,11 +121,11 @@ def test_jpeg_robot_trains_and_evaluates(tmp_path: Path) -> None:
     assert r["avg_bits_per_step"] == pytest.approx(8 * r["bytes_per_step"])
     assert r["avg_bits_per_feature"] == pytest.approx(r["avg_bits_per_step"] / 8)
     assert 15 < r["psnr_db"] < 40
-    assert evaluate_jpeg(cfg)["mean_episode_length"] == r["mean_episode_length"]  # seeded
+    assert evaluate_image_codec(cfg)["mean_episode_length"] == r["mean_episode_length"]  # seeded
     # A VQ robot cannot drive the JPEG link.
     checkpoint.save(Robot(RobotSpec("robust")), tmp_path / "robot_robust", RobotSpec("robust"))
     with pytest.raises(ValueError, match="'jpeg' one"):
-        evaluate_jpeg(JpegEvalConfig(episodes=1, robot=str(tmp_path / "robot_robust"), vqvae=str(tmp_path / "vqvae")))
+        evaluate_image_codec(ImageEvalConfig(episodes=1, robot=str(tmp_path / "robot_robust"), vqvae=str(tmp_path / "vqvae")))
 
 
 @pytest.mark.parametrize("spec, needle", [("0.25,30", "SCALE,QUALITY,GRAY_LEVELS"),

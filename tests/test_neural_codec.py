@@ -77,7 +77,49 @@ def test_train_command_writes_a_loadable_checkpoint(tmp_path) -> None:
                                          out=str(tmp_path / "codec"), threads=1)
     metrics = neural_codec.train(cfg)
     assert metrics["bytes_per_frame"] > 0 and 0 < metrics["psnr_db"] < 60
-    codec = neural_codec.load(tmp_path / "codec")
+    codec = NeuralCodec.load(tmp_path / "codec")
     assert codec.spec.latent == 8
     decoded, sizes = codec.roundtrip_batch(_frames(2))
     assert decoded.shape == (2, 160, 360) and (sizes > 0).all()
+
+
+def test_neural_codec_robot_fine_tunes_and_evaluates(tmp_path) -> None:
+    """The neural-codec baseline end to end on tiny models: a JPEG robot fine-tuned on a neural
+    codec's reconstructions (``init``), then evaluated on that codec's real bitstream sizes."""
+    import pytest
+
+    from dfc_ros import checkpoint
+    from dfc_ros.agents.robot import Robot, RobotSpec
+    from dfc_ros.codec.neural import NeuralSetting
+    from dfc_ros.codec.vqvae import VQVAE
+    from dfc_ros.eval.image_codecs import ImageEvalConfig, evaluate_image_codec
+    from dfc_ros.train import robot as robot_train
+    from dfc_ros.train.ppo import PPOConfig
+
+    torch.manual_seed(0)
+    checkpoint.save(VQVAE(), tmp_path / "vqvae", {})
+    checkpoint.save(NeuralCodec(NeuralCodecSpec(8, 8)), tmp_path / "codec", {"channels": 8, "latent": 8})
+    start = Robot(RobotSpec("jpeg"))
+    checkpoint.save(start, tmp_path / "robot_jpeg", start.spec)
+    ppo = PPOConfig(num_envs=2, num_steps=8)
+    common = dict(variant="jpeg", total_steps=2 * 8, vqvae=str(tmp_path / "vqvae"), threads=1, ppo=ppo,
+                  neural_codecs=str(tmp_path / "codec"))
+    robot_train.train(robot_train.RobotConfig(**common, init=str(tmp_path / "robot_jpeg"),
+                                              out=str(tmp_path / "robot_neural")))
+    tuned = Robot.load(tmp_path / "robot_neural")
+    assert checkpoint.load_meta(tmp_path / "robot_neural")["config"]["init"] == str(tmp_path / "robot_jpeg")
+    changed = [not torch.equal(a, b) for a, b in zip(start.state_dict().values(), tuned.state_dict().values())]
+    assert any(changed)  # it trained from the JPEG robot's weights
+    with pytest.raises(ValueError, match="not a"):  # a warm start must be the same kind of robot
+        checkpoint.save(Robot(RobotSpec("robust")), tmp_path / "robot_robust", RobotSpec("robust"))
+        robot_train.train(robot_train.RobotConfig(**common, init=str(tmp_path / "robot_robust"),
+                                                  out=str(tmp_path / "bad")))
+    r = evaluate_image_codec(ImageEvalConfig(neural_codec=str(tmp_path / "codec"), episodes=2, seed=5,
+                                             robot=str(tmp_path / "robot_neural"), vqvae=str(tmp_path / "vqvae"),
+                                             threads=1))
+    assert r["scheme"] == "neural-codec" and r["setting"] == "neural_codec"
+    setting = NeuralSetting.load(tmp_path / "codec")
+    frames = CameraCartPole(2, seed=5).frame.copy()
+    _, sizes = setting.roundtrip(frames)
+    assert r["bytes_per_step"] > 0 and sizes.min() > 0
+    assert 1 <= r["mean_episode_length"] <= 500 and 0 < r["psnr_db"] < 60

@@ -9,7 +9,7 @@ Variants:
 - ``robust`` (ours): input = held features + one-hot of this step's codebook bits (0 = none)
   + AoI/10 (clipped at 1); trained on random coarse and skipped messages, so an observer can
   save bits without confusing it.
-- ``jpeg`` (the digital-compression baseline, ``envs/jpeg_link.py``): input = the frozen
+- ``jpeg`` (the digital-compression baseline, ``envs/image_link.py``): input = the frozen
   VQ-VAE encoder's 64 unquantized features of the two last decoded JPEG frames + the JPEG
   setting (``codec/jpeg.py: JpegSetting.descriptor``); trained on the decoded frames of random
   grid settings.

@@ -39,6 +39,10 @@ class JpegSetting:
         """What the robot is told about the setting: (scale, quality / 100, log2(levels) / 8)."""
         return np.array([self.scale, self.quality / 100.0, np.log2(self.gray_levels) / 8.0], np.float32)
 
+    def roundtrip(self, frames: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Encode and decode ``(N, H, W)`` frames: (decoded frames, JPEG sizes in bytes)."""
+        return roundtrip_batch(frames, [self] * len(frames))
+
 
 SETTING_DIM = 3
 

@@ -16,7 +16,8 @@ and the decoder sees the clipped values, so images and sizes stay consistent).
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
+from pathlib import Path
 
 import numpy as np
 import torch
@@ -186,10 +187,49 @@ class NeuralCodec(nn.Module):
         return torch.stack(ys)
 
     def roundtrip_batch(self, frames: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Encode and decode each frame: (decoded ``uint8 (N, H, W)``, bitstream sizes in bytes)."""
+        """Encode and decode each frame: (decoded ``uint8 (N, H, W)``, bitstream sizes in bytes).
+        The image is decoded from the quantized latents the bitstream carries (the range coder
+        is lossless; ``tests/test_neural_codec.py`` checks the decoded bitstream matches)."""
         y_hat = self.quantize(frames)
         sizes = np.array([len(b) for b in self.compress(y_hat)], np.int64)
         return self.reconstruct(y_hat), sizes
+
+    @classmethod
+    def load(cls, path: Path) -> "NeuralCodec":
+        from dfc_ros import checkpoint
+
+        cfg = checkpoint.load_meta(path).get("config", {})
+        codec = cls(NeuralCodecSpec(cfg.get("channels", 32), cfg.get("latent", 32)))
+        checkpoint.load(codec, path)
+        return codec.eval()
+
+
+# What the image-link robot (envs/image_link.py) is told about a neural-codec frame: the
+# descriptor of the best JPEG setting it was trained on (scale 0.5, quality 70, 256 levels) —
+# full gray levels and the highest fidelity class it knows.
+NEURAL_DESCRIPTOR = (0.5, 0.7, 1.0)
+
+
+@dataclass(frozen=True)
+class NeuralSetting:
+    """One trained codec as an image-link setting (``envs/image_link.py``)."""
+
+    path: str  # checkpoint
+    codec: NeuralCodec = field(compare=False, hash=False, repr=False, default=None)  # type: ignore[assignment]
+
+    @classmethod
+    def load(cls, path: str | Path) -> "NeuralSetting":
+        return cls(str(path), NeuralCodec.load(Path(path)))
+
+    @property
+    def name(self) -> str:
+        return f"neural_{Path(self.path).name}"
+
+    def descriptor(self) -> np.ndarray:
+        return np.array(NEURAL_DESCRIPTOR, np.float32)
+
+    def roundtrip(self, frames: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        return self.codec.roundtrip_batch(frames)
 
 
 def _latent_size(n: int) -> int:

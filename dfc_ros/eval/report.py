@@ -13,7 +13,7 @@ Writes into ``out_dir`` (default ``results/``), each figure with the CSV and JSO
   entropy by age of information, for Level C at the paper's two betas (and our replica
   observer) and Level A at beta 1, from fresh episodes;
 - ``codecs.png``: mean episode length and PSNR vs bytes per step (log x) for every scheme, the
-  image codecs (JPEG, ``eval/jpeg_baseline.py``) beside the VQ schemes' payload bytes;
+  image codecs (JPEG, ``eval/image_codecs.py``) beside the VQ schemes' payload bytes;
 - ``table.md``/``table.csv``, ``pareto.txt``/``pareto.json``, ``README-section.md``, ``report.json``.
 
 and regenerates the README section between ``MARK_START`` and ``MARK_END``.

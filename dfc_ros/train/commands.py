@@ -116,6 +116,8 @@ def eval_cmd(
     voi: Annotated[Optional[float], typer.Option(help="value-of-information baseline with this threshold 0..1")] = None,
     jpeg: Annotated[Optional[str], typer.Option(
         help="JPEG baseline SCALE,QUALITY,GRAY_LEVELS (e.g. 0.25,30,256) with robot_jpeg")] = None,
+    neural_codec: Annotated[Optional[Path], typer.Option(
+        help="neural-codec baseline: this codec checkpoint, with robot_neural")] = None,
     robot: Annotated[str, typer.Option(help="robot variant paper | robust")] = "robust",
     observer: Annotated[Optional[Path], typer.Option(help="observer checkpoint (overrides level/beta)")] = None,
     episodes: Annotated[int, typer.Option(help="test episodes")] = 100,
@@ -134,8 +136,8 @@ def eval_cmd(
         raise typer.BadParameter("must be in 0..6", param_hint="--static")
     if not 0.0 <= loss <= 1.0:
         raise typer.BadParameter("must be in 0..1", param_hint="--loss")
-    if jpeg is not None:
-        _eval_jpeg(jpeg, episodes, seed, json_path)
+    if jpeg is not None or neural_codec is not None:
+        _eval_image_codec(jpeg, neural_codec, episodes, seed, json_path)
         return
     cfg = EvalConfig(episodes=episodes, seed=seed, psnr=psnr, loss=loss,
                      robot=str(checkpoint.MODELS_DIR / f"robot_{robot}"))
@@ -174,20 +176,32 @@ def _metrics_table(result: dict) -> Table:
     return table
 
 
-def _eval_jpeg(spec: str, episodes: int, seed: int, json_path: Path | None) -> None:
+def _eval_image_codec(jpeg: str | None, neural_codec: Path | None, episodes: int, seed: int,
+                      json_path: Path | None) -> None:
     from dfc_ros.codec.jpeg import JpegSetting
-    from dfc_ros.eval.jpeg_baseline import JpegEvalConfig, evaluate_jpeg
+    from dfc_ros.eval.image_codecs import ImageEvalConfig, evaluate_image_codec
 
-    try:
-        scale, quality, levels = spec.split(",")
-        setting = JpegSetting(float(scale), int(quality), int(levels))
-    except ValueError as e:
-        why = str(e) if "must be" in str(e) else "expected SCALE,QUALITY,GRAY_LEVELS, e.g. 0.25,30,256"
-        raise typer.BadParameter(why, param_hint="--jpeg") from None
-    cfg = JpegEvalConfig(setting.scale, setting.quality, setting.gray_levels, episodes=episodes, seed=seed)
+    if jpeg is not None and neural_codec is not None:
+        raise typer.BadParameter("give one of --jpeg and --neural-codec", param_hint="--neural-codec")
+    if neural_codec is not None:
+        if not checkpoint.exists(neural_codec):
+            raise typer.BadParameter(f"no neural codec at {neural_codec} (`dfc train neural-codec`)",
+                                     param_hint="--neural-codec")
+        cfg = ImageEvalConfig(neural_codec=str(neural_codec), robot=str(checkpoint.MODELS_DIR / "robot_neural"),
+                              episodes=episodes, seed=seed)
+        hint, how = "--neural-codec", "`dfc train robot --variant jpeg --set neural_codecs=...` (README)"
+    else:
+        try:
+            scale, quality, levels = jpeg.split(",")
+            setting = JpegSetting(float(scale), int(quality), int(levels))
+        except ValueError as e:
+            why = str(e) if "must be" in str(e) else "expected SCALE,QUALITY,GRAY_LEVELS, e.g. 0.25,30,256"
+            raise typer.BadParameter(why, param_hint="--jpeg") from None
+        cfg = ImageEvalConfig(setting.scale, setting.quality, setting.gray_levels, episodes=episodes, seed=seed)
+        hint, how = "--jpeg", "`dfc train robot --variant jpeg`"
     if not checkpoint.exists(cfg.robot):
-        raise typer.BadParameter(f"no JPEG robot at {cfg.robot} (`dfc train robot --variant jpeg`)", param_hint="--jpeg")
-    result = evaluate_jpeg(cfg)
+        raise typer.BadParameter(f"no image-link robot at {cfg.robot} ({how})", param_hint=hint)
+    result = evaluate_image_codec(cfg)
     console.print(_metrics_table({k: v for k, v in result.items() if k != "config"}))
     if json_path:
         json_path.write_text(json.dumps(result, indent=2) + "\n")

@@ -116,9 +116,3 @@ def train(cfg: NeuralCodecConfig, data: Transitions | None = None, test: Transit
     checkpoint.save(codec, out, {**asdict(cfg), "out": str(out)}, metrics, log=log)
     return metrics
 
-
-def load(path: Path) -> NeuralCodec:
-    cfg = checkpoint.load_meta(path).get("config", {})
-    codec = NeuralCodec(NeuralCodecSpec(cfg.get("channels", 32), cfg.get("latent", 32)))
-    checkpoint.load(codec, path)
-    return codec.eval()

@@ -19,7 +19,7 @@ from rich.console import Console
 from dfc_ros import checkpoint
 from dfc_ros.codec import jpeg
 from dfc_ros.eval.evaluate import EvalConfig, evaluate
-from dfc_ros.eval.jpeg_baseline import JpegEvalConfig, evaluate_jpeg
+from dfc_ros.eval.image_codecs import ImageEvalConfig, evaluate_image_codec
 from dfc_ros.train import collect, estimator, observer, robot, vqvae
 from dfc_ros.train.ppo import PPOConfig
 
@@ -129,7 +129,7 @@ def run(preset_name: str, out_dir: Path, results_file: Path, seed: int = 0, cons
     eval_dir = out_dir / "eval"
     results: list[dict] = []
 
-    def evaluated(name: str, cfg: EvalConfig | JpegEvalConfig, **labels) -> dict:
+    def evaluated(name: str, cfg: EvalConfig | ImageEvalConfig, **labels) -> dict:
         """Evaluate once per model (cached in eval/NAME.json, so a resumed run re-uses it)."""
         cache = eval_dir / f"{name}.json"
         if resume and cache.is_file():
@@ -138,7 +138,7 @@ def run(preset_name: str, out_dir: Path, results_file: Path, seed: int = 0, cons
             return {}
         else:
             t = stage(f"eval {name}")
-            r = {**labels, **(evaluate_jpeg(cfg) if isinstance(cfg, JpegEvalConfig) else evaluate(cfg))}
+            r = {**labels, **(evaluate_image_codec(cfg) if isinstance(cfg, ImageEvalConfig) else evaluate(cfg))}
             eval_dir.mkdir(parents=True, exist_ok=True)
             cache.write_text(json.dumps(r, indent=2, default=float) + "\n")
             times[f"eval_{name}"] = time.perf_counter() - t
@@ -194,7 +194,7 @@ def run(preset_name: str, out_dir: Path, results_file: Path, seed: int = 0, cons
         if not checkpoint.exists(out_dir / "robot_jpeg"):
             return
         for st in pre.jpeg_grid:
-            evaluated(st.name, JpegEvalConfig(st.scale, st.quality, st.gray_levels, episodes=pre.jpeg_episodes,
+            evaluated(st.name, ImageEvalConfig(st.scale, st.quality, st.gray_levels, episodes=pre.jpeg_episodes,
                                               robot=str(out_dir / "robot_jpeg"), vqvae=vq_cfg.out),
                       scheme="jpeg", level=None, beta=None, robot="jpeg")
 

@@ -7,9 +7,13 @@ bits), so the robot learns to act on the coarse and stale information a bit-savi
 will give it. The difficulty d rises linearly from 0 to 1 over the first ``curriculum``
 fraction of training: control is learnt first on clean messages, which is much faster.
 
-``jpeg`` (the digital-compression baseline): every step carries the current frame as a JPEG
-with a per-episode setting drawn uniformly from ``codec/jpeg.py: GRID``; the robot perceives
-the decoded frames through the frozen VQ-VAE encoder (``envs/jpeg_link.py``).
+``jpeg`` (the image-codec baselines): every step carries the current frame as a JPEG with a
+per-episode setting drawn uniformly from ``codec/jpeg.py: GRID`` or, with ``neural_codecs``,
+coded by one of those trained neural codecs (``codec/neural.py``); the robot perceives the
+decoded frames through the frozen VQ-VAE encoder (``envs/image_link.py``). ``init`` starts from
+a trained robot of the same variant (the neural-codec robot is the JPEG one, fine-tuned on the
+neural codecs' reconstructions: a neural decode costs ~20 ms a frame on this CPU, so training
+from scratch would take hours).
 """
 
 from __future__ import annotations
@@ -17,6 +21,7 @@ from __future__ import annotations
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
+from typing import Sequence
 
 import numpy as np
 import torch
@@ -26,7 +31,8 @@ from dfc_ros import checkpoint
 from dfc_ros.agents.robot import JPEG_SETTING_DIM, Receiver, Robot, RobotSpec
 from dfc_ros.codec import jpeg
 from dfc_ros.codec.vqvae import MAX_BITS, VQVAE
-from dfc_ros.envs.jpeg_link import JpegLink
+from dfc_ros.codec.neural import NeuralSetting
+from dfc_ros.envs.image_link import ImageLink, ImageSetting
 from dfc_ros.envs.remote_pomdp import CameraCartPole, FeatureLink
 from dfc_ros.train import ppo
 
@@ -41,6 +47,8 @@ class RobotConfig:
     curriculum: float = 0.4  # robust: fraction of training over which the channel gets harder
     threads: int = 2  # torch intra-op threads
     vqvae: str = str(checkpoint.MODELS_DIR / "vqvae")  # VQ-VAE checkpoint
+    neural_codecs: str = ""  # jpeg variant: comma-separated neural codec checkpoints instead of the JPEG grid
+    init: str = ""  # start from this robot checkpoint (same variant) instead of random weights
     out: str = ""  # checkpoint path; default models/robot_<variant>
     ppo: ppo.PPOConfig = field(default_factory=ppo.PPOConfig)
 
@@ -91,11 +99,10 @@ class VQMessages:
         self.channel.difficulty = d
 
 
-class JpegMessages:
-    """What the robot gets each step over the JPEG link: one setting per episode."""
+class ImageMessages:
+    """What the robot gets each step over an image-codec link: one setting per episode."""
 
-    def __init__(self, link: JpegLink, n: int, rng: np.random.Generator,
-                 grid: tuple[jpeg.JpegSetting, ...] = jpeg.GRID):
+    def __init__(self, link: ImageLink, n: int, rng: np.random.Generator, grid: Sequence[ImageSetting] = jpeg.GRID):
         self.link, self.rng, self.grid = link, rng, grid
         self.choice = rng.integers(len(grid), size=n)
 
@@ -118,7 +125,14 @@ def train(cfg: RobotConfig) -> dict:
     checkpoint.load(vq, Path(cfg.vqvae))
     link = FeatureLink(vq)
     p = cfg.ppo
+    if cfg.neural_codecs and cfg.variant != "jpeg":
+        raise ValueError("neural_codecs needs the 'jpeg' (image-link) robot variant")
     robot = Robot(RobotSpec(cfg.variant, cfg.hidden))
+    if cfg.init:
+        init = Robot.load(Path(cfg.init))
+        if init.spec != robot.spec:
+            raise ValueError(f"{cfg.init} is a {init.spec}, not a {robot.spec}")
+        robot = init.train()
     net = robot.net
     mean, std = link.feature_stats(seed=cfg.seed)
     env = CameraCartPole(p.num_envs, cfg.seed)
@@ -126,11 +140,14 @@ def train(cfg: RobotConfig) -> dict:
         # The setting descriptor is already in [0, 1]: no standardisation for it.
         mean = torch.cat([mean, torch.zeros(JPEG_SETTING_DIM)])
         std = torch.cat([std, torch.ones(JPEG_SETTING_DIM)])
-        messages = JpegMessages(JpegLink(vq, p.num_envs, env.camera.height, env.camera.width), p.num_envs, rng)
+        grid = [NeuralSetting.load(c) for c in cfg.neural_codecs.split(",")] if cfg.neural_codecs else jpeg.GRID
+        messages = ImageMessages(ImageLink(vq, p.num_envs, env.camera.height, env.camera.width), p.num_envs, rng,
+                                 grid)
     else:
         channel = Channel(cfg.variant, p.num_envs, cfg.max_skip, rng, difficulty=0.0)
         messages = VQMessages(link, channel, p.num_envs, robot.spec.with_level)
-    net.trunk.set_input_norm(mean, std)
+    if not cfg.init:  # a warm start keeps the normalisation it was trained with
+        net.trunk.set_input_norm(mean, std)
     opt = torch.optim.Adam(net.parameters(), lr=p.lr, eps=1e-5)
     gen = torch.Generator().manual_seed(cfg.seed)
     state = net.initial_state(p.num_envs)

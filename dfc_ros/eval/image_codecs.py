@@ -1,11 +1,13 @@
-"""Greedy evaluation of the JPEG baseline: the ``jpeg`` robot on decoded JPEG frames of one
-setting (``codec/jpeg.py``), on the same fresh episodes as ``evaluate.py``.
+"""Greedy evaluation of the image-codec baselines: a robot of variant ``jpeg`` on the decoded
+frames of one codec setting, on the same fresh episodes as ``evaluate.py``. The setting is a
+JPEG one (``codec/jpeg.py``: scale, quality, gray levels; scheme ``jpeg``) or, with
+``neural_codec``, a trained neural codec (``codec/neural.py``; scheme ``neural-codec``).
 
 Reports the same control figures as ``evaluate.py`` (``mean_episode_length``, RMSDs) plus
-``bytes_per_step`` (the real JPEG sizes; one frame per step) and ``psnr_db`` of the decoded
+``bytes_per_step`` (the real encoded sizes; one frame per step) and ``psnr_db`` of the decoded
 frame vs the camera frame. ``avg_bits_per_step`` = 8 x bytes and ``avg_bits_per_feature`` =
-bits per step / 8, the VQ schemes' scale (a VQ message is 8 features x bits), so JPEG sits on
-the same axes as they do in the table and the Pareto statements.
+bits per step / 8, the VQ schemes' scale (a VQ message is 8 features x bits), so the image
+codecs sit on the same axes as they do in the table and the Pareto statements.
 """
 
 from __future__ import annotations
@@ -21,15 +23,17 @@ from dfc_ros import checkpoint
 from dfc_ros.agents.robot import Robot
 from dfc_ros.codec import jpeg
 from dfc_ros.codec.vqvae import VQVAE, psnr
-from dfc_ros.envs.jpeg_link import JpegLink
+from dfc_ros.codec.neural import NeuralSetting
+from dfc_ros.envs.image_link import ImageLink, ImageSetting
 from dfc_ros.envs.remote_pomdp import CameraCartPole
 
 
 @dataclass
-class JpegEvalConfig:
+class ImageEvalConfig:
     scale: float = 0.25  # resize factor per side
     quality: int = 30  # JPEG quality 1..100
     gray_levels: int = 256  # gray levels kept before encoding
+    neural_codec: str = ""  # neural codec checkpoint: evaluate it instead of the JPEG setting
     episodes: int = 100  # test episodes
     seed: int = 10_000  # episode seed (training uses seeds < 1000)
     robot: str = str(checkpoint.MODELS_DIR / "robot_jpeg")  # robot trained on decoded JPEG frames
@@ -41,18 +45,19 @@ def _unit(frames: np.ndarray) -> torch.Tensor:
     return torch.from_numpy(frames).float().mul_(1.0 / 255.0)
 
 
-def evaluate_jpeg(cfg: JpegEvalConfig) -> dict:
-    setting = jpeg.JpegSetting(cfg.scale, cfg.quality, cfg.gray_levels)
+def evaluate_image_codec(cfg: ImageEvalConfig) -> dict:
     checkpoint.set_threads(cfg.threads)
+    setting: ImageSetting = (NeuralSetting.load(cfg.neural_codec) if cfg.neural_codec
+                             else jpeg.JpegSetting(cfg.scale, cfg.quality, cfg.gray_levels))
     torch.manual_seed(cfg.seed)
     vq = VQVAE()
     checkpoint.load(vq, Path(cfg.vqvae))
     robot = Robot.load(Path(cfg.robot))
     if robot.spec.variant != "jpeg":
-        raise ValueError(f"{cfg.robot} is a {robot.spec.variant!r} robot; the JPEG baseline needs a 'jpeg' one")
+        raise ValueError(f"{cfg.robot} is a {robot.spec.variant!r} robot; an image-codec baseline needs a 'jpeg' one")
     n = cfg.episodes
     env = CameraCartPole(n, cfg.seed)
-    link = JpegLink(vq, n, env.camera.height, env.camera.width)
+    link = ImageLink(vq, n, env.camera.height, env.camera.width)
     settings = [setting] * n
     state = robot.net.initial_state(n)
     first = np.ones(n, bool)
@@ -82,7 +87,7 @@ def evaluate_jpeg(cfg: JpegEvalConfig) -> dict:
             active = active & ~done
     bytes_per_step = sums["bytes"] / steps
     return {
-        "scheme": "jpeg",
+        "scheme": "neural-codec" if cfg.neural_codec else "jpeg",
         "setting": setting.name,
         "episodes": n,
         "seed": cfg.seed,

@@ -1,0 +1,66 @@
+"""An image-codec link on a batch of episodes (the digital baselines: JPEG, ``codec/jpeg.py``,
+and the neural codec, ``codec/neural.py``).
+
+Per step and episode: the observer encodes the current camera frame with the episode's codec
+setting; the robot decodes it, stacks it with the previous decoded frame (at an episode's
+first step, the frame doubled, as the camera does) and perceives the pair through the frozen
+VQ-VAE encoder: 64 unquantized features, plus the setting's 3-number descriptor. The robot of
+variant ``jpeg`` (``agents/robot.py``) acts on that.
+
+A setting is any object with a ``name``, a ``descriptor()`` (what the robot is told about it)
+and ``roundtrip(frames) -> (decoded frames, encoded sizes in bytes)``: ``jpeg.JpegSetting``,
+``neural.NeuralSetting``.
+"""
+
+from __future__ import annotations
+
+from typing import Protocol, Sequence
+
+import numpy as np
+import torch
+
+from dfc_ros.codec.vqvae import VQVAE
+
+
+class ImageSetting(Protocol):
+    @property
+    def name(self) -> str: ...
+
+    def descriptor(self) -> np.ndarray: ...
+
+    def roundtrip(self, frames: np.ndarray) -> tuple[np.ndarray, np.ndarray]: ...
+
+
+def roundtrip_batch(frames: np.ndarray, settings: Sequence[ImageSetting]) -> tuple[np.ndarray, np.ndarray]:
+    """Encode and decode each frame of ``(N, H, W)`` with its own setting, one batch per distinct
+    setting. Returns (decoded ``(N, H, W) uint8``, encoded sizes in bytes ``(N,)``)."""
+    out = np.empty_like(frames)
+    sizes = np.empty(len(frames), np.int64)
+    groups: dict[str, list[int]] = {}
+    for i, s in enumerate(settings):
+        groups.setdefault(s.name, []).append(i)
+    for idx in groups.values():
+        out[idx], sizes[idx] = settings[idx[0]].roundtrip(frames[idx])
+    return out, sizes
+
+
+class ImageLink:
+    def __init__(self, vqvae: VQVAE, n: int, height: int, width: int):
+        self.vqvae = vqvae.eval()
+        self.n = n
+        self.last = np.zeros((n, height, width), np.uint8)  # robot side: the last decoded frame
+        self.sizes = np.zeros(n, np.int64)  # bytes of this step's encoded frames
+
+    @torch.no_grad()
+    def receive(self, frames: np.ndarray, first: np.ndarray, settings: Sequence[ImageSetting],
+                commit: bool = True) -> torch.Tensor:
+        """Send ``frames (N, H, W)``; returns the robot's input ``(N, 64 + 3)``. With
+        ``commit=False`` the robot-side memory is left as it was (a look ahead)."""
+        decoded, sizes = roundtrip_batch(frames, settings)
+        prev = np.where(first[:, None, None], decoded, self.last)
+        obs = torch.from_numpy(np.stack([prev, decoded], 1)).float().mul_(1.0 / 255.0)
+        z = self.vqvae.encode(obs).reshape(self.n, -1)
+        desc = torch.from_numpy(np.stack([s.descriptor() for s in settings]))
+        if commit:
+            self.last, self.sizes = decoded, sizes
+        return torch.cat([z, desc], 1)
