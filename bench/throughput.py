@@ -3,7 +3,8 @@
 Rows:
 - ``processes``: sim, observer and robot as three OS processes over DDS on loopback
   (``launch.run_system``, lockstep, no recorder unless ``--with-recorder``; then a second row
-  with the recorder as a fourth process);
+  with the recorder as a fourth process), one row per rclpy executor of ``--executors``
+  (``nodes/common.py: make_executor``: the Python SingleThreadedExecutor, the C++ EventsExecutor);
 - ``in-process``: one loop calling the very same per-step code the nodes call
   (Gymnasium CartPole + ``ObserverCore.step`` + ``RobotCore.receive``), no DDS;
 - ``RemoteSystem n=1``: the batched training/evaluation pipeline at batch 1, for reference.
@@ -13,7 +14,7 @@ the robot (unpack + lookup + act), measured in the in-process loop and inside th
 Both paths are deterministic (greedy policies, seeds ``seed + episode``), so the episode
 lengths of the process run and the in-process loop must agree.
 
-    .venv/bin/python bench/throughput.py --episodes 20 [--json out.json]
+    .venv/bin/python bench/throughput.py --episodes 20 [--executors single,events] [--json out.json]
     .venv/bin/python bench/throughput.py --vqvae-path P --robot-path P --observer-path P
 """
 
@@ -143,6 +144,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--with-recorder", action="store_true", help="also run with the recorder (4 processes)")
     ap.add_argument("--bag", type=Path, default=None, help="bag path for the --with-recorder run")
     ap.add_argument("--domain-id", type=int, default=None)
+    ap.add_argument("--executors", default="single,events",
+                    help="comma-separated rclpy executors of the node processes (single, events)")
     ap.add_argument("--json", type=Path, default=None, dest="json_path")
     a = ap.parse_args(argv)
     try:
@@ -153,17 +156,28 @@ def main(argv: list[str] | None = None) -> int:
     except Exception as e:  # noqa: BLE001 - one line
         print(f"throughput: error: {e}", file=sys.stderr)
         return 2
+    from dfc_ros.nodes.common import EXECUTORS
+
+    executors = [x for x in a.executors.split(",") if x]
+    if not executors or any(x not in EXECUTORS for x in executors):
+        print(f"throughput: error: --executors takes a comma-separated subset of {', '.join(EXECUTORS)}",
+              file=sys.stderr)
+        return 2
     common = (a.episodes, a.seed, vq_p, rb_p, ob_p)
     rows: dict[str, dict[str, Any]] = {}
-    rows["processes (sim+observer+robot)"] = processes(*common, a.level, a.beta, a.robot, a.static_bits,
-                                                       False, a.domain_id, None)
-    if a.with_recorder:
-        rows["processes + recorder"] = processes(*common, a.level, a.beta, a.robot, a.static_bits,
-                                                 True, a.domain_id, a.bag)
+    proc_rows: dict[str, dict[str, Any]] = {}
+    for ex in executors:
+        os.environ["DFC_EXECUTOR"] = ex  # the node processes inherit it
+        proc_rows[ex] = rows[f"processes (sim+observer+robot), {ex} executor"] = processes(
+            *common, a.level, a.beta, a.robot, a.static_bits, False, a.domain_id, None)
+        if a.with_recorder:
+            rows[f"processes + recorder, {ex} executor"] = processes(*common, a.level, a.beta, a.robot,
+                                                                     a.static_bits, True, a.domain_id, a.bag)
     rows["in-process (same per-step code)"] = in_process(*common, a.level, a.beta, a.robot, a.static_bits)
     rows["RemoteSystem n=1"] = remote_system(*common, a.static_bits)
 
-    proc = rows["processes (sim+observer+robot)"]
+    best = max(proc_rows, key=lambda ex: proc_rows[ex]["steps_per_second"])
+    proc = proc_rows[best]
     inp = rows["in-process (same per-step code)"]
     result = {
         "episodes": a.episodes,
@@ -171,8 +185,10 @@ def main(argv: list[str] | None = None) -> int:
         "cpu_count": os.cpu_count(),
         "load_average": os.getloadavg(),
         "rows": rows,
+        "fastest_executor": best,
         "ratio_processes_to_in_process": proc["steps_per_second"] / inp["steps_per_second"],
-        "same_episode_lengths": proc["lengths"] == inp["lengths"],
+        "ratio_by_executor": {ex: r["steps_per_second"] / inp["steps_per_second"] for ex, r in proc_rows.items()},
+        "same_episode_lengths": all(r["lengths"] == inp["lengths"] for r in proc_rows.values()),
         "observer_ms_p50": inp["observer_ms_p50"],
         "robot_ms_p50": inp["robot_ms_p50"],
     }
@@ -188,7 +204,7 @@ def main(argv: list[str] | None = None) -> int:
                   f"{r['observer_ms_p50']:.3f}" if "observer_ms_p50" in r else "-",
                   f"{r['robot_ms_p50']:.3f}" if "robot_ms_p50" in r else "-")
     Console().print(t)
-    print(f"processes / in-process = {result['ratio_processes_to_in_process']:.2f}; "
+    print(f"processes ({best} executor, the fastest) / in-process = {result['ratio_processes_to_in_process']:.2f}; "
           f"same episode lengths: {result['same_episode_lengths']}; "
           f"state->action latency p50 {proc['latency_ms_p50']:.2f} ms")
     if a.json_path:

@@ -233,3 +233,26 @@ def test_replica_observer_runs_as_a_node(tmp_path: Path, tiny_models: dict[str, 
     obs = json.loads((tmp_path / "work" / "observer.json").read_text())
     assert obs["models"]["replica_robot"] == str(tiny_models["robot"])
     assert obs["decisions"] == s["steps"] and s["rejected_messages"] == 0
+
+
+def test_the_other_executor_runs_the_same_episodes(tmp_path: Path, tiny_models: dict[str, Path],
+                                                   run: dict[str, Any], monkeypatch: pytest.MonkeyPatch) -> None:
+    """The node processes can spin either rclpy executor (DFC_EXECUTOR; nodes/common.py): the one
+    that is not the default runs the same seeded episodes in lockstep, recorded in full, and
+    keeps the 50 Hz clock in real time."""
+    from dfc_ros.nodes.common import DEFAULT_EXECUTOR, EXECUTORS
+    from dfc_ros.nodes.launch import run_system
+
+    other = next(x for x in EXECUTORS if x != DEFAULT_EXECUTOR)
+    monkeypatch.setenv("DFC_EXECUTOR", other)
+    common = dict(episodes=2, seed=3, vqvae_path=tiny_models["vqvae"], robot_path=tiny_models["robot"],
+                  observer_path=tiny_models["observer"], timeout_s=120, print_summary=False)
+    s = run_system(mode="lockstep", bag=tmp_path / "other.mcap", domain_id=next_domain_id(),
+                   workdir=tmp_path / "lockstep", **common)
+    assert s["ok"], s["exit_codes"]
+    assert s["episode_lengths"] == run["summary"]["episode_lengths"]
+    with AnyReader([tmp_path / "other.mcap"]) as reader:
+        counts = {c.topic: c.msgcount for c in reader.connections}
+    assert counts[TOPIC_FEATURES] == counts[TOPIC_ACTION] == s["steps"]
+    rt = run_system(mode="realtime", bag=None, domain_id=next_domain_id(), workdir=tmp_path / "realtime", **common)
+    assert rt["ok"] and rt["steps_per_second"] == pytest.approx(50.0, rel=0.2)

@@ -27,6 +27,26 @@ os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
 # wake on signals; see spin_until_shutdown).
 _SPIN_POLL_S: float = 0.1
 
+# Which rclpy executor the node processes spin: "single" (rclpy's SingleThreadedExecutor, the
+# Python wait-set loop) or "events" (rclpy.experimental's EventsExecutor, its C++ event queue).
+# ``bench/throughput.py --executors`` compares them; set DFC_EXECUTOR to choose.
+EXECUTORS = ("single", "events")
+DEFAULT_EXECUTOR = "single"
+
+
+def make_executor(context: Context, kind: str | None = None) -> Executor:
+    """A new executor of ``kind`` (default: $DFC_EXECUTOR, else ``DEFAULT_EXECUTOR``)."""
+    kind = kind or os.environ.get("DFC_EXECUTOR") or DEFAULT_EXECUTOR
+    if kind == "events":
+        from rclpy.experimental import EventsExecutor
+
+        return EventsExecutor(context=context)
+    if kind == "single":
+        from rclpy.executors import SingleThreadedExecutor
+
+        return SingleThreadedExecutor(context=context)
+    raise ValueError(f"DFC_EXECUTOR must be one of {EXECUTORS}, got {kind!r}")
+
 
 def ros_env_defaults(domain_id: int | None = None) -> dict[str, str]:
     """Set ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST (unless set) and ROS_DOMAIN_ID.
@@ -145,26 +165,23 @@ def restore_signal_handlers(previous: dict[int, Any]) -> None:
 def spin_until_shutdown(
     node: Node,
     stop: ShutdownRequest | None = None,
-    executor: Executor | None = None,
+    executor: Executor | str | None = None,
     until: Callable[[], bool] | None = None,
 ) -> int | None:
     """Spin ``node`` until SIGINT/SIGTERM, ``stop.set()``, ``until()`` or rclpy shutdown.
 
     Never raises for an ordinary shutdown (KeyboardInterrupt, ExternalShutdownException,
-    context already shut down). Returns the signal number that stopped it, or None. The node
+    context already shut down). ``executor``: one to use, or the kind of a new one (see
+    :func:`make_executor`). Returns the signal number that stopped it, or None. The node
     is left alive: the caller closes its resources, then calls :func:`shutdown_ros`.
     """
     import rclpy
-    from rclpy.executors import (
-        ExternalShutdownException,
-        ShutdownException,
-        SingleThreadedExecutor,
-    )
+    from rclpy.executors import ExternalShutdownException, ShutdownException
 
     stop = stop or ShutdownRequest()
     previous = install_signal_handlers(stop)
-    own_executor = executor is None
-    executor = executor or SingleThreadedExecutor(context=node.context)
+    own_executor = executor is None or isinstance(executor, str)  # an executor kind: ours to shut down
+    executor = make_executor(node.context, executor) if own_executor else executor
     executor.add_node(node)
     try:
         # rcl's wait set does not wake on signals, so wait in short slices: a Python signal

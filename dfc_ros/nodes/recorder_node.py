@@ -185,7 +185,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     node = None
     try:
         node = _make_node_class()(overrides)
-        spin_until_shutdown(node, stop=stop)
+        # rclpy's EventsExecutor cannot take raw (serialized) messages: always the Python one.
+        spin_until_shutdown(node, stop=stop, executor="single")
         # A second Ctrl-C while closing must not leave a bag without its summary.
         for sig in (signal.SIGINT, signal.SIGTERM):
             signal.signal(sig, signal.SIG_IGN)
