@@ -51,6 +51,34 @@ def test_step_encoder_matches_the_encoder(tiny_models: dict[str, Path]) -> None:
         assert torch.allclose(StepEncoder(vq.encoder)(obs), vq.eval().encode(obs), atol=1e-5)
 
 
+def test_background_step_encoder_matches_the_encoder_on_camera_frames() -> None:
+    """The first conv computed only where the frame differs from the background gives the full
+    encoder's features, and the same codewords at every level, on the shipped VQ-VAE: cart and
+    pole anywhere (the track's ends, the frame's edges), and the empty scene."""
+    from dfc_ros import models_registry
+    from dfc_ros.nodes.observer_node import StepEncoder
+    from dfc_ros.sim.render import DEFAULT_CAMERA
+
+    vq = VQVAE()
+    checkpoint.load(vq, models_registry.vqvae_path())
+    vq.eval()
+    enc = StepEncoder(vq.encoder, DEFAULT_CAMERA.background())
+    rng = np.random.default_rng(0)
+    states = np.zeros((40, 4))
+    states[:, 0] = rng.uniform(-2.6, 2.6, 40)
+    states[:, 2] = rng.uniform(-0.5, 0.5, 40)
+    states[:4, 0] = [-2.6, 2.6, -2.4, 2.4]
+    frames = DEFAULT_CAMERA.render_batch(states)
+    pairs = [(frames[i], frames[i + 1]) for i in range(0, 40, 2)] + [(frames[0], frames[0])]
+    with torch.inference_mode():
+        for prev, cur in pairs + [(DEFAULT_CAMERA.background(), DEFAULT_CAMERA.background())]:
+            obs = torch.from_numpy(np.stack([prev, cur])[None]).float() / 255
+            z_fast, z = enc(obs, (prev, cur)), vq.encode(obs)
+            assert torch.allclose(z_fast, z, atol=1e-4), (z_fast - z).abs().max()
+            for bits in range(1, 7):
+                assert torch.equal(vq.codebook(bits).indices(z_fast), vq.codebook(bits).indices(z))
+
+
 def test_observer_core_packs_what_it_chose(tiny_models: dict[str, Path]) -> None:
     from dfc_ros.nodes.observer_node import ObserverCore
 

@@ -69,7 +69,8 @@ PARAMETERS: dict[str, tuple[Any, str]] = {
     "static_bits": (-1, "0..6: send this codebook every step (static baseline, no policy); -1 = policy"),
     "greedy": (True, "greedy policy (deterministic); false = sample with the seed"),
     "seed": (0, "policy sampling seed (only when not greedy)"),
-    "fast_encoder": (True, "batch-1 encoder with the big strided conv as unfold+matmul (same weights)"),
+    "fast_encoder": (True, "batch-1 encoder: first conv only where the frame differs from the background, "
+                           "second as unfold+matmul (same weights)"),
     "features_subscribers": (2, "wait for this many /dfc/features subscribers (robot + recorder)"),
     "match_timeout_s": (60.0, "give up (exit 3) if the subscribers have not matched by then"),
     "stats_json": ("", "write statistics as JSON here on exit"),
@@ -79,15 +80,20 @@ PARAMETERS: dict[str, tuple[Any, str]] = {
 class StepEncoder:
     """The VQ-VAE encoder for one observation, with the same weights.
 
-    Identical to ``Encoder.forward`` except that its second conv (64->128, 12x12, stride 10:
-    a 4.7 MB weight applied at only 8 output positions) runs as unfold + one matmul, which
-    is ~0.3 ms faster at batch 1 on this CPU than the conv kernel. Results agree to float
-    rounding (checked in tests).
+    Identical to ``Encoder.forward`` up to float rounding (checked in tests), two shortcuts:
+    - the second conv (64->128, 12x12, stride 10: a 4.7 MB weight applied at only 8 output
+      positions) runs as unfold + one matmul, faster at batch 1 on this CPU than the conv kernel;
+    - with a ``background`` (the camera's uint8 frame without cart and pole) and the call's
+      uint8 ``frames`` (the previous and current frame the observation was made of), the first
+      conv runs only over the output cells whose receptive field sees a pixel that differs
+      from the background: every other cell's output is the background's, computed once. Cart
+      and pole cover a small part of the frame, so this skips most of the first conv (the
+      changed pixels are found on the uint8 frames with numpy: ~10x cheaper than on tensors).
     """
 
-    def __init__(self, encoder: Encoder):
+    def __init__(self, encoder: Encoder, background: np.ndarray | None = None):
         net = encoder.net
-        self.conv1 = net[0]
+        self.conv1: torch.nn.Conv2d = net[0]
         conv2: torch.nn.Conv2d = net[2]
         # (C*k*k, out) so that the product is (positions, C*k*k) @ (C*k*k, out): the faster
         # operand order for 8 positions on this CPU.
@@ -95,9 +101,37 @@ class StepEncoder:
         self.b2 = conv2.bias.detach().reshape(1, -1).contiguous()
         self.k2, self.s2, self.p2 = conv2.kernel_size, conv2.stride, conv2.padding
         self.rest = net[4:]
+        self.background = background
+        if background is not None:
+            bg = torch.from_numpy(background).float().mul_(1.0 / 255.0)
+            with torch.inference_mode():
+                self.h_background = torch.relu(self.conv1(torch.stack([bg, bg])[None]))
 
-    def __call__(self, obs: torch.Tensor) -> torch.Tensor:
-        h = torch.relu(self.conv1(obs))
+    def _first_layer(self, obs: torch.Tensor, frames: tuple[np.ndarray, np.ndarray] | None) -> torch.Tensor:
+        if self.background is None or frames is None:
+            return torch.relu(self.conv1(obs))
+        changed = (frames[0] != self.background) | (frames[1] != self.background)
+        rows, cols = np.flatnonzero(changed.any(1)), np.flatnonzero(changed.any(0))
+        if len(rows) == 0:
+            return self.h_background
+        (kh, kw), (sh, sw), (ph, pw) = self.conv1.kernel_size, self.conv1.stride, self.conv1.padding
+        _, _, oh, ow = self.h_background.shape
+        h_in, w_in = obs.shape[-2:]
+        # output cell i sees input rows [s i - p, s i - p + k - 1]
+        i0, i1 = max(0, -(-(int(rows[0]) + ph - kh + 1) // sh)), min(oh - 1, (int(rows[-1]) + ph) // sh)
+        j0, j1 = max(0, -(-(int(cols[0]) + pw - kw + 1) // sw)), min(ow - 1, (int(cols[-1]) + pw) // sw)
+        r0, r1 = sh * i0 - ph, sh * i1 - ph + kh  # input rows (exclusive end), may overhang the frame
+        c0, c1 = sw * j0 - pw, sw * j1 - pw + kw
+        crop = obs[:, :, max(r0, 0):min(r1, h_in), max(c0, 0):min(c1, w_in)]
+        crop = F.pad(crop, (max(-c0, 0), max(c1 - w_in, 0), max(-r0, 0), max(r1 - h_in, 0)))
+        h = self.h_background.clone()
+        h[:, :, i0:i1 + 1, j0:j1 + 1] = torch.relu(F.conv2d(crop, self.conv1.weight, self.conv1.bias,
+                                                            self.conv1.stride))
+        return h
+
+    def __call__(self, obs: torch.Tensor, frames: tuple[np.ndarray, np.ndarray] | None = None) -> torch.Tensor:
+        """``obs (1, 2, H, W)`` -> features ``(1, F, D)``; ``frames``: the uint8 frames of ``obs``."""
+        h = self._first_layer(obs, frames)
         _, _, hh, ww = h.shape
         oh = (hh + 2 * self.p2[0] - self.k2[0]) // self.s2[0] + 1
         ow = (ww + 2 * self.p2[1] - self.k2[1]) // self.s2[1] + 1
@@ -114,7 +148,8 @@ class ObserverCore:
         self.vqvae = vqvae.eval()
         self.policy = policy
         self.camera = camera
-        self.encode = StepEncoder(vqvae.encoder) if fast_encoder else vqvae.encode
+        self.encoder = StepEncoder(vqvae.encoder, camera.background() if fast_encoder else None)
+        self.fast_encoder = fast_encoder
         self.obs = torch.zeros(1, 2, camera.height, camera.width)
         self._obs_np = self.obs.numpy()
         self.prev = np.zeros((camera.height, camera.width), np.uint8)
@@ -158,7 +193,7 @@ class ObserverCore:
             self.camera.render(self._state, self.cur)
         np.multiply(self.prev, self._scale, out=self._obs_np[0, 0])
         np.multiply(self.cur, self._scale, out=self._obs_np[0, 1])
-        z = self.encode(self.obs)
+        z = self.encoder(self.obs, (self.prev, self.cur)) if self.fast_encoder else self.vqvae.encode(self.obs)
         bits = int(self.policy.choose(z)[0])
         payload = b""
         if bits:

@@ -43,6 +43,16 @@ class Camera:
     def scale(self) -> float:
         return self.width / self.world_width
 
+    def background(self) -> np.ndarray:
+        """The frame without cart and pole: what every frame shows wherever they are not."""
+        out = np.zeros((self.height, self.width), np.uint8)
+        self._draw_track(out)
+        return out
+
+    def _draw_track(self, out: np.ndarray) -> None:
+        track_y = self.track_row_frac * self.height
+        cv2.line(out, (0, int(track_y)), (self.width - 1, int(track_y)), self.track_value, 1)
+
     def render(self, state: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
         """Render one state ``(4,)`` into a ``uint8 (H, W)`` frame."""
         if out is None:
@@ -57,7 +67,7 @@ class Camera:
         cart = np.array(
             [[cx - hw, track_y - hh], [cx + hw, track_y - hh], [cx + hw, track_y + hh], [cx - hw, track_y + hh]]
         )
-        cv2.line(out, (0, int(track_y)), (self.width - 1, int(track_y)), self.track_value, 1)
+        self._draw_track(out)
         cv2.fillConvexPoly(out, np.round(cart * _ONE).astype(np.int32), self.cart_value, cv2.LINE_8, _SHIFT)
         # Pole: a rotated rectangle from the axle (top of the cart), theta measured from vertical.
         length = 2 * POLE_HALF_LENGTH * s
