@@ -19,18 +19,25 @@ def test_quick_pipeline_end_to_end(tmp_path):
     results = tmp_path / "eval.json"
     summary = pipeline.run("quick", tmp_path, results)
     for name in ("vqvae", "robot_paper", "robot_robust", "robot_jpeg", "estimator", "observer_A_beta1_robust",
-                 "observer_B_beta0.005_robust", "observer_C_beta0.05_robust", "observer_C_beta0.05_robust_replica"):
+                 "observer_B_beta0.005_robust", "observer_C_beta0.05_robust", "observer_C_beta0.05_robust_replica",
+                 "neural_codec_lmbda0.004", "robot_neural"):
         assert (tmp_path / f"{name}.safetensors").is_file(), name
         meta = json.loads((tmp_path / f"{name}.json").read_text())
         assert meta["config"] and "command" in meta
     data = json.loads(results.read_text())
     assert {"collect", "vqvae", "estimator", "total"} <= set(data["stage_seconds"])
     schemes = {r["scheme"] for r in data["results"]}
-    assert schemes == {"dynamic-A", "dynamic-B", "dynamic-C", "dynamic-C-replica", "static", "voi", "jpeg"}
+    assert schemes == {"dynamic-A", "dynamic-B", "dynamic-C", "dynamic-C-replica", "static", "voi", "jpeg",
+                       "neural-codec"}
+    assert json.loads((tmp_path / "robot_neural.json").read_text())["config"]["init"] == str(tmp_path / "robot_jpeg")
+    assert {r["robot"] for r in data["results"] if r["scheme"] == "neural-codec"} == {"neural", "jpeg"}
     for r in data["results"]:
         assert 1 <= r["mean_episode_length"] <= 500
         if r["scheme"] == "jpeg":  # real JPEG sizes: hundreds of bytes a step
             assert r["robot"] == "jpeg" and 100 < r["bytes_per_step"] < 5000
+            continue
+        if r["scheme"] == "neural-codec":  # real range-coded sizes
+            assert r["bytes_per_step"] > 0 and r["lmbda"] == 0.004
             continue
         assert 0 <= r["avg_bits_per_feature"] <= 6
         assert abs(sum(r["level_histogram"]) - 1) < 1e-6

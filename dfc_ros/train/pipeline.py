@@ -20,7 +20,7 @@ from dfc_ros import checkpoint
 from dfc_ros.codec import jpeg
 from dfc_ros.eval.evaluate import EvalConfig, evaluate
 from dfc_ros.eval.image_codecs import ImageEvalConfig, evaluate_image_codec
-from dfc_ros.train import collect, estimator, observer, robot, vqvae
+from dfc_ros.train import collect, estimator, neural_codec, observer, robot, vqvae
 from dfc_ros.train.ppo import PPOConfig
 
 REPO_ROOT = Path(__file__).resolve().parents[2]
@@ -30,6 +30,10 @@ RESULTS_FILE = REPO_ROOT / "results" / "eval.json"
 BETAS = {"C": [0.15, 0.1, 0.05, 0.01], "A": [2.0, 1.0, 0.3], "B": [0.01, 0.003, 0.001]}
 # Observers that also run a robot replica (agents/observer.py, ours): Level C only.
 REPLICA_BETAS = {"C": [0.1, 0.05]}
+# Neural-codec baseline: rate-distortion weights of the codecs, and the fine-tuning steps of
+# the robot on their reconstructions (from robot_jpeg; a neural decode is ~20 ms a frame here).
+NEURAL_LAMBDAS = (0.004,)
+NEURAL_ROBOT_STEPS = 40_000
 # The value-of-information baseline's one knob (agents/observer.py: VoIObserver), largest first.
 VOI_THRESHOLDS = [0.5, 0.3, 0.2, 0.1, 0.03]
 
@@ -38,7 +42,8 @@ VOI_THRESHOLDS = [0.5, 0.3, 0.2, 0.1, 0.03]
 class Preset:
     vqvae_transitions: int = 50_000
     vqvae_steps: int = 2_000
-    robot_steps: dict = field(default_factory=lambda: {"robust": 1_500_000, "paper": 1_000_000, "jpeg": 1_000_000})
+    robot_steps: dict = field(default_factory=lambda: {"robust": 1_500_000, "paper": 1_000_000, "jpeg": 1_000_000,
+                                                       "neural": NEURAL_ROBOT_STEPS})
     estimator_chunks: int = 40
     estimator_epochs: int = 30
     observer_steps: int = 300_000
@@ -49,18 +54,22 @@ class Preset:
     replica_gamma: float = 0.995  # replica observers' discount: 0.98 traded episode length for bits
     voi_thresholds: list = field(default_factory=lambda: list(VOI_THRESHOLDS))
     jpeg_grid: tuple = jpeg.GRID  # JPEG baseline settings (codec/jpeg.py)
-    jpeg_episodes: int = 30  # per JPEG setting (18 settings: fewer episodes than the VQ schemes)
+    jpeg_episodes: int = 30  # per JPEG / neural codec setting (fewer episodes than the VQ schemes)
+    neural_lambdas: tuple = NEURAL_LAMBDAS  # neural codecs (codec/neural.py), one per rate-distortion weight
+    neural_codec: dict = field(default_factory=dict)  # NeuralCodecConfig overrides (the quick preset's sizes)
     ppo: PPOConfig = field(default_factory=PPOConfig)
 
 
 PRESETS = {
     "full": Preset(),
     "quick": Preset(
-        vqvae_transitions=600, vqvae_steps=8, robot_steps={"robust": 2 * 8 * 32, "paper": 2 * 8 * 32, "jpeg": 8 * 32},
+        vqvae_transitions=600, vqvae_steps=8, robot_steps={"robust": 2 * 8 * 32, "paper": 2 * 8 * 32, "jpeg": 8 * 32, "neural": 8 * 32},
         estimator_chunks=2, estimator_epochs=2, observer_steps=2 * 8 * 32, eval_episodes=4,
         betas={"A": [1.0], "B": [0.005], "C": [0.05]}, replica_betas={"C": [0.05]}, replica_imitate_steps=8 * 32,
         voi_thresholds=[0.1], ppo=PPOConfig(num_envs=8, num_steps=32),
         jpeg_grid=(jpeg.JpegSetting(0.25, 30, 256),), jpeg_episodes=4,
+        neural_lambdas=(0.004,), neural_codec={"steps": 3, "n_frames": 64, "test_frames": 4, "batch_size": 2,
+                                               "channels": 8, "latent": 8},
     ),
 }
 
@@ -198,6 +207,32 @@ def run(preset_name: str, out_dir: Path, results_file: Path, seed: int = 0, cons
                                               robot=str(out_dir / "robot_jpeg"), vqvae=vq_cfg.out),
                       scheme="jpeg", level=None, beta=None, robot="jpeg")
 
+    def neural_codec_baseline() -> None:
+        codecs = [(lm, out_dir / neural_codec.default_path(lm).name) for lm in pre.neural_lambdas]
+        for lm, path in codecs:
+            if _done(path, resume) or assemble_only or no_train:
+                continue
+            t = stage(f"neural codec lambda={lm:g}")
+            neural_codec.train(neural_codec.NeuralCodecConfig(**{"lmbda": lm, "seed": seed, "out": str(path),
+                                                                 **pre.neural_codec}))
+            times[path.name] = time.perf_counter() - t
+        rb_jpeg, rb_neural = out_dir / "robot_jpeg", out_dir / "robot_neural"
+        trained = [str(p) for _, p in codecs if checkpoint.exists(p)]
+        if trained and checkpoint.exists(rb_jpeg) and not (_done(rb_neural, resume) or assemble_only or no_train):
+            t = stage("robot neural (robot_jpeg fine-tuned on the neural codecs)")
+            robot.train(robot.RobotConfig(variant="jpeg", seed=seed, total_steps=pre.robot_steps["neural"],
+                                          vqvae=vq_cfg.out, init=str(rb_jpeg), neural_codecs=",".join(trained),
+                                          out=str(rb_neural), ppo=PPOConfig(**{**vars(pre.ppo), "lr": 0.3 * pre.ppo.lr})))
+            times["robot_neural"] = time.perf_counter() - t
+        # Both robots: the one trained on its reconstructions, and the JPEG one as it is.
+        for rb, variant in ((rb_neural, "neural"), (rb_jpeg, "jpeg")):
+            for lm, path in codecs:
+                if checkpoint.exists(rb) and checkpoint.exists(path):
+                    evaluated(f"neural_{path.name}_robot_{variant}",
+                              ImageEvalConfig(neural_codec=str(path), episodes=pre.jpeg_episodes, robot=str(rb),
+                                              vqvae=vq_cfg.out),
+                              scheme="neural-codec", level=None, beta=None, robot=variant, lmbda=lm)
+
     # Most important first, so an interrupted run has shipped the headline models.
     observers_of("C")
     statics("robust")
@@ -209,6 +244,7 @@ def run(preset_name: str, out_dir: Path, results_file: Path, seed: int = 0, cons
     observers_of("A")  # the slowest: a decode per message for the robot-side image
     train_robot("paper")  # only the static baselines use it
     statics("paper")
+    neural_codec_baseline()
     summary = write_results()
     for name, secs in times.items():
         console.print(f"{name:>24s}  {secs:8.1f} s")
