@@ -51,6 +51,9 @@ def test_quick_pipeline_end_to_end(tmp_path):
     # Resume skips every finished stage.
     again = pipeline.run("quick", tmp_path, results, resume=True)
     assert set(again["stage_seconds"]) == {"total"}
+    # A run of some stage groups only (two such runs can share the machine)
+    part = pipeline.run("quick", tmp_path, tmp_path / "part.json", resume=True, only=["jpeg", "neural-codec"])
+    assert {r["scheme"] for r in part["results"]} == {"jpeg", "neural-codec"}
 
 
 def test_config_overrides():
@@ -63,7 +66,8 @@ def test_config_overrides():
 
 
 @pytest.mark.parametrize("args", [["eval", "--static", "9"], ["eval", "--episodes", "0", "--static", "1"],
-                                  ["train", "observer", "--level", "D"], ["train", "robot", "--set", "bogus=1"]])
+                                  ["train", "observer", "--level", "D"], ["train", "robot", "--set", "bogus=1"],
+                                  ["pipeline", "--only", "C,nope"]])
 def test_bad_cli_arguments_one_line_error(args):
     proc = subprocess.run(DFC + args, capture_output=True, text=True, timeout=120)
     assert proc.returncode == 2

@@ -242,6 +242,8 @@ def pipeline_cmd(
     resume: Annotated[bool, typer.Option(help="skip stages whose checkpoint already exists")] = False,
     assemble_only: Annotated[bool, typer.Option(help="train/evaluate nothing; write the results file from finished evaluations")] = False,
     no_train: Annotated[bool, typer.Option(help="train nothing; evaluate the trained models and baselines not yet evaluated")] = False,
+    only: Annotated[Optional[str], typer.Option(
+        help="comma-separated stage groups after the estimator: C, statics, voi, B, C-replica, jpeg, A, paper, neural-codec")] = None,
 ):
     """collect -> VQ-VAE -> robots -> estimator -> observers -> eval, printing per-stage times."""
     import tempfile
@@ -253,8 +255,14 @@ def pipeline_cmd(
         results = results or out / "eval.json"
     out = out or checkpoint.MODELS_DIR
     results = results or pipeline.RESULTS_FILE
-    pipeline.run("quick" if quick else "full", out, results, seed, console, resume=resume, assemble_only=assemble_only,
-                 no_train=no_train)
+    groups = [g for g in only.split(",") if g] if only else None
+    try:
+        pipeline.run("quick" if quick else "full", out, results, seed, console, resume=resume,
+                     assemble_only=assemble_only, no_train=no_train, only=groups)
+    except ValueError as e:
+        if "stage group" in str(e):
+            raise typer.BadParameter(str(e), param_hint="--only") from None
+        raise
     console.print(f"models in {out}, results in {results}")
 
 

@@ -13,6 +13,7 @@ import json
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Sequence
 
 from rich.console import Console
 
@@ -32,8 +33,10 @@ BETAS = {"C": [0.15, 0.1, 0.05, 0.01], "A": [2.0, 1.0, 0.3], "B": [0.01, 0.003, 
 REPLICA_BETAS = {"C": [0.1, 0.05]}
 # Neural-codec baseline: rate-distortion weights of the codecs, and the fine-tuning steps of
 # the robot on their reconstructions (from robot_jpeg; a neural decode is ~20 ms a frame here).
-NEURAL_LAMBDAS = (0.004,)
+NEURAL_LAMBDAS = (0.00025, 0.001, 0.004)  # ascending: the last is the zero-shot check's
 NEURAL_ROBOT_STEPS = 40_000
+# What ``run(only=...)`` can select, in run order (the stages after the estimator).
+STAGE_GROUPS = ("C", "statics", "voi", "B", "C-replica", "jpeg", "A", "paper", "neural-codec")
 # The value-of-information baseline's one knob (agents/observer.py: VoIObserver), largest first.
 VOI_THRESHOLDS = [0.5, 0.3, 0.2, 0.1, 0.03]
 
@@ -54,7 +57,8 @@ class Preset:
     replica_gamma: float = 0.995  # replica observers' discount: 0.98 traded episode length for bits
     voi_thresholds: list = field(default_factory=lambda: list(VOI_THRESHOLDS))
     jpeg_grid: tuple = jpeg.GRID  # JPEG baseline settings (codec/jpeg.py)
-    jpeg_episodes: int = 30  # per JPEG / neural codec setting (fewer episodes than the VQ schemes)
+    jpeg_episodes: int = 30  # per JPEG setting (18 settings: fewer episodes than the VQ schemes)
+    neural_episodes: int = 20  # per neural codec and robot (a neural decode is ~20 ms a frame)
     neural_lambdas: tuple = NEURAL_LAMBDAS  # neural codecs (codec/neural.py), one per rate-distortion weight
     neural_codec: dict = field(default_factory=dict)  # NeuralCodecConfig overrides (the quick preset's sizes)
     ppo: PPOConfig = field(default_factory=PPOConfig)
@@ -67,7 +71,7 @@ PRESETS = {
         estimator_chunks=2, estimator_epochs=2, observer_steps=2 * 8 * 32, eval_episodes=4,
         betas={"A": [1.0], "B": [0.005], "C": [0.05]}, replica_betas={"C": [0.05]}, replica_imitate_steps=8 * 32,
         voi_thresholds=[0.1], ppo=PPOConfig(num_envs=8, num_steps=32),
-        jpeg_grid=(jpeg.JpegSetting(0.25, 30, 256),), jpeg_episodes=4,
+        jpeg_grid=(jpeg.JpegSetting(0.25, 30, 256),), jpeg_episodes=4, neural_episodes=2,
         neural_lambdas=(0.004,), neural_codec={"steps": 3, "n_frames": 64, "test_frames": 4, "batch_size": 2,
                                                "channels": 8, "latent": 8},
     ),
@@ -79,11 +83,17 @@ def _done(path: Path, resume: bool) -> bool:
 
 
 def run(preset_name: str, out_dir: Path, results_file: Path, seed: int = 0, console: Console | None = None,
-        resume: bool = False, assemble_only: bool = False, no_train: bool = False) -> dict:
+        resume: bool = False, assemble_only: bool = False, no_train: bool = False,
+        only: Sequence[str] | None = None) -> dict:
     """Run every stage; with ``resume`` a stage whose checkpoint already exists is skipped
-    (long runs survive an interrupted session). ``no_train`` trains nothing and evaluates
+    (long runs survive an interrupted session). ``only``: just these groups of the stages after
+    the estimator (``C``, ``statics``, ..., ``neural-codec``; two runs on disjoint groups can
+    share the machine; ``--assemble-only`` then writes the results of both). ``no_train`` trains nothing and evaluates
     what is trained and not yet evaluated (the baselines included). ``assemble_only`` trains
     and evaluates nothing: it writes the results file from the evaluations already made."""
+    unknown = set(only or ()) - set(STAGE_GROUPS)
+    if unknown:
+        raise ValueError(f"unknown pipeline stage group(s) {sorted(unknown)}; known: {', '.join(STAGE_GROUPS)}")
     resume = resume or assemble_only or no_train
     console = console or Console()
     pre = PRESETS[preset_name]
@@ -224,27 +234,32 @@ def run(preset_name: str, out_dir: Path, results_file: Path, seed: int = 0, cons
                                           vqvae=vq_cfg.out, init=str(rb_jpeg), neural_codecs=",".join(trained),
                                           out=str(rb_neural), ppo=PPOConfig(**{**vars(pre.ppo), "lr": 0.3 * pre.ppo.lr})))
             times["robot_neural"] = time.perf_counter() - t
-        # Both robots: the one trained on its reconstructions, and the JPEG one as it is.
-        for rb, variant in ((rb_neural, "neural"), (rb_jpeg, "jpeg")):
-            for lm, path in codecs:
+        # The robot trained on its reconstructions at every lambda; the JPEG one as it is (what
+        # the fine-tuning buys) at the largest lambda only: a neural decode is ~20 ms a frame.
+        for rb, variant, which in ((rb_neural, "neural", codecs), (rb_jpeg, "jpeg", codecs[-1:])):
+            for lm, path in which:
                 if checkpoint.exists(rb) and checkpoint.exists(path):
                     evaluated(f"neural_{path.name}_robot_{variant}",
-                              ImageEvalConfig(neural_codec=str(path), episodes=pre.jpeg_episodes, robot=str(rb),
+                              ImageEvalConfig(neural_codec=str(path), episodes=pre.neural_episodes, robot=str(rb),
                                               vqvae=vq_cfg.out),
                               scheme="neural-codec", level=None, beta=None, robot=variant, lmbda=lm)
 
     # Most important first, so an interrupted run has shipped the headline models.
-    observers_of("C")
-    statics("robust")
-    voi("robust")
-    observers_of("B")
-    observers_of("C", replica=True)
-    train_robot("jpeg")  # the digital-compression baseline
-    jpeg_baseline()
-    observers_of("A")  # the slowest: a decode per message for the robot-side image
-    train_robot("paper")  # only the static baselines use it
-    statics("paper")
-    neural_codec_baseline()
+    groups = {
+        "C": lambda: observers_of("C"),
+        "statics": lambda: statics("robust"),
+        "voi": lambda: voi("robust"),
+        "B": lambda: observers_of("B"),
+        "C-replica": lambda: observers_of("C", replica=True),
+        "jpeg": lambda: (train_robot("jpeg"), jpeg_baseline()),  # the digital-compression baseline
+        "A": lambda: observers_of("A"),  # the slowest: a decode per message for the robot-side image
+        "paper": lambda: (train_robot("paper"), statics("paper")),  # only the static baselines use it
+        "neural-codec": neural_codec_baseline,
+    }
+    assert tuple(groups) == STAGE_GROUPS
+    for name, run_group in groups.items():
+        if not only or name in only:
+            run_group()
     summary = write_results()
     for name, secs in times.items():
         console.print(f"{name:>24s}  {secs:8.1f} s")
