@@ -83,3 +83,20 @@ def test_replica_observer_sees_what_its_messages_would_do(tmp_path) -> None:
         assert torch.allclose(replica.runtime.state[0], system.robot.state[0], atol=1e-6)
     checkpoint.save(observer, tmp_path / "obs", ObserverSpec("C", 0.1, replica=True))
     assert Observer.load(tmp_path / "obs").spec.replica
+
+
+def test_paper_robot_channel_uses_its_codebook() -> None:
+    """The paper's static baseline with a robot per codebook: a paper-variant training channel
+    sends every message with ``paper_bits``; the robust one ignores it."""
+    import numpy as np
+    import pytest
+
+    from dfc_ros.train.robot import Channel, default_path
+
+    rng = np.random.default_rng(0)
+    first = np.zeros(16, bool)
+    assert Channel("paper", 16, 0.7, rng, paper_bits=2).bits(first).tolist() == [2] * 16
+    assert Channel("paper", 16, 0.7, rng).bits(first).tolist() == [6] * 16
+    assert default_path("paper", 2).name == "robot_paper2bit" and default_path("paper").name == "robot_paper"
+    with pytest.raises(ValueError, match="paper_bits"):
+        Channel("paper", 4, 0.7, rng, paper_bits=7)

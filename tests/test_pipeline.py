@@ -20,7 +20,7 @@ def test_quick_pipeline_end_to_end(tmp_path):
     summary = pipeline.run("quick", tmp_path, results)
     for name in ("vqvae", "robot_paper", "robot_robust", "robot_jpeg", "estimator", "observer_A_beta1_robust",
                  "observer_B_beta0.005_robust", "observer_C_beta0.05_robust", "observer_C_beta0.05_robust_replica",
-                 "neural_codec_lmbda0.004", "robot_neural"):
+                 "neural_codec_lmbda0.004", "robot_neural", "robot_paper1bit"):
         assert (tmp_path / f"{name}.safetensors").is_file(), name
         meta = json.loads((tmp_path / f"{name}.json").read_text())
         assert meta["config"] and "command" in meta
@@ -31,6 +31,10 @@ def test_quick_pipeline_end_to_end(tmp_path):
                        "neural-codec"}
     assert json.loads((tmp_path / "robot_neural.json").read_text())["config"]["init"] == str(tmp_path / "robot_jpeg")
     assert {r["robot"] for r in data["results"] if r["scheme"] == "neural-codec"} == {"neural", "jpeg"}
+    # the static baseline with a robot trained on its codebook (quick: 1 bit only)
+    assert json.loads((tmp_path / "robot_paper1bit.json").read_text())["config"]["paper_bits"] == 1
+    retrained = [r for r in data["results"] if r["robot"] == "paper-retrained"]
+    assert [(r["scheme"], r["bits"], r["avg_bits_per_feature"]) for r in retrained] == [("static", 1, 1.0)]
     for r in data["results"]:
         assert 1 <= r["mean_episode_length"] <= 500
         if r["scheme"] == "jpeg":  # real JPEG sizes: hundreds of bytes a step

@@ -19,6 +19,7 @@ from rich.console import Console
 
 from dfc_ros import checkpoint
 from dfc_ros.codec import jpeg
+from dfc_ros.codec.vqvae import MAX_BITS
 from dfc_ros.eval.evaluate import EvalConfig, evaluate
 from dfc_ros.eval.image_codecs import ImageEvalConfig, evaluate_image_codec
 from dfc_ros.train import collect, estimator, neural_codec, observer, robot, vqvae
@@ -36,7 +37,7 @@ REPLICA_BETAS = {"C": [0.1, 0.05]}
 NEURAL_LAMBDAS = (0.00025, 0.001, 0.004)  # ascending: the last is the zero-shot check's
 NEURAL_ROBOT_STEPS = 40_000
 # What ``run(only=...)`` can select, in run order (the stages after the estimator).
-STAGE_GROUPS = ("C", "statics", "voi", "B", "C-replica", "jpeg", "A", "paper", "neural-codec")
+STAGE_GROUPS = ("C", "statics", "voi", "B", "C-replica", "jpeg", "A", "paper", "neural-codec", "paper-retrained")
 # The value-of-information baseline's one knob (agents/observer.py: VoIObserver), largest first.
 VOI_THRESHOLDS = [0.5, 0.3, 0.2, 0.1, 0.03]
 
@@ -61,6 +62,7 @@ class Preset:
     neural_episodes: int = 20  # per neural codec and robot (a neural decode is ~20 ms a frame)
     neural_lambdas: tuple = NEURAL_LAMBDAS  # neural codecs (codec/neural.py), one per rate-distortion weight
     neural_codec: dict = field(default_factory=dict)  # NeuralCodecConfig overrides (the quick preset's sizes)
+    retrained_bits: tuple = tuple(range(1, MAX_BITS + 1))  # static baseline with a paper robot per codebook
     ppo: PPOConfig = field(default_factory=PPOConfig)
 
 
@@ -74,6 +76,7 @@ PRESETS = {
         jpeg_grid=(jpeg.JpegSetting(0.25, 30, 256),), jpeg_episodes=4, neural_episodes=2,
         neural_lambdas=(0.004,), neural_codec={"steps": 3, "n_frames": 64, "test_frames": 4, "batch_size": 2,
                                                "channels": 8, "latent": 8},
+        retrained_bits=(1,),
     ),
 }
 
@@ -123,14 +126,16 @@ def run(preset_name: str, out_dir: Path, results_file: Path, seed: int = 0, cons
         vq_metrics = vqvae.train(vq_cfg, collect.read_bag(train_bag), collect.read_bag(test_bag))
         times["vqvae"] = time.perf_counter() - t
 
-    def train_robot(variant: str) -> None:
-        if _done(out_dir / f"robot_{variant}", resume) or assemble_only or no_train:
-            return
-        t = stage(f"robot {variant}")
+    def train_robot(variant: str, paper_bits: int = MAX_BITS) -> Path:
+        path = out_dir / robot.default_path(variant, paper_bits).name
+        if _done(path, resume) or assemble_only or no_train:
+            return path
+        t = stage(path.name)
         robot.train(robot.RobotConfig(variant=variant, seed=seed, total_steps=pre.robot_steps[variant],
-                                      vqvae=vq_cfg.out, out=str(out_dir / f"robot_{variant}"),
+                                      paper_bits=paper_bits, vqvae=vq_cfg.out, out=str(path),
                                       ppo=PPOConfig(**vars(pre.ppo))))
-        times[f"robot_{variant}"] = time.perf_counter() - t
+        times[path.name] = time.perf_counter() - t
+        return path
 
     train_robot("robust")  # the estimator and every observer work with it
 
@@ -244,6 +249,15 @@ def run(preset_name: str, out_dir: Path, results_file: Path, seed: int = 0, cons
                                               vqvae=vq_cfg.out),
                               scheme="neural-codec", level=None, beta=None, robot=variant, lmbda=lm)
 
+    def statics_retrained() -> None:
+        """The paper's other static baseline: each codebook with a paper robot trained on it."""
+        for bits in pre.retrained_bits:
+            path = train_robot("paper", bits)
+            if checkpoint.exists(path):
+                evaluated(f"static{bits}_{path.name.removeprefix('robot_')}_retrained",
+                          EvalConfig(static_bits=bits, robot=str(path), **common),
+                          scheme="static", level=None, beta=None, robot="paper-retrained", bits=bits)
+
     # Most important first, so an interrupted run has shipped the headline models.
     groups = {
         "C": lambda: observers_of("C"),
@@ -255,6 +269,7 @@ def run(preset_name: str, out_dir: Path, results_file: Path, seed: int = 0, cons
         "A": lambda: observers_of("A"),  # the slowest: a decode per message for the robot-side image
         "paper": lambda: (train_robot("paper"), statics("paper")),  # only the static baselines use it
         "neural-codec": neural_codec_baseline,
+        "paper-retrained": statics_retrained,  # five more robots: the last
     }
     assert tuple(groups) == STAGE_GROUPS
     for name, run_group in groups.items():

@@ -1,6 +1,7 @@
 """Train the robot (recurrent actor-critic) on the frozen VQ-VAE's messages with recurrent PPO.
 
-``paper``: every step carries a 6-bit message (the paper's robot). ``robust``: each episode
+``paper``: every step carries a 6-bit message (the paper's robot; ``paper_bits`` another
+codebook, for the paper's static baseline with a robot retrained per codebook). ``robust``: each episode
 draws a skip probability ``p ~ U(0, d * max_skip)``; every step is skipped with probability
 p, otherwise sent with a codebook drawn uniformly from 1..6 bits with probability d (else 6
 bits), so the robot learns to act on the coarse and stale information a bit-saving observer
@@ -43,6 +44,7 @@ class RobotConfig:
     hidden: int = 64  # LSTM size
     seed: int = 0  # env / torch seed
     total_steps: int = 1_000_000  # environment steps in all
+    paper_bits: int = MAX_BITS  # paper: the codebook of every message (the paper retrains one robot per codebook)
     max_skip: float = 0.7  # robust: per-episode skip probability drawn from U(0, max_skip)
     curriculum: float = 0.4  # robust: fraction of training over which the channel gets harder
     threads: int = 2  # torch intra-op threads
@@ -53,11 +55,21 @@ class RobotConfig:
     ppo: ppo.PPOConfig = field(default_factory=ppo.PPOConfig)
 
 
+def default_path(variant: str, paper_bits: int = MAX_BITS) -> Path:
+    """``robot_<variant>``; a paper robot of another codebook than 6 bits: ``robot_paper<v>bit``."""
+    suffix = f"{paper_bits}bit" if variant == "paper" and paper_bits != MAX_BITS else ""
+    return checkpoint.MODELS_DIR / f"robot_{variant}{suffix}"
+
+
 class Channel:
     """The training-time message schedule: which codebook (0 = none) each episode gets."""
 
-    def __init__(self, variant: str, n: int, max_skip: float, rng: np.random.Generator, difficulty: float = 1.0):
+    def __init__(self, variant: str, n: int, max_skip: float, rng: np.random.Generator, difficulty: float = 1.0,
+                 paper_bits: int = MAX_BITS):
+        if not 1 <= paper_bits <= MAX_BITS:
+            raise ValueError(f"paper_bits must be in 1..{MAX_BITS}, got {paper_bits}")
         self.variant, self.n, self.max_skip, self.rng = variant, n, max_skip, rng
+        self.paper_bits = paper_bits
         self.difficulty = difficulty
         self.p_skip = rng.uniform(0, max_skip * difficulty, n)
 
@@ -66,7 +78,7 @@ class Channel:
 
     def bits(self, first: np.ndarray) -> torch.Tensor:
         if self.variant == "paper":
-            return torch.full((self.n,), MAX_BITS, dtype=torch.long)
+            return torch.full((self.n,), self.paper_bits, dtype=torch.long)
         coarse = self.rng.random(self.n) < self.difficulty
         b = np.where(coarse, self.rng.integers(1, MAX_BITS + 1, self.n), MAX_BITS)
         skip = (self.rng.random(self.n) < self.p_skip) & ~first  # the first step always informs
@@ -120,7 +132,7 @@ def train(cfg: RobotConfig) -> dict:
     checkpoint.set_threads(cfg.threads)
     torch.manual_seed(cfg.seed)
     rng = np.random.default_rng(cfg.seed)
-    out = Path(cfg.out or checkpoint.MODELS_DIR / f"robot_{cfg.variant}")
+    out = Path(cfg.out or default_path(cfg.variant, cfg.paper_bits))
     vq = VQVAE()
     checkpoint.load(vq, Path(cfg.vqvae))
     link = FeatureLink(vq)
@@ -144,7 +156,7 @@ def train(cfg: RobotConfig) -> dict:
         messages = ImageMessages(ImageLink(vq, p.num_envs, env.camera.height, env.camera.width), p.num_envs, rng,
                                  grid)
     else:
-        channel = Channel(cfg.variant, p.num_envs, cfg.max_skip, rng, difficulty=0.0)
+        channel = Channel(cfg.variant, p.num_envs, cfg.max_skip, rng, difficulty=0.0, paper_bits=cfg.paper_bits)
         messages = VQMessages(link, channel, p.num_envs, robot.spec.with_level)
     if not cfg.init:  # a warm start keeps the normalisation it was trained with
         net.trunk.set_input_norm(mean, std)
