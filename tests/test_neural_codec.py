@@ -117,7 +117,7 @@ def test_neural_codec_robot_fine_tunes_and_evaluates(tmp_path) -> None:
     r = evaluate_image_codec(ImageEvalConfig(neural_codec=str(tmp_path / "codec"), episodes=2, seed=5,
                                              robot=str(tmp_path / "robot_neural"), vqvae=str(tmp_path / "vqvae"),
                                              threads=1))
-    assert r["scheme"] == "neural-codec" and r["setting"] == "neural_codec"
+    assert r["scheme"] == "neural-codec" and r["setting"] == "codec"
     setting = NeuralSetting.load(tmp_path / "codec")
     frames = CameraCartPole(2, seed=5).frame.copy()
     _, sizes = setting.roundtrip(frames)

@@ -223,7 +223,7 @@ class NeuralSetting:
 
     @property
     def name(self) -> str:
-        return f"neural_{Path(self.path).name}"
+        return Path(self.path).name  # the checkpoint's name: neural_codec_lmbda<lambda>
 
     def descriptor(self) -> np.ndarray:
         return np.array(NEURAL_DESCRIPTOR, np.float32)

@@ -476,9 +476,11 @@ def section_markdown(data: Mapping, prov: Mapping, table: str, dominance: Mappin
         "for every dynamic (level, beta).")
     out += ["### Comparison with image codecs", ""]
     fig("codecs", "episode length and PSNR vs bytes per step", "Every scheme against the payload bytes it sends "
-        "per step: the VQ schemes' bit-packed codewords (bits / 8) and the real encoded JPEG sizes (OpenCV, "
+        "per step: the VQ schemes' bit-packed codewords (bits / 8), the real encoded JPEG sizes (OpenCV, "
         "headers included) over a grid of resize factor x quality x gray levels, driven by a robot trained on "
-        "the decoded frames (`robot_jpeg`). Every scheme's ROS message adds the same fixed header on top. "
+        "the decoded frames (`robot_jpeg`), and the neural codec's range-coded bitstreams (one point per "
+        "rate-distortion weight) with `robot_jpeg` fine-tuned on its reconstructions (`robot_neural`) and, "
+        "as a check, `robot_jpeg` as it is. Every scheme's ROS message adds the same fixed header on top. "
         "Image-codec rows carry bits/feature = bits per step / 8 in the table.")
     out += ["### Policy maps", ""]
     fig("policy_maps", "policy maps", "Robot P(Right), its action entropy, and the Level A / Level C observers' "
