@@ -19,8 +19,6 @@ columns stay blank. The counts behind every cell are written next to the figure.
 
 from __future__ import annotations
 
-import csv
-import json
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -33,7 +31,7 @@ from dfc_ros.agents.observer import RobotReplica
 from dfc_ros.agents.robot import N_LEVELS
 from dfc_ros.envs.system import RemoteSystem, StepResult
 from dfc_ros.eval.evaluate import EvalConfig, evaluate
-from dfc_ros.eval.policy_maps import binary_entropy
+from dfc_ros.eval.policy_maps import binary_entropy, write_data
 
 
 @dataclass
@@ -157,11 +155,4 @@ def write(data: dict, out_dir: Path, title: str, stem: str = "aoi_entropy") -> d
             rows.append({"observer": label, "level": o["level"], "beta": o["beta"], "aoi": a,
                          "entropy_lo": b / bins, "entropy_hi": (b + 1) / bins, "bits": lvl, "count": int(c),
                          "probability": "" if np.isnan(p) else float(p)})
-    csv_path = out_dir / f"{stem}.csv"
-    with csv_path.open("w", newline="") as f:
-        w = csv.DictWriter(f, fieldnames=list(rows[0]))
-        w.writeheader()
-        w.writerows(rows)
-    json_path = out_dir / f"{stem}.json"
-    json_path.write_text(json.dumps({"title": title, **data}, indent=1) + "\n")
-    return {"png": str(png), "csv": str(csv_path), "json": str(json_path)}
+    return {"png": str(png), **write_data(out_dir, stem, rows, {"title": title, **data})}

@@ -238,14 +238,19 @@ def write(maps: dict, out_dir: Path, title: str, stem: str = "policy_maps") -> d
                     v = p[f"bits_per_step_{lvl}"]
                     row[f"bits_per_step_{lvl}"] = "" if v is None else v[i][j]
                 rows.append(row)
+    return {"png": str(png), **write_data(out_dir, stem, rows, {"title": title, **maps})}
+
+
+def write_data(out_dir: Path, stem: str, rows: list[dict], payload: dict) -> dict[str, str]:
+    """A figure's data: ``<stem>.csv`` (``rows``) and ``<stem>.json`` (``payload``)."""
     csv_path = out_dir / f"{stem}.csv"
     with csv_path.open("w", newline="") as f:
         w = csv.DictWriter(f, fieldnames=list(rows[0]))
         w.writeheader()
         w.writerows(rows)
     json_path = out_dir / f"{stem}.json"
-    json_path.write_text(json.dumps({"title": title, **maps}, indent=1, default=_json_default) + "\n")
-    return {"png": str(png), "csv": str(csv_path), "json": str(json_path)}
+    json_path.write_text(json.dumps(payload, indent=1, default=_json_default) + "\n")
+    return {"csv": str(csv_path), "json": str(json_path)}
 
 
 def _json_default(o):
