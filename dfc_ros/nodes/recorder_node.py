@@ -185,7 +185,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     node = None
     try:
         node = _make_node_class()(overrides)
-        # rclpy's EventsExecutor cannot take raw (serialized) messages: always the Python one.
+        # With raw (serialized) subscriptions rclpy's EventsExecutor failed in spin_once
+        # ("SystemError: null argument to internal routine"): always the Python one here.
         spin_until_shutdown(node, stop=stop, executor="single")
         # A second Ctrl-C while closing must not leave a bag without its summary.
         for sig in (signal.SIGINT, signal.SIGTERM):
