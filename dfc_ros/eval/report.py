@@ -538,6 +538,18 @@ def _resolve(p: str | None) -> str | None:
     return str(shipped) if models_registry.exists(shipped) else p
 
 
+def _vqvae_and_robot(cfg: Mapping) -> tuple[str | None, str | None, str]:
+    """The VQ-VAE and robot checkpoints of an evaluation's config: (vqvae, robot, "") or, where
+    one is missing, (.., .., the reason)."""
+    from dfc_ros import models_registry
+
+    vq, robot = _resolve(cfg.get("vqvae")), _resolve(cfg.get("robot"))
+    for what, p in (("VQ-VAE", vq), ("robot", robot)):
+        if not p or not models_registry.exists(p):
+            return vq, robot, f"{what} checkpoint not found: {p}"
+    return vq, robot, ""
+
+
 def policy_map_config(data: Mapping, quick: bool, beta_a: float = 1.0, beta_c: float = 0.1):
     """The models the maps need, from the results' own configs (the robust robot, the VQ-VAE,
     the Level A observer with beta closest to ``beta_a``, Level C closest to ``beta_c``).
@@ -551,11 +563,9 @@ def policy_map_config(data: Mapping, quick: bool, beta_a: float = 1.0, beta_c: f
         (r for r in rows if r.get("robot") == "robust" and r.get("config")), None)
     if base is None:
         return None, "no result with the robust robot's config"
-    cfg = base["config"]
-    vq, robot = _resolve(cfg.get("vqvae")), _resolve(cfg.get("robot"))
-    for what, p in (("VQ-VAE", vq), ("robot", robot)):
-        if not p or not models_registry.exists(p):
-            return None, f"{what} checkpoint not found: {p}"
+    vq, robot, why = _vqvae_and_robot(base["config"])
+    if why:
+        return None, why
     obs = {}
     for lvl, r in (("A", a), ("C", c)):
         p = _resolve((r or {}).get("config", {}).get("observer", ""))
@@ -586,11 +596,9 @@ def aoi_entropy_config(data: Mapping, quick: bool):
             found[f"{scheme.removeprefix('dynamic-')} beta={_num(r.get('beta')):g}"] = {"path": p, "row": r}
     if not found:
         return None, "no dynamic observer checkpoint in the results"
-    cfg = next(iter(found.values()))["row"]["config"]
-    vq, robot = _resolve(cfg.get("vqvae")), _resolve(cfg.get("robot"))
-    for what, p in (("VQ-VAE", vq), ("robot", robot)):
-        if not p or not models_registry.exists(p):
-            return None, f"{what} checkpoint not found: {p}"
+    vq, robot, why = _vqvae_and_robot(next(iter(found.values()))["row"]["config"])
+    if why:
+        return None, why
     return AoiEntropyConfig(observers={k: v["path"] for k, v in found.items()}, robot=robot, vqvae=vq,
                             episodes=3 if quick else 30), ""
 

@@ -148,8 +148,7 @@ class ObserverCore:
         self.vqvae = vqvae.eval()
         self.policy = policy
         self.camera = camera
-        self.encoder = StepEncoder(vqvae.encoder, camera.background() if fast_encoder else None)
-        self.fast_encoder = fast_encoder
+        self.encoder = StepEncoder(vqvae.encoder, camera.background()) if fast_encoder else None
         self.obs = torch.zeros(1, 2, camera.height, camera.width)
         self._obs_np = self.obs.numpy()
         self.prev = np.zeros((camera.height, camera.width), np.uint8)
@@ -193,7 +192,7 @@ class ObserverCore:
             self.camera.render(self._state, self.cur)
         np.multiply(self.prev, self._scale, out=self._obs_np[0, 0])
         np.multiply(self.cur, self._scale, out=self._obs_np[0, 1])
-        z = self.encoder(self.obs, (self.prev, self.cur)) if self.fast_encoder else self.vqvae.encode(self.obs)
+        z = self.encoder(self.obs, (self.prev, self.cur)) if self.encoder is not None else self.vqvae.encode(self.obs)
         bits = int(self.policy.choose(z)[0])
         payload = b""
         if bits:

@@ -243,7 +243,8 @@ def pipeline_cmd(
     assemble_only: Annotated[bool, typer.Option(help="train/evaluate nothing; write the results file from finished evaluations")] = False,
     no_train: Annotated[bool, typer.Option(help="train nothing; evaluate the trained models and baselines not yet evaluated")] = False,
     only: Annotated[Optional[str], typer.Option(
-        help="comma-separated stage groups after the estimator: C, statics, voi, B, C-replica, jpeg, A, paper, neural-codec")] = None,
+        help="comma-separated stage groups after the estimator (see `dfc_ros/train/pipeline.py: STAGE_GROUPS`): "
+             "C, statics, voi, B, C-replica, jpeg, A, paper, neural-codec, paper-retrained")] = None,
 ):
     """collect -> VQ-VAE -> robots -> estimator -> observers -> eval, printing per-stage times."""
     import tempfile
@@ -256,13 +257,12 @@ def pipeline_cmd(
     out = out or checkpoint.MODELS_DIR
     results = results or pipeline.RESULTS_FILE
     groups = [g for g in only.split(",") if g] if only else None
-    try:
-        pipeline.run("quick" if quick else "full", out, results, seed, console, resume=resume,
-                     assemble_only=assemble_only, no_train=no_train, only=groups)
-    except ValueError as e:
-        if "stage group" in str(e):
-            raise typer.BadParameter(str(e), param_hint="--only") from None
-        raise
+    unknown = sorted(set(groups or ()) - set(pipeline.STAGE_GROUPS))
+    if unknown:
+        raise typer.BadParameter(f"unknown stage group(s) {unknown}; known: {', '.join(pipeline.STAGE_GROUPS)}",
+                                 param_hint="--only")
+    pipeline.run("quick" if quick else "full", out, results, seed, console, resume=resume,
+                 assemble_only=assemble_only, no_train=no_train, only=groups)
     console.print(f"models in {out}, results in {results}")
 
 

@@ -89,11 +89,11 @@ def run(preset_name: str, out_dir: Path, results_file: Path, seed: int = 0, cons
         resume: bool = False, assemble_only: bool = False, no_train: bool = False,
         only: Sequence[str] | None = None) -> dict:
     """Run every stage; with ``resume`` a stage whose checkpoint already exists is skipped
-    (long runs survive an interrupted session). ``only``: just these groups of the stages after
-    the estimator (``C``, ``statics``, ..., ``neural-codec``; two runs on disjoint groups can
-    share the machine; ``--assemble-only`` then writes the results of both). ``no_train`` trains nothing and evaluates
+    (long runs survive an interrupted session). ``no_train`` trains nothing and evaluates
     what is trained and not yet evaluated (the baselines included). ``assemble_only`` trains
-    and evaluates nothing: it writes the results file from the evaluations already made."""
+    and evaluates nothing: it writes the results file from the evaluations already made.
+    ``only``: just these of ``STAGE_GROUPS`` (the stages after the estimator); runs on disjoint
+    groups can be separate processes, and ``assemble_only`` then writes the results of all."""
     unknown = set(only or ()) - set(STAGE_GROUPS)
     if unknown:
         raise ValueError(f"unknown pipeline stage group(s) {sorted(unknown)}; known: {', '.join(STAGE_GROUPS)}")
