@@ -31,7 +31,7 @@ _SPIN_POLL_S: float = 0.1
 # Python wait-set loop) or "events" (rclpy.experimental's EventsExecutor, its C++ event queue).
 # ``bench/throughput.py --executors`` compares them; set DFC_EXECUTOR to choose.
 EXECUTORS = ("single", "events")
-DEFAULT_EXECUTOR = "events"  # bench/throughput.py: +22 % env steps/s in lockstep over "single"
+DEFAULT_EXECUTOR = "single"  # "events" measured +22 % steps/s (bench/throughput.py) but is not yet the default: see README
 
 
 def make_executor(context: Context, kind: str | None = None) -> Executor:
