@@ -98,6 +98,65 @@ def test_link_stacks_the_last_decoded_frame(frames: np.ndarray) -> None:
     assert torch.allclose(x1[:, 64:], torch.from_numpy(np.stack([s.descriptor() for s in settings])))
 
 
+def test_link_silence_holds_what_was_perceived(frames: np.ndarray) -> None:
+    """A skipped step (setting None) costs 0 bytes and repeats the held features with an
+    all-zero descriptor; the next frame is stacked with the last one that arrived; before
+    anything arrives in an episode the held features are zeros."""
+    torch.manual_seed(0)
+    vq = VQVAE()
+    n = len(frames)
+    link = ImageLink(vq, n, 160, 360)
+    setting = jpeg.DYNAMIC_PALETTE[1]
+    first = np.ones(n, bool)
+    x0 = link.receive(frames, first, [setting] * n)
+    got = link.last.copy()
+    skip = [None if i % 2 else setting for i in range(n)]
+    shifted = np.roll(frames, 1, axis=0)
+    x1 = link.receive(shifted, ~first, skip)
+    odd = np.arange(n) % 2 == 1
+    assert (link.sizes[odd] == 0).all() and (link.sizes[~odd] > 0).all()
+    assert torch.equal(x1[odd, :64], x0[odd, :64]) and not x1[odd, 64:].any()
+    assert np.array_equal(link.last[odd], got[odd])
+    x2 = link.receive(frames, ~first, [setting] * n)
+    pair = torch.from_numpy(np.stack([got[odd], link.last[odd]], 1)).float() / 255
+    assert torch.allclose(x2[odd, :64], vq.encode(pair).reshape(-1, 64), atol=1e-5)
+    # a new episode that starts in silence: zeros, and its first frame is doubled when it comes
+    x3 = link.receive(frames, first, [None] * n)
+    assert not x3.any()
+    x4 = link.receive(shifted, ~first, [setting] * n)
+    pair = torch.from_numpy(np.stack([link.last, link.last], 1)).float() / 255
+    assert torch.allclose(x4[:, :64], vq.encode(pair).reshape(n, -1), atol=1e-5)
+
+
+def test_jpeg_remote_system_prices_real_bytes(tmp_path: Path) -> None:
+    """Over the JPEG link level v sends DYNAMIC_PALETTE[v-1] (its real size), 0 sends nothing;
+    a static level through `evaluate` matches the grid evaluation of the same setting."""
+    from dfc_ros.envs.system import ImageRemoteSystem
+    from dfc_ros.eval.evaluate import EvalConfig, evaluate
+    from dfc_ros.eval.image_codecs import ImageEvalConfig, evaluate_image_codec
+
+    torch.manual_seed(0)
+    vq = VQVAE()
+    robot = Robot(RobotSpec("jpeg"))
+    with pytest.raises(ValueError, match="'jpeg' robot"):
+        ImageRemoteSystem(2, 0, vq, Robot(RobotSpec("robust")))
+    system = ImageRemoteSystem(3, 0, vq, robot)
+    system.observe()
+    frames = system.env.frame.copy()
+    res = system.transmit(np.array([0, 1, 6]))
+    sizes = [len(jpeg.encode(frames[i], jpeg.DYNAMIC_PALETTE[v - 1])) for i, v in ((1, 1), (2, 6))]
+    assert res.payload_bytes.tolist() == [0.0, *sizes] and res.state_mse is None and res.psnr_db.shape == (3,)
+    checkpoint.save(vq, tmp_path / "vqvae", {})
+    checkpoint.save(robot, tmp_path / "robot_jpeg", robot.spec)
+    common = dict(episodes=3, seed=5, robot=str(tmp_path / "robot_jpeg"), vqvae=str(tmp_path / "vqvae"), threads=1)
+    st = jpeg.DYNAMIC_PALETTE[2]
+    static = evaluate(EvalConfig(static_bits=3, estimator="", **common))
+    grid = evaluate_image_codec(ImageEvalConfig(st.scale, st.quality, st.gray_levels, **common))
+    for key in ("mean_episode_length", "bytes_per_step", "avg_bits_per_feature", "rmsd_angle"):
+        assert static[key] == pytest.approx(grid[key], rel=1e-6), key
+    assert static["psnr_db"] == pytest.approx(grid["psnr_db"], rel=1e-5)
+
+
 def test_jpeg_robot_trains_and_evaluates(tmp_path: Path) -> None:
     from dfc_ros.eval.image_codecs import ImageEvalConfig, evaluate_image_codec
     from dfc_ros.train import robot as robot_train
@@ -137,3 +196,20 @@ def test_cli_rejects_bad_jpeg_settings(spec: str, needle: str) -> None:
     assert res.returncode == 2
     assert needle in " ".join(res.stderr.split()), res.stderr
     assert "Traceback" not in res.stderr
+
+
+def test_nodes_refuse_image_link_models(tmp_path: Path) -> None:
+    """The ROS nodes carry VQ messages: a JPEG robot or a dynamic-JPEG observer is refused with
+    a reason at load time, not run on the wrong link."""
+    from dfc_ros.agents.observer import Observer, ObserverSpec
+    from dfc_ros.nodes import observer_node, robot_node
+
+    vq, robot = VQVAE(), Robot(RobotSpec("jpeg"))
+    obs = Observer(ObserverSpec("C", 0.001, "jpeg_dynamic"))
+    checkpoint.save(vq, tmp_path / "vqvae", {})
+    checkpoint.save(robot, tmp_path / "robot_jpeg", robot.spec)
+    checkpoint.save(obs, tmp_path / "observer", obs.spec)
+    with pytest.raises(checkpoint.CheckpointError, match="'jpeg' robot"):
+        robot_node.load_models(tmp_path / "vqvae", tmp_path / "robot_jpeg")
+    with pytest.raises(checkpoint.CheckpointError, match="'jpeg_dynamic' robot"):
+        observer_node.load_models("C", 0.001, "robust", tmp_path / "vqvae", tmp_path / "observer", -1)

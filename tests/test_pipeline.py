@@ -7,6 +7,7 @@ import sys
 
 import pytest
 
+from dfc_ros.codec import jpeg
 from dfc_ros.config import ConfigError, apply_overrides
 from dfc_ros.train import pipeline
 from dfc_ros.train.observer import ObserverConfig
@@ -20,7 +21,8 @@ def test_quick_pipeline_end_to_end(tmp_path):
     summary = pipeline.run("quick", tmp_path, results)
     for name in ("vqvae", "robot_paper", "robot_robust", "robot_jpeg", "estimator", "observer_A_beta1_robust",
                  "observer_B_beta0.005_robust", "observer_C_beta0.05_robust", "observer_C_beta0.05_robust_replica",
-                 "neural_codec_lmbda0.004", "robot_neural", "robot_paper1bit"):
+                 "neural_codec_lmbda0.004", "robot_neural", "robot_paper1bit", "robot_jpeg_dynamic",
+                 "observer_C_beta0.001_jpeg_dynamic"):
         assert (tmp_path / f"{name}.safetensors").is_file(), name
         meta = json.loads((tmp_path / f"{name}.json").read_text())
         assert meta["config"] and "command" in meta
@@ -28,7 +30,18 @@ def test_quick_pipeline_end_to_end(tmp_path):
     assert {"collect", "vqvae", "estimator", "total"} <= set(data["stage_seconds"])
     schemes = {r["scheme"] for r in data["results"]}
     assert schemes == {"dynamic-A", "dynamic-B", "dynamic-C", "dynamic-C-replica", "static", "voi", "jpeg",
-                       "neural-codec"}
+                       "neural-codec", "dynamic-jpeg"}
+    # dynamic JPEG: the robot fine-tuned from robot_jpeg with per-step settings, the palette's
+    # static points with it, and the observer; all priced in real JPEG bytes
+    dyn_robot = json.loads((tmp_path / "robot_jpeg_dynamic.json").read_text())["config"]
+    assert dyn_robot["image_schedule"] == "step" and dyn_robot["init"] == str(tmp_path / "robot_jpeg")
+    palette = [r for r in data["results"] if r["robot"] == "jpeg_dynamic" and r["scheme"] == "jpeg"]
+    assert [r["setting"] for r in palette] == [s.name for s in jpeg.DYNAMIC_PALETTE]
+    assert [r["level_histogram"].index(1.0) for r in palette] == [1, 2, 3, 4, 5, 6]
+    (dyn,) = [r for r in data["results"] if r["scheme"] == "dynamic-jpeg"]
+    assert dyn["beta"] == 0.001 and dyn["robot"] == "jpeg_dynamic" and dyn["state_mse"] is None
+    sent = 1 - dyn["level_histogram"][0]
+    assert (dyn["bytes_per_step"] > 100 * sent) if sent > 0 else dyn["bytes_per_step"] == 0
     assert json.loads((tmp_path / "robot_neural.json").read_text())["config"]["init"] == str(tmp_path / "robot_jpeg")
     assert {r["robot"] for r in data["results"] if r["scheme"] == "neural-codec"} == {"neural", "jpeg"}
     # the static baseline with a robot trained on its codebook (quick: 1 bit only)
@@ -38,7 +51,9 @@ def test_quick_pipeline_end_to_end(tmp_path):
     for r in data["results"]:
         assert 1 <= r["mean_episode_length"] <= 500
         if r["scheme"] == "jpeg":  # real JPEG sizes: hundreds of bytes a step
-            assert r["robot"] == "jpeg" and 100 < r["bytes_per_step"] < 5000
+            assert r["robot"] in ("jpeg", "jpeg_dynamic") and 100 < r["bytes_per_step"] < 5000
+            continue
+        if r["scheme"] == "dynamic-jpeg":
             continue
         if r["scheme"] == "neural-codec":  # real range-coded sizes
             assert r["bytes_per_step"] > 0 and r["lmbda"] == 0.004

@@ -52,6 +52,14 @@ GRID_QUALITIES = (10, 30, 70)
 GRID_GRAY_LEVELS = (4, 256)
 GRID = tuple(JpegSetting(s, q, g) for s, q, g in itertools.product(GRID_SCALES, GRID_QUALITIES, GRID_GRAY_LEVELS))
 
+# The dynamic-JPEG observer's choices 1..6 (0 = send nothing; ``envs/system.py: ImageRemoteSystem``),
+# smallest first: ~395 .. 918 bytes a frame (results/eval.json). All keep 256 gray levels:
+# posterizing saves < 10 % of the bytes and at the smallest scale costs control.
+DYNAMIC_PALETTE = (
+    JpegSetting(0.125, 30, 256), JpegSetting(0.25, 10, 256), JpegSetting(0.25, 30, 256),
+    JpegSetting(0.25, 70, 256), JpegSetting(0.5, 10, 256), JpegSetting(0.5, 70, 256),
+)
+
 
 def _posterize(frame: np.ndarray, levels: int) -> np.ndarray:
     if levels >= 256:

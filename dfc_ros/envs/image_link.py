@@ -9,7 +9,11 @@ variant ``jpeg`` (``agents/robot.py``) acts on that.
 
 A setting is any object with a ``name``, a ``descriptor()`` (what the robot is told about it)
 and ``roundtrip(frames) -> (decoded frames, encoded sizes in bytes)``: ``jpeg.JpegSetting``,
-``neural.NeuralSetting``.
+``neural.NeuralSetting``. A setting of ``None`` sends nothing (the dynamic-JPEG observer's
+skip): the robot gets the features it last perceived again with an all-zero descriptor (no
+real setting has one), as the VQ robot gets its held features on silence; the next frame that
+arrives is stacked with the last one that did. Before anything arrives in an episode the held
+features are zeros.
 """
 
 from __future__ import annotations
@@ -19,7 +23,9 @@ from typing import Protocol, Sequence
 import numpy as np
 import torch
 
-from dfc_ros.codec.vqvae import VQVAE
+from dfc_ros.codec.vqvae import EMBED_DIM, N_FEATURES, VQVAE
+
+NO_SETTING = np.zeros(3, np.float32)  # the descriptor of a step with nothing sent
 
 
 class ImageSetting(Protocol):
@@ -49,18 +55,28 @@ class ImageLink:
         self.vqvae = vqvae.eval()
         self.n = n
         self.last = np.zeros((n, height, width), np.uint8)  # robot side: the last decoded frame
-        self.sizes = np.zeros(n, np.int64)  # bytes of this step's encoded frames
+        self.held = torch.zeros(n, N_FEATURES * EMBED_DIM)  # robot side: what it last perceived
+        self.fresh = np.ones(n, bool)  # nothing received yet this episode
+        self.sizes = np.zeros(n, np.int64)  # bytes of this step's encoded frames (0 = nothing sent)
 
     @torch.no_grad()
-    def receive(self, frames: np.ndarray, first: np.ndarray, settings: Sequence[ImageSetting],
+    def receive(self, frames: np.ndarray, first: np.ndarray, settings: Sequence[ImageSetting | None],
                 commit: bool = True) -> torch.Tensor:
-        """Send ``frames (N, H, W)``; returns the robot's input ``(N, 64 + 3)``. With
-        ``commit=False`` the robot-side memory is left as it was (a look ahead)."""
-        decoded, sizes = roundtrip_batch(frames, settings)
-        prev = np.where(first[:, None, None], decoded, self.last)
-        obs = torch.from_numpy(np.stack([prev, decoded], 1)).float().mul_(1.0 / 255.0)
-        z = self.vqvae.encode(obs).reshape(self.n, -1)
-        desc = torch.from_numpy(np.stack([s.descriptor() for s in settings]))
+        """Send ``frames (N, H, W)`` (where the setting is not ``None``); returns the robot's
+        input ``(N, 64 + 3)``. With ``commit=False`` the robot-side memory is left as it was
+        (a look ahead)."""
+        sent = np.array([s is not None for s in settings], bool)
+        fresh = first | self.fresh
+        decoded, held = self.last.copy(), self.held.clone()
+        held[torch.from_numpy(first)] = 0.0
+        sizes = np.zeros(self.n, np.int64)
+        if sent.any():
+            i = np.flatnonzero(sent)
+            decoded[i], sizes[i] = roundtrip_batch(frames[i], [settings[k] for k in i])
+            prev = np.where(fresh[i, None, None], decoded[i], self.last[i])
+            obs = torch.from_numpy(np.stack([prev, decoded[i]], 1)).float().mul_(1.0 / 255.0)
+            held[torch.from_numpy(i)] = self.vqvae.encode(obs).reshape(len(i), -1)
+        desc = torch.from_numpy(np.stack([s.descriptor() if s is not None else NO_SETTING for s in settings]))
         if commit:
-            self.last, self.sizes = decoded, sizes
-        return torch.cat([z, desc], 1)
+            self.last, self.held, self.sizes, self.fresh = decoded, held, sizes, fresh & ~sent
+        return torch.cat([held, desc], 1)

@@ -15,6 +15,16 @@ transmission". The observer is not told (there is no acknowledgement), so its me
 the robot knows can be wrong, as on a real link. A message late for the robot's deadline is an
 erasure too (the real-time robot node acts on silence and drops it), so the step-level model
 has no separate delay; the ROS-level relay (``nodes/channel_node.py``) adds real delay and jitter.
+
+``ImageRemoteSystem`` is the same loop over an image-codec link (the dynamic-JPEG observer,
+beyond the paper, which claims its policy applies to any codec with a quality knob): level v
+in 1..6 sends the current frame as a JPEG with ``codec/jpeg.py: DYNAMIC_PALETTE[v - 1]``, 0
+sends nothing, and the robot is a ``jpeg`` one (``envs/image_link.py``). The observer sees the
+same input as over the VQ link (the encoder's features of the true observation).
+
+``StepResult.payload_bytes`` is what a step puts on the link: a VQ message of v bits per
+feature is 8 features x v bits = v bytes, so a cost per byte is the paper's cost per bit per
+feature; for JPEG it is the real encoded size.
 """
 
 from __future__ import annotations
@@ -26,7 +36,9 @@ import torch
 
 from dfc_ros.agents.estimator import Estimator, EstimatorRuntime
 from dfc_ros.agents.robot import Robot, RobotRuntime
-from dfc_ros.codec.vqvae import VQVAE, psnr
+from dfc_ros.codec.vqvae import MAX_BITS, VQVAE, psnr
+from dfc_ros.codec import jpeg
+from dfc_ros.envs.image_link import ImageLink, ImageSetting
 from dfc_ros.envs.remote_pomdp import CameraCartPole, FeatureLink
 
 
@@ -42,6 +54,7 @@ class StepResult:
     truncated: np.ndarray
     psnr_db: np.ndarray | None  # robot-side reconstruction vs the observation (Level A)
     state_mse: np.ndarray | None  # robot-side estimate vs the true state, mean of 4 (Level B)
+    payload_bytes: np.ndarray  # bytes sent this step (VQ: = bits; JPEG: the encoded size)
 
     @property
     def done(self) -> np.ndarray:
@@ -104,4 +117,62 @@ class RemoteSystem:
             if self.recon is not None:
                 self.recon[mask] = self.vqvae.decode(torch.zeros(int(mask.sum()), 8, 8))
         self._obs = None
-        return StepResult(sent, delivered, state, action, prob_right, reward, term, trunc, psnr_db, state_mse)
+        return StepResult(sent, delivered, state, action, prob_right, reward, term, trunc, psnr_db, state_mse,
+                          payload_bytes=sent.astype(np.float64))
+
+
+class ImageRemoteSystem:
+    """``RemoteSystem``'s ``observe`` / ``transmit`` over the JPEG link (see the module doc).
+
+    ``psnr_db`` is always measured (the robot-side decoded frame vs the camera frame: no extra
+    decode); there is no Level B estimate and no channel loss."""
+
+    def __init__(self, n: int, seed: int, vqvae: VQVAE, robot: Robot, robot_greedy: bool = True,
+                 palette: tuple[ImageSetting, ...] = jpeg.DYNAMIC_PALETTE):
+        if robot.spec.variant != "jpeg":
+            raise ValueError(f"the JPEG link needs a 'jpeg' robot, got a {robot.spec.variant!r} one")
+        if len(palette) != MAX_BITS:
+            raise ValueError(f"the palette must have {MAX_BITS} settings (levels 1..{MAX_BITS}), got {len(palette)}")
+        self.n = n
+        self.env = CameraCartPole(n, seed)
+        self.vqvae = vqvae.eval()
+        self.link = FeatureLink(vqvae)  # the observer's encoder
+        self.image_link = ImageLink(vqvae, n, self.env.camera.height, self.env.camera.width)
+        self.robot = robot.eval()
+        self.robot_greedy = robot_greedy
+        self.palette = palette
+        self.state = robot.net.initial_state(n)
+        self.first = np.ones(n, bool)
+        self.gen = torch.Generator().manual_seed(seed)
+        self._obs: torch.Tensor | None = None
+
+    @torch.no_grad()
+    def observe(self) -> torch.Tensor:
+        self._obs = self.env.obs_tensor()
+        self._z = self.link.encode(self._obs)
+        return self._z
+
+    @torch.no_grad()
+    def transmit(self, bits: np.ndarray) -> StepResult:
+        assert self._obs is not None, "observe() first"
+        sent = np.asarray(bits)
+        frame = self.env.frame
+        x = self.image_link.receive(frame, self.first, [self.palette[v - 1] if v > 0 else None for v in sent])
+        logits, _value, self.state = self.robot.net.step(x, self.state)
+        probs = torch.softmax(logits, -1)
+        if self.robot_greedy:
+            action = probs.argmax(-1).numpy()
+        else:
+            action = torch.multinomial(probs, 1, generator=self.gen).squeeze(1).numpy()
+        unit = 1.0 / 255.0
+        psnr_db = psnr(torch.from_numpy(self.image_link.last).float().mul_(unit),
+                       torch.from_numpy(frame).float().mul_(unit)).numpy()
+        state = self.env.state.copy()
+        reward, term, trunc = self.env.step(action)
+        done = term | trunc
+        keep = torch.as_tensor(~done).float().view(1, -1, 1)
+        self.state = (self.state[0] * keep, self.state[1] * keep)
+        self.first = done
+        self._obs = None
+        return StepResult(sent, sent, state, action, probs[:, 1].numpy(), reward, term, trunc, psnr_db, None,
+                          payload_bytes=self.image_link.sizes.astype(np.float64))

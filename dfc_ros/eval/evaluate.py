@@ -3,7 +3,10 @@
 Runs ``episodes`` episodes as parallel slots of one ``RemoteSystem`` (each slot runs one
 episode and then idles), and reports:
 - ``mean_episode_length`` (steps, max 500) and its standard error;
-- ``avg_bits_per_feature`` over all steps (0 on skipped steps), ``avg_bits_per_step`` = 8 x;
+- ``avg_bits_per_feature`` over all steps (0 on skipped steps), ``avg_bits_per_step`` = 8 x,
+  ``bytes_per_step`` = bits per feature (a VQ message of v bits per feature is v bytes); over
+  the JPEG link (a ``jpeg`` robot: ``envs/system.py: ImageRemoteSystem``) the real JPEG bytes,
+  and bits per feature = bytes, the image codecs' convention (``eval/image_codecs.py``);
 - ``psnr_db`` of the robot-side reconstruction vs the observation, per step (Level A);
 - ``state_mse`` of the robot-side Level B estimate vs the true state, per step;
 - ``rmsd_angle`` / ``rmsd_position``: true RMS deviation of theta / x from the centre over
@@ -27,7 +30,7 @@ from dfc_ros.agents.estimator import Estimator
 from dfc_ros.agents.observer import Observer, ObserverRuntime, RobotReplica, StaticObserver, VoIObserver
 from dfc_ros.agents.robot import Robot
 from dfc_ros.codec.vqvae import MAX_BITS, VQVAE
-from dfc_ros.envs.system import RemoteSystem, StepResult
+from dfc_ros.envs.system import ImageRemoteSystem, RemoteSystem, StepResult
 
 
 @dataclass
@@ -61,9 +64,15 @@ def evaluate(cfg: EvalConfig, probe: StepProbe | None = None) -> dict:
     vq = VQVAE()
     checkpoint.load(vq, Path(cfg.vqvae))
     robot = Robot.load(Path(cfg.robot))
-    est = Estimator.load(Path(cfg.estimator)) if cfg.estimator and checkpoint.exists(cfg.estimator) else None
     n = cfg.episodes
-    system = RemoteSystem(n, cfg.seed, vq, robot, est, reconstruct=cfg.psnr, loss=cfg.loss)
+    if robot.spec.variant == "jpeg":
+        if cfg.loss > 0 or cfg.voi_threshold >= 0:
+            raise ValueError("over the JPEG link there is no channel loss model and no VoI baseline")
+        est = None
+        system: RemoteSystem | ImageRemoteSystem = ImageRemoteSystem(n, cfg.seed, vq, robot)
+    else:
+        est = Estimator.load(Path(cfg.estimator)) if cfg.estimator and checkpoint.exists(cfg.estimator) else None
+        system = RemoteSystem(n, cfg.seed, vq, robot, est, reconstruct=cfg.psnr, loss=cfg.loss)
     if cfg.voi_threshold >= 0:
         chooser = VoIObserver(robot, system.link, n, cfg.voi_threshold)
     elif cfg.static_bits >= 0:
@@ -76,7 +85,7 @@ def evaluate(cfg: EvalConfig, probe: StepProbe | None = None) -> dict:
         probe.attach(system)
     active = np.ones(n, bool)
     length = np.zeros(n, np.int64)
-    sums = {"bits": 0.0, "psnr": 0.0, "mse": 0.0, "x2": 0.0, "th2": 0.0, "sent": 0, "delivered": 0}
+    sums = {"bytes": 0.0, "psnr": 0.0, "mse": 0.0, "x2": 0.0, "th2": 0.0, "sent": 0, "delivered": 0}
     hist = np.zeros(MAX_BITS + 1)
     steps = 0
     t0 = time.perf_counter()
@@ -91,13 +100,14 @@ def evaluate(cfg: EvalConfig, probe: StepProbe | None = None) -> dict:
         k = int(a.sum())
         steps += k
         length[a] += 1
-        sums["bits"] += float(res.bits[a].sum())
+        sums["bytes"] += float(res.payload_bytes[a].sum())
         hist += np.bincount(res.bits[a], minlength=MAX_BITS + 1)
         sums["sent"] += int((res.bits[a] > 0).sum())
         sums["delivered"] += int((res.delivered_bits[a] > 0).sum())
         sums["x2"] += float((res.state[a, 0] ** 2).sum())
         sums["th2"] += float((res.state[a, 2] ** 2).sum())
-        if res.psnr_db is not None:
+        with_psnr = res.psnr_db is not None
+        if with_psnr:
             sums["psnr"] += float(res.psnr_db[a].sum())
         if res.state_mse is not None:
             sums["mse"] += float(res.state_mse[a].sum())
@@ -112,9 +122,10 @@ def evaluate(cfg: EvalConfig, probe: StepProbe | None = None) -> dict:
         "seed": cfg.seed,
         "mean_episode_length": float(length.mean()),
         "sem_episode_length": float(length.std(ddof=1) / np.sqrt(n)) if n > 1 else 0.0,
-        "avg_bits_per_feature": sums["bits"] / steps,
-        "avg_bits_per_step": 8 * sums["bits"] / steps,
-        "psnr_db": sums["psnr"] / steps if cfg.psnr else None,
+        "avg_bits_per_feature": sums["bytes"] / steps,
+        "avg_bits_per_step": 8 * sums["bytes"] / steps,
+        "bytes_per_step": sums["bytes"] / steps,
+        "psnr_db": sums["psnr"] / steps if with_psnr else None,
         "state_mse": sums["mse"] / steps if est is not None else None,
         "rmsd_angle": float(np.sqrt(sums["th2"] / steps)),
         "rmsd_position": float(np.sqrt(sums["x2"] / steps)),

@@ -222,6 +222,9 @@ def load_models(level: str, beta: float, robot: str, vqvae_path: str | Path | No
             observer_path or models_registry.observer_path(level, beta, robot),
             f"observer (level {level}, beta {beta:g}, robot {robot})")
         observer = Observer.load(ob_p)
+        if observer.spec.robot not in models_registry.ROBOT_VARIANTS:
+            raise checkpoint.CheckpointError(f"{ob_p} chooses for a {observer.spec.robot!r} robot (not the VQ link's "
+                                  f"{' / '.join(models_registry.ROBOT_VARIANTS)}): evaluate it with `dfc eval`")
         replica = None
         if observer.spec.replica:
             from dfc_ros.agents.robot import Robot

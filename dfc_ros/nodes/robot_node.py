@@ -232,6 +232,9 @@ def load_models(vqvae_path: str | Path | None, robot_path: str | Path | None,
     vq = VQVAE()
     checkpoint.load(vq, vq_p)
     robot = Robot.load(rb_p)
+    if robot.spec.variant not in models_registry.ROBOT_VARIANTS:
+        raise checkpoint.CheckpointError(f"{rb_p} is a {robot.spec.variant!r} robot (it acts on decoded images); "
+                                         f"the robot node runs {' / '.join(models_registry.ROBOT_VARIANTS)} ones")
     return vq.eval(), robot, {"vqvae": str(vq_p), "robot": str(rb_p)}
 
 

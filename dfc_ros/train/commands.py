@@ -118,7 +118,9 @@ def eval_cmd(
         help="JPEG baseline SCALE,QUALITY,GRAY_LEVELS (e.g. 0.25,30,256) with robot_jpeg")] = None,
     neural_codec: Annotated[Optional[Path], typer.Option(
         help="neural-codec baseline: this codec checkpoint, with robot_neural")] = None,
-    robot: Annotated[str, typer.Option(help="robot variant paper | robust")] = "robust",
+    robot: Annotated[str, typer.Option(
+        help="robot models/robot_ROBOT: paper | robust | jpeg_dynamic (the JPEG link: level v = DYNAMIC_PALETTE[v-1])")
+    ] = "robust",
     observer: Annotated[Optional[Path], typer.Option(help="observer checkpoint (overrides level/beta)")] = None,
     episodes: Annotated[int, typer.Option(help="test episodes")] = 100,
     seed: Annotated[int, typer.Option(help="test seed (training seeds are < 1000)")] = 10_000,
@@ -244,7 +246,7 @@ def pipeline_cmd(
     no_train: Annotated[bool, typer.Option(help="train nothing; evaluate the trained models and baselines not yet evaluated")] = False,
     only: Annotated[Optional[str], typer.Option(
         help="comma-separated stage groups after the estimator (see `dfc_ros/train/pipeline.py: STAGE_GROUPS`): "
-             "C, statics, voi, B, C-replica, jpeg, A, paper, neural-codec, paper-retrained")] = None,
+             "C, statics, voi, B, C-replica, jpeg, A, paper, neural-codec, jpeg-dynamic, paper-retrained")] = None,
 ):
     """collect -> VQ-VAE -> robots -> estimator -> observers -> eval, printing per-stage times."""
     import tempfile

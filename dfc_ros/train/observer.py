@@ -5,6 +5,10 @@ the observer picks 0..6 bits per feature and is rewarded
   A: PSNR(robot-side reconstruction, observation) [dB]      - beta * bits
   B: -MSE(robot-side state estimate, true state)             - beta * bits
   C: the robot's control reward                              - beta * bits
+(``beta`` is charged per payload byte, ``StepResult.payload_bytes``: a VQ message of v bits per
+feature is v bytes, so over the VQ link this is the paper's beta x v.) With the dynamic-JPEG
+robot (``robot="jpeg_dynamic"``) the same observer picks skip or a JPEG setting per step over
+``envs/system.py: ImageRemoteSystem`` (levels A and C; the bytes are the real JPEG sizes).
 The optimiser sees the reward divided by a running std of the return
 (``ppo.RewardNormalizer``), which brings the three levels' units to one scale without
 changing the optimal policy.
@@ -32,7 +36,7 @@ from dfc_ros.agents.observer import (Observer, ObserverMemory, ObserverSpec, Rob
                                      what_if_features)
 from dfc_ros.agents.robot import Robot
 from dfc_ros.codec.vqvae import VQVAE
-from dfc_ros.envs.system import RemoteSystem, StepResult
+from dfc_ros.envs.system import ImageRemoteSystem, RemoteSystem, StepResult
 from dfc_ros.train import ppo
 
 DEFAULT_GAMMA = {"A": 0.9, "B": 0.9, "C": 0.98}
@@ -41,8 +45,8 @@ DEFAULT_GAMMA = {"A": 0.9, "B": 0.9, "C": 0.98}
 @dataclass
 class ObserverConfig:
     level: str = "C"  # A (PSNR), B (state MSE) or C (control reward)
-    beta: float = 0.05  # cost per bit per feature
-    robot: str = "robust"  # robot variant the observer works with
+    beta: float = 0.05  # cost per payload byte (VQ: per bit per feature)
+    robot: str = "robust"  # robot the observer works with: models/robot_<robot> ("jpeg_dynamic": the JPEG link)
     hidden: int = 64  # LSTM size
     replica: bool = False  # observer input includes a robot replica's what-if predictions (ours)
     imitate_steps: int = 0  # replica only: first env steps imitate the VoI rule (0 = PPO from scratch)
@@ -69,7 +73,17 @@ def level_reward(level: str, res: StepResult, beta: float) -> np.ndarray:
         quality = -res.state_mse
     else:
         quality = res.reward
-    return quality - beta * res.bits
+    return quality - beta * res.payload_bytes
+
+
+def make_system(n: int, seed: int, vq: VQVAE, robot: Robot, level: str, estimator: str) -> RemoteSystem | ImageRemoteSystem:
+    """The link the observer is trained over: the VQ-VAE's, or JPEG's for a ``jpeg`` robot."""
+    if robot.spec.variant == "jpeg":
+        if level == "B":
+            raise ValueError("a JPEG-link observer has no Level B (the estimator reads VQ messages): use A or C")
+        return ImageRemoteSystem(n, seed, vq, robot)
+    est = Estimator.load(Path(estimator)) if level == "B" else None
+    return RemoteSystem(n, seed, vq, robot, est, reconstruct=level == "A")
 
 
 def train(cfg: ObserverConfig) -> dict:
@@ -82,8 +96,7 @@ def train(cfg: ObserverConfig) -> dict:
     vq = VQVAE()
     checkpoint.load(vq, Path(cfg.vqvae))
     robot = Robot.load(Path(cfg.robot_path or checkpoint.MODELS_DIR / f"robot_{cfg.robot}"))
-    est = Estimator.load(Path(cfg.estimator)) if cfg.level == "B" else None
-    system = RemoteSystem(p.num_envs, cfg.seed + 100, vq, robot, est, reconstruct=cfg.level == "A")
+    system = make_system(p.num_envs, cfg.seed + 100, vq, robot, cfg.level, cfg.estimator)
     observer = Observer(ObserverSpec(cfg.level, cfg.beta, cfg.robot, cfg.hidden, cfg.replica))
     replica = RobotReplica(robot, system.link, p.num_envs) if cfg.replica else None
     if cfg.imitate_steps and replica is None:

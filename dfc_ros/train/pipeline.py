@@ -37,9 +37,15 @@ REPLICA_BETAS = {"C": [0.1, 0.05]}
 NEURAL_LAMBDAS = (0.00025, 0.001, 0.004)  # ascending: the last is the zero-shot check's
 NEURAL_ROBOT_STEPS = 40_000
 # What ``run(only=...)`` can select, in run order (the stages after the estimator).
-STAGE_GROUPS = ("C", "statics", "voi", "B", "C-replica", "jpeg", "A", "paper", "neural-codec", "paper-retrained")
+STAGE_GROUPS = ("C", "statics", "voi", "B", "C-replica", "jpeg", "A", "paper", "neural-codec", "jpeg-dynamic",
+                "paper-retrained")
 # The value-of-information baseline's one knob (agents/observer.py: VoIObserver), largest first.
 VOI_THRESHOLDS = [0.5, 0.3, 0.2, 0.1, 0.03]
+# Dynamic JPEG (beyond the paper): robot_jpeg fine-tuned on per-step palette settings and skips,
+# then one observer per cost per byte. A frame is ~400-900 bytes, so these betas charge a
+# message ~0.1-2.8 reward, about what the VQ observers' betas charge a 1..6-byte message.
+JPEG_DYNAMIC_ROBOT_STEPS = 200_000
+JPEG_DYNAMIC_BETAS = (0.003, 0.001, 0.0003)
 
 
 @dataclass
@@ -47,7 +53,8 @@ class Preset:
     vqvae_transitions: int = 50_000
     vqvae_steps: int = 2_000
     robot_steps: dict = field(default_factory=lambda: {"robust": 1_500_000, "paper": 1_000_000, "jpeg": 1_000_000,
-                                                       "neural": NEURAL_ROBOT_STEPS})
+                                                       "neural": NEURAL_ROBOT_STEPS,
+                                                       "jpeg_dynamic": JPEG_DYNAMIC_ROBOT_STEPS})
     estimator_chunks: int = 40
     estimator_epochs: int = 30
     observer_steps: int = 300_000
@@ -63,20 +70,23 @@ class Preset:
     neural_lambdas: tuple = NEURAL_LAMBDAS  # neural codecs (codec/neural.py), one per rate-distortion weight
     neural_codec: dict = field(default_factory=dict)  # NeuralCodecConfig overrides (the quick preset's sizes)
     retrained_bits: tuple = tuple(range(1, MAX_BITS + 1))  # static baseline with a paper robot per codebook
+    jpeg_dynamic_betas: tuple = JPEG_DYNAMIC_BETAS  # dynamic-JPEG observers, cost per payload byte
+    jpeg_dynamic_observer_steps: int = 150_000  # per dynamic-JPEG observer (two encodes a step: ~2x a VQ one)
     ppo: PPOConfig = field(default_factory=PPOConfig)
 
 
 PRESETS = {
     "full": Preset(),
     "quick": Preset(
-        vqvae_transitions=600, vqvae_steps=8, robot_steps={"robust": 2 * 8 * 32, "paper": 2 * 8 * 32, "jpeg": 8 * 32, "neural": 8 * 32},
+        vqvae_transitions=600, vqvae_steps=8, robot_steps={"robust": 2 * 8 * 32, "paper": 2 * 8 * 32, "jpeg": 8 * 32, "neural": 8 * 32,
+                                               "jpeg_dynamic": 8 * 32},
         estimator_chunks=2, estimator_epochs=2, observer_steps=2 * 8 * 32, eval_episodes=4,
         betas={"A": [1.0], "B": [0.005], "C": [0.05]}, replica_betas={"C": [0.05]}, replica_imitate_steps=8 * 32,
         voi_thresholds=[0.1], ppo=PPOConfig(num_envs=8, num_steps=32),
         jpeg_grid=(jpeg.JpegSetting(0.25, 30, 256),), jpeg_episodes=4, neural_episodes=2,
         neural_lambdas=(0.004,), neural_codec={"steps": 3, "n_frames": 64, "test_frames": 4, "batch_size": 2,
                                                "channels": 8, "latent": 8},
-        retrained_bits=(1,),
+        retrained_bits=(1,), jpeg_dynamic_betas=(0.001,), jpeg_dynamic_observer_steps=8 * 32,
     ),
 }
 
@@ -249,6 +259,37 @@ def run(preset_name: str, out_dir: Path, results_file: Path, seed: int = 0, cons
                                               vqvae=vq_cfg.out),
                               scheme="neural-codec", level=None, beta=None, robot=variant, lmbda=lm)
 
+    def jpeg_dynamic() -> None:
+        """The observer RL over JPEG settings and silence (the paper's "any codec with a quality
+        knob" claim): its robot, the palette's static points with that robot, the observers."""
+        rb_jpeg, rb = out_dir / "robot_jpeg", out_dir / "robot_jpeg_dynamic"
+        if checkpoint.exists(rb_jpeg) and not (_done(rb, resume) or assemble_only or no_train):
+            t = stage("robot jpeg_dynamic (robot_jpeg fine-tuned on per-step settings and skips)")
+            robot.train(robot.RobotConfig(variant="jpeg", image_schedule="step", seed=seed, init=str(rb_jpeg),
+                                          total_steps=pre.robot_steps["jpeg_dynamic"], vqvae=vq_cfg.out, out=str(rb),
+                                          ppo=PPOConfig(**{**vars(pre.ppo), "lr": 0.3 * pre.ppo.lr})))
+            times[rb.name] = time.perf_counter() - t
+        if not checkpoint.exists(rb):
+            return
+        image = dict(episodes=pre.jpeg_episodes, robot=str(rb), vqvae=vq_cfg.out, estimator="")
+        for level, st in enumerate(jpeg.DYNAMIC_PALETTE, start=1):
+            evaluated(f"{st.name}_robot_jpeg_dynamic", EvalConfig(static_bits=level, **image),
+                      scheme="jpeg", level=None, beta=None, robot="jpeg_dynamic", setting=st.name)
+        for beta in pre.jpeg_dynamic_betas:
+            path = out_dir / observer.default_path("C", beta, "jpeg_dynamic").name
+            if (assemble_only or no_train) and not _done(path, resume):
+                continue
+            if not _done(path, resume):
+                t = stage(f"observer {path.name}")
+                observer.train(observer.ObserverConfig(
+                    level="C", beta=beta, robot="jpeg_dynamic", seed=seed, total_steps=pre.jpeg_dynamic_observer_steps,
+                    vqvae=vq_cfg.out, robot_path=str(rb), out=str(path), ppo=PPOConfig(**vars(pre.ppo))))
+                times[path.name] = time.perf_counter() - t
+            r = evaluated(path.name, EvalConfig(observer=str(path), **image),
+                          scheme="dynamic-jpeg", level="C", beta=beta, robot="jpeg_dynamic")
+            if r:
+                checkpoint.update_metrics(path, {k: r[k] for k in r if k != "config"})
+
     def statics_retrained() -> None:
         """The paper's other static baseline: each codebook with a paper robot trained on it."""
         for bits in pre.retrained_bits:
@@ -269,6 +310,7 @@ def run(preset_name: str, out_dir: Path, results_file: Path, seed: int = 0, cons
         "A": lambda: observers_of("A"),  # the slowest: a decode per message for the robot-side image
         "paper": lambda: (train_robot("paper"), statics("paper")),  # only the static baselines use it
         "neural-codec": neural_codec_baseline,
+        "jpeg-dynamic": jpeg_dynamic,
         "paper-retrained": statics_retrained,  # five more robots: the last
     }
     assert tuple(groups) == STAGE_GROUPS

@@ -14,7 +14,10 @@ coded by one of those trained neural codecs (``codec/neural.py``); the robot per
 decoded frames through the frozen VQ-VAE encoder (``envs/image_link.py``). ``init`` starts from
 a trained robot of the same variant (the neural-codec robot is the JPEG one, fine-tuned on the
 neural codecs' reconstructions: a neural decode costs ~20 ms a frame on this CPU, so training
-from scratch would take hours).
+from scratch would take hours). With ``image_schedule="step"`` (the dynamic-JPEG robot, for the
+observer that picks a JPEG setting or silence per step): each step draws its setting from
+``codec/jpeg.py: DYNAMIC_PALETTE`` and is skipped with an episode's probability
+``p ~ U(0, d * max_skip)``, the robust robot's schedule over JPEG frames.
 """
 
 from __future__ import annotations
@@ -45,19 +48,26 @@ class RobotConfig:
     seed: int = 0  # env / torch seed
     total_steps: int = 1_000_000  # environment steps in all
     paper_bits: int = MAX_BITS  # paper: the codebook of every message (the paper retrains one robot per codebook)
-    max_skip: float = 0.7  # robust: per-episode skip probability drawn from U(0, max_skip)
+    max_skip: float = 0.7  # robust, jpeg per step: per-episode skip probability drawn from U(0, max_skip)
     curriculum: float = 0.4  # robust: fraction of training over which the channel gets harder
     threads: int = 2  # torch intra-op threads
     vqvae: str = str(checkpoint.MODELS_DIR / "vqvae")  # VQ-VAE checkpoint
     neural_codecs: str = ""  # jpeg variant: comma-separated neural codec checkpoints instead of the JPEG grid
+    image_schedule: str = "episode"  # jpeg variant: "episode" (one GRID setting each) or "step" (palette or skip each step)
     init: str = ""  # start from this robot checkpoint (same variant) instead of random weights
     out: str = ""  # checkpoint path; default models/robot_<variant>
     ppo: ppo.PPOConfig = field(default_factory=ppo.PPOConfig)
 
 
-def default_path(variant: str, paper_bits: int = MAX_BITS) -> Path:
-    """``robot_<variant>``; a paper robot of another codebook than 6 bits: ``robot_paper<v>bit``."""
+IMAGE_SCHEDULES = ("episode", "step")
+
+
+def default_path(variant: str, paper_bits: int = MAX_BITS, image_schedule: str = "episode") -> Path:
+    """``robot_<variant>``; a paper robot of another codebook than 6 bits: ``robot_paper<v>bit``;
+    the dynamic-JPEG robot (``image_schedule="step"``): ``robot_jpeg_dynamic``."""
     suffix = f"{paper_bits}bit" if variant == "paper" and paper_bits != MAX_BITS else ""
+    if variant == "jpeg" and image_schedule == "step":
+        suffix = "_dynamic"
     return checkpoint.MODELS_DIR / f"robot_{variant}{suffix}"
 
 
@@ -112,27 +122,42 @@ class VQMessages:
 
 
 class ImageMessages:
-    """What the robot gets each step over an image-codec link: one setting per episode."""
+    """What the robot gets each step over an image-codec link: one setting per episode or,
+    with ``per_step``, a setting drawn each step and skips (the dynamic-JPEG robot)."""
 
-    def __init__(self, link: ImageLink, n: int, rng: np.random.Generator, grid: Sequence[ImageSetting] = jpeg.GRID):
-        self.link, self.rng, self.grid = link, rng, grid
+    def __init__(self, link: ImageLink, n: int, rng: np.random.Generator, grid: Sequence[ImageSetting] = jpeg.GRID,
+                 per_step: bool = False, max_skip: float = 0.0):
+        self.link, self.rng, self.grid, self.n = link, rng, grid, n
+        self.per_step, self.max_skip, self.difficulty = per_step, max_skip, 0.0
         self.choice = rng.integers(len(grid), size=n)
+        self.p_skip = np.zeros(n)
 
     def step(self, env: CameraCartPole, first: np.ndarray, commit: bool = True) -> torch.Tensor:
-        return self.link.receive(env.frame, first, [self.grid[i] for i in self.choice], commit)
+        settings: list[ImageSetting | None] = [self.grid[i] for i in self.choice]
+        if self.per_step:
+            pick = self.rng.integers(len(self.grid), size=self.n)
+            skip = (self.rng.random(self.n) < self.p_skip) & ~first  # the first step always informs
+            settings = [None if s else self.grid[i] for i, s in zip(pick, skip)]
+        return self.link.receive(env.frame, first, settings, commit)
 
     def reset(self, done: np.ndarray) -> None:
         self.choice[done] = self.rng.integers(len(self.grid), size=int(done.sum()))
+        self.p_skip[done] = self.rng.uniform(0, self.max_skip * self.difficulty, int(done.sum()))
 
     def set_difficulty(self, d: float) -> None:
-        pass  # every setting from the start
+        self.difficulty = d if self.per_step else 0.0  # one setting per episode: every setting from the start
 
 
 def train(cfg: RobotConfig) -> dict:
     checkpoint.set_threads(cfg.threads)
     torch.manual_seed(cfg.seed)
     rng = np.random.default_rng(cfg.seed)
-    out = Path(cfg.out or default_path(cfg.variant, cfg.paper_bits))
+    if cfg.image_schedule not in IMAGE_SCHEDULES:
+        raise ValueError(f"image_schedule must be one of {IMAGE_SCHEDULES}, got {cfg.image_schedule!r}")
+    per_step = cfg.image_schedule == "step"
+    if per_step and (cfg.variant != "jpeg" or cfg.neural_codecs):
+        raise ValueError("image_schedule='step' is the JPEG robot's (variant 'jpeg', no neural_codecs)")
+    out = Path(cfg.out or default_path(cfg.variant, cfg.paper_bits, cfg.image_schedule))
     vq = VQVAE()
     checkpoint.load(vq, Path(cfg.vqvae))
     link = FeatureLink(vq)
@@ -154,7 +179,7 @@ def train(cfg: RobotConfig) -> dict:
         std = torch.cat([std, torch.ones(JPEG_SETTING_DIM)])
         grid = [NeuralSetting.load(c) for c in cfg.neural_codecs.split(",")] if cfg.neural_codecs else jpeg.GRID
         messages = ImageMessages(ImageLink(vq, p.num_envs, env.camera.height, env.camera.width), p.num_envs, rng,
-                                 grid)
+                                 jpeg.DYNAMIC_PALETTE if per_step else grid, per_step, cfg.max_skip)
     else:
         channel = Channel(cfg.variant, p.num_envs, cfg.max_skip, rng, difficulty=0.0, paper_bits=cfg.paper_bits)
         messages = VQMessages(link, channel, p.num_envs, robot.spec.with_level)
