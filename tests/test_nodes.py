@@ -51,6 +51,44 @@ def test_step_encoder_matches_the_encoder(tiny_models: dict[str, Path]) -> None:
         assert torch.allclose(StepEncoder(vq.encoder)(obs), vq.eval().encode(obs), atol=1e-5)
 
 
+def test_grid_layers_match_the_modules() -> None:
+    """The encoder tail as matmuls on (positions, channels) equals the conv modules on grids
+    of any size, and refuses a layer it cannot run rather than computing something else."""
+    from dfc_ros.nodes.observer_node import GridLayers
+
+    torch.manual_seed(0)
+    tail = VQVAE().encoder.net[4:].eval()
+    for h, w in ((2, 4), (3, 5), (1, 1)):
+        x = torch.randn(1, 128, h, w)
+        with torch.inference_mode():
+            want = tail(x).flatten(2)[0].t()  # (positions, D)
+            got = GridLayers(tail, h, w)(x.flatten(2)[0].t())
+        assert got.shape == want.shape and torch.allclose(got, want, atol=1e-5), (h, w)
+    with pytest.raises(ValueError, match="cannot run"):
+        GridLayers(torch.nn.Sequential(torch.nn.Conv2d(4, 4, 3, stride=2, padding=1)), 2, 4)
+
+
+def test_fused_step_matches_the_module_step() -> None:
+    """The nodes' fused actor-critic step (input norm folded in, one gate matmul) gives the
+    module's logits, value and LSTM state over a run of steps, at batch 1 and 5."""
+    from dfc_ros.agents.recurrent import FusedStep, RecurrentActorCritic
+
+    torch.manual_seed(0)
+    net = RecurrentActorCritic(75, 7).eval()
+    net.trunk.set_input_norm(torch.rand(64) * 0.3, torch.rand(64) * 0.2 + 0.05)
+    torch.nn.init.normal_(net.policy.weight)  # logits of a trained size, not the tiny init
+    fused = FusedStep(net)
+    for n in (1, 5):
+        s_ref = s_fused = net.initial_state(n)
+        with torch.inference_mode():
+            for _ in range(20):
+                x = torch.randn(n, 75)
+                logits, value, s_ref = net.step(x, s_ref)
+                f_logits, f_value, s_fused = fused(x, s_fused)
+                assert torch.allclose(f_logits, logits, atol=1e-4) and torch.allclose(f_value, value, atol=1e-5)
+                assert all(torch.allclose(a, b, atol=1e-5) for a, b in zip(s_fused, s_ref))
+
+
 def test_background_step_encoder_matches_the_encoder_on_camera_frames() -> None:
     """The first conv computed only where the frame differs from the background gives the full
     encoder's features, and the same codewords at every level, on the shipped VQ-VAE: cart and

@@ -30,7 +30,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from dfc_ros import checkpoint
-from dfc_ros.agents.recurrent import LSTMState, RecurrentActorCritic
+from dfc_ros.agents.recurrent import FusedStep, LSTMState, RecurrentActorCritic
 from dfc_ros.agents.robot import AOI_SCALE, FEATURE_DIM, N_LEVELS, Receiver, Robot, RobotRuntime
 
 if TYPE_CHECKING:  # pragma: no cover - typing only
@@ -170,7 +170,8 @@ class ObserverRuntime:
     trained with a replica needs one (``RobotReplica`` of the robot it drives)."""
 
     def __init__(self, observer: Observer, n: int = 1, greedy: bool = True, seed: int = 0,
-                 replica: RobotReplica | None = None):
+                 replica: RobotReplica | None = None, fused: bool = False):
+        """``fused``: step with ``FusedStep`` (inference only: the nodes' batch-1 case)."""
         if observer.spec.replica and replica is None:
             raise ValueError("this observer was trained with a robot replica: pass replica=RobotReplica(...)")
         self.observer = observer
@@ -180,6 +181,7 @@ class ObserverRuntime:
         self.memory = ObserverMemory(n)
         self.state: LSTMState = observer.net.initial_state(n)
         self.gen = torch.Generator().manual_seed(seed)
+        self.step = FusedStep(observer.net) if fused else observer.net.step
 
     def reset(self, mask: torch.Tensor | None = None) -> None:
         mask = torch.ones(self.n, dtype=torch.bool) if mask is None else mask
@@ -193,7 +195,7 @@ class ObserverRuntime:
     def choose(self, z: torch.Tensor) -> np.ndarray:
         """Encoder output ``z (N, 8, 8)`` -> codebook bits per env (0 = no transmission)."""
         what_if = what_if_features(self.replica.predict(z)) if self.replica is not None else None
-        logits, _, self.state = self.observer.net.step(self.memory.features(z, what_if), self.state)
+        logits, _, self.state = self.step(self.memory.features(z, what_if), self.state)
         if self.greedy:
             bits = logits.argmax(-1)
         else:

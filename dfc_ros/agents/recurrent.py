@@ -75,6 +75,33 @@ class RecurrentActorCritic(nn.Module):
         return self.policy(f), self.value(f).squeeze(-1), state
 
 
+class FusedStep:
+    """``RecurrentActorCritic.step`` for inference with the weights pre-arranged: the input
+    standardisation folded into the LSTM's input weights, the four gates as one matmul over
+    ``[x, h]``, the two heads as one. The same function up to float rounding (tests), ~3x
+    faster at batch 1, where ``nn.LSTM``'s per-call overhead dominates (the nodes' case)."""
+
+    def __init__(self, net: RecurrentActorCritic):
+        trunk, lstm = net.trunk, net.trunk.lstm
+        with torch.no_grad():
+            w_ih = lstm.weight_ih_l0 / trunk.in_std  # (x - m) / s @ W^T = x @ (W / s)^T - (m / s) @ W^T
+            b = lstm.bias_ih_l0 + lstm.bias_hh_l0 - (trunk.in_mean / trunk.in_std) @ lstm.weight_ih_l0.t()
+            self.w_gates = torch.cat([w_ih, lstm.weight_hh_l0], 1).t().contiguous()  # (in + H, 4H)
+            self.b_gates = b.reshape(1, -1).contiguous()
+            fc = trunk.fc[0]
+            self.w_fc, self.b_fc = fc.weight.t().contiguous(), fc.bias.reshape(1, -1).clone()
+            self.w_heads = torch.cat([net.policy.weight, net.value.weight]).t().contiguous()  # (head, A + 1)
+            self.b_heads = torch.cat([net.policy.bias, net.value.bias]).reshape(1, -1).contiguous()
+
+    def __call__(self, x: torch.Tensor, state: LSTMState) -> tuple[torch.Tensor, torch.Tensor, LSTMState]:
+        h, c = state[0][0], state[1][0]
+        i, f, g, o = torch.addmm(self.b_gates, torch.cat([x, h], 1), self.w_gates).chunk(4, 1)  # PyTorch's gate order
+        c = torch.sigmoid(f) * c + torch.sigmoid(i) * torch.tanh(g)
+        h = torch.sigmoid(o) * torch.tanh(c)
+        out = torch.addmm(self.b_heads, torch.relu(torch.addmm(self.b_fc, torch.relu(h), self.w_fc)), self.w_heads)
+        return out[:, :-1], out[:, -1], (h.unsqueeze(0), c.unsqueeze(0))
+
+
 class RecurrentRegressor(nn.Module):
     def __init__(self, in_dim: int, out_dim: int, hidden: int = 64, head: int = 128):
         super().__init__()

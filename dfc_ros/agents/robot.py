@@ -27,7 +27,7 @@ import torch
 from torch import nn
 
 from dfc_ros import checkpoint
-from dfc_ros.agents.recurrent import LSTMState, RecurrentActorCritic
+from dfc_ros.agents.recurrent import FusedStep, LSTMState, RecurrentActorCritic
 from dfc_ros.codec.vqvae import EMBED_DIM, MAX_BITS, N_FEATURES
 
 FEATURE_DIM = N_FEATURES * EMBED_DIM
@@ -100,10 +100,12 @@ class Robot(nn.Module):
 class RobotRuntime:
     """A robot acting step by step for ``n`` parallel episodes (n = 1 in the robot node)."""
 
-    def __init__(self, robot: Robot, n: int = 1, greedy: bool = True, seed: int = 0):
+    def __init__(self, robot: Robot, n: int = 1, greedy: bool = True, seed: int = 0, fused: bool = False):
+        """``fused``: step with ``FusedStep`` (inference only: the nodes' batch-1 case)."""
         self.robot = robot
         self.n = n
         self.greedy = greedy
+        self.step = FusedStep(robot.net) if fused else robot.net.step
         self.receiver = Receiver(n)
         self.state: LSTMState = robot.net.initial_state(n)
         self.gen = torch.Generator().manual_seed(seed)
@@ -121,7 +123,7 @@ class RobotRuntime:
         Returns (actions, P(right), values) as numpy arrays of length ``n``.
         """
         self.receiver.receive(zq, bits)
-        logits, value, self.state = self.robot.net.step(self.receiver.features(self.robot.spec.with_level), self.state)
+        logits, value, self.state = self.step(self.receiver.features(self.robot.spec.with_level), self.state)
         probs = torch.softmax(logits, -1)
         if self.greedy:
             action = probs.argmax(-1)

@@ -77,12 +77,69 @@ PARAMETERS: dict[str, tuple[Any, str]] = {
 }
 
 
+class GridLayers:
+    """The encoder's layers after the second conv (3x3 and 1x1 convs, ReLUs, residual blocks)
+    on its small output grid, as matmuls on ``(positions, channels)`` matrices: a 3x3 conv
+    gathers each position's 9 neighbours' rows (a zero row stands for the padding) and
+    multiplies once. The same function as the modules up to float rounding; at 8 positions
+    eager ``conv2d``'s per-call overhead is most of its cost (this layout is also the faster
+    operand order for the matmul on this CPU)."""
+
+    def __init__(self, layers: torch.nn.Module, height: int, width: int):
+        self.positions = height * width
+        pad = self.positions  # index of the zero row
+        nb = torch.full((self.positions, 9), pad, dtype=torch.long)
+        for i in range(height):
+            for j in range(width):
+                for k, (di, dj) in enumerate((a, b) for a in (-1, 0, 1) for b in (-1, 0, 1)):
+                    if 0 <= i + di < height and 0 <= j + dj < width:
+                        nb[i * width + j, k] = (i + di) * width + (j + dj)
+        self.neighbours = nb
+        self.ops = self._compile(layers)
+
+    def _compile(self, m: torch.nn.Module) -> list:
+        from dfc_ros.codec.vqvae import Residual
+
+        if isinstance(m, torch.nn.Sequential):
+            return [op for child in m for op in self._compile(child)]
+        if isinstance(m, torch.nn.ReLU):
+            return [torch.relu]
+        if isinstance(m, Residual):
+            block = self._compile(m.block)
+            return [lambda x: x + self._run(block, x)]
+        if isinstance(m, torch.nn.Conv2d) and m.stride == (1, 1) and m.groups == 1 and m.dilation == (1, 1):
+            b = m.bias.detach().reshape(1, -1).contiguous()
+            # (C_out, C, kh, kw) -> (kh * kw * C, C_out): row k * C + c = neighbour k's channel c
+            w = m.weight.detach().permute(2, 3, 1, 0).reshape(-1, m.out_channels).contiguous()
+            if m.kernel_size == (1, 1) and m.padding == (0, 0):
+                return [lambda x: torch.addmm(b, x, w)]
+            if m.kernel_size == (3, 3) and m.padding == (1, 1):
+                return [lambda x: torch.addmm(b, self._gather(x), w)]
+        raise ValueError(f"GridLayers cannot run {m}")
+
+    def _gather(self, x: torch.Tensor) -> torch.Tensor:
+        """``(P, C)`` -> ``(P, 9 * C)``: columns ``k * C .. k * C + C - 1`` = neighbour k."""
+        ext = torch.cat([x, x.new_zeros(1, x.shape[1])])
+        return ext[self.neighbours].reshape(self.positions, -1)
+
+    @staticmethod
+    def _run(ops: list, x: torch.Tensor) -> torch.Tensor:
+        for op in ops:
+            x = op(x)
+        return x
+
+    def __call__(self, x: torch.Tensor) -> torch.Tensor:
+        """``(P, C)`` -> ``(P, C_out)``."""
+        return self._run(self.ops, x)
+
+
 class StepEncoder:
     """The VQ-VAE encoder for one observation, with the same weights.
 
-    Identical to ``Encoder.forward`` up to float rounding (checked in tests), two shortcuts:
+    Identical to ``Encoder.forward`` up to float rounding (checked in tests), by these shortcuts:
     - the second conv (64->128, 12x12, stride 10: a 4.7 MB weight applied at only 8 output
-      positions) runs as unfold + one matmul, faster at batch 1 on this CPU than the conv kernel;
+      positions) runs as unfold + one matmul, faster at batch 1 on this CPU than the conv kernel,
+      and the layers after it as ``GridLayers``;
     - with a ``background`` (the camera's uint8 frame without cart and pole) and the call's
       uint8 ``frames`` (the previous and current frame the observation was made of), the first
       conv runs only over the output cells whose receptive field sees a pixel that differs
@@ -100,7 +157,8 @@ class StepEncoder:
         self.w2t = conv2.weight.detach().reshape(conv2.out_channels, -1).t().contiguous()
         self.b2 = conv2.bias.detach().reshape(1, -1).contiguous()
         self.k2, self.s2, self.p2 = conv2.kernel_size, conv2.stride, conv2.padding
-        self.rest = net[4:]
+        self.rest_layers = net[4:]
+        self.rest: dict[tuple[int, int], GridLayers] = {}  # per grid size (set by the camera)
         self.background = background
         if background is not None:
             bg = torch.from_numpy(background).float().mul_(1.0 / 255.0)
@@ -129,15 +187,23 @@ class StepEncoder:
                                                             self.conv1.stride))
         return h
 
+    def _second_layer(self, h: torch.Tensor) -> torch.Tensor:
+        """The second conv + ReLU as ``(positions, C)``: unfold + one matmul. (Computing only
+        the positions that see a changed cell measured no faster: the matmul is bound by
+        reading the 4.7 MB weight, which every position needs nearly all of.)"""
+        cols = F.unfold(h, self.k2, stride=self.s2, padding=self.p2)[0]  # (C*k*k, oh*ow)
+        return torch.relu(torch.addmm(self.b2, cols.t(), self.w2t))
+
     def __call__(self, obs: torch.Tensor, frames: tuple[np.ndarray, np.ndarray] | None = None) -> torch.Tensor:
         """``obs (1, 2, H, W)`` -> features ``(1, F, D)``; ``frames``: the uint8 frames of ``obs``."""
         h = self._first_layer(obs, frames)
+        h2 = self._second_layer(h)
         _, _, hh, ww = h.shape
-        oh = (hh + 2 * self.p2[0] - self.k2[0]) // self.s2[0] + 1
-        ow = (ww + 2 * self.p2[1] - self.k2[1]) // self.s2[1] + 1
-        cols = F.unfold(h, self.k2, stride=self.s2, padding=self.p2)[0]  # (C*k*k, oh*ow)
-        h2 = torch.relu(torch.addmm(self.b2, cols.t(), self.w2t)).t().reshape(1, -1, oh, ow)
-        return self.rest(h2).flatten(2).transpose(1, 2)
+        grid = ((hh + 2 * self.p2[0] - self.k2[0]) // self.s2[0] + 1, (ww + 2 * self.p2[1] - self.k2[1]) // self.s2[1] + 1)
+        rest = self.rest.get(grid)
+        if rest is None:
+            rest = self.rest[grid] = GridLayers(self.rest_layers, *grid)
+        return rest(h2).unsqueeze(0)
 
 
 class ObserverCore:
@@ -234,7 +300,7 @@ def load_models(level: str, beta: float, robot: str, vqvae_path: str | Path | No
                                            f"robot {observer.spec.robot} (the observer's replica)")
             replica = RobotReplica(Robot.load(rb_p), FeatureLink(vq), 1)
             info["replica_robot"] = str(rb_p)
-        policy = ObserverRuntime(observer, 1, greedy=greedy, seed=seed, replica=replica)
+        policy = ObserverRuntime(observer, 1, greedy=greedy, seed=seed, replica=replica, fused=True)
         info["observer"] = str(ob_p)
     return vq.eval(), policy, info
 

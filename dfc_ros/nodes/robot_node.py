@@ -137,7 +137,7 @@ class RobotCore:
         self.last_valid_t: float | None = None  # time.monotonic() of the last accepted message
         self.last_valid_stamp_ns = 0  # header stamp of the last accepted message
         self.restarts = 0  # sim restarts recognised (see reason())
-        self.runtime = RobotRuntime(robot.eval(), 1, greedy=greedy, seed=seed)
+        self.runtime = RobotRuntime(robot.eval(), 1, greedy=greedy, seed=seed, fused=True)
         # (2**v, D) codeword tables, index 0 unused (no transmission).
         self.tables: list[torch.Tensor | None] = [None] + [
             vqvae.codebook(v).embedding.detach().clone() for v in range(1, MAX_BITS + 1)

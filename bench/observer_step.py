@@ -1,0 +1,121 @@
+"""Observer and robot per-step compute at batch 1, the nodes' fast paths against the plain
+modules, interleaved step by step in one run (so machine-speed drift hits both alike).
+
+Observer rows: ``reference`` = ``VQVAE.encode`` + the policy's ``nn.LSTM`` step (what the
+training code runs); ``node`` = ``ObserverCore.step`` as the observer node runs it
+(``StepEncoder`` + ``GridLayers`` + ``FusedStep``), and its parts. Robot rows: ``reference``
+= ``RobotRuntime`` with ``nn.LSTM``; ``node`` = ``RobotCore.receive`` (``FusedStep``).
+Blocks of ``--block`` steps alternate between the paths (each with its weights warm in cache,
+as in a node); the reference path replays the node path's observations and feedback, and must
+choose the same codebooks and actions, which the script checks.
+
+    .venv/bin/python bench/observer_step.py [--steps 2000] [--json results/observer_step.json]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import platform
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--steps", type=int, default=2000, help="states to time each path on")
+    ap.add_argument("--level", default="C")
+    ap.add_argument("--beta", type=float, default=0.1)
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--block", type=int, default=100, help="steps per path before switching to the other")
+    ap.add_argument("--json", type=Path, default=None, help="also write the numbers here")
+    args = ap.parse_args()
+    if args.steps < 10 or args.block < 1:
+        ap.error("--steps must be >= 10 and --block >= 1")
+    torch.set_num_threads(1)
+
+    from dfc_ros import models_registry
+    from dfc_ros.agents.observer import Observer, ObserverRuntime
+    from dfc_ros.agents.robot import Robot, RobotRuntime
+    from dfc_ros.codec import wire
+    from dfc_ros.nodes.observer_node import ObserverCore
+    from dfc_ros.nodes.observer_node import load_models as load_observer
+    from dfc_ros.nodes.robot_node import RobotCore
+    from dfc_ros.sim import cartpole
+
+    vq, policy, info = load_observer(args.level, args.beta, "robust", None, None, -1)
+    node = ObserverCore(vq, policy)
+    ref_policy = ObserverRuntime(Observer.load(Path(info["observer"])), 1)
+    robot = Robot.load(models_registry.robot_path("robust"))
+    robot_node = RobotCore(vq, robot)
+    ref_robot = RobotRuntime(robot, 1)
+    rng = np.random.default_rng(args.seed)
+    timings: dict[str, list[float]] = {k: [] for k in ("observer reference", "observer node", "robot reference",
+                                                         "robot node")}
+    mismatches = {"codebook": 0, "action": 0}
+    state = cartpole.reset_states(rng, 1)[0]
+    episode, t, action = 0, 0, -1
+    with torch.inference_mode():
+        for _block in range(-(-args.steps // args.block)):
+            # The node path for a block of steps, then the reference path on the same
+            # observations: each runs with its own weights warm in cache, as in a node.
+            record = []
+            for _ in range(args.block):
+                a = time.perf_counter()
+                bits, payload = node.step(episode, t, float(state[0]), float(state[2]), action)
+                b = time.perf_counter()
+                step = robot_node.receive(episode, t, bits, payload)
+                c = time.perf_counter()
+                timings["observer node"].append(b - a)
+                timings["robot node"].append(c - b)
+                record.append((t, node.obs.clone(), bits, payload, step.action))
+                action = step.action
+                node.robot_acted(episode, t, action)
+                state = cartpole.step_batch(state[None], np.array([action]))[0]
+                t += 1
+                if bool(cartpole.terminated(state[None])[0]) or t >= cartpole.MAX_STEPS:
+                    episode, t, action = episode + 1, 0, -1
+                    state = cartpole.reset_states(rng, 1)[0]
+            for i, (step_t, obs, bits, payload, node_action) in enumerate(record):
+                d = time.perf_counter()
+                if step_t == 0:
+                    ref_policy.reset()
+                else:
+                    ref_policy.robot_acted(np.array([record[i - 1][4]]))
+                ref_bits = int(ref_policy.choose(vq.encode(obs))[0])
+                e = time.perf_counter()
+                timings["observer reference"].append(e - d)
+                mismatches["codebook"] += ref_bits != bits
+            for step_t, obs, bits, payload, node_action in record:
+                zq = (robot_node.tables[bits][torch.from_numpy(wire.unpack(payload, bits))].reshape(1, -1) if bits
+                      else robot_node.zero)
+                f = time.perf_counter()
+                if step_t == 0:
+                    ref_robot.reset()
+                ref_action = int(ref_robot.act(zq, torch.tensor([bits]))[0][0])
+                g = time.perf_counter()
+                timings["robot reference"].append(g - f)
+                mismatches["action"] += ref_action != node_action
+    warm = args.steps // 10
+    rows = {k: {"p50_ms": 1e3 * float(np.median(v[warm:])), "p90_ms": 1e3 * float(np.percentile(v[warm:], 90))}
+            for k, v in timings.items()}
+    for who in ("observer", "robot"):
+        rows[f"{who} speed-up"] = rows[f"{who} reference"]["p50_ms"] / rows[f"{who} node"]["p50_ms"]
+    out = {"steps": args.steps, "episodes": episode + 1, "mismatches": mismatches, "rows": rows,
+           "models": {k: v for k, v in info.items()}, "machine": platform.processor() or platform.machine(),
+           "torch_threads": 1, "command": "bench/observer_step.py " + " ".join(
+               f"--{k.replace('_', '-')} {v}" for k, v in vars(args).items() if k != "json" and v is not None)}
+    for k, v in rows.items():
+        print(f"{k:22s} " + (f"p50 {v['p50_ms']:.3f} ms  p90 {v['p90_ms']:.3f} ms" if isinstance(v, dict) else f"{v:.2f}x"))
+    print(f"mismatches over {args.steps} steps: {mismatches}")
+    if args.json:
+        args.json.write_text(json.dumps(out, indent=2) + "\n")
+    if any(mismatches.values()):
+        raise SystemExit("the node path chose differently from the reference")
+
+
+if __name__ == "__main__":
+    main()
