@@ -137,24 +137,27 @@ class StepEncoder:
     """The VQ-VAE encoder for one observation, with the same weights.
 
     Identical to ``Encoder.forward`` up to float rounding (checked in tests), by these shortcuts:
-    - the second conv (64->128, 12x12, stride 10: a 4.7 MB weight applied at only 8 output
-      positions) runs as unfold + one matmul, faster at batch 1 on this CPU than the conv kernel,
-      and the layers after it as ``GridLayers``;
+    - the first conv's output is kept channels-last and zero-padded for the second conv
+      (``(H + 2p, W + 2p, C)``), so the second conv's patches (64->128, 12x12, stride 10: a
+      4.7 MB weight applied at only 8 output positions) are rows of one strided view, gathered
+      by one copy and multiplied once; the layers after it run as ``GridLayers``;
     - with a ``background`` (the camera's uint8 frame without cart and pole) and the call's
       uint8 ``frames`` (the previous and current frame the observation was made of), the first
       conv runs only over the output cells whose receptive field sees a pixel that differs
       from the background: every other cell's output is the background's, computed once. Cart
       and pole cover a small part of the frame, so this skips most of the first conv (the
-      changed pixels are found on the uint8 frames with numpy: ~10x cheaper than on tensors).
+      changed pixels are found on the uint8 frames with numpy: ~10x cheaper than on tensors),
+      and the crop's conv runs as unfold + matmul (2x faster than conv2d at this size).
     """
 
     def __init__(self, encoder: Encoder, background: np.ndarray | None = None):
         net = encoder.net
         self.conv1: torch.nn.Conv2d = net[0]
         conv2: torch.nn.Conv2d = net[2]
-        # (C*k*k, out) so that the product is (positions, C*k*k) @ (C*k*k, out): the faster
-        # operand order for 8 positions on this CPU.
-        self.w2t = conv2.weight.detach().reshape(conv2.out_channels, -1).t().contiguous()
+        self.w1t = self.conv1.weight.detach().reshape(self.conv1.out_channels, -1).t().contiguous()
+        self.b1 = self.conv1.bias.detach().reshape(1, -1).contiguous()
+        # (kh * kw * C, out) in the channels-last patch order (row, column, channel)
+        self.w2t = conv2.weight.detach().permute(2, 3, 1, 0).reshape(-1, conv2.out_channels).contiguous()
         self.b2 = conv2.bias.detach().reshape(1, -1).contiguous()
         self.k2, self.s2, self.p2 = conv2.kernel_size, conv2.stride, conv2.padding
         self.rest_layers = net[4:]
@@ -163,17 +166,23 @@ class StepEncoder:
         if background is not None:
             bg = torch.from_numpy(background).float().mul_(1.0 / 255.0)
             with torch.inference_mode():
-                self.h_background = torch.relu(self.conv1(torch.stack([bg, bg])[None]))
+                self.h_background = self._padded(torch.relu(self.conv1(torch.stack([bg, bg])[None])))
+
+    def _padded(self, h: torch.Tensor) -> torch.Tensor:
+        """``(1, C, H, W)`` -> channels-last with the second conv's zero padding."""
+        (ph, pw) = self.p2
+        return F.pad(h, (pw, pw, ph, ph))[0].permute(1, 2, 0).contiguous()
 
     def _first_layer(self, obs: torch.Tensor, frames: tuple[np.ndarray, np.ndarray] | None) -> torch.Tensor:
+        """The first conv + ReLU as ``(H + 2p, W + 2p, C)`` (see the class doc)."""
         if self.background is None or frames is None:
-            return torch.relu(self.conv1(obs))
+            return self._padded(torch.relu(self.conv1(obs)))
         changed = (frames[0] != self.background) | (frames[1] != self.background)
         rows, cols = np.flatnonzero(changed.any(1)), np.flatnonzero(changed.any(0))
         if len(rows) == 0:
             return self.h_background
         (kh, kw), (sh, sw), (ph, pw) = self.conv1.kernel_size, self.conv1.stride, self.conv1.padding
-        _, _, oh, ow = self.h_background.shape
+        oh, ow = self.h_background.shape[0] - 2 * self.p2[0], self.h_background.shape[1] - 2 * self.p2[1]
         h_in, w_in = obs.shape[-2:]
         # output cell i sees input rows [s i - p, s i - p + k - 1]
         i0, i1 = max(0, -(-(int(rows[0]) + ph - kh + 1) // sh)), min(oh - 1, (int(rows[-1]) + ph) // sh)
@@ -182,24 +191,25 @@ class StepEncoder:
         c0, c1 = sw * j0 - pw, sw * j1 - pw + kw
         crop = obs[:, :, max(r0, 0):min(r1, h_in), max(c0, 0):min(c1, w_in)]
         crop = F.pad(crop, (max(-c0, 0), max(c1 - w_in, 0), max(-r0, 0), max(r1 - h_in, 0)))
+        cells = F.unfold(crop, (kh, kw), stride=(sh, sw))[0]  # (C*kh*kw, cells): faster than conv2d here
         h = self.h_background.clone()
-        h[:, :, i0:i1 + 1, j0:j1 + 1] = torch.relu(F.conv2d(crop, self.conv1.weight, self.conv1.bias,
-                                                            self.conv1.stride))
+        (qh, qw) = self.p2
+        h[qh + i0:qh + i1 + 1, qw + j0:qw + j1 + 1] = torch.relu(torch.addmm(self.b1, cells.t(), self.w1t)).reshape(
+            i1 - i0 + 1, j1 - j0 + 1, -1)
         return h
 
-    def _second_layer(self, h: torch.Tensor) -> torch.Tensor:
-        """The second conv + ReLU as ``(positions, C)``: unfold + one matmul. (Computing only
-        the positions that see a changed cell measured no faster: the matmul is bound by
-        reading the 4.7 MB weight, which every position needs nearly all of.)"""
-        cols = F.unfold(h, self.k2, stride=self.s2, padding=self.p2)[0]  # (C*k*k, oh*ow)
-        return torch.relu(torch.addmm(self.b2, cols.t(), self.w2t))
+    def _second_layer(self, h: torch.Tensor) -> tuple[torch.Tensor, tuple[int, int]]:
+        """The second conv + ReLU as ``(positions, C)`` from the padded channels-last ``h``,
+        and its grid (rows, columns)."""
+        (kh, kw), (sh, sw) = self.k2, self.s2
+        hp, wp, c = h.shape
+        oh, ow = (hp - kh) // sh + 1, (wp - kw) // sw + 1
+        patches = h.as_strided((oh, ow, kh, kw * c), (sh * wp * c, sw * c, wp * c, 1))
+        return torch.relu(torch.addmm(self.b2, patches.reshape(oh * ow, -1), self.w2t)), (oh, ow)
 
     def __call__(self, obs: torch.Tensor, frames: tuple[np.ndarray, np.ndarray] | None = None) -> torch.Tensor:
         """``obs (1, 2, H, W)`` -> features ``(1, F, D)``; ``frames``: the uint8 frames of ``obs``."""
-        h = self._first_layer(obs, frames)
-        h2 = self._second_layer(h)
-        _, _, hh, ww = h.shape
-        grid = ((hh + 2 * self.p2[0] - self.k2[0]) // self.s2[0] + 1, (ww + 2 * self.p2[1] - self.k2[1]) // self.s2[1] + 1)
+        h2, grid = self._second_layer(self._first_layer(obs, frames))
         rest = self.rest.get(grid)
         if rest is None:
             rest = self.rest[grid] = GridLayers(self.rest_layers, *grid)
