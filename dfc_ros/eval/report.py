@@ -327,7 +327,9 @@ def codecs_figure(series: Mapping[str, Sequence[Mapping]], path: Path, title: st
 
 def levels_figure(rows: Sequence[Mapping], path: Path, title: str) -> Path | None:
     """Grid of bar charts: one row per dynamic scheme, one column per beta (largest first)."""
-    dyn = [r for r in rows if r["scheme"] != "static" and isinstance(r.get("level_histogram"), list)]
+    # (an image-codec point with a fixed ``setting`` is a static one, like "static")
+    dyn = [r for r in rows if r["scheme"] != "static" and not r.get("setting")
+           and isinstance(r.get("level_histogram"), list)]
     plt = _plt()
     by_scheme: dict[str, list[Mapping]] = defaultdict(list)
     for r in dyn:
@@ -351,12 +353,14 @@ def levels_figure(rows: Sequence[Mapping], path: Path, title: str) -> Path | Non
             ax.set_xticks(range(len(hist)))
             ax.set_xticklabels(["skip"] + [str(b) for b in range(1, len(hist))], fontsize=8)
             ax.set_ylim(0, 1.05)
-            ax.set_title(f"{lbl}, beta={_fmt(r.get('beta'), 'g')}\n{r['avg_bits_per_feature']:.2f} bits/feature",
-                         fontsize=9)
+            rate = (f"{bytes_per_step(r):.0f} bytes/step" if r["scheme"] in IMAGE_CODECS
+                    else f"{r['avg_bits_per_feature']:.2f} bits/feature")
+            ax.set_title(f"{lbl}, beta={_fmt(r.get('beta'), 'g')}\n{rate}", fontsize=9)
             if j == 0:
                 ax.set_ylabel("fraction of steps")
             if i == nrows - 1:
-                ax.set_xlabel("codebook bits per feature")
+                ax.set_xlabel("JPEG palette setting (codec/jpeg.py: DYNAMIC_PALETTE)" if r["scheme"] in IMAGE_CODECS
+                              else "codebook bits per feature")
     if not labels:
         axs[0, 0].text(0.5, 0.5, "no dynamic schemes in the results", ha="center", va="center")
         axs[0, 0].axis("off")
@@ -473,14 +477,18 @@ def section_markdown(data: Mapping, prov: Mapping, table: str, dominance: Mappin
         "\"RMS position\" was (sum x)^2, so no reference points are shown.")
     out += ["### Chosen codebook levels", ""]
     fig("levels", "distribution of codebook levels", "Fraction of steps at each codebook (skip = no transmission) "
-        "for every dynamic (level, beta).")
+        "for every dynamic (level, beta); for dynamic JPEG, at each palette setting.")
     out += ["### Comparison with image codecs", ""]
     fig("codecs", "episode length and PSNR vs bytes per step", "Every scheme against the payload bytes it sends "
         "per step: the VQ schemes' bit-packed codewords (bits / 8), the real encoded JPEG sizes (OpenCV, "
         "headers included) over a grid of resize factor x quality x gray levels, driven by a robot trained on "
         "the decoded frames (`robot_jpeg`), and the neural codec's range-coded bitstreams (one point per "
         "rate-distortion weight) with `robot_jpeg` fine-tuned on its reconstructions (`robot_neural`) and, "
-        "as a check, `robot_jpeg` as it is. Every scheme's ROS message adds the same fixed header on top. "
+        "as a check, `robot_jpeg` as it is; and dynamic JPEG (beyond the paper, testing its claim that the "
+        "policy applies to any codec with a quality knob): a Level C observer choosing per step one of six JPEG "
+        "settings (`codec/jpeg.py: DYNAMIC_PALETTE`) or silence, one point per beta (cost per byte), with "
+        "`robot_jpeg_dynamic` (`robot_jpeg` fine-tuned on per-step settings and skips), beside the palette's "
+        "six static points with that robot. Every scheme's ROS message adds the same fixed header on top. "
         "Image-codec rows carry bits/feature = bits per step / 8 in the table.")
     out += ["### Policy maps", ""]
     fig("policy_maps", "policy maps", "Robot P(Right), its action entropy, and the Level A / Level C observers' "
