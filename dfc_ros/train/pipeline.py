@@ -43,9 +43,13 @@ STAGE_GROUPS = ("C", "statics", "voi", "B", "C-replica", "jpeg", "A", "paper", "
 VOI_THRESHOLDS = [0.5, 0.3, 0.2, 0.1, 0.03]
 # Dynamic JPEG (beyond the paper): robot_jpeg fine-tuned on per-step palette settings and skips,
 # then one observer per cost per byte. A frame is ~400-900 bytes, so these betas charge a
-# message ~0.1-2.8 reward, about what the VQ observers' betas charge a 1..6-byte message.
-JPEG_DYNAMIC_ROBOT_STEPS = 200_000
-JPEG_DYNAMIC_BETAS = (0.003, 0.001, 0.0003)
+# message ~0.4-2.8 reward, about what the VQ observers' betas charge a 1..6-byte message.
+# A first run (200k robot steps, observers with discount 0.98, betas 0.003 / 0.001 / 0.0003)
+# gave a robot that lasted 278 steps under heavy skipping, and observers that either sent the
+# 418-byte setting every step or skipped 84 % and fell (121 steps): see README.
+JPEG_DYNAMIC_ROBOT_STEPS = 1_000_000
+JPEG_DYNAMIC_BETAS = (0.003, 0.002, 0.001)
+JPEG_DYNAMIC_GAMMA = 0.995  # as the replica observers: with 0.98 a fall 50+ steps ahead is barely seen
 
 
 @dataclass
@@ -71,7 +75,7 @@ class Preset:
     neural_codec: dict = field(default_factory=dict)  # NeuralCodecConfig overrides (the quick preset's sizes)
     retrained_bits: tuple = tuple(range(1, MAX_BITS + 1))  # static baseline with a paper robot per codebook
     jpeg_dynamic_betas: tuple = JPEG_DYNAMIC_BETAS  # dynamic-JPEG observers, cost per payload byte
-    jpeg_dynamic_observer_steps: int = 150_000  # per dynamic-JPEG observer (two encodes a step: ~2x a VQ one)
+    jpeg_dynamic_observer_steps: int = 300_000  # per dynamic-JPEG observer
     ppo: PPOConfig = field(default_factory=PPOConfig)
 
 
@@ -283,6 +287,7 @@ def run(preset_name: str, out_dir: Path, results_file: Path, seed: int = 0, cons
                 t = stage(f"observer {path.name}")
                 observer.train(observer.ObserverConfig(
                     level="C", beta=beta, robot="jpeg_dynamic", seed=seed, total_steps=pre.jpeg_dynamic_observer_steps,
+                    gamma=JPEG_DYNAMIC_GAMMA,
                     vqvae=vq_cfg.out, robot_path=str(rb), out=str(path), ppo=PPOConfig(**vars(pre.ppo))))
                 times[path.name] = time.perf_counter() - t
             r = evaluated(path.name, EvalConfig(observer=str(path), **image),
