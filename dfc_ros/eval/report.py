@@ -355,11 +355,13 @@ def levels_figure(rows: Sequence[Mapping], path: Path, title: str) -> Path | Non
             ax.set_ylim(0, 1.05)
             rate = (f"{bytes_per_step(r):.0f} bytes/step" if r["scheme"] in IMAGE_CODECS
                     else f"{r['avg_bits_per_feature']:.2f} bits/feature")
-            ax.set_title(f"{lbl}, beta={_fmt(r.get('beta'), 'g')}\n{rate}", fontsize=9)
+            knob = (f"beta={_fmt(r.get('beta'), 'g')}" if r.get("threshold") is None
+                    else f"threshold={_fmt(r.get('threshold'), 'g')}")
+            ax.set_title(f"{lbl}\n{knob}, {rate}", fontsize=9)
             if j == 0:
                 ax.set_ylabel("fraction of steps")
             if i == nrows - 1:
-                ax.set_xlabel("JPEG palette setting (codec/jpeg.py: DYNAMIC_PALETTE)" if r["scheme"] in IMAGE_CODECS
+                ax.set_xlabel("JPEG palette setting" if r["scheme"] in IMAGE_CODECS
                               else "codebook bits per feature")
     if not labels:
         axs[0, 0].text(0.5, 0.5, "no dynamic schemes in the results", ha="center", va="center")
