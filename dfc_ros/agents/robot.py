@@ -97,6 +97,14 @@ class Robot(nn.Module):
         return robot.eval()
 
 
+def pick_actions(logits: torch.Tensor, greedy: bool, gen: torch.Generator) -> tuple[torch.Tensor, torch.Tensor]:
+    """The robot's actions from its logits (argmax, or sampled with ``gen``) and P(actions)."""
+    probs = torch.softmax(logits, -1)
+    if greedy:
+        return probs.argmax(-1), probs
+    return torch.multinomial(probs, 1, generator=gen).squeeze(1), probs
+
+
 class RobotRuntime:
     """A robot acting step by step for ``n`` parallel episodes (n = 1 in the robot node)."""
 
@@ -124,9 +132,5 @@ class RobotRuntime:
         """
         self.receiver.receive(zq, bits)
         logits, value, self.state = self.step(self.receiver.features(self.robot.spec.with_level), self.state)
-        probs = torch.softmax(logits, -1)
-        if self.greedy:
-            action = probs.argmax(-1)
-        else:
-            action = torch.multinomial(probs, 1, generator=self.gen).squeeze(1)
+        action, probs = pick_actions(logits, self.greedy, self.gen)
         return action.numpy(), probs[:, 1].numpy(), value.numpy()

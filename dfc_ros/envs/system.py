@@ -35,7 +35,7 @@ import numpy as np
 import torch
 
 from dfc_ros.agents.estimator import Estimator, EstimatorRuntime
-from dfc_ros.agents.robot import Robot, RobotRuntime
+from dfc_ros.agents.robot import Robot, RobotRuntime, pick_actions
 from dfc_ros.codec.vqvae import MAX_BITS, VQVAE, psnr
 from dfc_ros.codec import jpeg
 from dfc_ros.envs.image_link import ImageLink, ImageSetting
@@ -61,21 +61,14 @@ class StepResult:
         return self.terminated | self.truncated
 
 
-class RemoteSystem:
-    def __init__(self, n: int, seed: int, vqvae: VQVAE, robot: Robot, estimator: Estimator | None = None,
-                 reconstruct: bool = False, robot_greedy: bool = True, loss: float = 0.0):
-        if not 0.0 <= loss <= 1.0:
-            raise ValueError(f"channel loss probability must be in [0, 1], got {loss}")
+class _ObservedEpisodes:
+    """What both loops share: ``n`` camera episodes and the observer's encoder (``observe``)."""
+
+    def __init__(self, n: int, seed: int, vqvae: VQVAE):
         self.n = n
-        self.loss = loss
-        self._channel_rng = np.random.default_rng([seed, 0xC4A7])  # its own stream: loss 0 changes nothing
         self.env = CameraCartPole(n, seed)
         self.vqvae = vqvae.eval()
-        self.link = FeatureLink(vqvae)
-        self.robot = RobotRuntime(robot, n, greedy=robot_greedy, seed=seed)
-        self.estimator = EstimatorRuntime(estimator, n) if estimator is not None else None
-        self.reconstruct = reconstruct
-        self.recon: torch.Tensor | None = None
+        self.link = FeatureLink(vqvae)  # the observer's encoder
         self._obs: torch.Tensor | None = None
 
     @torch.no_grad()
@@ -83,6 +76,20 @@ class RemoteSystem:
         self._obs = self.env.obs_tensor()
         self._z = self.link.encode(self._obs)
         return self._z
+
+
+class RemoteSystem(_ObservedEpisodes):
+    def __init__(self, n: int, seed: int, vqvae: VQVAE, robot: Robot, estimator: Estimator | None = None,
+                 reconstruct: bool = False, robot_greedy: bool = True, loss: float = 0.0):
+        if not 0.0 <= loss <= 1.0:
+            raise ValueError(f"channel loss probability must be in [0, 1], got {loss}")
+        super().__init__(n, seed, vqvae)
+        self.loss = loss
+        self._channel_rng = np.random.default_rng([seed, 0xC4A7])  # its own stream: loss 0 changes nothing
+        self.robot = RobotRuntime(robot, n, greedy=robot_greedy, seed=seed)
+        self.estimator = EstimatorRuntime(estimator, n) if estimator is not None else None
+        self.reconstruct = reconstruct
+        self.recon: torch.Tensor | None = None
 
     @torch.no_grad()
     def transmit(self, bits: np.ndarray) -> StepResult:
@@ -121,7 +128,7 @@ class RemoteSystem:
                           payload_bytes=sent.astype(np.float64))
 
 
-class ImageRemoteSystem:
+class ImageRemoteSystem(_ObservedEpisodes):
     """``RemoteSystem``'s ``observe`` / ``transmit`` over the JPEG link (see the module doc).
 
     ``psnr_db`` is always measured (the robot-side decoded frame vs the camera frame: no extra
@@ -133,10 +140,7 @@ class ImageRemoteSystem:
             raise ValueError(f"the JPEG link needs a 'jpeg' robot, got a {robot.spec.variant!r} one")
         if len(palette) != MAX_BITS:
             raise ValueError(f"the palette must have {MAX_BITS} settings (levels 1..{MAX_BITS}), got {len(palette)}")
-        self.n = n
-        self.env = CameraCartPole(n, seed)
-        self.vqvae = vqvae.eval()
-        self.link = FeatureLink(vqvae)  # the observer's encoder
+        super().__init__(n, seed, vqvae)
         self.image_link = ImageLink(vqvae, n, self.env.camera.height, self.env.camera.width)
         self.robot = robot.eval()
         self.robot_greedy = robot_greedy
@@ -144,13 +148,6 @@ class ImageRemoteSystem:
         self.state = robot.net.initial_state(n)
         self.first = np.ones(n, bool)
         self.gen = torch.Generator().manual_seed(seed)
-        self._obs: torch.Tensor | None = None
-
-    @torch.no_grad()
-    def observe(self) -> torch.Tensor:
-        self._obs = self.env.obs_tensor()
-        self._z = self.link.encode(self._obs)
-        return self._z
 
     @torch.no_grad()
     def transmit(self, bits: np.ndarray) -> StepResult:
@@ -159,11 +156,8 @@ class ImageRemoteSystem:
         frame = self.env.frame
         x = self.image_link.receive(frame, self.first, [self.palette[v - 1] if v > 0 else None for v in sent])
         logits, _value, self.state = self.robot.net.step(x, self.state)
-        probs = torch.softmax(logits, -1)
-        if self.robot_greedy:
-            action = probs.argmax(-1).numpy()
-        else:
-            action = torch.multinomial(probs, 1, generator=self.gen).squeeze(1).numpy()
+        picked, probs = pick_actions(logits, self.robot_greedy, self.gen)
+        action = picked.numpy()
         unit = 1.0 / 255.0
         psnr_db = psnr(torch.from_numpy(self.image_link.last).float().mul_(unit),
                        torch.from_numpy(frame).float().mul_(unit)).numpy()
@@ -176,3 +170,16 @@ class ImageRemoteSystem:
         self._obs = None
         return StepResult(sent, sent, state, action, probs[:, 1].numpy(), reward, term, trunc, psnr_db, None,
                           payload_bytes=self.image_link.sizes.astype(np.float64))
+
+
+def make_system(n: int, seed: int, vqvae: VQVAE, robot: Robot, estimator: Estimator | None = None,
+                reconstruct: bool = False, loss: float = 0.0) -> RemoteSystem | ImageRemoteSystem:
+    """The loop for ``robot``: over the JPEG link for a ``jpeg`` robot (it has no state
+    estimator and no loss model; PSNR is always measured), else over the VQ-VAE's."""
+    if robot.spec.variant != "jpeg":
+        return RemoteSystem(n, seed, vqvae, robot, estimator, reconstruct=reconstruct, loss=loss)
+    if estimator is not None:
+        raise ValueError("the JPEG link has no Level B estimate (the estimator reads VQ messages)")
+    if loss > 0:
+        raise ValueError("the JPEG link has no channel loss model")
+    return ImageRemoteSystem(n, seed, vqvae, robot)

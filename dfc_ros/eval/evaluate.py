@@ -30,7 +30,7 @@ from dfc_ros.agents.estimator import Estimator
 from dfc_ros.agents.observer import Observer, ObserverRuntime, RobotReplica, StaticObserver, VoIObserver
 from dfc_ros.agents.robot import Robot
 from dfc_ros.codec.vqvae import MAX_BITS, VQVAE
-from dfc_ros.envs.system import ImageRemoteSystem, RemoteSystem, StepResult
+from dfc_ros.envs.system import RemoteSystem, StepResult, make_system
 
 
 @dataclass
@@ -65,14 +65,12 @@ def evaluate(cfg: EvalConfig, probe: StepProbe | None = None) -> dict:
     checkpoint.load(vq, Path(cfg.vqvae))
     robot = Robot.load(Path(cfg.robot))
     n = cfg.episodes
-    if robot.spec.variant == "jpeg":
-        if cfg.loss > 0 or cfg.voi_threshold >= 0:
-            raise ValueError("over the JPEG link there is no channel loss model and no VoI baseline")
-        est = None
-        system: RemoteSystem | ImageRemoteSystem = ImageRemoteSystem(n, cfg.seed, vq, robot)
-    else:
-        est = Estimator.load(Path(cfg.estimator)) if cfg.estimator and checkpoint.exists(cfg.estimator) else None
-        system = RemoteSystem(n, cfg.seed, vq, robot, est, reconstruct=cfg.psnr, loss=cfg.loss)
+    image_link = robot.spec.variant == "jpeg"  # the JPEG link: no estimator, no VoI (its replica reads VQ)
+    if image_link and cfg.voi_threshold >= 0:
+        raise ValueError("over the JPEG link there is no VoI baseline")
+    est = (Estimator.load(Path(cfg.estimator))
+           if cfg.estimator and checkpoint.exists(cfg.estimator) and not image_link else None)
+    system = make_system(n, cfg.seed, vq, robot, est, reconstruct=cfg.psnr, loss=cfg.loss)
     if cfg.voi_threshold >= 0:
         chooser = VoIObserver(robot, system.link, n, cfg.voi_threshold)
     elif cfg.static_bits >= 0:

@@ -36,7 +36,7 @@ from dfc_ros.agents.observer import (Observer, ObserverMemory, ObserverSpec, Rob
                                      what_if_features)
 from dfc_ros.agents.robot import Robot
 from dfc_ros.codec.vqvae import VQVAE
-from dfc_ros.envs.system import ImageRemoteSystem, RemoteSystem, StepResult
+from dfc_ros.envs.system import StepResult, make_system
 from dfc_ros.train import ppo
 
 DEFAULT_GAMMA = {"A": 0.9, "B": 0.9, "C": 0.98}
@@ -76,16 +76,6 @@ def level_reward(level: str, res: StepResult, beta: float) -> np.ndarray:
     return quality - beta * res.payload_bytes
 
 
-def make_system(n: int, seed: int, vq: VQVAE, robot: Robot, level: str, estimator: str) -> RemoteSystem | ImageRemoteSystem:
-    """The link the observer is trained over: the VQ-VAE's, or JPEG's for a ``jpeg`` robot."""
-    if robot.spec.variant == "jpeg":
-        if level == "B":
-            raise ValueError("a JPEG-link observer has no Level B (the estimator reads VQ messages): use A or C")
-        return ImageRemoteSystem(n, seed, vq, robot)
-    est = Estimator.load(Path(estimator)) if level == "B" else None
-    return RemoteSystem(n, seed, vq, robot, est, reconstruct=level == "A")
-
-
 def train(cfg: ObserverConfig) -> dict:
     checkpoint.set_threads(cfg.threads)
     torch.manual_seed(cfg.seed)
@@ -96,7 +86,8 @@ def train(cfg: ObserverConfig) -> dict:
     vq = VQVAE()
     checkpoint.load(vq, Path(cfg.vqvae))
     robot = Robot.load(Path(cfg.robot_path or checkpoint.MODELS_DIR / f"robot_{cfg.robot}"))
-    system = make_system(p.num_envs, cfg.seed + 100, vq, robot, cfg.level, cfg.estimator)
+    est = Estimator.load(Path(cfg.estimator)) if cfg.level == "B" else None
+    system = make_system(p.num_envs, cfg.seed + 100, vq, robot, est, reconstruct=cfg.level == "A")
     observer = Observer(ObserverSpec(cfg.level, cfg.beta, cfg.robot, cfg.hidden, cfg.replica))
     replica = RobotReplica(robot, system.link, p.num_envs) if cfg.replica else None
     if cfg.imitate_steps and replica is None:
