@@ -54,7 +54,7 @@ def sim_state(i: int, episode: int = 0, last: bool = False) -> dict[str, Any]:
             "x_dot": -0.5 + i / 100, "theta": 0.001 * i, "theta_dot": 0.25,
             "action": i % 2 if i else -1,
             "reward": 0.5 if i else 0.0, "terminated": last, "truncated": False,
-            "deadline_missed": False}
+            "deadline_missed": False, "interrupted": False}
 
 
 def action(i: int, episode: int = 0) -> dict[str, Any]:

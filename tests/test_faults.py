@@ -1,7 +1,7 @@
 """Faults in the running system, as real node processes over real DDS (loopback, own domain,
 tiny random models): kill -9 of the recorder (bag readable, `dfc bag recover`), kill -9 and
-restart of the robot mid-episode (the sim waits, interrupts the episode, the new robot takes
-over), kill -9 and restart of the sim (a new run the robot recognises), nodes that cannot match their peers (exit 3, no hang), start order independence."""
+restart of the robot or the observer mid-episode (the sim waits, interrupts the episode, marked
+so on the wire and in the bag; the new node takes over), kill -9 and restart of the sim (a new run the robot recognises), nodes that cannot match their peers (exit 3, no hang), start order independence."""
 
 from __future__ import annotations
 
@@ -126,59 +126,72 @@ def test_recorder_kill9_leaves_a_recoverable_bag(tmp_path: Path, ros_domain: int
 
 # -- kill -9 and restart of the robot --------------------------------------------------------
 
-def test_robot_kill9_and_restart_resumes(tmp_path: Path, ros_domain: int,
-                                         models: dict[str, Path]) -> None:
-    """No recorder; the test's peer listens to the states and actions instead (it counts as
-    the third action subscriber and the second state subscriber)."""
+@pytest.mark.parametrize("victim", ["robot", "observer"])
+def test_kill9_and_restart_resumes(tmp_path: Path, ros_domain: int, models: dict[str, Path],
+                                   victim: str) -> None:
+    """Kill -9 the robot or the observer mid-episode, restart it. The test's peer listens to
+    the states and actions (one more action subscriber, one more state subscriber); the
+    recorder records, and its bag must mark the interrupted episodes too."""
     from dfc_msgs.msg import Action, SimState
+    from dfc_ros.bag.info import bag_info
     from dfc_ros.nodes.launch import summarize
 
     # Tiny random models drop the pole in ~10 steps: enough episodes that the run outlasts
     # the kill and the restart (6 took 0.25 s on a fast machine, over before the kill).
     episodes = 40
     timeout_s = 1.5
-    args = _node_args(models, record=False)
-    args["robot"]["action_subscribers"] = 3  # sim, observer, peer
-    args["sim"]["state_subscribers"] = 2  # observer, peer
+    bag = tmp_path / "run.mcap"
+    args = _node_args(models, record=True)
+    args["robot"]["action_subscribers"] = 4  # sim, observer, recorder, peer
+    args["sim"]["state_subscribers"] = 3  # observer, recorder, peer
+    ready = {"robot": "action subscribers matched", "observer": "features subscribers matched"}
     peer = Peer(ros_domain)
     # (sim's publish stamp ns, episode, step, final): stamps, not receipt times, since the
     # peer may process its queue late.
     states: list[tuple[int, int, int, bool]] = []
+    markers: list[tuple[int, int]] = []  # the sim's interruption markers: (episode, step)
     actions: list[tuple[int, int]] = []
-    peer.node.create_subscription(
-        SimState, TOPIC_SIM_STATE,
-        lambda m: states.append((m.header.stamp.sec * 10**9 + m.header.stamp.nanosec, m.episode,
-                                 m.step, m.terminated or m.truncated)),
-        qos_profile())
+
+    def on_state(m: SimState) -> None:
+        if m.interrupted:
+            markers.append((m.episode, m.step))
+        else:
+            states.append((m.header.stamp.sec * 10**9 + m.header.stamp.nanosec, m.episode, m.step,
+                           m.terminated or m.truncated))
+
+    peer.node.create_subscription(SimState, TOPIC_SIM_STATE, on_state, qos_profile())
     peer.node.create_subscription(Action, TOPIC_ACTION, lambda m: actions.append((m.episode, m.step)),
                                   qos_profile())
     procs: list[NodeProc] = []
     try:
-        robot1 = NodeProc("robot", ros_domain, tmp_path, tag="robot1", **args["robot"])
-        observer = NodeProc("observer", ros_domain, tmp_path, **args["observer"])
+        recorder = NodeProc("recorder", ros_domain, tmp_path, bag_path=bag)
+        node = {n: NodeProc(n, ros_domain, tmp_path, tag=f"{n}1" if n == victim else None, **args[n])
+                for n in ("robot", "observer")}
         sim = NodeProc("sim", ros_domain, tmp_path, episodes=episodes, action_timeout_s=timeout_s,
                        **args["sim"])
-        procs += [robot1, observer, sim]
-        # Kill the robot in the middle of the second episode.
+        procs += [recorder, *node.values(), sim]
+        survivor = node["observer" if victim == "robot" else "robot"]
+        # Kill in the middle of the second episode.
         wait_until(lambda: any(e == 1 and s >= 2 for _t, e, s, _f in states), UP_S,
                    "episode 1 under way", procs, peer.spin)
         t_kill = time.time_ns()
-        robot1.kill9()
-        # Start the new robot only once the sim has given up on the dead one, so the
-        # interruption does not depend on how fast a restarted robot can match.
+        node[victim].kill9()
+        # Start the new one only once the sim has given up on the dead one, so the
+        # interruption does not depend on how fast a restarted node can match.
         wait_until(lambda: "episode interrupted" in sim.text(), UP_S, "the sim's interruption",
-                   [observer, sim], peer.spin)
-        robot2 = NodeProc("robot", ros_domain, tmp_path, tag="robot2", **args["robot"])
-        procs.append(robot2)
-        wait_until(lambda: "action subscribers matched" in robot2.text(), UP_S, "the new robot",
-                   [robot2, observer, sim], peer.spin)
+                   [survivor, sim, recorder], peer.spin)
+        restarted = NodeProc(victim, ros_domain, tmp_path, tag=f"{victim}2", **args[victim])
+        procs.append(restarted)
+        wait_until(lambda: ready[victim] in restarted.text(), UP_S, f"the new {victim}",
+                   [restarted, survivor, sim, recorder], peer.spin)
         t_up = time.time_ns()
         # Spin the peer meanwhile: its queue of states and actions must not overflow.
-        wait_until(lambda: not sim.alive(), 120, "the sim's end", [robot2, observer], peer.spin)
+        wait_until(lambda: not sim.alive(), 120, "the sim's end", [restarted, survivor, recorder], peer.spin)
         assert sim.wait(5) == 0, sim.text()[-3000:]
         peer.spin_for(0.5)
-        codes = stop_together([observer, robot2])
-        assert codes == {"observer": 0, "robot2": 0}, codes
+        codes = stop_together([survivor, restarted])
+        assert codes == {survivor.name: 0, restarted.name: 0}, codes
+        assert stop_together([recorder]) == {"recorder": 0}
     finally:
         stop_all(procs)
         peer.close()
@@ -187,8 +200,22 @@ def test_robot_kill9_and_restart_resumes(tmp_path: Path, ros_domain: int,
     assert s["episodes"] == episodes and len(s["lengths"]) == episodes
     assert s["interrupted_episodes"] >= 1
     interrupted = {i["episode"] for i in s["interrupted"]}
+    # Each interruption is on the wire as a marker repeating the episode's last state ...
+    assert markers == [(i["episode"], i["step"]) for i in s["interrupted"]]
+    # ... and so in the bag: rosbags reads the markers, `bag_info` lists those episodes as
+    # interrupted and averages the completed ones, like the sim.
+    with AnyReader([bag]) as reader:
+        conns = [c for c in reader.connections if c.topic == TOPIC_SIM_STATE]
+        in_bag = [(m.episode, m.step) for m in (reader.deserialize(raw, c.msgtype)
+                                                for c, _t, raw in reader.messages(connections=conns))
+                  if m.interrupted]
+    assert in_bag == markers
+    info = bag_info(bag)
+    assert info["interrupted_episodes"] == s["interrupted_episodes"]
+    assert sorted(e["episode"] for e in info["episodes"] if e["interrupted"]) == sorted(interrupted)
+    assert info["mean_episode_length"] == pytest.approx(sum(s["lengths"]) / episodes)
     stamp = {(e, st): t for t, e, st, _f in states}
-    # While no robot answers, lockstep waits: after the kill and before the new robot is up,
+    # While no robot answers, lockstep waits: after the kill and before the new node is up,
     # the sim publishes at most the state answering an action sent just before the kill (plus
     # the next episode's step 0 if that one ended it), then only the step 0 of each episode it
     # starts after interrupting one, each a full timeout after the state left unanswered.
@@ -215,15 +242,19 @@ def test_robot_kill9_and_restart_resumes(tmp_path: Path, ros_domain: int,
         assert sorted(st for ae, st in actions if ae == e) == list(range(length)), e
     for e in interrupted:
         assert not any(f for _st, f in by_ep[e])
-    # Later episodes are normal: served by the restarted robot alone, nothing rejected.
-    r2 = robot2.stats()
+    # Later episodes are normal: the restarted node serves every step of them, nothing is
+    # rejected.
     later = [e for e in completed if e > max(interrupted)]
     assert later, (completed, interrupted)
-    assert r2["rejected_messages"] == 0
-    assert r2["actions"] == sum(len(by_ep[e]) - 1 for e in later)
-    assert "Traceback" not in sim.text() + observer.text() + robot2.text()
+    st2, st_survivor = restarted.stats(), survivor.stats()
+    robot_stats = st2 if victim == "robot" else st_survivor
+    assert robot_stats["rejected_messages"] == 0
+    served = st2["actions"] if victim == "robot" else st2["decisions"]
+    assert served == sum(len(by_ep[e]) - 1 for e in later)
+    assert "Traceback" not in sim.text() + survivor.text() + restarted.text()
     assert "interrupted" in sim.text()
-    summary = summarize({"sim": s, "observer": observer.stats(), "robot": r2}, None, 0.0, {}, {})
+    both = {"robot": st2, "observer": st_survivor} if victim == "robot" else {"robot": st_survivor, "observer": st2}
+    summary = summarize({"sim": s, **both}, None, 0.0, {}, {})
     assert summary["interrupted_episodes"] == s["interrupted_episodes"]
     assert summary["episodes"] == episodes
 

@@ -2,7 +2,9 @@
 
 Per topic: message count, serialized bytes, payload bits (Features: 8 x codebook_bits each),
 mean rate. Per episode: length in steps (from SimState; from Features if the bag has no
-states), Features messages, transmissions, payload bits, average bits per feature.
+states), Features messages, transmissions, payload bits, average bits per feature, and how it
+ended: terminated, truncated, or interrupted (the sim's marker state: no action came in time).
+The mean length is over the completed episodes, as in the run summary.
 """
 
 from __future__ import annotations
@@ -31,6 +33,7 @@ def _new_episode(episode: int) -> dict[str, Any]:
         "return": 0.0,
         "terminated": False,
         "truncated": False,
+        "interrupted": False,
     }
 
 
@@ -105,6 +108,9 @@ def bag_info(path: str | os.PathLike[str]) -> dict[str, Any]:
             ep["sum_codebook_bits"] += bits
             ep["max_feature_step"] = max(ep["max_feature_step"], int(msg.step))
         else:
+            if getattr(msg, "interrupted", False):  # the sim's marker (bags before it lack the field)
+                ep["interrupted"] = True
+                continue
             ep["states"] += 1
             ep["max_state_step"] = max(ep["max_state_step"], int(msg.step))
             ep["return"] += float(msg.reward)
@@ -135,10 +141,12 @@ def bag_info(path: str | os.PathLike[str]) -> dict[str, Any]:
                 "return": ep["return"],
                 "terminated": ep["terminated"],
                 "truncated": ep["truncated"],
+                "interrupted": ep["interrupted"],
             }
         )
 
-    lengths = [e["length"] for e in episode_rows]
+    # Like the sim's own summary: interrupted episodes are listed but not averaged.
+    lengths = [e["length"] for e in episode_rows if not e["interrupted"]]
     n_feat_total = sum(e["features_messages"] for e in episode_rows)
     return {
         "path": str(p),
@@ -152,6 +160,7 @@ def bag_info(path: str | os.PathLike[str]) -> dict[str, Any]:
         "messages": sum(t["messages"] for t in topics.values()),
         "topics": dict(sorted(topics.items())),
         "episodes": episode_rows,
+        "interrupted_episodes": sum(e["interrupted"] for e in episode_rows),
         "mean_episode_length": sum(lengths) / len(lengths) if lengths else 0.0,
         "avg_bits_per_feature": (
             sum(e["avg_bits_per_feature"] * e["features_messages"] for e in episode_rows)
@@ -182,13 +191,16 @@ def print_bag_info(info: dict[str, Any], console: Any | None = None,
     console.print(topics)
     if not info["episodes"]:
         return
-    eps = Table(title=f"Episodes (mean length {info['mean_episode_length']:.1f}, "
+    cut = info.get("interrupted_episodes", 0)
+    eps = Table(title=f"Episodes (mean length {info['mean_episode_length']:.1f}"
+                      f"{f' over the completed, {cut} interrupted' if cut else ''}, "
                       f"{info['avg_bits_per_feature']:.3f} bits/feature)")
     for col in ("episode", "length", "features", "transmissions", "payload bits",
                 "bits/feature", "return", "end"):
         eps.add_column(col, justify="right")
     for e in info["episodes"][:max_episodes]:
-        end = "terminated" if e["terminated"] else "truncated" if e["truncated"] else "-"
+        end = ("terminated" if e["terminated"] else "truncated" if e["truncated"]
+               else "interrupted" if e["interrupted"] else "-")
         eps.add_row(str(e["episode"]), str(e["length"]), str(e["features_messages"]),
                     str(e["transmissions"]), f"{e['payload_bits']:,}",
                     f"{e['avg_bits_per_feature']:.3f}", f"{e['return']:.2f}", end)

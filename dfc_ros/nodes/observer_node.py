@@ -19,7 +19,8 @@ benchmark uses too):
 5. publish Features(e, t, v, payload) stamped with the state's stamp. In ``lockstep`` mode a
    skipped step (v = 0) is an explicit message with an empty payload; in ``realtime`` mode it
    is silence (nothing is published).
-Final states (terminated / truncated) get no features: the episode is over.
+Final states (terminated / truncated) and the sim's interruption markers get no features: the
+episode is over.
 
 Start-up gate (no fixed sleeps): the sim_state subscription is created only once the
 features publisher has ``features_subscribers`` matched subscriptions (2: robot + recorder).
@@ -391,7 +392,7 @@ def _make_node_class() -> type:
             t0 = time.perf_counter()
             self.received.add(TOPIC_SIM_STATE, wire_size(data))
             s = self._deserialize(data, self._state_type)
-            if s.terminated or s.truncated:
+            if s.terminated or s.truncated or s.interrupted:
                 self.final_states += 1
                 return
             t1 = time.perf_counter()

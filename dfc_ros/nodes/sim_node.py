@@ -29,8 +29,10 @@ count was short.
 
 Robot restarts (lockstep): with ``action_timeout_s`` > 0, an action that has not arrived that
 long after its state was published (the robot died) ends the episode in progress as
-**interrupted**: it gets no final state, is not counted among the completed episodes (nor
-in their lengths) and is listed under ``interrupted`` in the stats JSON; the next episode
+**interrupted**: instead of a final state it gets a marker, a repeat of its last state with
+``interrupted = true`` (action -1, reward 0; the observer answers none), so the bag says so
+too; it is not counted among the completed episodes (nor in their lengths) and is listed
+under ``interrupted`` in the stats JSON and the run summary; the next episode
 (next episode id, reset with ``seed + id``) starts at once, so a restarted robot picks up at
 its step 0. 0 = wait forever (the default).
 
@@ -185,6 +187,7 @@ def _make_node_class() -> type:
                 f"no action for episode {self.episode} step {self.step_idx} within "
                 f"{self.action_timeout_s:g} s: episode interrupted; starting episode {self.episode + 1}"
             )
+            self._publish_state(-1, 0.0, False, False, False, interrupted=True)
             self.episode += 1
             self._reset_episode()
             self._publish_state(-1, 0.0, False, False, False)
@@ -197,7 +200,7 @@ def _make_node_class() -> type:
 
         # -- stepping -------------------------------------------------------------------
         def _publish_state(self, action: int, reward: float, terminated: bool, truncated: bool,
-                           missed: bool) -> None:
+                           missed: bool, interrupted: bool = False) -> None:
             m = self._msg
             now = time.time_ns()
             m.header.stamp.sec, m.header.stamp.nanosec = divmod(now, 1_000_000_000)
@@ -210,6 +213,7 @@ def _make_node_class() -> type:
             m.terminated = terminated
             m.truncated = truncated
             m.deadline_missed = missed
+            m.interrupted = interrupted
             data = self._serialize(m)
             self.state_pub.publish(data)
             self.publish_t = time.perf_counter()

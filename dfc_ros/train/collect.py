@@ -92,7 +92,7 @@ def write_bag(data: Transitions, path: Path, tau_ns: int = 20_000_000) -> int:
                 "action": -1 if step == 0 else prev_action,
                 "reward": 0.0 if step == 0 else float(cartpole.control_reward(s[None])[0]),
                 "terminated": bool(cartpole.terminated(s[None])[0]),
-                "truncated": False, "deadline_missed": False,
+                "truncated": False, "deadline_missed": False, "interrupted": False,
             }
             bag.write_msg(TOPIC_SIM_STATE, msg, t_ns)
             prev_action = int(data.action[i])
@@ -106,6 +106,8 @@ def read_bag(path: Path) -> Transitions:
 
     eps, steps, states, actions = [], [], [], []
     for _, _, m in read_messages(path, [TOPIC_SIM_STATE]):
+        if getattr(m, "interrupted", False):  # a repeat of the episode's last state (older bags lack the field)
+            continue
         eps.append(m.episode)
         steps.append(m.step)
         states.append((m.x, m.x_dot, m.theta, m.theta_dot))

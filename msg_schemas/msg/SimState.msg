@@ -13,3 +13,4 @@ float32 reward             # control reward of this state (paper's reward + surv
 bool terminated            # the cart left the track or the pole fell past 12 degrees: episode over
 bool truncated             # the 500-step cap was reached: episode over
 bool deadline_missed       # real-time mode: the action for this step arrived late and the fallback (repeat the last action) was applied
+bool interrupted           # lockstep: no action came within the sim's action timeout (robot or observer died): the episode ends here, cut short; this marker repeats the last published state (action -1, reward 0) and gets no features
