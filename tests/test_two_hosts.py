@@ -6,6 +6,7 @@ captured wire bytes per topic must match the system's own accounting."""
 
 from __future__ import annotations
 
+import struct
 from pathlib import Path
 
 import pytest
@@ -19,18 +20,36 @@ from dfc_ros.nodes.qos import TOPIC_ACTION, TOPIC_FEATURES, TOPIC_FEATURES_RX, T
 WHY_NOT = two_hosts.missing_tools()
 
 
+PREFIX = bytes(range(12))
+WRITER = bytes.fromhex("00000703")
+
+
+def _rtps_data(payload: bytes, sn: int = 7) -> tuple[bytes, bytes]:
+    """(RTPS message with one DATA submessage of ``payload``, the submessage body)."""
+    body = struct.pack("<HH", 0, 16) + b"\x00" * 4 + WRITER + struct.pack("<iI", 0, sn) + payload
+    return b"RTPS\x02\x03\x01\x0f" + PREFIX + bytes([capture.DATA, 0x05]) + struct.pack("<H", len(body)) + body, body
+
+
+def _ip_frames(rtps: bytes, ident: int = 1, mtu_payload: int | None = None) -> list[bytes]:
+    """Ethernet/IPv4/UDP frames carrying ``rtps``: one, or IP fragments of ``mtu_payload`` bytes."""
+    udp = struct.pack("!HHHH", 7411, 7413, 8 + len(rtps), 0) + rtps
+    step = mtu_payload or len(udp)
+    frames = []
+    for off in range(0, len(udp), step):
+        piece = udp[off : off + step]
+        more = off + step < len(udp)
+        ip = (bytes([0x45, 0]) + struct.pack("!HHH", 20 + len(piece), ident, (0x2000 if more else 0) | off // 8)
+              + b"\x40" + bytes([17]) + b"\x00" * 10)
+        frames.append(b"\x00" * 12 + b"\x08\x00" + ip + piece)
+    return frames
+
+
 def test_rtps_parsing_of_a_synthetic_frame():
     """A hand-built Ethernet/IPv4/UDP/RTPS frame with one DATA submessage parses to its parts."""
-    import struct
-
-    prefix = bytes(range(12))
-    writer = bytes.fromhex("00000703")
+    prefix, writer = PREFIX, WRITER
     payload = b"\x00\x01\x00\x00" + b"abcd"
-    body = struct.pack("<HH", 0, 16) + b"\x00" * 4 + writer + struct.pack("<iI", 0, 7) + payload
-    rtps = b"RTPS\x02\x03\x01\x0f" + prefix + bytes([capture.DATA, 0x05]) + struct.pack("<H", len(body)) + body
-    udp = struct.pack("!HHHH", 7411, 7413, 8 + len(rtps), 0) + rtps
-    ip = bytes([0x45, 0]) + struct.pack("!H", 20 + len(udp)) + b"\x00" * 5 + bytes([17]) + b"\x00" * 10
-    frame = b"\x00" * 12 + b"\x08\x00" + ip + udp
+    rtps, body = _rtps_data(payload)
+    (frame,) = _ip_frames(rtps)
     assert capture.udp_payload(frame) == rtps
     (got_prefix, sid, flags, got_body), = list(capture.submessages(rtps))
     assert got_prefix == prefix and sid == capture.DATA and got_body == body
@@ -39,6 +58,23 @@ def test_rtps_parsing_of_a_synthetic_frame():
     acct.feed(frame, outgoing=True)
     (name, counts), = acct.report()["by_topic"].items()
     assert name == f"writer {(prefix + writer).hex()}" and counts["out"]["unique_payload_bytes"] == 8
+
+
+def test_ip_fragments_are_reassembled():
+    """A datagram over the MTU comes as IP fragments (this is how SEDP bursts cross a veth):
+    in any order they make one sample charged all their frames; a lone fragment makes none."""
+    rtps, _ = _rtps_data(b"\x00\x01\x00\x00" + bytes(3000))
+    frames = _ip_frames(rtps, ident=9, mtu_payload=1480)
+    assert len(frames) == 3 and capture.udp_payload(frames[0]) is None
+    acct = capture.WireAccounting()
+    for f in (frames[2], frames[0], frames[1]):
+        acct.feed(f, outgoing=False)
+    lone = _ip_frames(_rtps_data(bytes(3000), sn=8)[0], ident=10, mtu_payload=1480)[0]
+    acct.feed(lone, outgoing=False)
+    (counts,) = acct.report()["by_topic"].values()
+    assert counts["in"]["unique_samples"] == 1 and counts["in"]["unique_payload_bytes"] == 3004
+    assert counts["in"]["packets"] == 3 and counts["in"]["frame_bytes"] == sum(map(len, frames))
+    assert acct.report()["incomplete_datagrams"] == 1
 
 
 def _bag_counts(bag: Path) -> dict[str, int]:

@@ -11,6 +11,10 @@ each frame down to its RTPS submessages and attributes it:
 - SPDP/SEDP (the built-in discovery writers) -> ``discovery``;
 - anything else (HEARTBEAT, ACKNACK, GAP without data) -> ``reliability``.
 
+IPv4 fragments (datagrams over the MTU: SEDP bursts, large samples) are reassembled first and
+the datagram is charged all its frames; a datagram that never completes is counted under
+``incomplete_datagrams``.
+
 Per bucket and direction (``out`` = sent by this host, ``in`` = received): packets, frame
 bytes (what the interface counts, Ethernet header included), DATA submessages and their
 serialized-payload bytes, and the same for unique samples (writer GUID + sequence number), so
@@ -38,6 +42,7 @@ PACKET_OUTGOING = 4
 DATA, DATA_FRAG, INFO_SRC = 0x15, 0x16, 0x0C
 PID_SENTINEL, PID_TOPIC_NAME, PID_ENDPOINT_GUID = 0x0001, 0x0005, 0x005A
 SEDP_PUBLICATIONS_WRITER = bytes.fromhex("000003c2")
+MAX_PENDING_DATAGRAMS = 256
 BUILTIN_KIND = 0xC0  # entity kinds 0xc0..0xc7 are the built-in (discovery) endpoints
 
 
@@ -55,16 +60,44 @@ class Bucket:
                 "unique_payload_bytes": sum(self.samples.values())}
 
 
-def udp_payload(frame: bytes) -> bytes | None:
-    """The UDP payload of an Ethernet/IPv4 frame, else None."""
-    if len(frame) < 42 or frame[12:14] != b"\x08\x00":
+def ipv4_packet(frame: bytes) -> tuple[tuple[bytes, bytes, int, int], int, bool, int, bytes] | None:
+    """An Ethernet/IPv4 frame -> (fragment key (src, dst, id, protocol), fragment offset in
+    bytes, more-fragments flag, protocol, the IP payload it carries), else None."""
+    if len(frame) < 34 or frame[12:14] != b"\x08\x00":
         return None
     ihl = (frame[14] & 0x0F) * 4
-    if frame[23] != 17:  # not UDP
+    total, ident, frag = struct.unpack_from("!HHH", frame, 16)
+    proto = frame[23]
+    key = (frame[26:30], frame[30:34], ident, proto)
+    return key, (frag & 0x1FFF) * 8, bool(frag & 0x2000), proto, frame[14 + ihl : 14 + total]
+
+
+def _udp_data(ip_payload: bytes) -> bytes | None:
+    if len(ip_payload) < 8:
         return None
-    start = 14 + ihl + 8
-    udp_len = struct.unpack_from("!H", frame, 14 + ihl + 4)[0]
-    return frame[start : 14 + ihl + udp_len]
+    (udp_len,) = struct.unpack_from("!H", ip_payload, 4)
+    return ip_payload[8:udp_len]
+
+
+def udp_payload(frame: bytes) -> bytes | None:
+    """The UDP payload of an unfragmented Ethernet/IPv4 frame, else None."""
+    ip = ipv4_packet(frame)
+    if ip is None or ip[3] != 17 or ip[1] or ip[2]:
+        return None
+    return _udp_data(ip[4])
+
+
+def _reassemble(parts: list[tuple[int, bool, bytes]]) -> bytes | None:
+    """The whole IP payload once the fragments cover it without a hole, else None."""
+    parts = sorted(parts)
+    if parts[-1][1]:  # the last fragment (more-fragments clear) has not come yet
+        return None
+    out = bytearray()
+    for offset, _more, data in parts:
+        if offset > len(out):
+            return None
+        out[offset:] = data
+    return bytes(out)
 
 
 def submessages(rtps: bytes):
@@ -137,10 +170,35 @@ class WireAccounting:
         self.buckets: dict[tuple[str, str], Bucket] = defaultdict(Bucket)
         self.frames = 0
         self.sedp_without_guid = 0
+        # IPv4 fragments waiting for the rest of their datagram: (key, outgoing) -> (parts, [frames, bytes])
+        self.fragments: dict[tuple[Any, bool], tuple[list[tuple[int, bool, bytes]], list[int]]] = {}
+        self.incomplete_datagrams = 0
 
     def feed(self, frame: bytes, outgoing: bool) -> None:
         self.frames += 1
-        rtps = udp_payload(frame)
+        ip = ipv4_packet(frame)
+        if ip is None:
+            return
+        key, offset, more, proto, data = ip
+        n_frames, frame_bytes = 1, len(frame)
+        # RTPS messages larger than the MTU (SEDP bursts, big samples) arrive as IP fragments:
+        # put the datagram together as the kernel does, and charge it all of its frames.
+        if offset or more:
+            held = self.fragments.setdefault((key, outgoing), ([], [0, 0]))
+            held[0].append((offset, more, data))
+            held[1][0] += 1
+            held[1][1] += len(frame)
+            whole = _reassemble(held[0])
+            if whole is None:
+                if len(self.fragments) > MAX_PENDING_DATAGRAMS:  # lost fragments: forget the oldest
+                    self.incomplete_datagrams += 1
+                    del self.fragments[next(iter(self.fragments))]
+                return
+            del self.fragments[(key, outgoing)]
+            data, (n_frames, frame_bytes) = whole, held[1]
+        if proto != 17:
+            return
+        rtps = _udp_data(data)
         if rtps is None:
             return
         direction = "out" if outgoing else "in"
@@ -156,7 +214,7 @@ class WireAccounting:
             writer_id, sn, payload = fields
             guid = prefix + writer_id
             if writer_id[3] & 0xF0 == BUILTIN_KIND:
-                if writer_id == SEDP_PUBLICATIONS_WRITER:
+                if writer_id == SEDP_PUBLICATIONS_WRITER and payload:  # (no payload: a dispose)
                     self._learn(payload)
                 owners.append(("discovery", guid, sn, len(payload)))
             else:
@@ -166,8 +224,8 @@ class WireAccounting:
         name = next((o[0] for o in owners if o[0] != "discovery"), None) or (
             "discovery" if owners else "reliability")
         b = self.buckets[(name, direction)]
-        b.packets += 1
-        b.frame_bytes += len(frame)
+        b.packets += n_frames
+        b.frame_bytes += frame_bytes
         for owner, guid, sn, nbytes in owners:
             ob = self.buckets[(owner, direction)]
             ob.data_submessages += 1
@@ -194,7 +252,8 @@ class WireAccounting:
             for k, v in b.as_dict().items():
                 entry[k] += v
         return {"frames": self.frames, "by_topic": out, "writers": {g.hex(): t for g, t in sorted(self.topics.items())},
-                "sedp_without_guid": self.sedp_without_guid}
+                "sedp_without_guid": self.sedp_without_guid,
+                "incomplete_datagrams": self.incomplete_datagrams + len(self.fragments)}
 
 
 def interface_counters(iface: str) -> dict[str, int]:

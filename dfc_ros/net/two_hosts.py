@@ -212,7 +212,7 @@ def summary_table(result: dict[str, Any]) -> str:
     counted = {**{t: v for t, v in obs.get("sent", {}).items()}, **{t: v for t, v in sim.get("sent", {}).items()},
                **result["nodes"]["robot"].get("sent", {})}
     lines = ["| topic on the link | direction (observer host) | messages counted by the system | CDR bytes counted | "
-             "unique samples on the wire | retransmitted | payload bytes on the wire | frame bytes on the wire |",
+             "unique samples on the wire | extra copies (more readers, repairs) | payload bytes on the wire | frame bytes on the wire |",
              "|---|---|---|---|---|---|---|---|"]
     for topic, dirs in sorted(result["wire"]["by_topic"].items()):
         for direction, w in sorted(dirs.items()):
@@ -233,14 +233,17 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--delay-ms", type=float, default=3.0, help="relay delay observer -> robot")
     ap.add_argument("--jitter-ms", type=float, default=2.0)
     ap.add_argument("--domain-id", type=int, default=42)
+    ap.add_argument("--timeout-s", type=float, default=240.0, help="give up when the sim has not finished by then")
     ap.add_argument("--json", type=Path, default=None, help="write the whole result here")
     a = ap.parse_args(argv)
     if not 0 <= a.drop_percent < 100:
         ap.error("--drop-percent must be in [0, 100)")
+    if a.episodes < 1 or a.timeout_s <= 0:
+        ap.error("--episodes must be >= 1 and --timeout-s > 0")
     try:
         with two_hosts() as hosts, tempfile.TemporaryDirectory(prefix="dfc_two_hosts_") as tmp:
             result = run(hosts, Path(tmp), a.episodes, static_bits=a.static_bits, drop_percent=a.drop_percent,
-                         delay_ms=a.delay_ms, jitter_ms=a.jitter_ms, domain_id=a.domain_id)
+                         delay_ms=a.delay_ms, jitter_ms=a.jitter_ms, domain_id=a.domain_id, timeout_s=a.timeout_s)
     except HostsUnavailable as e:
         print(f"dfc-two-hosts: error: {e}", file=sys.stderr)
         return 2
