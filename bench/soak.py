@@ -1,7 +1,9 @@
-"""Soak run: many lockstep episodes (or minutes of real time) of the full system, sampling every
+"""Soak run: many episodes of the full system (lockstep, or real time at 50 Hz), sampling every
 node's resident memory once a second, then checking the bag's counts against the sent counts.
 
-    python bench/soak.py --episodes 200 [--mode realtime --minutes 30] [--json results/soak.json]
+    python bench/soak.py --episodes 200 [--mode realtime] [--json results/soak.json]
+
+(Real time runs 10 s per 500-step episode: 180 episodes are 30 minutes.)
 
 Prints per node: RSS half-way through the run (model loading and discovery are over), at the
 end, the peak, and the growth rate over the second half (a least-squares slope, MB per 1000 steps); plus deadline
@@ -35,6 +37,8 @@ def main() -> int:
     ap.add_argument("--observer-path", default=None)
     ap.add_argument("--json", type=Path, default=None)
     a = ap.parse_args()
+    if a.episodes < 1:
+        ap.error("--episodes must be >= 1")
     sampler = RssSampler(a.domain_id)
     sampler.start()
     with tempfile.TemporaryDirectory(prefix="dfc_soak_") as tmp:

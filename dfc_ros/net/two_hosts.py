@@ -31,6 +31,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+LOSSY_LINK_PROFILE = Path(__file__).with_name("fastdds_lossy_link.xml")
 NAMESPACE_ENV = {"ROS_AUTOMATIC_DISCOVERY_RANGE": "SUBNET", "FASTDDS_BUILTIN_TRANSPORTS": "UDPv4"}
 
 
@@ -125,13 +126,17 @@ def _spawn(cmd: list[str], log: Path, env: dict[str, str]) -> subprocess.Popen[b
 
 def run(hosts: Hosts, workdir: Path, episodes: int = 2, seed: int = 0, static_bits: int = 3,
         drop_percent: float = 5.0, delay_ms: float = 3.0, jitter_ms: float = 2.0, domain_id: int = 42,
-        models: dict[str, Path] | None = None, timeout_s: float = 240.0, settle_s: float = 8.0) -> dict[str, Any]:
+        models: dict[str, Path] | None = None, timeout_s: float = 240.0, settle_s: float = 8.0,
+        dds_profile: Path | None = None) -> dict[str, Any]:
     """Run ``episodes`` lockstep episodes across the link; returns every node's stats, the
     recorder's counts, the capture's per-topic wire bytes and the drop counters.
 
     ``settle_s``: after the sim is done, the nodes keep running this long before they are
     stopped. On a lossy link a sample lost to one reader (the far recorder) is only repaired
-    after the writer's next heartbeats (~3 s each); stopping at once loses it from the bag."""
+    after the writer's next heartbeats (~3 s each); stopping at once loses it from the bag.
+
+    ``dds_profile``: a Fast DDS XML profile for every process on both hosts (e.g.
+    :data:`LOSSY_LINK_PROFILE`, short heartbeats so losses are repaired in milliseconds)."""
     from dfc_ros import models_registry
     from dfc_ros.nodes.common import child_env
     from dfc_ros.nodes.launch import node_command
@@ -142,6 +147,8 @@ def run(hosts: Hosts, workdir: Path, episodes: int = 2, seed: int = 0, static_bi
     robot = models.get("robot") or models_registry.robot_path("robust")
     workdir.mkdir(parents=True, exist_ok=True)
     env = {**child_env(domain_id), **NAMESPACE_ENV}
+    if dds_profile is not None:
+        env["FASTRTPS_DEFAULT_PROFILES_FILE"] = str(Path(dds_profile).resolve())
     stats = {n: workdir / f"{n}.json" for n in ("recorder", "robot", "channel", "observer", "sim")}
     for p in stats.values():
         p.unlink(missing_ok=True)
@@ -198,7 +205,7 @@ def run(hosts: Hosts, workdir: Path, episodes: int = 2, seed: int = 0, static_bi
         capture.wait(10)
     dropped = hosts.dropped()
     out: dict[str, Any] = {"episodes": episodes, "wall_s": wall, "drop_percent": drop_percent, "delay_ms": delay_ms,
-                           "jitter_ms": jitter_ms, "dropped_packets": dropped,
+                           "jitter_ms": jitter_ms, "dds_profile": str(dds_profile) if dds_profile else None, "dropped_packets": dropped,
                            "exit_codes": {n: p.returncode for n, p in procs.items()},
                            "nodes": {n: json.loads(p.read_text()) for n, p in stats.items() if p.exists()},
                            "wire": json.loads((workdir / "wire.json").read_text())}
@@ -224,33 +231,101 @@ def summary_table(result: dict[str, Any]) -> str:
     return "\n".join(lines)
 
 
+def sweep_row(result: dict[str, Any]) -> dict[str, Any]:
+    """One line of the sweep: speed, the features' wire cost, repair traffic, counts intact."""
+    nodes, by_topic = result["nodes"], result["wire"]["by_topic"]
+    steps = nodes["sim"]["steps"]
+    sent = nodes["observer"]["sent"]["/dfc/features"]
+    received = nodes["robot"]["received"].get("/dfc/features_rx", {}).get("messages")
+    recorded = nodes["recorder"]["topics"].get("/dfc/features", {}).get("messages")
+    reliability = sum(d["frame_bytes"] for d in by_topic.get("reliability", {}).values())
+    features_wire = by_topic.get("rt/dfc/features", {}).get("out", {})
+    sim = nodes["sim"]
+    return {"drop_percent": result["drop_percent"], "profile": "fast-repair" if result["dds_profile"] else "default",
+            "steps": steps, "run_s": sim["wall_s"], "steps_per_s": sim["steps_per_second"],
+            "step_latency_ms": sim["latency_ms"],
+            "dropped_packets": sum(result["dropped_packets"].values()),
+            "features_cdr_bytes_per_step": sent["bytes"] / steps,
+            "features_wire_bytes_per_step": features_wire.get("frame_bytes", 0) / steps,
+            "reliability_bytes_per_step": reliability / steps,
+            "features_sent": sent["messages"], "features_relayed": nodes["channel"]["passed"],
+            "features_received": received, "features_recorded": recorded}
+
+
+def sweep_table(rows: list[dict[str, Any]]) -> str:
+    lines = ["| drop each way | Fast DDS profile | steps | steps/s | step latency p50 / p99 / max ms | packets dropped | "
+             "features: CDR B/step | features: wire B/step | heartbeats + acks: wire B/step | "
+             "features sent / relayed / received / recorded |",
+             "|---|---|---|---|---|---|---|---|---|---|"]
+    for r in rows:
+        lat = r["step_latency_ms"]
+        lines.append(f"| {r['drop_percent']:g} % | {r['profile']} | {r['steps']} | {r['steps_per_s']:.0f} | "
+                     f"{lat['p50']:.1f} / {lat['p99']:.0f} / {lat['max']:.0f} | "
+                     f"{r['dropped_packets']} | {r['features_cdr_bytes_per_step']:.0f} | "
+                     f"{r['features_wire_bytes_per_step']:.0f} | {r['reliability_bytes_per_step']:.0f} | "
+                     f"{r['features_sent']} / {r['features_relayed']} / {r['features_received']} / "
+                     f"{r['features_recorded']} |")
+    return "\n".join(lines)
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="dfc-two-hosts", description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--episodes", type=int, default=3)
     ap.add_argument("--static-bits", type=int, default=3, help="codebook the observer sends every step")
-    ap.add_argument("--drop-percent", type=float, default=5.0, help="packets dropped each way on the link")
+    ap.add_argument("--drop-percent", default="5", help="packets dropped each way on the link; a comma list sweeps")
+    ap.add_argument("--profiles", default="default",
+                    help=f"comma list of Fast DDS set-ups: default, fast-repair ({LOSSY_LINK_PROFILE.name}: "
+                         "20 ms heartbeats for every node)")
     ap.add_argument("--delay-ms", type=float, default=3.0, help="relay delay observer -> robot")
     ap.add_argument("--jitter-ms", type=float, default=2.0)
     ap.add_argument("--domain-id", type=int, default=42)
-    ap.add_argument("--timeout-s", type=float, default=240.0, help="give up when the sim has not finished by then")
-    ap.add_argument("--json", type=Path, default=None, help="write the whole result here")
+    ap.add_argument("--timeout-s", type=float, default=240.0, help="give up a run whose sim has not finished by then")
+    ap.add_argument("--json", type=Path, default=None, help="write every run's whole result here")
+    ap.add_argument("--table-from", type=Path, default=None, metavar="JSON",
+                    help="run nothing: print the sweep table of an earlier --json file")
     a = ap.parse_args(argv)
-    if not 0 <= a.drop_percent < 100:
+    if a.table_from is not None:
+        try:
+            print(sweep_table([sweep_row(r) for r in json.loads(a.table_from.read_text())["runs"]]))
+        except (OSError, ValueError, KeyError) as e:
+            print(f"dfc-two-hosts: error: {a.table_from}: not a two-hosts result ({e})", file=sys.stderr)
+            return 2
+        return 0
+    try:
+        drops = [float(d) for d in a.drop_percent.split(",")]
+    except ValueError:
+        ap.error(f"--drop-percent: not a comma list of numbers: {a.drop_percent!r}")
+    if not all(0 <= d < 100 for d in drops):
         ap.error("--drop-percent must be in [0, 100)")
+    profiles = a.profiles.split(",")
+    if not set(profiles) <= {"default", "fast-repair"}:
+        ap.error(f"--profiles: each one of default, fast-repair (got {a.profiles!r})")
     if a.episodes < 1 or a.timeout_s <= 0:
         ap.error("--episodes must be >= 1 and --timeout-s > 0")
+    results = []
     try:
-        with two_hosts() as hosts, tempfile.TemporaryDirectory(prefix="dfc_two_hosts_") as tmp:
-            result = run(hosts, Path(tmp), a.episodes, static_bits=a.static_bits, drop_percent=a.drop_percent,
-                         delay_ms=a.delay_ms, jitter_ms=a.jitter_ms, domain_id=a.domain_id, timeout_s=a.timeout_s)
+        for drop in drops:
+            for profile in profiles:
+                with two_hosts() as hosts, tempfile.TemporaryDirectory(prefix="dfc_two_hosts_") as tmp:
+                    result = run(hosts, Path(tmp), a.episodes, static_bits=a.static_bits, drop_percent=drop,
+                                 delay_ms=a.delay_ms, jitter_ms=a.jitter_ms, domain_id=a.domain_id,
+                                 timeout_s=a.timeout_s,
+                                 dds_profile=LOSSY_LINK_PROFILE if profile == "fast-repair" else None)
+                results.append(result)
+                print(f"drop {drop:g} % / {profile}: {result['nodes']['sim']['steps']} steps in "
+                      f"{result['wall_s']:.1f} s; dropped packets {result['dropped_packets']}", flush=True)
     except HostsUnavailable as e:
         print(f"dfc-two-hosts: error: {e}", file=sys.stderr)
         return 2
-    print(summary_table(result))
-    print(f"dropped packets: {result['dropped_packets']}; wall {result['wall_s']:.1f} s")
+    if len(results) == 1:
+        print(summary_table(results[0]))
+    rows = [sweep_row(r) for r in results]
+    print(sweep_table(rows))
     if a.json:
-        a.json.write_text(json.dumps(result, indent=2, default=str) + "\n")
+        out = {"config": {k: (str(v) if isinstance(v, Path) else v) for k, v in vars(a).items()},
+               "rows": rows, "runs": results}
+        a.json.write_text(json.dumps(out, indent=2, default=str) + "\n")
     return 0
 
 
