@@ -87,12 +87,16 @@ def _bag_counts(bag: Path) -> dict[str, int]:
 
 @pytest.mark.slow
 @pytest.mark.skipif(WHY_NOT is not None, reason=f"two-host test: {WHY_NOT}")
-def test_two_hosts_lossy_link(tmp_path: Path):
+@pytest.mark.parametrize("profile", [None, two_hosts.LOSSY_LINK_PROFILE], ids=["default", "fast-repair"])
+def test_two_hosts_lossy_link(tmp_path: Path, profile: Path | None):
     models = make_tiny_models(tmp_path / "models")
     with two_hosts.two_hosts() as hosts:
         r = two_hosts.run(hosts, tmp_path / "work", episodes=2, seed=4, static_bits=3, drop_percent=8.0,
-                          delay_ms=3.0, jitter_ms=2.0, domain_id=next_domain_id(), models=models)
+                          delay_ms=3.0, jitter_ms=2.0, domain_id=next_domain_id(), models=models,
+                          dds_profile=profile)
     assert all(c == 0 for c in r["exit_codes"].values()), r["exit_codes"]
+    logs = "".join(p.read_text(errors="replace") for p in (tmp_path / "work").glob("*.log"))
+    assert "XMLPARSER" not in logs and "Error" not in logs, logs[-2000:]  # Fast DDS took the profile
     assert sum(r["dropped_packets"].values()) > 0  # the link really lost packets
     nodes = r["nodes"]
     steps = nodes["sim"]["steps"]
@@ -120,3 +124,19 @@ def test_two_hosts_lossy_link(tmp_path: Path):
     incoming = [v["in"]["unique_samples"] for k, v in by_topic.items()
                 if "in" in v and (k == "rt/dfc/sim_state" or k.startswith("writer "))]
     assert states_sent in incoming, (states_sent, incoming)
+
+
+def test_fast_repair_profile_covers_the_dfc_topics():
+    """The lossy-link profile is well-formed XML and names each dfc topic (rmw_fastrtps matches
+    profiles to topics by name: a renamed topic would silently fall back to the defaults)."""
+    import xml.etree.ElementTree as ET
+
+    from dfc_ros.nodes.qos import TOPIC_TYPES
+
+    ns = {"d": "http://www.eprosima.com/XMLSchemas/fastRTPS_Profiles"}
+    root = ET.parse(two_hosts.LOSSY_LINK_PROFILE).getroot()
+    for kind in ("data_writer", "data_reader"):
+        names = {e.get("profile_name") for e in root.iterfind(f"d:profiles/d:{kind}", ns)}
+        assert names == set(TOPIC_TYPES), (kind, names)
+    periods = root.findall("d:profiles/d:data_writer/d:times/d:heartbeatPeriod/d:nanosec", ns)
+    assert periods and all(int(p.text) == 20_000_000 for p in periods)

@@ -1,5 +1,5 @@
 <?xml version="1.0" encoding="UTF-8" ?>
-<!-- Fast DDS profile for a lossy link (two_hosts --profiles fast-repair; FASTRTPS_DEFAULT_PROFILES_FILE).
+<!-- Fast DDS profile for a lossy link (two_hosts.py, profile "fast-repair"; or FASTRTPS_DEFAULT_PROFILES_FILE).
      Lockstep control waits on every sample, and a reliable writer learns of a loss from the
      reader's ACKNACK, which answers a HEARTBEAT: with Fast DDS's default 3 s heartbeat period a
      lost state, feature or action message stalls the loop for seconds. rmw_fastrtps applies a
