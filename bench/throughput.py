@@ -9,6 +9,10 @@ Rows:
   (Gymnasium CartPole + ``ObserverCore.step`` + ``RobotCore.receive``), no DDS;
 - ``RemoteSystem n=1``: the batched training/evaluation pipeline at batch 1, for reference.
 
+Per row, the CPU time the processes spend per step (all of them together, start-up excluded:
+a 1-episode run's CPU is subtracted), and what that allows at most on this machine's cores,
+were the processes perfectly overlapped (lockstep cannot overlap them: each step is serial).
+
 Also the median per-step compute of the observer (render + encode + policy + pack) and of
 the robot (unpack + lookup + act), measured in the in-process loop and inside the nodes.
 Both paths are deterministic (greedy policies, seeds ``seed + episode``), so the episode
@@ -56,6 +60,7 @@ def in_process(episodes: int, seed: int, vq_p: Path, rb_p: Path, ob_p: Path | No
     lengths: list[int] = []
     steps = 0
     t0 = time.perf_counter()
+    cpu0 = time.process_time()
     for e in range(episodes):
         env.reset(seed=seed + e)
         t, prev_action = 0, -1
@@ -78,7 +83,9 @@ def in_process(episodes: int, seed: int, vq_p: Path, rb_p: Path, ob_p: Path | No
                 break
         lengths.append(t)
     wall = time.perf_counter() - t0
+    cpu_ms = 1e3 * (time.process_time() - cpu0) / steps
     return {"steps": steps, "wall_s": wall, "steps_per_second": steps / wall, "lengths": lengths,
+            "cpu_ms_per_step": cpu_ms, "cpu_ms_per_step_by_process": {"in-process": cpu_ms},
             "observer_ms_p50": float(np.median(obs_ms)), "robot_ms_p50": float(np.median(rob_ms)),
             "observer_ms_p99": float(np.percentile(obs_ms, 99)), "robot_ms_p99": float(np.percentile(rob_ms, 99))}
 
@@ -121,7 +128,7 @@ def processes(episodes: int, seed: int, vq_p: Path, rb_p: Path, ob_p: Path | Non
                    seed=seed, static_bits=static_bits, domain_id=domain_id, vqvae_path=vq_p,
                    robot_path=rb_p, observer_path=ob_p, record=record, bag=bag, print_summary=False)
     return {"steps": s["steps"], "wall_s": s["steps"] / s["steps_per_second"] if s["steps_per_second"] else 0.0,
-            "steps_per_second": s["steps_per_second"], "lengths": s["episode_lengths"],
+            "steps_per_second": s["steps_per_second"], "lengths": s["episode_lengths"], "cpu_s": s["cpu_s"],
             "observer_ms_p50": s["observer_compute_ms"].get("p50", 0.0),
             "robot_ms_p50": s["robot_compute_ms"].get("p50", 0.0),
             "latency_ms_p50": s["latency_ms"].get("p50", 0.0),
@@ -168,8 +175,15 @@ def main(argv: list[str] | None = None) -> int:
     proc_rows: dict[str, dict[str, Any]] = {}
     for ex in executors:
         os.environ["DFC_EXECUTOR"] = ex  # the node processes inherit it
-        proc_rows[ex] = rows[f"processes (sim+observer+robot), {ex} executor"] = processes(
-            *common, a.level, a.beta, a.robot, a.static_bits, False, a.domain_id, None)
+        # A 1-episode run first: subtracting its CPU from the long run's leaves the CPU the
+        # processes spend per step (start-up, imports, model loading and discovery cancel out).
+        short = processes(1, *common[1:], a.level, a.beta, a.robot, a.static_bits, False, a.domain_id, None)
+        row = processes(*common, a.level, a.beta, a.robot, a.static_bits, False, a.domain_id, None)
+        d_steps = row["steps"] - short["steps"]
+        by_proc = {n: 1e3 * (row["cpu_s"][n] - short["cpu_s"][n]) / d_steps for n in row["cpu_s"]} if d_steps else {}
+        row["cpu_ms_per_step_by_process"] = by_proc
+        row["cpu_ms_per_step"] = sum(by_proc.values())
+        proc_rows[ex] = rows[f"processes (sim+observer+robot), {ex} executor"] = row
         if a.with_recorder:
             rows[f"processes + recorder, {ex} executor"] = processes(*common, a.level, a.beta, a.robot,
                                                                      a.static_bits, True, a.domain_id, a.bag)
@@ -197,13 +211,21 @@ def main(argv: list[str] | None = None) -> int:
 
     t = Table(title=f"Lockstep throughput, {a.episodes} episodes ({proc['steps']} steps), "
                     f"load avg {result['load_average'][0]:.2f} on {os.cpu_count()} CPUs")
-    for col in ("setup", "env steps/s", "steps", "observer ms p50", "robot ms p50"):
+    for col in ("setup", "env steps/s", "steps", "observer ms p50", "robot ms p50", "CPU ms/step (all processes)",
+                "steps/s if all CPUs were busy"):
         t.add_column(col, justify="left" if col == "setup" else "right")
     for name, r in rows.items():
+        cpu = r.get("cpu_ms_per_step")
         t.add_row(name, f"{r['steps_per_second']:.0f}", str(r["steps"]),
                   f"{r['observer_ms_p50']:.3f}" if "observer_ms_p50" in r else "-",
-                  f"{r['robot_ms_p50']:.3f}" if "robot_ms_p50" in r else "-")
+                  f"{r['robot_ms_p50']:.3f}" if "robot_ms_p50" in r else "-",
+                  f"{cpu:.2f}" if cpu else "-",
+                  f"{1e3 * (os.cpu_count() or 1) / cpu:.0f}" if cpu else "-")
     Console().print(t)
+    for name, r in rows.items():
+        if r.get("cpu_ms_per_step_by_process"):
+            print(f"CPU ms per step, {name}: " + ", ".join(
+                f"{n} {v:.2f}" for n, v in sorted(r["cpu_ms_per_step_by_process"].items())))
     print(f"processes ({best} executor, the fastest) / in-process = {result['ratio_processes_to_in_process']:.2f}; "
           f"same episode lengths: {result['same_episode_lengths']}; "
           f"state->action latency p50 {proc['latency_ms_p50']:.2f} ms")

@@ -62,6 +62,8 @@ def test_run_summary(run: dict[str, Any]) -> None:
     assert s["steps"] == steps and s["steps_per_second"] > 0
     assert s["rejected_messages"] == 0
     assert 0.0 <= s["avg_bits_per_feature"] <= 6.0
+    # Each process reports its CPU time (bench/throughput.py turns it into CPU per step).
+    assert set(s["cpu_s"]) == {"sim", "observer", "robot", "recorder"} and all(v > 0 for v in s["cpu_s"].values())
     topics = on_disk["topics"]
     assert set(topics) == {TOPIC_SIM_STATE, TOPIC_FEATURES, TOPIC_ACTION}
     # Lockstep: one Features and one Action per step, T+1 states per episode of length T.

@@ -194,6 +194,7 @@ def run_node_main(prog: str, doc: str | None, parameters: dict[str, tuple[Any, s
         stats = node.stats()
         stats["exit_code"] = int(node.exit_code)
         stats["stop_signal"] = stop.signum
+        stats["cpu_s"] = time.process_time()  # this process's CPU (all threads), start-up included
         stats_path = getattr(args, "stats_json", None) or node.get_parameter("stats_json").value
         if stats_path:
             write_json_atomic(stats_path, stats)
@@ -478,6 +479,7 @@ def summarize(stats: dict[str, dict[str, Any] | None], bag: Path | None, wall_s:
         "topics": dict(sorted(topics.items())),
         "recorded": rec.get("topics", {}),
         "received": {n: (s or {}).get("received", {}) for n, s in stats.items() if n != "recorder"},
+        "cpu_s": {n: float(s["cpu_s"]) for n, s in stats.items() if s and "cpu_s" in s},
         "bag": str(bag) if bag is not None else None,
         "wall_s": wall_s,
         "exit_codes": codes,

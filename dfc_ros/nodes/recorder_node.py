@@ -142,6 +142,7 @@ def _make_node_class() -> type:
                 "bytes": self.traffic.total_bytes(),
                 "started_ns": self.started_ns,
                 "stopped_ns": time.time_ns(),
+                "cpu_s": time.process_time(),  # as the other nodes report it (launch.run_node_main)
             }
 
         def close(self) -> dict[str, Any]:
