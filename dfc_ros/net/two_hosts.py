@@ -205,7 +205,8 @@ def run(hosts: Hosts, workdir: Path, episodes: int = 2, seed: int = 0, static_bi
         capture.wait(10)
     dropped = hosts.dropped()
     out: dict[str, Any] = {"episodes": episodes, "wall_s": wall, "drop_percent": drop_percent, "delay_ms": delay_ms,
-                           "jitter_ms": jitter_ms, "dds_profile": str(dds_profile) if dds_profile else None, "dropped_packets": dropped,
+                           "jitter_ms": jitter_ms, "dds_profile": str(dds_profile) if dds_profile else None,
+                           "dropped_packets": dropped,
                            "exit_codes": {n: p.returncode for n, p in procs.items()},
                            "nodes": {n: json.loads(p.read_text()) for n, p in stats.items() if p.exists()},
                            "wire": json.loads((workdir / "wire.json").read_text())}
@@ -276,7 +277,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--drop-percent", default="5", help="packets dropped each way on the link; a comma list sweeps")
     ap.add_argument("--profiles", default="default",
                     help=f"comma list of Fast DDS set-ups: default, fast-repair ({LOSSY_LINK_PROFILE.name}: "
-                         "20 ms heartbeats for every node)")
+                         "20 ms heartbeats on the dfc topics)")
     ap.add_argument("--delay-ms", type=float, default=3.0, help="relay delay observer -> robot")
     ap.add_argument("--jitter-ms", type=float, default=2.0)
     ap.add_argument("--domain-id", type=int, default=42)
@@ -318,6 +319,10 @@ def main(argv: list[str] | None = None) -> int:
     except HostsUnavailable as e:
         print(f"dfc-two-hosts: error: {e}", file=sys.stderr)
         return 2
+    except RuntimeError as e:  # a run that did not complete: its node log's tail says why
+        print(f"dfc-two-hosts: error: {str(e).splitlines()[0]} (log tail: {' | '.join(str(e).splitlines()[-3:])})",
+              file=sys.stderr)
+        return 1
     if len(results) == 1:
         print(summary_table(results[0]))
     rows = [sweep_row(r) for r in results]
