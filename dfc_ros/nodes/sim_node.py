@@ -28,7 +28,7 @@ peers do not match within ``match_timeout_s`` the node exits with code 3 and say
 count was short.
 
 Robot restarts (lockstep): with ``action_timeout_s`` > 0, an action that has not arrived that
-long after its state was published (the robot died) ends the episode in progress as
+long after its state was published (the robot or the observer died) ends the episode in progress as
 **interrupted**: instead of a final state it gets a marker, a repeat of its last state with
 ``interrupted = true`` (action -1, reward 0; the observer answers none), so the bag says so
 too; it is not counted among the completed episodes (nor in their lengths) and is listed
