@@ -31,6 +31,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from dfc_ros.nodes.qos import TOPIC_FEATURES, TOPIC_FEATURES_RX  # no rclpy import
+
 LOSSY_LINK_PROFILE = Path(__file__).with_name("fastdds_lossy_link.xml")
 NAMESPACE_ENV = {"ROS_AUTOMATIC_DISCOVERY_RANGE": "SUBNET", "FASTDDS_BUILTIN_TRANSPORTS": "UDPv4"}
 
@@ -140,7 +142,6 @@ def run(hosts: Hosts, workdir: Path, episodes: int = 2, seed: int = 0, static_bi
     from dfc_ros import models_registry
     from dfc_ros.nodes.common import child_env
     from dfc_ros.nodes.launch import node_command
-    from dfc_ros.nodes.qos import TOPIC_FEATURES_RX
 
     models = models or {}
     vq = models.get("vqvae") or models_registry.vqvae_path()
@@ -235,13 +236,13 @@ def summary_table(result: dict[str, Any]) -> str:
 def sweep_row(result: dict[str, Any]) -> dict[str, Any]:
     """One line of the sweep: speed, the features' wire cost, repair traffic, counts intact."""
     nodes, by_topic = result["nodes"], result["wire"]["by_topic"]
-    steps = nodes["sim"]["steps"]
-    sent = nodes["observer"]["sent"]["/dfc/features"]
-    received = nodes["robot"]["received"].get("/dfc/features_rx", {}).get("messages")
-    recorded = nodes["recorder"]["topics"].get("/dfc/features", {}).get("messages")
-    reliability = sum(d["frame_bytes"] for d in by_topic.get("reliability", {}).values())
-    features_wire = by_topic.get("rt/dfc/features", {}).get("out", {})
     sim = nodes["sim"]
+    steps = sim["steps"]
+    sent = nodes["observer"]["sent"][TOPIC_FEATURES]
+    received = nodes["robot"]["received"].get(TOPIC_FEATURES_RX, {}).get("messages")
+    recorded = nodes["recorder"]["topics"].get(TOPIC_FEATURES, {}).get("messages")
+    reliability = sum(d["frame_bytes"] for d in by_topic.get("reliability", {}).values())
+    features_wire = by_topic.get(f"rt{TOPIC_FEATURES}", {}).get("out", {})  # the DDS topic name
     return {"drop_percent": result["drop_percent"], "profile": "fast-repair" if result["dds_profile"] else "default",
             "steps": steps, "run_s": sim["wall_s"], "steps_per_s": sim["steps_per_second"],
             "step_latency_ms": sim["latency_ms"],
