@@ -4,14 +4,18 @@ Rows:
 - ``processes``: sim, observer and robot as three OS processes over DDS on loopback
   (``launch.run_system``, lockstep, no recorder unless ``--with-recorder``; then a second row
   with the recorder as a fourth process), one row per rclpy executor of ``--executors``
-  (``nodes/common.py: make_executor``: the Python SingleThreadedExecutor, the C++ EventsExecutor);
+  (``nodes/common.py: make_executor``: the Python SingleThreadedExecutor, the C++ EventsExecutor)
+  and per number of episodes in flight of ``--parallel`` (``dfc run --parallel K``: the sim
+  runs K episodes at once, so the three processes work at the same time; the same episodes);
 - ``in-process``: one loop calling the very same per-step code the nodes call
   (Gymnasium CartPole + ``ObserverCore.step`` + ``RobotCore.receive``), no DDS;
 - ``RemoteSystem n=1``: the batched training/evaluation pipeline at batch 1, for reference.
 
 Per row, the CPU time the processes spend per step (all of them together, start-up excluded:
-a 1-episode run's CPU is subtracted), and what that allows at most on this machine's cores,
-were the processes perfectly overlapped (lockstep cannot overlap them: each step is serial).
+a 1-episode run's CPU is subtracted), and the steps/s that would be if that CPU kept every
+core busy. With one episode in flight the chain sim -> observer -> robot -> sim is serial and
+part of that CPU is spent waiting (DDS threads and executors waking up), so it is an upper
+bound of the 1-lane setup's CPU need, not of what overlapping episodes reaches.
 
 Also the median per-step compute of the observer (render + encode + policy + pack) and of
 the robot (unpack + lookup + act), measured in the in-process loop and inside the nodes.
@@ -121,12 +125,13 @@ def remote_system(episodes: int, seed: int, vq_p: Path, rb_p: Path, ob_p: Path |
 
 def processes(episodes: int, seed: int, vq_p: Path, rb_p: Path, ob_p: Path | None, level: str,
               beta: float, robot: str, static_bits: int, record: bool, domain_id: int | None,
-              bag: Path | None) -> dict[str, Any]:
+              bag: Path | None, parallel: int = 1) -> dict[str, Any]:
     from dfc_ros.nodes.launch import run_system
 
     s = run_system(episodes=episodes, level=level, beta=beta, robot=robot, mode="lockstep",
                    seed=seed, static_bits=static_bits, domain_id=domain_id, vqvae_path=vq_p,
-                   robot_path=rb_p, observer_path=ob_p, record=record, bag=bag, print_summary=False)
+                   robot_path=rb_p, observer_path=ob_p, record=record, bag=bag, print_summary=False,
+                   parallel_episodes=parallel)
     return {"steps": s["steps"], "wall_s": s["steps"] / s["steps_per_second"] if s["steps_per_second"] else 0.0,
             "steps_per_second": s["steps_per_second"], "lengths": s["episode_lengths"], "cpu_s": s["cpu_s"],
             "observer_ms_p50": s["observer_compute_ms"].get("p50", 0.0),
@@ -153,6 +158,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--domain-id", type=int, default=None)
     ap.add_argument("--executors", default="single,events",
                     help="comma-separated rclpy executors of the node processes (single, events)")
+    ap.add_argument("--parallel", default="1,2",
+                    help="comma-separated numbers of episodes in flight (dfc run --parallel)")
     ap.add_argument("--json", type=Path, default=None, dest="json_path")
     a = ap.parse_args(argv)
     try:
@@ -170,27 +177,38 @@ def main(argv: list[str] | None = None) -> int:
         print(f"throughput: error: --executors takes a comma-separated subset of {', '.join(EXECUTORS)}",
               file=sys.stderr)
         return 2
+    try:
+        lanes = [int(k) for k in a.parallel.split(",") if k]
+    except ValueError:
+        lanes = []
+    if not lanes or min(lanes) < 1:
+        print("throughput: error: --parallel takes comma-separated integers >= 1", file=sys.stderr)
+        return 2
     common = (a.episodes, a.seed, vq_p, rb_p, ob_p)
     rows: dict[str, dict[str, Any]] = {}
     proc_rows: dict[str, dict[str, Any]] = {}
     for ex in executors:
         os.environ["DFC_EXECUTOR"] = ex  # the node processes inherit it
-        # A 1-episode run first: subtracting its CPU from the long run's leaves the CPU the
-        # processes spend per step (start-up, imports, model loading and discovery cancel out).
-        short = processes(1, *common[1:], a.level, a.beta, a.robot, a.static_bits, False, a.domain_id, None)
-        row = processes(*common, a.level, a.beta, a.robot, a.static_bits, False, a.domain_id, None)
-        d_steps = row["steps"] - short["steps"]
-        by_proc = {n: 1e3 * (row["cpu_s"][n] - short["cpu_s"][n]) / d_steps for n in row["cpu_s"]} if d_steps else {}
-        row["cpu_ms_per_step_by_process"] = by_proc
-        row["cpu_ms_per_step"] = sum(by_proc.values())
-        proc_rows[ex] = rows[f"processes (sim+observer+robot), {ex} executor"] = row
+        for k in lanes:
+            # A 1-episode run first: subtracting its CPU from the long run's leaves the CPU the
+            # processes spend per step (start-up, imports, model loading and discovery cancel out).
+            short = processes(1, *common[1:], a.level, a.beta, a.robot, a.static_bits, False, a.domain_id, None, k)
+            row = processes(*common, a.level, a.beta, a.robot, a.static_bits, False, a.domain_id, None, k)
+            d_steps = row["steps"] - short["steps"]
+            by_proc = ({n: 1e3 * (row["cpu_s"][n] - short["cpu_s"][n]) / d_steps for n in row["cpu_s"]}
+                       if d_steps else {})
+            row["cpu_ms_per_step_by_process"] = by_proc
+            row["cpu_ms_per_step"] = sum(by_proc.values())
+            row["executor"], row["parallel_episodes"] = ex, k
+            in_flight = "" if k == 1 else f", {k} episodes in flight"
+            proc_rows[f"{ex}, {k}"] = rows[f"processes (sim+observer+robot), {ex} executor{in_flight}"] = row
         if a.with_recorder:
             rows[f"processes + recorder, {ex} executor"] = processes(*common, a.level, a.beta, a.robot,
                                                                      a.static_bits, True, a.domain_id, a.bag)
     rows["in-process (same per-step code)"] = in_process(*common, a.level, a.beta, a.robot, a.static_bits)
     rows["RemoteSystem n=1"] = remote_system(*common, a.static_bits)
 
-    best = max(proc_rows, key=lambda ex: proc_rows[ex]["steps_per_second"])
+    best = max(proc_rows, key=lambda key: proc_rows[key]["steps_per_second"])
     proc = proc_rows[best]
     inp = rows["in-process (same per-step code)"]
     result = {
@@ -199,9 +217,11 @@ def main(argv: list[str] | None = None) -> int:
         "cpu_count": os.cpu_count(),
         "load_average": os.getloadavg(),
         "rows": rows,
-        "fastest_executor": best,
+        "fastest_executor": proc["executor"],
+        "fastest_parallel_episodes": proc["parallel_episodes"],
+        "best_processes_steps_per_second": proc["steps_per_second"],
         "ratio_processes_to_in_process": proc["steps_per_second"] / inp["steps_per_second"],
-        "ratio_by_executor": {ex: r["steps_per_second"] / inp["steps_per_second"] for ex, r in proc_rows.items()},
+        "ratio_by_setup": {key: r["steps_per_second"] / inp["steps_per_second"] for key, r in proc_rows.items()},
         "same_episode_lengths": all(r["lengths"] == inp["lengths"] for r in proc_rows.values()),
         "observer_ms_p50": inp["observer_ms_p50"],
         "robot_ms_p50": inp["robot_ms_p50"],
@@ -226,7 +246,8 @@ def main(argv: list[str] | None = None) -> int:
         if r.get("cpu_ms_per_step_by_process"):
             print(f"CPU ms per step, {name}: " + ", ".join(
                 f"{n} {v:.2f}" for n, v in sorted(r["cpu_ms_per_step_by_process"].items())))
-    print(f"processes ({best} executor, the fastest) / in-process = {result['ratio_processes_to_in_process']:.2f}; "
+    print(f"processes ({proc['executor']} executor, {proc['parallel_episodes']} in flight: the fastest) / "
+          f"in-process = {result['ratio_processes_to_in_process']:.2f}; "
           f"same episode lengths: {result['same_episode_lengths']}; "
           f"state->action latency p50 {proc['latency_ms_p50']:.2f} ms")
     if a.json_path:

@@ -377,3 +377,44 @@ def test_start_order_does_not_matter(tmp_path: Path, models: dict[str, Path],
     assert {t: v["messages"] for t, v in rec["topics"].items()} == sent
     assert is_complete(bag)
     assert all("Traceback" not in p.text() for p in procs.values())
+
+
+# -- an interrupted episode among episodes in flight ------------------------------------------
+
+def test_episodes_in_flight_survive_an_interruption(tmp_path: Path, ros_domain: int) -> None:
+    """The sim with 2 lanes (``parallel_episodes``), the test process as its robot: it answers
+    every episode but 0. Episode 1 finishes while 0 waits; when 0's action times out the sim
+    marks it interrupted and, to complete the 3 episodes asked for, runs episode 2 in lane 0
+    and episode 3 in lane 1 (retired after episode 1, given one more id by the interruption)."""
+    from dfc_msgs.msg import Action, SimState
+
+    peer = Peer(ros_domain)
+    states: list[tuple[int, int, bool, bool]] = []  # (episode, step, final, interrupted)
+    pub = peer.node.create_publisher(Action, TOPIC_ACTION, qos_profile())
+
+    def on_state(m: SimState) -> None:
+        final = bool(m.terminated or m.truncated)
+        states.append((m.episode, m.step, final, bool(m.interrupted)))
+        if m.episode != 0 and not final and not m.interrupted:
+            pub.publish(Action(episode=m.episode, step=m.step, action=m.step % 2))
+
+    peer.node.create_subscription(SimState, TOPIC_SIM_STATE, on_state, qos_profile())
+    sim = NodeProc("sim", ros_domain, tmp_path, episodes=3, parallel_episodes=2, max_steps=4,
+                   action_timeout_s=1.0, state_subscribers=1, action_publishers=1, match_timeout_s=UP_S)
+    try:
+        wait_until(lambda: not sim.alive(), UP_S + 30, "the sim's end", [], peer.spin)
+        assert sim.wait(5) == 0, sim.text()[-3000:]
+        peer.spin_for(0.3)
+    finally:
+        stop_all([sim])
+        peer.close()
+    st = sim.stats()
+    assert st["parallel_episodes"] == 2 and st["completed"]
+    assert st["interrupted"] == [{"episode": 0, "step": 0}]
+    assert st["episodes"] == 3 and st["lengths"] == [4, 4, 4]  # episodes 1, 2, 3
+    assert [s[:2] for s in states if s[3]] == [(0, 0)]
+    for e in (1, 2, 3):
+        assert [s[1] for s in states if s[0] == e] == list(range(5)), states
+    # Episode 3 (lane 1's second) started only after episode 0's interruption.
+    assert states.index((0, 0, False, True)) < states.index((3, 0, False, False))
+    assert st["ignored_actions"] == 0

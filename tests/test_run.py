@@ -77,11 +77,12 @@ def test_run_summary(run: dict[str, Any]) -> None:
         assert s["recorded"][topic]["bytes"] == v["bytes"]
 
 
-def test_bag_holds_everything_sent(run: dict[str, Any]) -> None:
-    s = run["summary"]
+def check_bag_holds_every_episode(bag: Path, s: dict[str, Any]) -> dict[str, list[Any]]:
+    """The bag, read by rosbags, holds what the publishers sent, every episode whole and in
+    order; returns its messages per topic (in the bag's order)."""
     got: dict[str, list[Any]] = {TOPIC_SIM_STATE: [], TOPIC_FEATURES: [], TOPIC_ACTION: []}
     nbytes = dict.fromkeys(got, 0)
-    with AnyReader([run["bag"]]) as reader:
+    with AnyReader([bag]) as reader:
         for conn, _t, raw in reader.messages(connections=reader.connections):
             got[conn.topic].append(reader.deserialize(raw, conn.msgtype))
             nbytes[conn.topic] += len(raw)
@@ -100,6 +101,11 @@ def test_bag_holds_everything_sent(run: dict[str, Any]) -> None:
         assert [m.step for m in acts] == list(range(length))
         # The sim applied exactly the robot's actions.
         assert [m.action for m in ep[1:]] == [a.action for a in acts]
+    return got
+
+
+def test_bag_holds_everything_sent(run: dict[str, Any]) -> None:
+    check_bag_holds_every_episode(run["bag"], run["summary"])
 
 
 def test_replay_robot_reproduces_the_recorded_actions(run: dict[str, Any], tiny_models: dict[str, Path]) -> None:
@@ -126,6 +132,8 @@ def test_cli_errors_are_one_line(tmp_path: Path, python_exe: str, repo_root: Pat
         (["run", "--level", "D"], "--level"),
         (["run", "--episodes", "0"], "--episodes"),
         (["run", "--static", "9"], "--static"),
+        (["run", "--parallel", "0"], "--parallel"),
+        (["run", "--parallel", "2", "--mode", "realtime"], "--parallel"),
         (["replay", str(tmp_path / "missing.mcap")], "no such file"),
         (["replay-robot", str(tmp_path / "missing.mcap")], "no such file"),
     ]:
@@ -258,3 +266,29 @@ def test_the_other_executor_runs_the_same_episodes(tmp_path: Path, tiny_models: 
     assert counts[TOPIC_FEATURES] == counts[TOPIC_ACTION] == s["steps"]
     rt = run_system(mode="realtime", bag=None, domain_id=next_domain_id(), workdir=tmp_path / "realtime", **common)
     assert rt["ok"] and rt["steps_per_second"] == pytest.approx(50.0, rel=0.2)
+
+
+def test_episodes_in_flight_run_the_same_episodes(tmp_path: Path, tiny_models: dict[str, Path]) -> None:
+    """``parallel_episodes`` = 3 (lockstep, episodes interleaved on the wire): the same seeded
+    episodes as one at a time, each whole in the bag, replayed exactly, and bag info agrees."""
+    from dfc_ros.bag.info import bag_info
+    from dfc_ros.nodes.launch import run_system
+    from dfc_ros.nodes.replay import replay_robot
+
+    common = dict(episodes=4, mode="lockstep", seed=3, vqvae_path=tiny_models["vqvae"],
+                  robot_path=tiny_models["robot"], observer_path=tiny_models["observer"], timeout_s=120,
+                  print_summary=False)
+    one = run_system(bag=None, domain_id=next_domain_id(), workdir=tmp_path / "one", **common)
+    bag = tmp_path / "lanes.mcap"
+    s = run_system(bag=bag, domain_id=next_domain_id(), workdir=tmp_path / "lanes", parallel_episodes=3, **common)
+    assert s["ok"] and s["parallel_episodes"] == 3, s["exit_codes"]
+    assert s["episode_lengths"] == one["episode_lengths"] and s["episodes"] == 4
+    assert s["rejected_messages"] == 0
+    got = check_bag_holds_every_episode(bag, s)
+    order = [m.episode for m in got[TOPIC_SIM_STATE]]
+    assert order != sorted(order), "episodes did not overlap"
+    assert max(order) == 3  # lane 0 ran episodes 0 and 3; lane 2 only episode 2
+    out = replay_robot(bag, tiny_models["robot"], tiny_models["vqvae"])
+    assert out["exact"] and out["matched"] == s["steps"], out
+    info = bag_info(bag)
+    assert [e["length"] for e in info["episodes"]] == s["episode_lengths"]

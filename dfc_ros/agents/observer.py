@@ -121,6 +121,10 @@ class RobotReplica:
         self.n = n
         self._pending: tuple[Receiver, LSTMState] | None = None
 
+    def spawn(self) -> RobotReplica:
+        """A new replica of the same robot, with its own memory."""
+        return RobotReplica(self.runtime.robot, self.link, self.n)
+
     def reset(self, mask: torch.Tensor | None = None) -> None:
         self.runtime.reset(mask)
         self._pending = None
@@ -177,11 +181,18 @@ class ObserverRuntime:
         self.observer = observer
         self.n = n
         self.greedy = greedy
+        self.seed = seed
+        self.fused = fused
         self.replica = replica if observer.spec.replica else None
         self.memory = ObserverMemory(n)
         self.state: LSTMState = observer.net.initial_state(n)
         self.gen = torch.Generator().manual_seed(seed)
         self.step = FusedStep(observer.net) if fused else observer.net.step
+
+    def spawn(self, seed: int) -> ObserverRuntime:
+        """A new runtime of the same observer (and a new replica), with its own memory."""
+        return ObserverRuntime(self.observer, self.n, self.greedy, seed,
+                               self.replica.spawn() if self.replica is not None else None, self.fused)
 
     def reset(self, mask: torch.Tensor | None = None) -> None:
         mask = torch.ones(self.n, dtype=torch.bool) if mask is None else mask
@@ -217,6 +228,9 @@ class StaticObserver:
             raise ValueError(f"static codebook bits must be in 0..{N_LEVELS - 1}, got {bits}")
         self.bits = bits
         self.n = n
+
+    def spawn(self, seed: int) -> StaticObserver:
+        return StaticObserver(self.bits, self.n)
 
     def reset(self, mask: torch.Tensor | None = None) -> None:
         pass

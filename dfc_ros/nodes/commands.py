@@ -38,6 +38,7 @@ def run_cmd(
     channel_loss: Annotated[float, typer.Option(help="channel relay: erasure probability per message, 0..1")] = 0.0,
     channel_delay_ms: Annotated[float, typer.Option(help="channel relay: one-way delay (ms)")] = 0.0,
     channel_jitter_ms: Annotated[float, typer.Option(help="channel relay: extra uniform delay 0..J ms")] = 0.0,
+    parallel: Annotated[int, typer.Option(help="lockstep: episodes in flight at once (same episodes, higher throughput)")] = 1,
 ):
     """Start sim, observer, robot and recorder as separate processes, run N episodes, report.
 
@@ -59,11 +60,16 @@ def run_cmd(
         raise typer.BadParameter("must be >= 0", param_hint="--beta")
     if domain_id is not None and not 0 <= domain_id <= 101:
         raise typer.BadParameter("must be in 0..101", param_hint="--domain-id")
+    if parallel < 1:
+        raise typer.BadParameter("must be >= 1", param_hint="--parallel")
+    if parallel > 1 and mode != "lockstep":
+        raise typer.BadParameter("needs --mode lockstep", param_hint="--parallel")
     try:
         run_system(episodes, level, beta, robot, mode, bag, json_path, seed,
                    -1 if static is None else static, domain_id, vqvae_path, robot_path,
                    observer_path, record=not no_bag, timeout_s=timeout, channel_loss=channel_loss,
-                   channel_delay_ms=channel_delay_ms, channel_jitter_ms=channel_jitter_ms)
+                   channel_delay_ms=channel_delay_ms, channel_jitter_ms=channel_jitter_ms,
+                   parallel_episodes=parallel)
     except (CheckpointError, ValueError) as e:
         raise _fail(str(e), 2) from None
     except RunError as e:

@@ -87,12 +87,28 @@ def declare_parameters(node: Any, parameters: dict[str, tuple[Any, str]]) -> dic
     return {name: node.get_parameter(name).value for name in parameters}
 
 
+# Shared by sim, observer and robot (run_system passes one value to all three): lockstep with
+# K episodes in flight. The sim runs episode e in lane e % K, so the observer and the robot keep
+# one memory per lane and find it by ``episode % K``; K processes-deep pipelining lets the
+# three processes work at once instead of each waiting for the others' turn.
+PARALLEL_EPISODES_PARAMETER: tuple[Any, str] = (
+    1, "lockstep: episodes in flight (episode e runs in lane e % K; all three nodes must agree)")
+
+
 def declare_node_parameters(node: Any, parameters: dict[str, tuple[Any, str]]) -> dict[str, Any]:
-    """The start every dfc node shares: declare its ROS parameters and check its ``mode``."""
+    """The start every dfc node shares: declare its ROS parameters and check its ``mode``
+    (and ``parallel_episodes`` where the node has it)."""
     p = declare_parameters(node, parameters)
     node.mode = str(p["mode"])
     if node.mode not in MODES:
         raise ValueError(f"mode must be one of {MODES}, got {node.mode!r}")
+    if "parallel_episodes" in p:
+        k = int(p["parallel_episodes"])
+        if k < 1:
+            raise ValueError(f"parallel_episodes must be >= 1, got {k}")
+        if k > 1 and node.mode != "lockstep":
+            raise ValueError(f"parallel_episodes {k} needs lockstep mode (real time runs one episode)")
+        node.parallel_episodes = k
     return p
 
 
@@ -292,8 +308,12 @@ def run_system(
     channel_delay_ms: float = 0.0,
     channel_jitter_ms: float = 0.0,
     channel_seed: int = 0,
+    parallel_episodes: int = 1,
 ) -> dict[str, Any]:
     """Run the four-process system for ``episodes`` episodes; returns the summary dict.
+
+    ``parallel_episodes`` K > 1 (lockstep): K episodes in flight (see ``sim_node``); the
+    episodes and their lengths are the same as with K = 1.
 
     With any ``channel_*`` setting non-zero a fifth process, the channel relay
     (``channel_node``), sits between observer and robot: the robot then acts on
@@ -315,6 +335,10 @@ def run_system(
         raise ValueError(f"robot must be one of {models_registry.ROBOT_VARIANTS}, got {robot!r}")
     if not -1 <= static_bits <= 6:
         raise ValueError(f"static codebook bits must be in 0..6, got {static_bits}")
+    if parallel_episodes < 1:
+        raise ValueError(f"parallel episodes must be >= 1, got {parallel_episodes}")
+    if parallel_episodes > 1 and mode != "lockstep":
+        raise ValueError("parallel episodes need lockstep mode (real time runs one episode at a time)")
     from dfc_ros.nodes.channel_node import check_channel
     from dfc_ros.nodes.qos import TOPIC_FEATURES_RX
 
@@ -352,16 +376,17 @@ def run_system(
         p.unlink(missing_ok=True)
     n_rec = 1 if record else 0
     common = {"domain_id": domain, "match_timeout_s": match_timeout_s}
+    lanes = {"parallel_episodes": parallel_episodes}
     node_args: dict[str, dict[str, Any]] = {
-        "robot": {**common, "mode": mode, "robot": robot, "robot_path": rb_p, "vqvae_path": vq_p,
+        "robot": {**common, **lanes, "mode": mode, "robot": robot, "robot_path": rb_p, "vqvae_path": vq_p,
                   "action_subscribers": 2 + n_rec, "stats_json": stats_paths["robot"],
                   "features_topic": TOPIC_FEATURES_RX if use_channel else None},
-        "observer": {**common, "mode": mode, "level": level, "beta": beta, "robot": robot,
+        "observer": {**common, **lanes, "mode": mode, "level": level, "beta": beta, "robot": robot,
                      "vqvae_path": vq_p, "observer_path": ob_p, "static_bits": static_bits,
                      "robot_path": rb_p,  # a replica-trained observer predicts this robot
                      "seed": seed, "features_subscribers": 1 + n_rec,
                      "stats_json": stats_paths["observer"]},
-        "sim": {**common, "mode": mode, "episodes": episodes, "seed": seed,
+        "sim": {**common, **lanes, "mode": mode, "episodes": episodes, "seed": seed,
                 "state_subscribers": 1 + n_rec, "stats_json": stats_paths["sim"],
                 "action_timeout_s": action_timeout_s or None},
     }
@@ -428,7 +453,7 @@ def run_system(
         ch = stats.get("channel") or {}
         summary["channel"] = {**(ch.get("channel") or {}), "erased": ch.get("erased", 0),
                               "passed": ch.get("passed", 0), "held_ms": ch.get("held_ms", {})}
-    summary.update({"mode": mode, "level": level, "beta": beta, "robot": robot, "seed": seed,
+    summary.update({"mode": mode, "parallel_episodes": parallel_episodes, "level": level, "beta": beta, "robot": robot, "seed": seed,
                     "static_bits": static_bits, "domain_id": domain, "workdir": str(work),
                     "models": {"vqvae": str(vq_p), "robot": str(rb_p),
                                "observer": str(ob_p) if ob_p else f"static {static_bits} bits"},

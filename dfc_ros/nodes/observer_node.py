@@ -22,6 +22,10 @@ benchmark uses too):
 Final states (terminated / truncated) and the sim's interruption markers get no features: the
 episode is over.
 
+Episodes in flight (``parallel_episodes`` K > 1, lockstep; see ``sim_node``): one
+``ObserverCore`` per lane (its own frames, feedback and policy memory; the encoder's weights
+are shared), the state of episode e goes to lane ``e % K``.
+
 Start-up gate (no fixed sleeps): the sim_state subscription is created only once the
 features publisher has ``features_subscribers`` matched subscriptions (2: robot + recorder).
 The robot only subscribes to features after its action publisher matched the sim, this
@@ -48,6 +52,7 @@ from dfc_ros.codec import wire
 from dfc_ros.codec.vqvae import MAX_BITS, VQVAE, Encoder
 from dfc_ros.nodes.launch import (
     ACK_TIMEOUT_S,
+    PARALLEL_EPISODES_PARAMETER,
     SampleWindow,
     declare_node_parameters,
     percentiles,
@@ -74,6 +79,7 @@ PARAMETERS: dict[str, tuple[Any, str]] = {
                            "second as unfold+matmul (same weights)"),
     "features_subscribers": (2, "wait for this many /dfc/features subscribers (robot + recorder)"),
     "match_timeout_s": (60.0, "give up (exit 3) if the subscribers have not matched by then"),
+    "parallel_episodes": PARALLEL_EPISODES_PARAMETER,
     "stats_json": ("", "write statistics as JSON here on exit"),
 }
 
@@ -221,11 +227,15 @@ class ObserverCore:
     """Observer-side per-step logic (render, encode, feedback, choose, quantize, pack)."""
 
     def __init__(self, vqvae: VQVAE, policy: ObserverRuntime | StaticObserver,
-                 camera: Camera = DEFAULT_CAMERA, fast_encoder: bool = True):
+                 camera: Camera = DEFAULT_CAMERA, fast_encoder: bool = True,
+                 encoder: StepEncoder | None = None):
+        """``encoder``: a ``StepEncoder`` to share (another lane's); default: a new one."""
         self.vqvae = vqvae.eval()
         self.policy = policy
         self.camera = camera
-        self.encoder = StepEncoder(vqvae.encoder, camera.background()) if fast_encoder else None
+        if encoder is None and fast_encoder:
+            encoder = StepEncoder(vqvae.encoder, camera.background())
+        self.encoder = encoder
         self.obs = torch.zeros(1, 2, camera.height, camera.width)
         self._obs_np = self.obs.numpy()
         self.prev = np.zeros((camera.height, camera.width), np.uint8)
@@ -338,7 +348,10 @@ def _make_node_class() -> type:
             vq, policy, self.model_info = load_models(
                 str(p["level"]), float(p["beta"]), str(p["robot"]), p["vqvae_path"], p["observer_path"],
                 int(p["static_bits"]), bool(p["greedy"]), int(p["seed"]), p["robot_path"])
-            self.core = ObserverCore(vq, policy, fast_encoder=bool(p["fast_encoder"]))
+            first = ObserverCore(vq, policy, fast_encoder=bool(p["fast_encoder"]))
+            self.cores = [first] + [ObserverCore(vq, policy.spawn(int(p["seed"]) + j), encoder=first.encoder,
+                                                 fast_encoder=bool(p["fast_encoder"]))
+                                    for j in range(1, self.parallel_episodes)]
             self.want_subs = int(p["features_subscribers"])
             self.match_timeout_s = float(p["match_timeout_s"])
 
@@ -386,7 +399,7 @@ def _make_node_class() -> type:
         def _on_action(self, data: bytes) -> None:
             self.received.add(TOPIC_ACTION, wire_size(data))
             m = self._deserialize(data, self._action_type)
-            self.core.robot_acted(int(m.episode), int(m.step), int(m.action))
+            self.cores[m.episode % self.parallel_episodes].robot_acted(int(m.episode), int(m.step), int(m.action))
 
         def _on_state(self, data: bytes) -> None:
             t0 = time.perf_counter()
@@ -396,7 +409,8 @@ def _make_node_class() -> type:
                 self.final_states += 1
                 return
             t1 = time.perf_counter()
-            bits, payload = self.core.step(int(s.episode), int(s.step), s.x, s.theta, int(s.action))
+            core = self.cores[s.episode % self.parallel_episodes]
+            bits, payload = core.step(int(s.episode), int(s.step), s.x, s.theta, int(s.action))
             self.core_s.append(time.perf_counter() - t1)
             self.decisions += 1
             self.sum_bits += bits
@@ -430,10 +444,11 @@ def _make_node_class() -> type:
                 "decisions": self.decisions,
                 "sum_codebook_bits": self.sum_bits,
                 "avg_bits_per_feature": self.sum_bits / self.decisions if self.decisions else 0.0,
-                "bits_histogram": self.core.bits_hist.tolist(),
+                "parallel_episodes": self.parallel_episodes,
+                "bits_histogram": sum(c.bits_hist for c in self.cores).tolist(),
                 "final_states": self.final_states,
-                "feedback_from_action_topic": self.core.feedback_from_topic,
-                "feedback_from_sim_state": self.core.feedback_from_state,
+                "feedback_from_action_topic": sum(c.feedback_from_topic for c in self.cores),
+                "feedback_from_sim_state": sum(c.feedback_from_state for c in self.cores),
                 "compute_ms": percentiles(1e3 * self.core_s.values()),
                 "callback_ms": percentiles(1e3 * self.callback_s.values()),
                 "matched_after_s": self.matched_after_s,

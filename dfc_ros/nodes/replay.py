@@ -11,7 +11,9 @@
   Action of the same (episode, step). A greedy robot must reproduce them exactly. The replay
   follows the order in which the robot acted (its Action stamps); a recorded action without
   a Features message of the same (episode, step, bits) is a step the robot acted on silence
-  (real-time mode) and is replayed as "no transmission".
+  (real-time mode) and is replayed as "no transmission". Each episode gets its own robot
+  memory (the node resets it at every new episode), so bags of runs with episodes in flight
+  (``dfc run --parallel K``, episodes interleaved) replay the same way.
 """
 
 from __future__ import annotations
@@ -26,6 +28,10 @@ from pathlib import Path
 from typing import Any
 
 from dfc_ros.nodes.qos import TOPIC_ACTION, TOPIC_FEATURES, TYPE_ACTION, TYPE_FEATURES, qos_profile
+
+# replay_robot keeps this many episodes' robot memories at once (runs have at most
+# ``parallel_episodes`` episodes open at a time).
+_MAX_OPEN_EPISODES = 64
 
 
 def _msg_class(type_name: str) -> Any:
@@ -145,9 +151,14 @@ def replay_robot(
     recorded: dict[tuple[int, int], Any] = {}
     unreplayable = 0
     try:
-        core = RobotCore(vq, robot, greedy=True)
+        cores: dict[int, RobotCore] = {}  # per episode; the oldest dropped past _MAX_OPEN_EPISODES
         for _stamp, _log, a in actions:
             key = (int(a.episode), int(a.step))
+            core = cores.get(key[0])
+            if core is None:
+                core = cores[key[0]] = RobotCore(vq, robot, greedy=True)
+                if len(cores) > _MAX_OPEN_EPISODES:
+                    del cores[min(cores)]
             recorded[key] = a
             # The message the robot acted on: the first well-formed one of this step with the
             # action's bit width (malformed ones and duplicates were rejected). None: the

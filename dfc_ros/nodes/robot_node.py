@@ -29,6 +29,10 @@ Modes:
   rejected). Silence acting stops at the 500-step cap; a new episode is recognised from its
   first received message (steps of it before that are bridged as above).
 
+Episodes in flight (``parallel_episodes`` K > 1, lockstep; see ``sim_node``): one
+``RobotCore`` (memory and checks) per lane; a message of episode e goes to lane ``e % K``,
+where episodes arrive in order as above.
+
 Start-up gate (no fixed sleeps): the features subscription is only created once the action
 publisher has ``action_subscribers`` matched subscriptions (3: sim, observer feedback,
 recorder). The observer waits for the robot's features subscription before it subscribes to
@@ -56,6 +60,7 @@ from dfc_ros.codec import wire
 from dfc_ros.codec.vqvae import MAX_BITS, VQVAE
 from dfc_ros.nodes.launch import (
     ACK_TIMEOUT_S,
+    PARALLEL_EPISODES_PARAMETER,
     SampleWindow,
     declare_node_parameters,
     percentiles,
@@ -79,6 +84,7 @@ PARAMETERS: dict[str, tuple[Any, str]] = {
     "match_timeout_s": (60.0, "give up (exit 3) if the subscribers have not matched by then"),
     "rate_hz": (1.0 / TAU, "realtime mode: the sim's step rate"),
     "silence_grace": (0.6, "realtime mode: act on silence this fraction of a step after the expected state time"),
+    "parallel_episodes": PARALLEL_EPISODES_PARAMETER,
     "stats_json": ("", "write statistics as JSON here on exit"),
 }
 
@@ -258,7 +264,8 @@ def _make_node_class() -> type:
             self.exit_reason: str | None = None
             torch.set_num_threads(1)
             vq, robot, self.model_paths = load_models(p["vqvae_path"], p["robot_path"], str(p["robot"]))
-            self.core = RobotCore(vq, robot, greedy=bool(p["greedy"]), seed=int(p["seed"]))
+            self.cores = [RobotCore(vq, robot, greedy=bool(p["greedy"]), seed=int(p["seed"]) + j)
+                          for j in range(self.parallel_episodes)]
             self.period_ns = int(1e9 / float(p["rate_hz"]))
             self.grace_ns = int(float(p["silence_grace"]) * self.period_ns)
             self.want_subs = int(p["action_subscribers"])
@@ -342,7 +349,7 @@ def _make_node_class() -> type:
             bits = int(msg.codebook_bits)
             episode, step = int(msg.episode), int(msg.step)
             payload = bytes(msg.payload)
-            core = self.core
+            core = self.cores[episode % self.parallel_episodes]
             now = time.monotonic()
             stamp_ns = msg.header.stamp.sec * 1_000_000_000 + msg.header.stamp.nanosec
             if 0 <= bits <= MAX_BITS and len(payload) == bits:
@@ -370,7 +377,7 @@ def _make_node_class() -> type:
             if self._ref is None:
                 return
             episode, ref_step, ref_stamp = self._ref
-            core = self.core
+            core = self.cores[0]  # real time runs one episode at a time
             if core.episode != episode:
                 return
             nxt = core.last_step + 1
@@ -399,14 +406,15 @@ def _make_node_class() -> type:
                 "node": NODE_NAME,
                 "mode": self.mode,
                 "models": self.model_paths,
-                "episodes_seen": self.core.episodes_seen,
+                "parallel_episodes": self.parallel_episodes,
+                "episodes_seen": sum(c.episodes_seen for c in self.cores),
                 "actions": self.traffic.get(TOPIC_ACTION).messages,
                 "rejected_messages": sum(self.rejected.values()),
                 "rejected_by_reason": dict(self.rejected),
                 "late_messages": self.late,
                 "silence_actions": self.silence_actions,
-                "bridged_steps": self.core.bridged_steps,
-                "sim_restarts": self.core.restarts,
+                "bridged_steps": sum(c.bridged_steps for c in self.cores),
+                "sim_restarts": max(c.restarts for c in self.cores),  # every lane sees each restart
                 "compute_ms": percentiles(1e3 * self.core_s.values()),
                 "callback_ms": percentiles(1e3 * self.callback_s.values()),
                 "matched_after_s": self.matched_after_s,

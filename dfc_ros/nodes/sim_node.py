@@ -38,6 +38,13 @@ its step 0. 0 = wait forever (the default).
 
 ``episodes`` > 0: stop after that many completed episodes, wait until the subscribers acknowledged
 every state, write ``--stats-json`` and exit 0 (0 = run until SIGINT/SIGTERM).
+
+Episodes in flight (lockstep, ``parallel_episodes`` K > 1): K lanes, each its own CartPole;
+lane j runs episodes j, j + K, j + 2K, ... one after the other, so the states of K episodes
+are in the pipeline at once and sim, observer and robot work at the same time instead of
+taking turns. Each episode is the same as with K = 1 (reset with ``seed + episode``, and the
+observer and the robot keep one memory per lane, ``episode % K``); the run stops once
+episodes 0 .. ``episodes`` - 1 are done; lengths and returns are listed by episode id.
 """
 
 from __future__ import annotations
@@ -47,12 +54,14 @@ from dfc_ros.nodes.common import ShutdownRequest  # isort: skip
 
 import time
 from collections.abc import Sequence
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 
 from dfc_ros.nodes.launch import (
     ACK_TIMEOUT_S,
+    PARALLEL_EPISODES_PARAMETER,
     SampleWindow,
     declare_node_parameters,
     percentiles,
@@ -75,8 +84,23 @@ PARAMETERS: dict[str, tuple[Any, str]] = {
     "match_timeout_s": (60.0, "give up (exit 3) if the peers have not matched by then"),
     "action_timeout_s": (0.0, "lockstep: end the episode as interrupted when its action has not "
                               "arrived after this many seconds (0 = wait forever)"),
+    "parallel_episodes": PARALLEL_EPISODES_PARAMETER,
     "stats_json": ("", "write run statistics as JSON here on exit"),
 }
+
+
+@dataclass
+class Lane:
+    """One CartPole and the episode it is running (see "Episodes in flight")."""
+
+    env: Any  # gymnasium CartPoleEnv (unwrapped)
+    next_episode: int  # the id it runs next (lane j: j, j + K, ...)
+    episode: int = -1
+    step_idx: int = 0
+    ep_return: float = 0.0
+    pending_action: int | None = None  # the action applied (lockstep) / to apply (realtime) this step
+    publish_t: float = 0.0  # perf_counter when its current state was published
+    active: bool = False  # False once it has no episode left to run
 
 
 def _make_node_class() -> type:
@@ -109,20 +133,16 @@ def _make_node_class() -> type:
             self.exit_code = 0
             self.exit_reason: str | None = None
 
-            self.env = CartPoleEnv()
-            self.episode = 0
-            self.step_idx = 0
+            self.lanes = [Lane(CartPoleEnv(), j) for j in range(self.parallel_episodes)]
+            self._lane_of: dict[int, Lane] = {}  # episode id -> its lane while it runs
             self.last_action = 0  # realtime fallback before any action arrived
-            self.pending_action: int | None = None  # realtime: action for the current step
-            self.lengths: list[int] = []
-            self.returns: list[float] = []
-            self.ep_return = 0.0
+            self.lengths_by_episode: dict[int, int] = {}
+            self.returns_by_episode: dict[int, float] = {}
             self.total_steps = 0
             self.deadline_misses = 0
             self.late_actions = 0
             self.ignored_actions = 0
             self.latencies_s = SampleWindow()
-            self.publish_t = 0.0  # perf_counter when the current state was published
             self.t_start: float | None = None
             self.t_end: float | None = None
             self.matched_after_s: float | None = None
@@ -140,8 +160,9 @@ def _make_node_class() -> type:
             self._created = time.monotonic()
             self._match_timer = self.create_timer(0.01, self._check_matched)
             self._tick_timer = None
+            in_flight = f", {self.parallel_episodes} in flight" if self.parallel_episodes > 1 else ""
             self.get_logger().info(
-                f"{self.mode} mode, {self.episodes_wanted or 'unlimited'} episodes, seed {self.seed}; "
+                f"{self.mode} mode, {self.episodes_wanted or 'unlimited'} episodes{in_flight}, seed {self.seed}; "
                 f"waiting for {self.want_subs} state subscribers and {self.want_pubs} action publishers"
             )
 
@@ -168,10 +189,19 @@ def _make_node_class() -> type:
                 self.get_logger().error(self.exit_reason)
                 self.stop.set()
 
+        @property
+        def lengths(self) -> list[int]:
+            """Completed episodes' lengths, by episode id."""
+            return [self.lengths_by_episode[e] for e in sorted(self.lengths_by_episode)]
+
+        @property
+        def returns(self) -> list[float]:
+            return [self.returns_by_episode[e] for e in sorted(self.returns_by_episode)]
+
         def _start(self) -> None:
             self.t_start = time.perf_counter()
-            self._reset_episode()
-            self._publish_state(-1, 0.0, False, False, False)
+            for lane in self.lanes:
+                self._begin_episode(lane)
             if self.mode == "realtime":
                 self._tick_timer = self.create_timer(self.period_s, self._tick)
             elif self.action_timeout_s > 0:
@@ -179,34 +209,54 @@ def _make_node_class() -> type:
                                                    self._check_action_timeout)
 
         def _check_action_timeout(self) -> None:
-            """Lockstep: the robot has not answered the current state in time: interrupt."""
-            if self.done or time.perf_counter() - self.publish_t < self.action_timeout_s:
-                return
-            self.interrupted.append({"episode": self.episode, "step": self.step_idx})
-            self.get_logger().warning(
-                f"no action for episode {self.episode} step {self.step_idx} within "
-                f"{self.action_timeout_s:g} s: episode interrupted; starting episode {self.episode + 1}"
-            )
-            self._publish_state(-1, 0.0, False, False, False, interrupted=True)
-            self.episode += 1
-            self._reset_episode()
-            self._publish_state(-1, 0.0, False, False, False)
+            """Lockstep: the robot has not answered a lane's current state in time: interrupt."""
+            now = time.perf_counter()
+            for lane in self.lanes:
+                if self.done or not lane.active or now - lane.publish_t < self.action_timeout_s:
+                    continue
+                self.interrupted.append({"episode": lane.episode, "step": lane.step_idx})
+                self.get_logger().warning(
+                    f"no action for episode {lane.episode} step {lane.step_idx} within "
+                    f"{self.action_timeout_s:g} s: episode interrupted; starting the next one"
+                )
+                self._publish_state(lane, -1, 0.0, False, False, False, interrupted=True)
+                self._next_episode(lane)
 
-        def _reset_episode(self) -> None:
-            self.env.reset(seed=self.seed + self.episode)
-            self.step_idx = 0
-            self.ep_return = 0.0
-            self.pending_action = None
+        def _begin_episode(self, lane: Lane) -> None:
+            """Reset ``lane`` for its next episode and publish its state 0, or retire the lane
+            if the run needs no episode of that id: the run uses ids below ``episodes`` plus
+            one more per interrupted episode (so that ``episodes`` complete, as with K = 1)."""
+            self._lane_of.pop(lane.episode, None)
+            episode = lane.next_episode
+            if self.episodes_wanted and episode >= self.episodes_wanted + len(self.interrupted):
+                lane.active = False
+                return
+            lane.episode, lane.next_episode = episode, episode + self.parallel_episodes
+            lane.step_idx, lane.ep_return, lane.pending_action = 0, 0.0, None
+            lane.active = True
+            lane.env.reset(seed=self.seed + episode)
+            self._lane_of[episode] = lane
+            self._publish_state(lane, -1, 0.0, False, False, False)
+
+        def _next_episode(self, lane: Lane) -> None:
+            """The lane's episode is over: its next one (an interruption may also give a retired
+            lane one more), or finish when every lane is done."""
+            self._begin_episode(lane)
+            for other in self.lanes:
+                if not other.active:
+                    self._begin_episode(other)
+            if not any(ln.active for ln in self.lanes):
+                self._finish()
 
         # -- stepping -------------------------------------------------------------------
-        def _publish_state(self, action: int, reward: float, terminated: bool, truncated: bool,
+        def _publish_state(self, lane: Lane, action: int, reward: float, terminated: bool, truncated: bool,
                            missed: bool, interrupted: bool = False) -> None:
             m = self._msg
             now = time.time_ns()
             m.header.stamp.sec, m.header.stamp.nanosec = divmod(now, 1_000_000_000)
-            m.episode = self.episode
-            m.step = self.step_idx
-            x, x_dot, theta, theta_dot = (float(v) for v in self.env.state)
+            m.episode = lane.episode
+            m.step = lane.step_idx
+            x, x_dot, theta, theta_dot = (float(v) for v in lane.env.state)
             m.x, m.x_dot, m.theta, m.theta_dot = x, x_dot, theta, theta_dot
             m.action = int(action)
             m.reward = float(reward)
@@ -216,32 +266,27 @@ def _make_node_class() -> type:
             m.interrupted = interrupted
             data = self._serialize(m)
             self.state_pub.publish(data)
-            self.publish_t = time.perf_counter()
+            lane.publish_t = time.perf_counter()
             self.traffic.add(TOPIC_SIM_STATE, wire_size(data))
 
-        def _advance(self, action: int, missed: bool = False) -> None:
-            """Apply ``action`` to the current step, publish the new state, reset if done."""
-            self.env.step(int(action))
-            self.step_idx += 1
+        def _advance(self, lane: Lane, action: int, missed: bool = False) -> None:
+            """Apply ``action`` to the lane's current step, publish the new state; next episode if done."""
+            lane.env.step(int(action))
+            lane.step_idx += 1
             self.total_steps += 1
             self.last_action = int(action)
-            state = np.asarray(self.env.state, dtype=np.float64)
+            state = np.asarray(lane.env.state, dtype=np.float64)
             terminated = bool(cartpole.terminated(state[None])[0])
-            truncated = not terminated and self.step_idx >= self.max_steps
+            truncated = not terminated and lane.step_idx >= self.max_steps
             reward = 0.0 if terminated else float(cartpole.control_reward(state[None])[0])
-            self.ep_return += reward
-            self._publish_state(action, reward, terminated, truncated, missed)
+            lane.ep_return += reward
+            self._publish_state(lane, action, reward, terminated, truncated, missed)
             if not (terminated or truncated):
-                self.pending_action = None
+                lane.pending_action = None
                 return
-            self.lengths.append(self.step_idx)
-            self.returns.append(self.ep_return)
-            self.episode += 1
-            if self.episodes_wanted and len(self.lengths) >= self.episodes_wanted:
-                self._finish()
-                return
-            self._reset_episode()
-            self._publish_state(-1, 0.0, False, False, False)
+            self.lengths_by_episode[lane.episode] = lane.step_idx
+            self.returns_by_episode[lane.episode] = lane.ep_return
+            self._next_episode(lane)
 
         def _finish(self) -> None:
             self.t_end = time.perf_counter()
@@ -261,30 +306,30 @@ def _make_node_class() -> type:
                 self.ignored_actions += 1
                 return
             msg = self._deserialize(data, self._action_type)
-            if msg.episode != self.episode or msg.step != self.step_idx:
-                if self.mode == "realtime" and (msg.episode, msg.step) < (self.episode, self.step_idx):
+            lane = self._lane_of.get(msg.episode)
+            if lane is None or msg.step != lane.step_idx:
+                if self.mode == "realtime" and (msg.episode, msg.step) < (self.lanes[0].episode, self.lanes[0].step_idx):
                     self.late_actions += 1
                 else:
                     self.ignored_actions += 1
                 return
-            if self.pending_action is not None:  # a duplicate for this step
+            if lane.pending_action is not None:  # a duplicate for this step
                 self.ignored_actions += 1
                 return
-            self.latencies_s.append(t_recv - self.publish_t)
+            self.latencies_s.append(t_recv - lane.publish_t)
+            lane.pending_action = int(msg.action)
             if self.mode == "lockstep":
-                self.pending_action = int(msg.action)
-                self._advance(int(msg.action))
-            else:
-                self.pending_action = int(msg.action)
+                self._advance(lane, int(msg.action))
 
         def _tick(self) -> None:
+            lane = self.lanes[0]  # real time runs one lane
             if self.done:
                 return
-            if self.pending_action is None:
+            if lane.pending_action is None:
                 self.deadline_misses += 1
-                self._advance(self.last_action, missed=True)
+                self._advance(lane, self.last_action, missed=True)
             else:
-                self._advance(self.pending_action)
+                self._advance(lane, lane.pending_action)
 
         # -- process contract (launch.run_node_main) ------------------------------------
         def finished(self) -> bool:
@@ -307,6 +352,7 @@ def _make_node_class() -> type:
                 "node": NODE_NAME,
                 "mode": self.mode,
                 "seed": self.seed,
+                "parallel_episodes": self.parallel_episodes,
                 "episodes": len(self.lengths),
                 "lengths": self.lengths,
                 "returns": self.returns,
