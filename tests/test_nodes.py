@@ -90,8 +90,8 @@ def test_fused_step_matches_the_module_step() -> None:
 
 
 def test_background_step_encoder_matches_the_encoder_on_camera_frames() -> None:
-    """The first conv computed only where the frame differs from the background gives the full
-    encoder's features, and the same codewords at every level, on the shipped VQ-VAE: cart and
+    """The first conv (and the second) computed only where the frame differs from the background
+    gives the full encoder's features, and the same codewords at every level, on the shipped VQ-VAE: cart and
     pole anywhere (the track's ends, the frame's edges), and the empty scene."""
     from dfc_ros import models_registry
     from dfc_ros.nodes.observer_node import StepEncoder
@@ -108,6 +108,12 @@ def test_background_step_encoder_matches_the_encoder_on_camera_frames() -> None:
     states[:4, 0] = [-2.6, 2.6, -2.4, 2.4]
     frames = DEFAULT_CAMERA.render_batch(states)
     pairs = [(frames[i], frames[i + 1]) for i in range(0, 40, 2)] + [(frames[0], frames[0])]
+    # consecutive steps (cart and pole move little: only part of the second conv is recomputed)
+    steps = states[4:24].copy()
+    steps[:, 0] += 0.02
+    steps[:, 2] += 0.01
+    moved = DEFAULT_CAMERA.render_batch(steps)
+    pairs += [(frames[4 + i], moved[i]) for i in range(20)]
     with torch.inference_mode():
         for prev, cur in pairs + [(DEFAULT_CAMERA.background(), DEFAULT_CAMERA.background())]:
             obs = torch.from_numpy(np.stack([prev, cur])[None]).float() / 255

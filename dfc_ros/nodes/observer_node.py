@@ -154,7 +154,10 @@ class StepEncoder:
       from the background: every other cell's output is the background's, computed once. Cart
       and pole cover a small part of the frame, so this skips most of the first conv (the
       changed pixels are found on the uint8 frames with numpy: ~10x cheaper than on tensors),
-      and the crop's conv runs as unfold + matmul (2x faster than conv2d at this size).
+      and the crop's conv runs as unfold + matmul (2x faster than conv2d at this size);
+    - likewise the second conv runs only at the output positions whose patch contains a changed
+      cell of the first layer's output; the others keep the background's output (cart and pole
+      touch 2-4 of the 8 positions, and this layer is the encoder's costliest).
     """
 
     def __init__(self, encoder: Encoder, background: np.ndarray | None = None):
@@ -174,20 +177,24 @@ class StepEncoder:
             bg = torch.from_numpy(background).float().mul_(1.0 / 255.0)
             with torch.inference_mode():
                 self.h_background = self._padded(torch.relu(self.conv1(torch.stack([bg, bg])[None])))
+                self.h2_background, _ = self._second_layer(self.h_background)
 
     def _padded(self, h: torch.Tensor) -> torch.Tensor:
         """``(1, C, H, W)`` -> channels-last with the second conv's zero padding."""
         (ph, pw) = self.p2
         return F.pad(h, (pw, pw, ph, ph))[0].permute(1, 2, 0).contiguous()
 
-    def _first_layer(self, obs: torch.Tensor, frames: tuple[np.ndarray, np.ndarray] | None) -> torch.Tensor:
-        """The first conv + ReLU as ``(H + 2p, W + 2p, C)`` (see the class doc)."""
+    def _first_layer(self, obs: torch.Tensor, frames: tuple[np.ndarray, np.ndarray] | None
+                     ) -> tuple[torch.Tensor, tuple[int, int, int, int] | None]:
+        """The first conv + ReLU as ``(H + 2p, W + 2p, C)`` (see the class doc), and the rows
+        and columns (first, last, in that padded array) that can differ from the background's;
+        None: all of them; an empty range (first > last): none."""
         if self.background is None or frames is None:
-            return self._padded(torch.relu(self.conv1(obs)))
+            return self._padded(torch.relu(self.conv1(obs))), None
         changed = (frames[0] != self.background) | (frames[1] != self.background)
         rows, cols = np.flatnonzero(changed.any(1)), np.flatnonzero(changed.any(0))
         if len(rows) == 0:
-            return self.h_background
+            return self.h_background, (0, -1, 0, -1)
         (kh, kw), (sh, sw), (ph, pw) = self.conv1.kernel_size, self.conv1.stride, self.conv1.padding
         oh, ow = self.h_background.shape[0] - 2 * self.p2[0], self.h_background.shape[1] - 2 * self.p2[1]
         h_in, w_in = obs.shape[-2:]
@@ -203,20 +210,35 @@ class StepEncoder:
         (qh, qw) = self.p2
         h[qh + i0:qh + i1 + 1, qw + j0:qw + j1 + 1] = torch.relu(torch.addmm(self.b1, cells.t(), self.w1t)).reshape(
             i1 - i0 + 1, j1 - j0 + 1, -1)
-        return h
+        return h, (qh + i0, qh + i1, qw + j0, qw + j1)
 
-    def _second_layer(self, h: torch.Tensor) -> tuple[torch.Tensor, tuple[int, int]]:
+    def _second_layer(self, h: torch.Tensor, changed: tuple[int, int, int, int] | None = None
+                      ) -> tuple[torch.Tensor, tuple[int, int]]:
         """The second conv + ReLU as ``(positions, C)`` from the padded channels-last ``h``,
-        and its grid (rows, columns)."""
+        and its grid (rows, columns). ``changed``: the rows and columns of ``h`` that may
+        differ from the background's (see ``_first_layer``); the positions whose patch misses
+        them keep the background's output."""
         (kh, kw), (sh, sw) = self.k2, self.s2
         hp, wp, c = h.shape
         oh, ow = (hp - kh) // sh + 1, (wp - kw) // sw + 1
         patches = h.as_strided((oh, ow, kh, kw * c), (sh * wp * c, sw * c, wp * c, 1))
-        return torch.relu(torch.addmm(self.b2, patches.reshape(oh * ow, -1), self.w2t)), (oh, ow)
+        if changed is None:
+            return torch.relu(torch.addmm(self.b2, patches.reshape(oh * ow, -1), self.w2t)), (oh, ow)
+        r0, r1, c0, c1 = changed
+        # output position i reads rows [s i, s i + k - 1]
+        i0, i1 = max(0, -(-(r0 - kh + 1) // sh)), min(oh - 1, r1 // sh)
+        j0, j1 = max(0, -(-(c0 - kw + 1) // sw)), min(ow - 1, c1 // sw)
+        if i0 > i1 or j0 > j1:
+            return self.h2_background, (oh, ow)
+        out = self.h2_background.clone()
+        grid = out.view(oh, ow, -1)
+        part = patches[i0:i1 + 1, j0:j1 + 1].reshape((i1 - i0 + 1) * (j1 - j0 + 1), -1)
+        grid[i0:i1 + 1, j0:j1 + 1] = torch.relu(torch.addmm(self.b2, part, self.w2t)).view(i1 - i0 + 1, j1 - j0 + 1, -1)
+        return out, (oh, ow)
 
     def __call__(self, obs: torch.Tensor, frames: tuple[np.ndarray, np.ndarray] | None = None) -> torch.Tensor:
         """``obs (1, 2, H, W)`` -> features ``(1, F, D)``; ``frames``: the uint8 frames of ``obs``."""
-        h2, grid = self._second_layer(self._first_layer(obs, frames))
+        h2, grid = self._second_layer(*self._first_layer(obs, frames))
         rest = self.rest.get(grid)
         if rest is None:
             rest = self.rest[grid] = GridLayers(self.rest_layers, *grid)
