@@ -29,8 +29,9 @@ REPO_ROOT = Path(__file__).resolve().parents[2]
 RESULTS_FILE = REPO_ROOT / "results" / "eval.json"
 
 # The paper's five betas per level where our reward scales match theirs; see README.
-# B 0.0003 (session 6): a try at the Level B target (MSE at <= 3 bits no worse than static 6-bit).
-BETAS = {"C": [0.15, 0.1, 0.05, 0.01], "A": [2.0, 1.0, 0.3], "B": [0.01, 0.003, 0.001, 0.0003]}
+# B 0.0003 (session 6), 0.0006 (session 7): tries at the Level B target (MSE at <= 3 bits no
+# worse than static 6-bit).
+BETAS = {"C": [0.15, 0.1, 0.05, 0.01], "A": [2.0, 1.0, 0.3], "B": [0.01, 0.003, 0.001, 0.0006, 0.0003]}
 # Observers that also run a robot replica (agents/observer.py, ours): Level C only.
 REPLICA_BETAS = {"C": [0.1, 0.05]}
 # Neural-codec baseline: rate-distortion weights of the codecs, and the fine-tuning steps of
