@@ -22,7 +22,8 @@ the robot (unpack + lookup + act), measured in the in-process loop and inside th
 Both paths are deterministic (greedy policies, seeds ``seed + episode``), so the episode
 lengths of the process run and the in-process loop must agree.
 
-    .venv/bin/python bench/throughput.py --episodes 20 [--executors single,events] [--json out.json]
+    .venv/bin/python bench/throughput.py --episodes 20 [--executors single,events] [--parallel 1,2,3]
+        [--repeat 3] [--json out.json]
     .venv/bin/python bench/throughput.py --vqvae-path P --robot-path P --observer-path P
 """
 
@@ -160,6 +161,9 @@ def main(argv: list[str] | None = None) -> int:
                     help="comma-separated rclpy executors of the node processes (single, events)")
     ap.add_argument("--parallel", default="1,2",
                     help="comma-separated numbers of episodes in flight (dfc run --parallel)")
+    ap.add_argument("--repeat", type=int, default=1,
+                    help="run every process row this many times, interleaved (this machine's speed drifts); "
+                         "the row reports the median run and lists all")
     ap.add_argument("--json", type=Path, default=None, dest="json_path")
     a = ap.parse_args(argv)
     try:
@@ -184,28 +188,47 @@ def main(argv: list[str] | None = None) -> int:
     if not lanes or min(lanes) < 1:
         print("throughput: error: --parallel takes comma-separated integers >= 1", file=sys.stderr)
         return 2
+    if a.repeat < 1:
+        print("throughput: error: --repeat must be >= 1", file=sys.stderr)
+        return 2
     common = (a.episodes, a.seed, vq_p, rb_p, ob_p)
     rows: dict[str, dict[str, Any]] = {}
     proc_rows: dict[str, dict[str, Any]] = {}
-    for ex in executors:
-        os.environ["DFC_EXECUTOR"] = ex  # the node processes inherit it
-        for k in lanes:
-            # A 1-episode run first: subtracting its CPU from the long run's leaves the CPU the
-            # processes spend per step (start-up, imports, model loading and discovery cancel out).
-            short = processes(1, *common[1:], a.level, a.beta, a.robot, a.static_bits, False, a.domain_id, None, k)
-            row = processes(*common, a.level, a.beta, a.robot, a.static_bits, False, a.domain_id, None, k)
+    runs: dict[tuple[str, int], list[dict[str, Any]]] = {(ex, k): [] for ex in executors for k in lanes}
+    shorts: dict[tuple[str, int], dict[str, Any]] = {}
+    in_process_runs: list[dict[str, Any]] = []
+    for _ in range(a.repeat):
+        for ex, k in runs:
+            os.environ["DFC_EXECUTOR"] = ex  # the node processes inherit it
+            if (ex, k) not in shorts:
+                # A 1-episode run first: subtracting its CPU from the long runs' leaves the CPU the
+                # processes spend per step (start-up, imports, model loading and discovery cancel out).
+                shorts[ex, k] = processes(1, *common[1:], a.level, a.beta, a.robot, a.static_bits, False,
+                                          a.domain_id, None, k)
+            runs[ex, k].append(processes(*common, a.level, a.beta, a.robot, a.static_bits, False,
+                                         a.domain_id, None, k))
+        in_process_runs.append(in_process(*common, a.level, a.beta, a.robot, a.static_bits))
+    for (ex, k), done in runs.items():
+        short = shorts[ex, k]
+        for row in done:
             d_steps = row["steps"] - short["steps"]
             by_proc = ({n: 1e3 * (row["cpu_s"][n] - short["cpu_s"][n]) / d_steps for n in row["cpu_s"]}
                        if d_steps else {})
             row["cpu_ms_per_step_by_process"] = by_proc
             row["cpu_ms_per_step"] = sum(by_proc.values())
             row["executor"], row["parallel_episodes"] = ex, k
-            in_flight = "" if k == 1 else f", {k} episodes in flight"
-            proc_rows[f"{ex}, {k}"] = rows[f"processes (sim+observer+robot), {ex} executor{in_flight}"] = row
+        row = dict(sorted(done, key=lambda r: r["steps_per_second"])[(len(done) - 1) // 2])  # the median run
+        row["steps_per_second_runs"] = [r["steps_per_second"] for r in done]
+        in_flight = "" if k == 1 else f", {k} episodes in flight"
+        proc_rows[f"{ex}, {k}"] = rows[f"processes (sim+observer+robot), {ex} executor{in_flight}"] = row
+    for ex in executors:
+        os.environ["DFC_EXECUTOR"] = ex
         if a.with_recorder:
             rows[f"processes + recorder, {ex} executor"] = processes(*common, a.level, a.beta, a.robot,
                                                                      a.static_bits, True, a.domain_id, a.bag)
-    rows["in-process (same per-step code)"] = in_process(*common, a.level, a.beta, a.robot, a.static_bits)
+    inp = dict(sorted(in_process_runs, key=lambda r: r["steps_per_second"])[(a.repeat - 1) // 2])
+    inp["steps_per_second_runs"] = [r["steps_per_second"] for r in in_process_runs]
+    rows["in-process (same per-step code)"] = inp
     rows["RemoteSystem n=1"] = remote_system(*common, a.static_bits)
 
     best = max(proc_rows, key=lambda key: proc_rows[key]["steps_per_second"])
@@ -213,6 +236,7 @@ def main(argv: list[str] | None = None) -> int:
     inp = rows["in-process (same per-step code)"]
     result = {
         "episodes": a.episodes,
+        "repeat": a.repeat,
         "models": {"vqvae": str(vq_p), "robot": str(rb_p), "observer": str(ob_p) if ob_p else f"static {a.static_bits}"},
         "cpu_count": os.cpu_count(),
         "load_average": os.getloadavg(),
@@ -246,6 +270,11 @@ def main(argv: list[str] | None = None) -> int:
         if r.get("cpu_ms_per_step_by_process"):
             print(f"CPU ms per step, {name}: " + ", ".join(
                 f"{n} {v:.2f}" for n, v in sorted(r["cpu_ms_per_step_by_process"].items())))
+    if a.repeat > 1:
+        for name, r in rows.items():
+            if "steps_per_second_runs" in r:
+                print(f"steps/s of the {a.repeat} runs, {name}: "
+                      + ", ".join(f"{v:.0f}" for v in r["steps_per_second_runs"]))
     print(f"processes ({proc['executor']} executor, {proc['parallel_episodes']} in flight: the fastest) / "
           f"in-process = {result['ratio_processes_to_in_process']:.2f}; "
           f"same episode lengths: {result['same_episode_lengths']}; "
