@@ -44,7 +44,8 @@ lane j runs episodes j, j + K, j + 2K, ... one after the other, so the states of
 are in the pipeline at once and sim, observer and robot work at the same time instead of
 taking turns. Each episode is the same as with K = 1 (reset with ``seed + episode``, and the
 observer and the robot keep one memory per lane, ``episode % K``); the run stops once
-episodes 0 .. ``episodes`` - 1 are done; lengths and returns are listed by episode id.
+``episodes`` are completed (ids 0 .. ``episodes`` - 1, plus one more id per interrupted
+episode); lengths and returns are listed by episode id.
 """
 
 from __future__ import annotations
