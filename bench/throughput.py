@@ -141,6 +141,14 @@ def processes(episodes: int, seed: int, vq_p: Path, rb_p: Path, ob_p: Path | Non
             "latency_ms_p99": s["latency_ms"].get("p99", 0.0)}
 
 
+def median_run(runs: list[dict[str, Any]]) -> dict[str, Any]:
+    """The run with the median steps/s (the lower middle one of an even count), with every
+    run's steps/s listed under ``steps_per_second_runs``."""
+    row = dict(sorted(runs, key=lambda r: r["steps_per_second"])[(len(runs) - 1) // 2])
+    row["steps_per_second_runs"] = [r["steps_per_second"] for r in runs]
+    return row
+
+
 def main(argv: list[str] | None = None) -> int:
     from dfc_ros import models_registry
 
@@ -217,8 +225,7 @@ def main(argv: list[str] | None = None) -> int:
             row["cpu_ms_per_step_by_process"] = by_proc
             row["cpu_ms_per_step"] = sum(by_proc.values())
             row["executor"], row["parallel_episodes"] = ex, k
-        row = dict(sorted(done, key=lambda r: r["steps_per_second"])[(len(done) - 1) // 2])  # the median run
-        row["steps_per_second_runs"] = [r["steps_per_second"] for r in done]
+        row = median_run(done)
         in_flight = "" if k == 1 else f", {k} episodes in flight"
         proc_rows[f"{ex}, {k}"] = rows[f"processes (sim+observer+robot), {ex} executor{in_flight}"] = row
     for ex in executors:
@@ -226,14 +233,11 @@ def main(argv: list[str] | None = None) -> int:
         if a.with_recorder:
             rows[f"processes + recorder, {ex} executor"] = processes(*common, a.level, a.beta, a.robot,
                                                                      a.static_bits, True, a.domain_id, a.bag)
-    inp = dict(sorted(in_process_runs, key=lambda r: r["steps_per_second"])[(a.repeat - 1) // 2])
-    inp["steps_per_second_runs"] = [r["steps_per_second"] for r in in_process_runs]
-    rows["in-process (same per-step code)"] = inp
+    inp = rows["in-process (same per-step code)"] = median_run(in_process_runs)
     rows["RemoteSystem n=1"] = remote_system(*common, a.static_bits)
 
     best = max(proc_rows, key=lambda key: proc_rows[key]["steps_per_second"])
     proc = proc_rows[best]
-    inp = rows["in-process (same per-step code)"]
     result = {
         "episodes": a.episodes,
         "repeat": a.repeat,

@@ -101,7 +101,6 @@ class Lane:
     ep_return: float = 0.0
     pending_action: int | None = None  # the action applied (lockstep) / to apply (realtime) this step
     publish_t: float = 0.0  # perf_counter when its current state was published
-    active: bool = False  # False once it has no episode left to run
 
 
 def _make_node_class() -> type:
@@ -135,7 +134,7 @@ def _make_node_class() -> type:
             self.exit_reason: str | None = None
 
             self.lanes = [Lane(CartPoleEnv(), j) for j in range(self.parallel_episodes)]
-            self._lane_of: dict[int, Lane] = {}  # episode id -> its lane while it runs
+            self._lane_of: dict[int, Lane] = {}  # episode id -> its lane while it runs (a retired lane has none)
             self.last_action = 0  # realtime fallback before any action arrived
             self.lengths_by_episode: dict[int, int] = {}
             self.returns_by_episode: dict[int, float] = {}
@@ -213,7 +212,7 @@ def _make_node_class() -> type:
             """Lockstep: the robot has not answered a lane's current state in time: interrupt."""
             now = time.perf_counter()
             for lane in self.lanes:
-                if self.done or not lane.active or now - lane.publish_t < self.action_timeout_s:
+                if self.done or lane.episode not in self._lane_of or now - lane.publish_t < self.action_timeout_s:
                     continue
                 self.interrupted.append({"episode": lane.episode, "step": lane.step_idx})
                 self.get_logger().warning(
@@ -230,11 +229,9 @@ def _make_node_class() -> type:
             self._lane_of.pop(lane.episode, None)
             episode = lane.next_episode
             if self.episodes_wanted and episode >= self.episodes_wanted + len(self.interrupted):
-                lane.active = False
                 return
             lane.episode, lane.next_episode = episode, episode + self.parallel_episodes
             lane.step_idx, lane.ep_return, lane.pending_action = 0, 0.0, None
-            lane.active = True
             lane.env.reset(seed=self.seed + episode)
             self._lane_of[episode] = lane
             self._publish_state(lane, -1, 0.0, False, False, False)
@@ -244,9 +241,9 @@ def _make_node_class() -> type:
             lane one more), or finish when every lane is done."""
             self._begin_episode(lane)
             for other in self.lanes:
-                if not other.active:
+                if other.episode not in self._lane_of:
                     self._begin_episode(other)
-            if not any(ln.active for ln in self.lanes):
+            if not self._lane_of:
                 self._finish()
 
         # -- stepping -------------------------------------------------------------------
