@@ -101,6 +101,10 @@ def test_two_hosts_lossy_link(tmp_path: Path, profile: Path | None):
     nodes = r["nodes"]
     steps = nodes["sim"]["steps"]
     assert nodes["sim"]["episodes"] == 2 and steps > 0
+    # The writers whose messages cross the link drained before they exited: the sim's last state
+    # of an episode and the far recorder's copies are needed by nobody to go on, so only this
+    # drain repairs their losses.
+    assert nodes["sim"]["all_acked"] and nodes["observer"]["all_acked"], (nodes["sim"], nodes["observer"])
     # Reliable QoS repaired every loss: each step's message made it across and through the relay.
     sent = nodes["observer"]["sent"][TOPIC_FEATURES]
     assert sent["messages"] == steps == nodes["channel"]["passed"]

@@ -128,14 +128,17 @@ def _spawn(cmd: list[str], log: Path, env: dict[str, str]) -> subprocess.Popen[b
 
 def run(hosts: Hosts, workdir: Path, episodes: int = 2, seed: int = 0, static_bits: int = 3,
         drop_percent: float = 5.0, delay_ms: float = 3.0, jitter_ms: float = 2.0, domain_id: int = 42,
-        models: dict[str, Path] | None = None, timeout_s: float = 240.0, settle_s: float = 8.0,
+        models: dict[str, Path] | None = None, timeout_s: float = 240.0, ack_timeout_s: float = 30.0,
         dds_profile: Path | None = None) -> dict[str, Any]:
     """Run ``episodes`` lockstep episodes across the link; returns every node's stats, the
     recorder's counts, the capture's per-topic wire bytes and the drop counters.
 
-    ``settle_s``: after the sim is done, the nodes keep running this long before they are
-    stopped. On a lossy link a sample lost to one reader (the far recorder) is only repaired
-    after the writer's next heartbeats (~3 s each); stopping at once loses it from the bag.
+    ``ack_timeout_s``: how long each publishing node, once stopped, waits for its subscribers to
+    acknowledge its last messages (``all_acked`` in its stats). Nobody waits for the sim's last
+    state of an episode or for the far recorder's copy of a message, and on a lossy link a lost
+    sample is only repaired after one of the writer's heartbeats (~3 s apart by default), each
+    round lossy again; so the nodes stop in the order data flows (sim, observer, relay and robot,
+    recorder), each draining its writer before the next is stopped.
 
     ``dds_profile``: a Fast DDS XML profile for every process on both hosts (e.g.
     :data:`LOSSY_LINK_PROFILE`, short heartbeats so losses are repaired in milliseconds)."""
@@ -153,7 +156,7 @@ def run(hosts: Hosts, workdir: Path, episodes: int = 2, seed: int = 0, static_bi
     stats = {n: workdir / f"{n}.json" for n in ("recorder", "robot", "channel", "observer", "sim")}
     for p in stats.values():
         p.unlink(missing_ok=True)
-    common = {"domain_id": domain_id, "match_timeout_s": 90.0, "mode": "lockstep"}
+    common = {"domain_id": domain_id, "match_timeout_s": 90.0, "mode": "lockstep", "ack_timeout_s": ack_timeout_s}
     args = {
         "recorder": (hosts.ctl, {"domain_id": domain_id, "bag_path": workdir / "run.mcap",
                                  "received_features_topic": TOPIC_FEATURES_RX}),
@@ -190,16 +193,16 @@ def run(hosts: Hosts, workdir: Path, episodes: int = 2, seed: int = 0, static_bi
                 raise RuntimeError(f"sim did not finish: {(workdir / 'sim.log').read_text()[-1500:]}")
             time.sleep(0.1)
         wall = time.monotonic() - t0
-        time.sleep(settle_s)
+        procs["sim"].wait(ack_timeout_s + 15)  # done, draining its last states
     finally:
-        for group in (["robot", "channel", "observer"], ["sim"], ["recorder"]):
+        for group in (["sim"], ["observer"], ["channel", "robot"], ["recorder"]):
             for name in group:
                 if name in procs and procs[name].poll() is None:
                     procs[name].send_signal(signal.SIGTERM)
             for name in group:
                 if name in procs:
                     try:
-                        procs[name].wait(30)
+                        procs[name].wait(ack_timeout_s + 15)
                     except subprocess.TimeoutExpired:
                         procs[name].kill()
         capture.send_signal(signal.SIGTERM)

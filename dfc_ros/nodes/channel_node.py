@@ -33,9 +33,10 @@ from typing import Any
 import numpy as np
 
 from dfc_ros.nodes.launch import (
-    ACK_TIMEOUT_S,
+    ACK_TIMEOUT_PARAMETER,
     SampleWindow,
     declare_node_parameters,
+    drain,
     percentiles,
     run_node_main,
     wire_size,
@@ -54,6 +55,7 @@ PARAMETERS: dict[str, tuple[Any, str]] = {
     "output_topic": (TOPIC_FEATURES_RX, "Features topic the robot subscribes"),
     "output_subscribers": (1, "wait for this many output subscribers (robot, + recorder)"),
     "match_timeout_s": (60.0, "give up (exit 3) if the subscribers have not matched by then"),
+    "ack_timeout_s": ACK_TIMEOUT_PARAMETER,
     "stats_json": ("", "write statistics as JSON here on exit"),
 }
 
@@ -183,13 +185,9 @@ def _make_node_class() -> type:
         def finished(self) -> bool:
             return False
 
-        def finalize(self) -> None:
-            from rclpy.duration import Duration
-
-            try:
-                self.pub.wait_for_all_acked(Duration(seconds=ACK_TIMEOUT_S))
-            except Exception:  # noqa: BLE001
-                pass
+        def finalize(self) -> bool | None:
+            """Wait until the last messages reached every subscriber (see ``ack_timeout_s``)."""
+            return drain(self.pub, self.ack_timeout_s)
 
         def stats(self) -> dict[str, Any]:
             return {

@@ -40,6 +40,10 @@ os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
 # on first transmission can only be repaired after one, so the wait covers one period; it
 # returns as soon as everything is acknowledged.
 ACK_TIMEOUT_S: float = 3.5
+# Shared by the publishing nodes. A lossy link needs more than one heartbeat period: each repair
+# round (heartbeat, ACKNACK, retransmission) can itself lose a packet.
+ACK_TIMEOUT_PARAMETER: tuple[Any, str] = (
+    ACK_TIMEOUT_S, "on exit, wait up to this many seconds for subscribers to acknowledge the last messages")
 MODES: tuple[str, ...] = ("lockstep", "realtime")
 
 
@@ -97,7 +101,7 @@ PARALLEL_EPISODES_PARAMETER: tuple[Any, str] = (
 
 def declare_node_parameters(node: Any, parameters: dict[str, tuple[Any, str]]) -> dict[str, Any]:
     """The start every dfc node shares: declare its ROS parameters and check its ``mode``
-    (and ``parallel_episodes`` where the node has it)."""
+    (and ``parallel_episodes``, ``ack_timeout_s`` where the node has them)."""
     p = declare_parameters(node, parameters)
     node.mode = str(p["mode"])
     if node.mode not in MODES:
@@ -109,7 +113,22 @@ def declare_node_parameters(node: Any, parameters: dict[str, tuple[Any, str]]) -
         if k > 1 and node.mode != "lockstep":
             raise ValueError(f"parallel_episodes {k} needs lockstep mode (real time runs one episode)")
         node.parallel_episodes = k
+    if "ack_timeout_s" in p:
+        node.ack_timeout_s = float(p["ack_timeout_s"])
+        if node.ack_timeout_s < 0:
+            raise ValueError(f"ack_timeout_s must be >= 0, got {node.ack_timeout_s}")
     return p
+
+
+def drain(publisher: Any, timeout_s: float) -> bool | None:
+    """Wait until every sample ``publisher`` sent is acknowledged by its (reliable) subscribers,
+    up to ``timeout_s``; returns whether they all were (None: ROS was already shut down)."""
+    from rclpy.duration import Duration
+
+    try:
+        return bool(publisher.wait_for_all_acked(Duration(seconds=float(timeout_s))))
+    except Exception:  # noqa: BLE001 - context already shut down
+        return None
 
 
 def wire_size(serialized: bytes) -> int:
@@ -174,8 +193,9 @@ def run_node_main(prog: str, doc: str | None, parameters: dict[str, tuple[Any, s
                   argv: Sequence[str] | None, make_node: Callable[[list[Any], Any], Any]) -> int:
     """The ``main`` of a node process.
 
-    The node object provides ``finished() -> bool``, ``finalize()`` (e.g. wait for acks),
-    ``stats() -> dict``, ``exit_code`` and ``exit_reason``; it gets the process's stop flag.
+    The node object provides ``finished() -> bool``, ``finalize() -> bool | None`` (wait for
+    acks; whether all came goes into the stats as ``all_acked``), ``stats() -> dict``,
+    ``exit_code`` and ``exit_reason``; it gets the process's stop flag.
     SIGINT/SIGTERM at any time (model loading included) end the process cleanly: stats JSON
     written, exit code 0 unless the node itself failed. Bad parameters / missing models:
     one line on stderr, exit 2.
@@ -214,7 +234,9 @@ def run_node_main(prog: str, doc: str | None, parameters: dict[str, tuple[Any, s
         stats_path = getattr(args, "stats_json", None) or node.get_parameter("stats_json").value
         if stats_path:
             write_json_atomic(stats_path, stats)
-        node.finalize()
+        acked = node.finalize()
+        if stats_path:  # again, now knowing whether the last messages got through
+            write_json_atomic(stats_path, {**stats, "all_acked": acked})
         if node.exit_reason:
             print(f"{prog}: {node.exit_reason}", file=sys.stderr)
         return int(node.exit_code)

@@ -51,10 +51,11 @@ from dfc_ros.agents.observer import Observer, ObserverRuntime, RobotReplica, Sta
 from dfc_ros.codec import wire
 from dfc_ros.codec.vqvae import MAX_BITS, VQVAE, Encoder
 from dfc_ros.nodes.launch import (
-    ACK_TIMEOUT_S,
+    ACK_TIMEOUT_PARAMETER,
     PARALLEL_EPISODES_PARAMETER,
     SampleWindow,
     declare_node_parameters,
+    drain,
     percentiles,
     run_node_main,
     wire_size,
@@ -80,6 +81,7 @@ PARAMETERS: dict[str, tuple[Any, str]] = {
     "features_subscribers": (2, "wait for this many /dfc/features subscribers (robot + recorder)"),
     "match_timeout_s": (60.0, "give up (exit 3) if the subscribers have not matched by then"),
     "parallel_episodes": PARALLEL_EPISODES_PARAMETER,
+    "ack_timeout_s": ACK_TIMEOUT_PARAMETER,
     "stats_json": ("", "write statistics as JSON here on exit"),
 }
 
@@ -455,13 +457,9 @@ def _make_node_class() -> type:
         def finished(self) -> bool:
             return False
 
-        def finalize(self) -> None:
-            from rclpy.duration import Duration
-
-            try:
-                self.features_pub.wait_for_all_acked(Duration(seconds=ACK_TIMEOUT_S))
-            except Exception:  # noqa: BLE001
-                pass
+        def finalize(self) -> bool | None:
+            """Wait until the last messages reached every subscriber (see ``ack_timeout_s``)."""
+            return drain(self.features_pub, self.ack_timeout_s)
 
         def stats(self) -> dict[str, Any]:
             return {

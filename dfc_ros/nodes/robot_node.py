@@ -59,10 +59,11 @@ from dfc_ros.agents.robot import FEATURE_DIM, Robot, RobotRuntime
 from dfc_ros.codec import wire
 from dfc_ros.codec.vqvae import MAX_BITS, VQVAE
 from dfc_ros.nodes.launch import (
-    ACK_TIMEOUT_S,
+    ACK_TIMEOUT_PARAMETER,
     PARALLEL_EPISODES_PARAMETER,
     SampleWindow,
     declare_node_parameters,
+    drain,
     percentiles,
     run_node_main,
     wire_size,
@@ -85,6 +86,7 @@ PARAMETERS: dict[str, tuple[Any, str]] = {
     "rate_hz": (1.0 / TAU, "realtime mode: the sim's step rate"),
     "silence_grace": (0.6, "realtime mode: act on silence this fraction of a step after the expected state time"),
     "parallel_episodes": PARALLEL_EPISODES_PARAMETER,
+    "ack_timeout_s": ACK_TIMEOUT_PARAMETER,
     "stats_json": ("", "write statistics as JSON here on exit"),
 }
 
@@ -393,13 +395,9 @@ def _make_node_class() -> type:
         def finished(self) -> bool:
             return False
 
-        def finalize(self) -> None:
-            from rclpy.duration import Duration
-
-            try:
-                self.action_pub.wait_for_all_acked(Duration(seconds=ACK_TIMEOUT_S))
-            except Exception:  # noqa: BLE001
-                pass
+        def finalize(self) -> bool | None:
+            """Wait until the last messages reached every subscriber (see ``ack_timeout_s``)."""
+            return drain(self.action_pub, self.ack_timeout_s)
 
         def stats(self) -> dict[str, Any]:
             return {

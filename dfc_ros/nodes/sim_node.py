@@ -61,10 +61,11 @@ from typing import Any
 import numpy as np
 
 from dfc_ros.nodes.launch import (
-    ACK_TIMEOUT_S,
+    ACK_TIMEOUT_PARAMETER,
     PARALLEL_EPISODES_PARAMETER,
     SampleWindow,
     declare_node_parameters,
+    drain,
     percentiles,
     run_node_main,
     wire_size,
@@ -86,6 +87,7 @@ PARAMETERS: dict[str, tuple[Any, str]] = {
     "action_timeout_s": (0.0, "lockstep: end the episode as interrupted when its action has not "
                               "arrived after this many seconds (0 = wait forever)"),
     "parallel_episodes": PARALLEL_EPISODES_PARAMETER,
+    "ack_timeout_s": ACK_TIMEOUT_PARAMETER,
     "stats_json": ("", "write run statistics as JSON here on exit"),
 }
 
@@ -333,14 +335,9 @@ def _make_node_class() -> type:
         def finished(self) -> bool:
             return self.done
 
-        def finalize(self) -> None:
-            """Make sure every published state reached its subscribers before exiting."""
-            from rclpy.duration import Duration
-
-            try:
-                self.state_pub.wait_for_all_acked(Duration(seconds=ACK_TIMEOUT_S))
-            except Exception:  # noqa: BLE001 - context already shut down
-                pass
+        def finalize(self) -> bool | None:
+            """Wait until the last messages reached every subscriber (see ``ack_timeout_s``)."""
+            return drain(self.state_pub, self.ack_timeout_s)
 
         def stats(self) -> dict[str, Any]:
             end = self.t_end or time.perf_counter()
