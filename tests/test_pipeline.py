@@ -4,6 +4,7 @@ then the CLI's eval/models on its output, and config overrides."""
 import json
 import subprocess
 import sys
+from pathlib import Path
 
 import pytest
 
@@ -31,6 +32,15 @@ def test_quick_pipeline_end_to_end(tmp_path):
     schemes = {r["scheme"] for r in data["results"]}
     assert schemes == {"dynamic-A", "dynamic-B", "dynamic-C", "dynamic-C-replica", "static", "voi", "jpeg",
                        "neural-codec", "dynamic-jpeg"}
+    # Level B with each sender's own estimator (the general one fine-tuned on its traffic): the
+    # robust robot's static rows and the Level B observer.
+    adapted = [r for r in data["results"] if r.get("state_mse_adapted") is not None]
+    assert {(r["scheme"], r.get("bits"), r["beta"]) for r in adapted} == (
+        {("static", b, None) for b in range(1, 7)} | {("dynamic-B", None, 0.005)})
+    for r in adapted:
+        meta = json.loads(Path(r["estimator_adapted"] + ".json").read_text())
+        assert meta["config"]["init"] == str(tmp_path / "estimator")
+        assert meta["config"]["static_bits"] == (r["bits"] if r["scheme"] == "static" else -1)
     # dynamic JPEG: the robot fine-tuned from robot_jpeg with per-step settings, the palette's
     # static points with it, and the observer; all priced in real JPEG bytes
     dyn_robot = json.loads((tmp_path / "robot_jpeg_dynamic.json").read_text())["config"]
@@ -86,7 +96,8 @@ def test_config_overrides():
 
 @pytest.mark.parametrize("args", [["eval", "--static", "9"], ["eval", "--episodes", "0", "--static", "1"],
                                   ["train", "observer", "--level", "D"], ["train", "robot", "--set", "bogus=1"],
-                                  ["pipeline", "--only", "C,nope"]])
+                                  ["pipeline", "--only", "C,nope"], ["train", "estimator", "--adapt-static", "9"],
+                                  ["eval", "--static", "3", "--estimator", "/nonexistent"]])
 def test_bad_cli_arguments_one_line_error(args):
     proc = subprocess.run(DFC + args, capture_output=True, text=True, timeout=120)
     assert proc.returncode == 2

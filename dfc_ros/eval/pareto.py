@@ -24,6 +24,8 @@ Point = Sequence[float]
 LEVEL_OBJECTIVES: dict[str, tuple[str, Sense, str, str]] = {
     "A": ("psnr_db", "max", "PSNR", "technical"),
     "B": ("state_mse", "min", "state MSE", "semantic"),
+    # The same with each sender's own estimator (train/estimator.py: adapt): dynamic-B and static only.
+    "B-adapted": ("state_mse_adapted", "min", "state MSE, estimator adapted to the sender", "semantic"),
     "C": ("mean_episode_length", "max", "episode length", "effective"),
 }
 BITS_KEY = "avg_bits_per_feature"
@@ -86,7 +88,7 @@ def compare(curves: Mapping[str, Sequence[Point]], senses: Sequence[Sense], obje
 
 
 def by_level(series: Mapping[str, Sequence[Mapping]],
-             levels: Sequence[str] = ("A", "B", "C")) -> dict[str, list[Dominance]]:
+             levels: Sequence[str] = ("A", "B", "B-adapted", "C")) -> dict[str, list[Dominance]]:
     """Pareto statements per level from results rows grouped by series label.
 
     ``series``: label -> result dicts (the results file's rows). Level A compares (bits, PSNR),
@@ -134,6 +136,8 @@ PAPER_CLAIMS: tuple[Claim, ...] = (
     Claim("B", "dynamic-B", "static", True, "the Level B solution is Pareto dominant with respect to all others"),
     Claim("B", "dynamic-B", "dynamic-A", True, "the Level B solution is Pareto dominant with respect to all others"),
     Claim("B", "dynamic-B", "dynamic-C", True, "the Level B solution is Pareto dominant with respect to all others"),
+    Claim("B-adapted", "dynamic-B", "static", True,
+          "the Level B solution is Pareto dominant (here every scheme with its own adapted estimator)"),
     Claim("B", "dynamic-A", "static", True, "The Level A solution also Pareto dominates static compression"),
     Claim("B", "dynamic-C", "static", False, "the Level C solution only outperforms it for higher compression levels"),
     Claim("C", "dynamic-C", "static (robot_paper)", True,

@@ -57,6 +57,7 @@ _EXTRA_MARKERS = ("P", "X", "*", "h", "<", ">")
 PERFORMANCE_PANELS = (  # (metric key, y label, panel title, log y)
     ("psnr_db", "PSNR (dB)", "Technical (Level A): PSNR", False),
     ("state_mse", "state MSE", "Semantic (Level B): state MSE", True),
+    ("state_mse_adapted", "state MSE", "Level B, estimator adapted to each sender", True),
     ("mean_episode_length", "mean episode length (steps, max 500)", "Effective (Level C): episode length", False),
 )
 RMSD_PANELS = (
@@ -391,15 +392,16 @@ def table_rows(series: Mapping[str, Sequence[Mapping]]) -> list[dict]:
                         "bits_per_feature": r["avg_bits_per_feature"], "bits_per_step": r["avg_bits_per_step"],
                         "mean_episode_length": r["mean_episode_length"],
                         "sem_episode_length": r.get("sem_episode_length"), "psnr_db": r.get("psnr_db"),
-                        "state_mse": r.get("state_mse"), "rmsd_angle": r.get("rmsd_angle"),
+                        "state_mse": r.get("state_mse"), "state_mse_adapted": r.get("state_mse_adapted"),
+                        "rmsd_angle": r.get("rmsd_angle"),
                         "rmsd_position": r.get("rmsd_position")})
     return out
 
 
 def markdown_table(rows: Sequence[Mapping]) -> str:
     head = ("| scheme | level | beta / codebook | robot | bits/feature | bits/step | episode length ± sem | PSNR (dB) "
-            "| state MSE | RMSD angle (rad) | RMSD position (m) |")
-    lines = [head, "|" + "---|" * 11]
+            "| state MSE | state MSE, adapted estimator | RMSD angle (rad) | RMSD position (m) |")
+    lines = [head, "|" + "---|" * 12]
     for r in rows:
         if r["beta"] is not None:
             knob = _fmt(r["beta"], "g")
@@ -412,7 +414,8 @@ def markdown_table(rows: Sequence[Mapping]) -> str:
         lines.append(
             f"| {r['scheme']} | {r['level'] or '–'} | {knob} | {r['robot'] or '–'} | {r['bits_per_feature']:.2f} "
             f"| {r['bits_per_step']:.1f} | {r['mean_episode_length']:.1f} ± {_fmt(r['sem_episode_length'], '.1f')} "
-            f"| {_fmt(r['psnr_db'], '.2f')} | {_fmt(r['state_mse'], '.4f')} | {_fmt(r['rmsd_angle'], '.4f')} "
+            f"| {_fmt(r['psnr_db'], '.2f')} | {_fmt(r['state_mse'], '.4f')} | {_fmt(r['state_mse_adapted'], '.4f')} "
+            f"| {_fmt(r['rmsd_angle'], '.4f')} "
             f"| {_fmt(r['rmsd_position'], '.3f')} |")
     return "\n".join(lines)
 
@@ -448,11 +451,16 @@ def section_markdown(data: Mapping, prov: Mapping, table: str, dominance: Mappin
 
     out += ["### Performance vs bits", ""]
     fig("performance", "PSNR, state MSE and episode length vs bits per feature",
-        "Technical, semantic and effective performance vs average bits per feature. Dashed, hollow: "
+        "Technical, semantic and effective performance vs average bits per feature; the second state-MSE "
+        "panel gives each Level B observer and static codebook the estimator adapted to its own traffic. "
+        "Dashed, hollow: "
         f"{reference.SOURCE}, from their plot scripts (their system, not ours).")
     out += ["### All evaluated configurations", "", table, "",
             "Static rows: `robot_paper` is trained with 6-bit messages only (the paper's static baseline); "
-            "`robot_robust` is the robot every observer drives. Bits per step = 8 features x bits per feature.", "",
+            "`robot_robust` is the robot every observer drives. Bits per step = 8 features x bits per feature. "
+            "State MSE: the general Level B estimator (the one the observers are trained against); adapted "
+            "estimator: the general one fine-tuned on that row's own traffic (`dfc train estimator --adapt-to`, "
+            "Level B observers and the robust robot's static rows).", "",
             "### Pareto dominance (computed)", "",
             "Scheme x Pareto-dominates scheme y when every configuration of y is dominated by some configuration "
             "of x (no worse in bits and metric, better in one) — the paper's definition; point estimates, "

@@ -71,11 +71,28 @@ def train_neural_codec(
 
 
 @train_app.command("estimator")
-def train_estimator(set_: SetOpt = None):
-    """Level B estimator: LSTM from robot-side messages to the state."""
+def train_estimator(
+    adapt_to: Annotated[Optional[Path], typer.Option(
+        help="fine-tune the general estimator on this observer's traffic (writes models/estimator_for_<observer>)")] = None,
+    adapt_static: Annotated[Optional[int], typer.Option(
+        help="fine-tune the general estimator on a static codebook's traffic, 1..6 (estimator_for_static<v>)")] = None,
+    set_: SetOpt = None,
+):
+    """Level B estimator: LSTM from robot-side messages to the state (the general one, or one
+    adapted to a sender's traffic)."""
     from dfc_ros.train import estimator
 
-    _print_metrics(estimator.train(_configure(estimator.EstimatorConfig(), set_)))
+    if adapt_to is None and adapt_static is None:
+        _print_metrics(estimator.train(_configure(estimator.EstimatorConfig(), set_)))
+        return
+    if adapt_to is not None and adapt_static is not None:
+        raise typer.BadParameter("give one of --adapt-to and --adapt-static", param_hint="--adapt-static")
+    if adapt_static is not None and not 1 <= adapt_static <= 6:
+        raise typer.BadParameter("must be in 1..6", param_hint="--adapt-static")
+    if adapt_to is not None and not checkpoint.exists(adapt_to):
+        raise typer.BadParameter(f"no observer model at {adapt_to} (see `dfc models`)", param_hint="--adapt-to")
+    cfg = estimator.AdaptConfig(observer=str(adapt_to or ""), static_bits=-1 if adapt_static is None else adapt_static)
+    _print_metrics(estimator.adapt(_configure(cfg, set_)))
 
 
 @train_app.command("observer")
@@ -126,6 +143,10 @@ def eval_cmd(
     seed: Annotated[int, typer.Option(help="test seed (training seeds are < 1000)")] = 10_000,
     psnr: Annotated[bool, typer.Option(help="measure robot-side reconstruction PSNR")] = True,
     loss: Annotated[float, typer.Option(help="channel erasure probability per message, 0..1")] = 0.0,
+    estimator: Annotated[str, typer.Option(
+        help="Level B estimator for state_mse: general (models/estimator) | adapted (the one fine-tuned on "
+             "this observer's or codebook's traffic, `dfc train estimator --adapt-to`) | a checkpoint path")
+    ] = "general",
     json_path: Annotated[Optional[Path], typer.Option("--json", help="write the metrics here")] = None,
 ):
     """Greedy evaluation: episode length, bits, PSNR, state MSE, RMSDs, level histogram."""
@@ -157,6 +178,7 @@ def eval_cmd(
         if not checkpoint.exists(observer):
             raise typer.BadParameter(f"no observer model at {observer} (see `dfc models`)")
         cfg.observer = str(observer)
+    cfg.estimator = _estimator_for(estimator, cfg)
     try:
         result = evaluate(cfg)
     except checkpoint.CheckpointError as e:
@@ -169,6 +191,25 @@ def eval_cmd(
     console.print(table)
     if json_path:
         json_path.write_text(json.dumps({**result, "level_histogram": hist, "config": vars(cfg)}, indent=2) + "\n")
+
+
+def _estimator_for(choice: str, cfg) -> str:
+    """The ``--estimator`` choice as a checkpoint path for ``cfg``'s observer or codebook."""
+    from dfc_ros.train.estimator import adapted_path
+
+    if choice == "general":
+        return cfg.estimator
+    if choice == "adapted":
+        if cfg.voi_threshold >= 0:
+            raise typer.BadParameter("no adapted estimator for the VoI baseline", param_hint="--estimator")
+        path = adapted_path(cfg.observer, cfg.static_bits)
+        how = f"`dfc train estimator --adapt-to {cfg.observer}`" if cfg.observer else \
+            f"`dfc train estimator --adapt-static {cfg.static_bits}`"
+    else:
+        path, how = Path(choice), "a checkpoint path, general or adapted"
+    if not checkpoint.exists(path):
+        raise typer.BadParameter(f"no estimator at {path} ({how})", param_hint="--estimator")
+    return str(path)
 
 
 def _metrics_table(result: dict) -> Table:

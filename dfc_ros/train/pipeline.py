@@ -1,7 +1,8 @@
 """The whole learning pipeline, one stage after another, with per-stage times:
 
 collect (MCAP) -> VQ-VAE -> robots (paper, robust) -> Level B estimator -> observers (every
-level x beta) -> evaluation (dynamic observers and static baselines) -> results JSON.
+level x beta) -> evaluation (dynamic observers and static baselines; for Level B and the static
+baselines also with the estimator adapted to each one's traffic) -> results JSON.
 
 ``full`` is what produced the shipped models; ``quick`` runs the same code path with tiny
 sizes (the CI smoke test), writing to its own folder.
@@ -11,7 +12,7 @@ from __future__ import annotations
 
 import json
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Sequence
 
@@ -63,6 +64,7 @@ class Preset:
                                                        "jpeg_dynamic": JPEG_DYNAMIC_ROBOT_STEPS})
     estimator_chunks: int = 40
     estimator_epochs: int = 30
+    adapt: dict = field(default_factory=dict)  # AdaptConfig overrides (estimators adapted to each sender)
     observer_steps: int = 300_000
     eval_episodes: int = 100
     betas: dict = field(default_factory=lambda: dict(BETAS))
@@ -87,6 +89,7 @@ PRESETS = {
         vqvae_transitions=600, vqvae_steps=8, robot_steps={"robust": 2 * 8 * 32, "paper": 2 * 8 * 32, "jpeg": 8 * 32, "neural": 8 * 32,
                                                "jpeg_dynamic": 8 * 32},
         estimator_chunks=2, estimator_epochs=2, observer_steps=2 * 8 * 32, eval_episodes=4,
+        adapt={"num_envs": 4, "chunk_steps": 16, "chunks": 2, "test_chunks": 1, "epochs": 2},
         betas={"A": [1.0], "B": [0.005], "C": [0.05]}, replica_betas={"C": [0.05]}, replica_imitate_steps=8 * 32,
         voi_thresholds=[0.1], ppo=PPOConfig(num_envs=8, num_steps=32),
         jpeg_grid=(jpeg.JpegSetting(0.25, 30, 256),), jpeg_episodes=4, neural_episodes=2,
@@ -196,6 +199,37 @@ def run(preset_name: str, out_dir: Path, results_file: Path, seed: int = 0, cons
         results_file.write_text(json.dumps(summary, indent=2, default=float) + "\n")
         return summary
 
+    def with_adapted_estimator(row: dict, cfg: EvalConfig) -> None:
+        """Level B with the receiver adapted to this sender (train/estimator.py: ``adapt``): the
+        general estimator fine-tuned on the traffic of ``cfg``'s observer or static codebook, then
+        the same evaluation again (no PSNR: it does not depend on the estimator); its MSE joins
+        ``row`` as ``state_mse_adapted``."""
+        if not row:
+            return
+        path = estimator.adapted_path(cfg.observer, cfg.static_bits, out_dir)
+        if not _done(path, resume):
+            if assemble_only or no_train:
+                return
+            t = stage(path.name)
+            estimator.adapt(estimator.AdaptConfig(observer=cfg.observer, static_bits=cfg.static_bits,
+                                                  init=est_cfg.out, vqvae=vq_cfg.out, robot_path=cfg.robot,
+                                                  seed=seed + 2000, out=str(path), **pre.adapt))
+            times[path.name] = time.perf_counter() - t
+        cache = eval_dir / f"{Path(cfg.observer).name or f'static{cfg.static_bits}_robust'}_adapted.json"
+        if resume and cache.is_file():
+            r = json.loads(cache.read_text())
+        elif assemble_only:
+            return
+        else:
+            t = stage(f"eval {cache.stem}")
+            r = evaluate(replace(cfg, estimator=str(path), psnr=False))
+            cache.write_text(json.dumps(r, indent=2, default=float) + "\n")
+            times[f"eval_{cache.stem}"] = time.perf_counter() - t
+        row.update(state_mse_adapted=r["state_mse"], estimator_adapted=str(path))
+        checkpoint.update_metrics(path, {"state_mse": r["state_mse"], "avg_bits_per_feature": r["avg_bits_per_feature"],
+                                         "episodes": r["episodes"], "seed": r["seed"]})
+        write_results()
+
     def observers_of(level: str, replica: bool = False) -> None:
         for beta in (pre.replica_betas if replica else pre.betas).get(level, []):
             path = out_dir / observer.default_path(level, beta, "robust", replica).name
@@ -210,9 +244,11 @@ def run(preset_name: str, out_dir: Path, results_file: Path, seed: int = 0, cons
                     robot_path=str(out_dir / "robot_robust"), estimator=est_cfg.out, out=str(path),
                     ppo=PPOConfig(**vars(pre.ppo))))
                 times[path.name] = time.perf_counter() - t
-            r = evaluated(path.name, EvalConfig(observer=str(path), robot=str(out_dir / "robot_robust"), **common),
-                          scheme=f"dynamic-{level}{'-replica' if replica else ''}", level=level, beta=beta,
-                          robot="robust")
+            cfg = EvalConfig(observer=str(path), robot=str(out_dir / "robot_robust"), **common)
+            r = evaluated(path.name, cfg, scheme=f"dynamic-{level}{'-replica' if replica else ''}", level=level,
+                          beta=beta, robot="robust")
+            if level == "B" and not replica:
+                with_adapted_estimator(r, cfg)
             if r:
                 checkpoint.update_metrics(path, {k: r[k] for k in r if k != "config"})
 
@@ -220,9 +256,11 @@ def run(preset_name: str, out_dir: Path, results_file: Path, seed: int = 0, cons
         if not checkpoint.exists(out_dir / f"robot_{variant}"):  # assemble-only before it was trained
             return
         for bits in range(6, 0, -1):  # the paper's 6-bit baseline first
-            evaluated(f"static{bits}_{variant}",
-                      EvalConfig(static_bits=bits, robot=str(out_dir / f"robot_{variant}"), **common),
-                      scheme="static", level=None, beta=None, robot=variant, bits=bits)
+            cfg = EvalConfig(static_bits=bits, robot=str(out_dir / f"robot_{variant}"), **common)
+            r = evaluated(f"static{bits}_{variant}", cfg, scheme="static", level=None, beta=None, robot=variant,
+                          bits=bits)
+            if variant == "robust":  # the robot the estimator reads the messages of
+                with_adapted_estimator(r, cfg)
 
     def voi(variant: str) -> None:
         for th in pre.voi_thresholds:
