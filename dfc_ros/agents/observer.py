@@ -189,6 +189,12 @@ class ObserverRuntime:
         self.gen = torch.Generator().manual_seed(seed)
         self.step = FusedStep(observer.net) if fused else observer.net.step
 
+    @classmethod
+    def greedy_with(cls, observer: Observer, robot: Robot, link: FeatureLink, n: int) -> ObserverRuntime:
+        """The greedy runtime that drives ``robot`` over ``link`` (with its replica where the
+        observer was trained with one), as evaluation runs it."""
+        return cls(observer, n, greedy=True, replica=RobotReplica(robot, link, n) if observer.spec.replica else None)
+
     def spawn(self, seed: int) -> ObserverRuntime:
         """A new runtime of the same observer (and a new replica), with its own memory."""
         return ObserverRuntime(self.observer, self.n, self.greedy, seed,

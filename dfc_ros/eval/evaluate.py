@@ -27,7 +27,7 @@ import torch
 
 from dfc_ros import checkpoint
 from dfc_ros.agents.estimator import Estimator
-from dfc_ros.agents.observer import Observer, ObserverRuntime, RobotReplica, StaticObserver, VoIObserver
+from dfc_ros.agents.observer import Observer, ObserverRuntime, StaticObserver, VoIObserver
 from dfc_ros.agents.robot import Robot
 from dfc_ros.codec.vqvae import MAX_BITS, VQVAE
 from dfc_ros.envs.system import RemoteSystem, StepResult, make_system
@@ -76,9 +76,7 @@ def evaluate(cfg: EvalConfig, probe: StepProbe | None = None) -> dict:
     elif cfg.static_bits >= 0:
         chooser = StaticObserver(cfg.static_bits, n)
     else:
-        observer = Observer.load(Path(cfg.observer))
-        replica = RobotReplica(robot, system.link, n) if observer.spec.replica else None
-        chooser = ObserverRuntime(observer, n, greedy=True, replica=replica)
+        chooser = ObserverRuntime.greedy_with(Observer.load(Path(cfg.observer)), robot, system.link, n)
     if probe is not None:
         probe.attach(system)
     active = np.ones(n, bool)

@@ -34,7 +34,7 @@ import numpy as np
 import torch
 
 from dfc_ros import checkpoint
-from dfc_ros.agents.observer import Observer, ObserverRuntime, RobotReplica
+from dfc_ros.agents.observer import Observer, ObserverRuntime
 from dfc_ros.agents.robot import Robot, RobotRuntime
 from dfc_ros.codec.vqvae import MAX_BITS, N_FEATURES, VQVAE
 from dfc_ros.envs.remote_pomdp import FeatureLink
@@ -128,8 +128,7 @@ def robot_map(robot: Robot, link: FeatureLink, z: torch.Tensor) -> np.ndarray:
 def observer_map(observer: Observer, robot: Robot, link: FeatureLink, z: torch.Tensor) -> np.ndarray:
     """Average bits per step (8 x bits per feature) the observer sends, per cell."""
     w, n = z.shape[:2]
-    replica = RobotReplica(robot, link, n) if observer.spec.replica else None
-    ort = ObserverRuntime(observer, n, greedy=True, replica=replica)
+    ort = ObserverRuntime.greedy_with(observer, robot, link, n)
     rt = RobotRuntime(robot, n, greedy=True)
     sent = np.zeros((w, n))
     for k in range(w):

@@ -114,8 +114,8 @@ def collect_traffic(cfg: AdaptConfig, vq: VQVAE, robot: Robot, chunks: int, seed
     """One sender's traffic: its greedy choices with the greedy robot, as ``dfc eval`` runs them."""
     system = RemoteSystem(cfg.num_envs, seed, vq, robot, robot_greedy=True)
     if cfg.observer:
-        sender: ObserverRuntime | StaticObserver = ObserverRuntime(Observer.load(Path(cfg.observer)), cfg.num_envs,
-                                                                   greedy=True)
+        sender: ObserverRuntime | StaticObserver = ObserverRuntime.greedy_with(
+            Observer.load(Path(cfg.observer)), robot, system.link, cfg.num_envs)
     else:
         sender = StaticObserver(cfg.static_bits, cfg.num_envs)
 

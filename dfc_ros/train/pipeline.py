@@ -172,19 +172,26 @@ def run(preset_name: str, out_dir: Path, results_file: Path, seed: int = 0, cons
     eval_dir = out_dir / "eval"
     results: list[dict] = []
 
-    def evaluated(name: str, cfg: EvalConfig | ImageEvalConfig, **labels) -> dict:
-        """Evaluate once per model (cached in eval/NAME.json, so a resumed run re-uses it)."""
+    def cached_eval(name: str, cfg: EvalConfig | ImageEvalConfig, **labels) -> dict | None:
+        """Evaluate once (cached in eval/NAME.json, so a resumed run re-uses it); None when
+        assembling and it was never made."""
         cache = eval_dir / f"{name}.json"
         if resume and cache.is_file():
-            r = json.loads(cache.read_text())
-        elif assemble_only:
+            return json.loads(cache.read_text())
+        if assemble_only:
+            return None
+        t = stage(f"eval {name}")
+        r = {**labels, **(evaluate_image_codec(cfg) if isinstance(cfg, ImageEvalConfig) else evaluate(cfg))}
+        eval_dir.mkdir(parents=True, exist_ok=True)
+        cache.write_text(json.dumps(r, indent=2, default=float) + "\n")
+        times[f"eval_{name}"] = time.perf_counter() - t
+        return r
+
+    def evaluated(name: str, cfg: EvalConfig | ImageEvalConfig, **labels) -> dict:
+        """A results row: the model's evaluation (``cached_eval``) with its labels."""
+        r = cached_eval(name, cfg, **labels)
+        if r is None:
             return {}
-        else:
-            t = stage(f"eval {name}")
-            r = {**labels, **(evaluate_image_codec(cfg) if isinstance(cfg, ImageEvalConfig) else evaluate(cfg))}
-            eval_dir.mkdir(parents=True, exist_ok=True)
-            cache.write_text(json.dumps(r, indent=2, default=float) + "\n")
-            times[f"eval_{name}"] = time.perf_counter() - t
         results.append(r)
         write_results()
         return r
@@ -199,11 +206,11 @@ def run(preset_name: str, out_dir: Path, results_file: Path, seed: int = 0, cons
         results_file.write_text(json.dumps(summary, indent=2, default=float) + "\n")
         return summary
 
-    def with_adapted_estimator(row: dict, cfg: EvalConfig) -> None:
+    def with_adapted_estimator(name: str, row: dict, cfg: EvalConfig) -> None:
         """Level B with the receiver adapted to this sender (train/estimator.py: ``adapt``): the
         general estimator fine-tuned on the traffic of ``cfg``'s observer or static codebook, then
-        the same evaluation again (no PSNR: it does not depend on the estimator); its MSE joins
-        ``row`` as ``state_mse_adapted``."""
+        the evaluation ``name`` again as ``<name>_adapted`` (no PSNR: it does not depend on the
+        estimator); its MSE joins ``row`` as ``state_mse_adapted``."""
         if not row:
             return
         path = estimator.adapted_path(cfg.observer, cfg.static_bits, out_dir)
@@ -215,16 +222,9 @@ def run(preset_name: str, out_dir: Path, results_file: Path, seed: int = 0, cons
                                                   init=est_cfg.out, vqvae=vq_cfg.out, robot_path=cfg.robot,
                                                   seed=seed + 2000, out=str(path), **pre.adapt))
             times[path.name] = time.perf_counter() - t
-        cache = eval_dir / f"{Path(cfg.observer).name or f'static{cfg.static_bits}_robust'}_adapted.json"
-        if resume and cache.is_file():
-            r = json.loads(cache.read_text())
-        elif assemble_only:
+        r = cached_eval(f"{name}_adapted", replace(cfg, estimator=str(path), psnr=False))
+        if r is None:
             return
-        else:
-            t = stage(f"eval {cache.stem}")
-            r = evaluate(replace(cfg, estimator=str(path), psnr=False))
-            cache.write_text(json.dumps(r, indent=2, default=float) + "\n")
-            times[f"eval_{cache.stem}"] = time.perf_counter() - t
         row.update(state_mse_adapted=r["state_mse"], estimator_adapted=str(path))
         checkpoint.update_metrics(path, {"state_mse": r["state_mse"], "avg_bits_per_feature": r["avg_bits_per_feature"],
                                          "episodes": r["episodes"], "seed": r["seed"]})
@@ -248,7 +248,7 @@ def run(preset_name: str, out_dir: Path, results_file: Path, seed: int = 0, cons
             r = evaluated(path.name, cfg, scheme=f"dynamic-{level}{'-replica' if replica else ''}", level=level,
                           beta=beta, robot="robust")
             if level == "B" and not replica:
-                with_adapted_estimator(r, cfg)
+                with_adapted_estimator(path.name, r, cfg)
             if r:
                 checkpoint.update_metrics(path, {k: r[k] for k in r if k != "config"})
 
@@ -257,10 +257,10 @@ def run(preset_name: str, out_dir: Path, results_file: Path, seed: int = 0, cons
             return
         for bits in range(6, 0, -1):  # the paper's 6-bit baseline first
             cfg = EvalConfig(static_bits=bits, robot=str(out_dir / f"robot_{variant}"), **common)
-            r = evaluated(f"static{bits}_{variant}", cfg, scheme="static", level=None, beta=None, robot=variant,
-                          bits=bits)
+            name = f"static{bits}_{variant}"
+            r = evaluated(name, cfg, scheme="static", level=None, beta=None, robot=variant, bits=bits)
             if variant == "robust":  # the robot the estimator reads the messages of
-                with_adapted_estimator(r, cfg)
+                with_adapted_estimator(name, r, cfg)
 
     def voi(variant: str) -> None:
         for th in pre.voi_thresholds:
