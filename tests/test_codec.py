@@ -95,3 +95,44 @@ def test_vqvae_train_smoke(tmp_path):
     metrics = train(cfg)
     assert set(f"psnr_db_{b}bit" for b in range(1, 7)) <= set(metrics)
     assert (tmp_path / "vq.safetensors").is_file() and (tmp_path / "vq.json").is_file()
+
+
+def test_background_encoder_matches_the_encoder_on_a_batch() -> None:
+    """The batched encoder that computes only where the frames differ from the background gives
+    the dense encoder's features and the same codewords at every level, on the shipped VQ-VAE:
+    a batch of camera episodes (cart and pole anywhere, the track's ends), the empty scene,
+    pixels changed at the frame's corners (the padded path) and frames of noise; and it
+    refuses frames of the wrong size."""
+    from dfc_ros import checkpoint, models_registry
+    from dfc_ros.codec.background_encoder import BackgroundEncoder
+    from dfc_ros.envs.remote_pomdp import CameraCartPole
+    from dfc_ros.sim.render import DEFAULT_CAMERA
+
+    vq = VQVAE()
+    checkpoint.load(vq, models_registry.vqvae_path())
+    vq.eval()
+    background = DEFAULT_CAMERA.background()
+    enc = BackgroundEncoder(vq.encoder, background)
+    env = CameraCartPole(48, 5)
+    rng = np.random.default_rng(0)
+    env.state[:4, 0] = [-2.6, 2.6, -2.4, 2.4]
+    env.state[4:8, 2] = [-0.5, 0.5, -0.3, 0.3]
+    batches = []
+    for t in range(12):
+        batches.append((env.prev_frame.copy(), env.frame.copy()))
+        env.step(rng.integers(0, 2, env.n))
+    empty = np.repeat(background[None], 3, 0)
+    corners = empty.copy()
+    corners[0, 0, 0], corners[1, -1, -1], corners[2, 80, 0] = 255, 7, 1
+    noise = rng.integers(0, 256, (3, *background.shape), dtype=np.uint8)
+    batches += [(empty, empty), (empty, corners), (corners, noise), (noise, noise[::-1].copy())]
+    with torch.inference_mode():
+        for prev, cur in batches:
+            z_fast, z = enc.encode(prev, cur), vq.encode(torch.from_numpy(np.stack([prev, cur], 1)).float() / 255)
+            assert torch.allclose(z_fast, z, atol=1e-4), (z_fast - z).abs().max()
+            for bits in range(1, 7):
+                assert torch.equal(vq.codebook(bits).indices(z_fast), vq.codebook(bits).indices(z))
+    with pytest.raises(ValueError, match="frames must be"):
+        enc.encode(empty[:, :100], empty[:, :100])
+    assert not BackgroundEncoder.fits(vq.encoder, background[:, :100])
+    assert FeatureLink(vq).encode_frames(*batches[0]).shape == (48, 8, 8)

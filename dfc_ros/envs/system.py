@@ -68,13 +68,13 @@ class _ObservedEpisodes:
         self.n = n
         self.env = CameraCartPole(n, seed)
         self.vqvae = vqvae.eval()
-        self.link = FeatureLink(vqvae)  # the observer's encoder
-        self._obs: torch.Tensor | None = None
+        self.link = FeatureLink(vqvae, self.env.camera)  # the observer's encoder
+        self._observed = False
 
     @torch.no_grad()
     def observe(self) -> torch.Tensor:
-        self._obs = self.env.obs_tensor()
-        self._z = self.link.encode(self._obs)
+        self._z = self.link.encode_frames(self.env.prev_frame, self.env.frame)
+        self._observed = True
         return self._z
 
 
@@ -93,7 +93,7 @@ class RemoteSystem(_ObservedEpisodes):
 
     @torch.no_grad()
     def transmit(self, bits: np.ndarray) -> StepResult:
-        assert self._obs is not None, "observe() first"
+        assert self._observed, "observe() first"
         sent = np.asarray(bits)
         delivered = sent
         if self.loss > 0:
@@ -110,7 +110,7 @@ class RemoteSystem(_ObservedEpisodes):
             got = bits_t > 0
             if got.any():
                 self.recon[got] = self.vqvae.decode(zq[got].reshape(-1, 8, 8))
-            psnr_db = psnr(self.recon, self._obs).numpy()
+            psnr_db = psnr(self.recon, self.env.obs_tensor()).numpy()
         if self.estimator is not None:
             est = self.estimator.estimate(self.robot.receiver).numpy()
             state_mse = ((est - state) ** 2).mean(1)
@@ -123,7 +123,7 @@ class RemoteSystem(_ObservedEpisodes):
                 self.estimator.reset(mask)
             if self.recon is not None:
                 self.recon[mask] = self.vqvae.decode(torch.zeros(int(mask.sum()), 8, 8))
-        self._obs = None
+        self._observed = False
         return StepResult(sent, delivered, state, action, prob_right, reward, term, trunc, psnr_db, state_mse,
                           payload_bytes=sent.astype(np.float64))
 
@@ -151,7 +151,7 @@ class ImageRemoteSystem(_ObservedEpisodes):
 
     @torch.no_grad()
     def transmit(self, bits: np.ndarray) -> StepResult:
-        assert self._obs is not None, "observe() first"
+        assert self._observed, "observe() first"
         sent = np.asarray(bits)
         frame = self.env.frame
         x = self.image_link.receive(frame, self.first, [self.palette[v - 1] if v > 0 else None for v in sent])
@@ -167,7 +167,7 @@ class ImageRemoteSystem(_ObservedEpisodes):
         keep = torch.as_tensor(~done).float().view(1, -1, 1)
         self.state = (self.state[0] * keep, self.state[1] * keep)
         self.first = done
-        self._obs = None
+        self._observed = False
         return StepResult(sent, sent, state, action, probs[:, 1].numpy(), reward, term, trunc, psnr_db, None,
                           payload_bytes=self.image_link.sizes.astype(np.float64))
 

@@ -103,7 +103,7 @@ class VQMessages:
         self.receiver = Receiver(n)
 
     def step(self, env: CameraCartPole, first: np.ndarray, commit: bool = True) -> torch.Tensor:
-        z = self.link.encode(env.obs_tensor())
+        z = self.link.encode_frames(env.prev_frame, env.frame)
         bits = self.channel.bits(first)
         _, zq = self.link.quantize(z, bits)
         receiver = self.receiver

@@ -1,0 +1,113 @@
+"""The batched encoder of training and evaluation: dense ``VQVAE.encode`` on the stacked float
+observation against ``codec/background_encoder.py`` on the uint8 frames, side by side in one
+run (alternating repeats, so machine-speed drift hits both alike), and what it does to the
+batched remote POMDP's step (``envs/system.py``: observe + transmit with the robust robot,
+random codebooks), the loop every robot and observer is trained and evaluated in.
+
+Frames come from camera episodes under random actions; both encoders must give the same
+codeword indices at every level, which the script counts.
+
+    .venv/bin/python bench/encoder.py [--batches 1,64,256] [--repeat 15] [--json results/encoder.json]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import platform
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+
+def _batches(text: str) -> list[int]:
+    try:
+        sizes = [int(v) for v in text.split(",")]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected comma-separated batch sizes, got {text!r}") from None
+    if not sizes or min(sizes) < 1:
+        raise argparse.ArgumentTypeError(f"batch sizes must be >= 1, got {text!r}")
+    return sizes
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--batches", type=_batches, default=[1, 64, 256], help="batch sizes to time the encoders at")
+    ap.add_argument("--repeat", type=int, default=15, help="timed calls per encoder and batch size")
+    ap.add_argument("--system-envs", type=int, default=64, help="episodes in the remote POMDP step (training's 64)")
+    ap.add_argument("--system-steps", type=int, default=150, help="timed steps of the remote POMDP per encoder")
+    ap.add_argument("--threads", type=int, default=2, help="torch threads (training uses 2)")
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--json", type=Path, default=None, help="also write the numbers here")
+    args = ap.parse_args()
+    if args.repeat < 3 or args.system_steps < 10 or args.system_envs < 1:
+        ap.error("--repeat must be >= 3, --system-steps >= 10, --system-envs >= 1")
+
+    from dfc_ros import checkpoint, models_registry
+    from dfc_ros.agents.robot import Robot
+    from dfc_ros.codec.vqvae import LEVELS, VQVAE
+    from dfc_ros.envs.remote_pomdp import CameraCartPole, FeatureLink
+    from dfc_ros.envs.system import RemoteSystem
+
+    checkpoint.set_threads(args.threads)
+    vq = VQVAE()
+    checkpoint.load(vq, models_registry.vqvae_path())
+    vq.eval()
+    links = {"dense": FeatureLink(vq, background_encoder=False), "background": FeatureLink(vq)}
+    rng = np.random.default_rng(args.seed)
+    result: dict = {"encoder_ms": {}, "index_mismatches": 0, "indices_compared": 0}
+    for batch in args.batches:
+        env = CameraCartPole(batch, args.seed)
+        times: dict[str, list[float]] = {name: [] for name in links}
+        for rep in range(args.repeat + 1):
+            for _ in range(int(rng.integers(1, 8))):  # a new set of states each repeat
+                env.step(rng.integers(0, 2, batch))
+            z = {}
+            for name, link in (links.items() if rep % 2 else reversed(links.items())):
+                t0 = time.perf_counter()
+                z[name] = link.encode_frames(env.prev_frame, env.frame)
+                if rep:  # the first call of each warms up
+                    times[name].append(time.perf_counter() - t0)
+            for bits in LEVELS:
+                book = vq.codebook(bits)
+                result["index_mismatches"] += int((book.indices(z["dense"]) != book.indices(z["background"])).sum())
+                result["indices_compared"] += z["dense"].shape[0] * z["dense"].shape[1]
+        row = {name: 1000 * float(np.median(v)) for name, v in times.items()}
+        row["speed-up"] = row["dense"] / row["background"]
+        result["encoder_ms"][str(batch)] = row
+        print(f"batch {batch:4d}: dense {row['dense']:7.2f} ms  background {row['background']:7.2f} ms  "
+              f"x{row['speed-up']:.2f}")
+
+    robot = Robot.load(models_registry.robot_path("robust"))
+    systems = {name: RemoteSystem(args.system_envs, args.seed + 1, vq, robot) for name in links}
+    for name, system in systems.items():
+        system.link = links[name]
+    step_times: dict[str, list[float]] = {name: [] for name in systems}
+    block = 10
+    for start in range(0, args.system_steps + block, block):  # the first block of each warms up
+        for name, system in systems.items():
+            t0 = time.perf_counter()
+            for _ in range(block):
+                system.observe()
+                system.transmit(rng.integers(0, 7, args.system_envs))
+            if start:
+                step_times[name].append((time.perf_counter() - t0) / block)
+    sys_row = {name: args.system_envs / float(np.median(v)) for name, v in step_times.items()}
+    sys_row["speed-up"] = sys_row["background"] / sys_row["dense"]
+    result["system_env_steps_per_second"] = sys_row
+    print(f"remote POMDP, {args.system_envs} episodes: dense {sys_row['dense']:.0f} env steps/s  "
+          f"background {sys_row['background']:.0f}  x{sys_row['speed-up']:.2f}")
+    print(f"codeword indices that differ: {result['index_mismatches']} of {result['indices_compared']}")
+    result.update(machine=platform.machine(), torch_threads=torch.get_num_threads(),
+                  command="bench/encoder.py " + " ".join(
+                      f"--{k.replace('_', '-')} {','.join(map(str, v)) if isinstance(v, list) else v}"
+                      for k, v in vars(args).items() if k != "json"))
+    if args.json:
+        args.json.parent.mkdir(parents=True, exist_ok=True)
+        args.json.write_text(json.dumps(result, indent=2) + "\n")
+
+
+if __name__ == "__main__":
+    main()
