@@ -53,7 +53,11 @@ def test_camera_env_autoreset_and_first_frame_doubled():
     assert obs.shape == (4, 2, 160, 360) and obs.dtype == np.uint8
     assert (obs[:, 0] == obs[:, 1]).all()
     for _ in range(300):
+        before = env.frame.copy()
         reward, term, trunc = env.step(np.zeros(4, dtype=np.int64))  # always left: falls fast
+        # the frame buffers are swapped and redrawn: the observation is still (last, new) frame
+        assert (env.frame == DEFAULT_CAMERA.render_batch(env.state)).all()
+        assert (env.prev_frame[~term] == before[~term]).all()
         if term.any():
             break
     assert term.any()

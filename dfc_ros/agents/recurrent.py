@@ -44,13 +44,22 @@ class RecurrentTrunk(nn.Module):
         return self.fc(torch.relu(out[0])), state
 
     def sequence(self, x: torch.Tensor, state: LSTMState, starts: torch.Tensor) -> tuple[torch.Tensor, LSTMState]:
-        """``x (T, N, in)``; memory is zeroed where ``starts (T, N)`` is 1 (an episode began)."""
+        """``x (T, N, in)``; memory is zeroed where ``starts (T, N)`` is 1 (an episode began).
+
+        The same as ``step`` T times with the memory zeroed at the starts, but ``nn.LSTM`` runs
+        whole spans of time at once: between two steps where some episode begins nothing is
+        reset, so each span is one call (its time loop and backward in C++), not one per step."""
         h, c = state
         x = (x - self.in_mean) / self.in_std
+        cuts = torch.nonzero(starts.any(1)).flatten().tolist()  # steps where some episode begins
+        bounds = sorted({0, *cuts, x.shape[0]})
         outs = []
-        for t in range(x.shape[0]):
-            keep = (1.0 - starts[t]).view(1, -1, 1)
-            out, (h, c) = self.lstm(x[t : t + 1], (h * keep, c * keep))
+        for a, b in zip(bounds, bounds[1:]):
+            if cuts and a == cuts[0]:
+                cuts.pop(0)
+                keep = (1.0 - starts[a]).view(1, -1, 1)
+                h, c = h * keep, c * keep
+            out, (h, c) = self.lstm(x[a:b], (h, c))
             outs.append(out)
         return self.fc(torch.relu(torch.cat(outs))), (h, c)
 

@@ -63,9 +63,12 @@ class CameraCartPole:
         if done.any():
             self.state[done] = cartpole.reset_states(self.rng, int(done.sum()))
             self.t[done] = 0
-        self.prev_frame = self.frame
-        self.frame = self.camera.render_batch(self.state)
-        self.prev_frame = np.where(done[:, None, None], self.frame, self.prev_frame)
+        # Two frame buffers, swapped: the new frame is drawn over the one two steps old (the
+        # frames are this object's own; copy them to keep them past the next step).
+        frame = self.camera.render_batch(self.state, out=self.prev_frame)
+        self.prev_frame, self.frame = self.frame, frame
+        if done.any():  # a new episode's first frame is doubled
+            self.prev_frame[done] = frame[done]
         return reward, terminated, truncated
 
 

@@ -68,7 +68,7 @@ def evaluate_image_codec(cfg: ImageEvalConfig) -> dict:
     t0 = time.perf_counter()
     with torch.no_grad():
         while active.any():
-            frame = env.frame  # env.step renders into a new array
+            frame = env.frame  # used before env.step, which draws the next frame over an old one
             x = link.receive(frame, first, settings)
             logits, _value, state = robot.net.step(x, state)
             action = logits.argmax(-1).numpy()
