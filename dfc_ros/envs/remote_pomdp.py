@@ -103,13 +103,12 @@ class FeatureLink:
         random-state frame pairs: the fixed input standardisation of every network fed
         features (the latents are ~0.2 in scale, too small for the LSTM gates). ``min_std``
         keeps near-constant dimensions from being blown up."""
-        from dfc_ros.sim.render import stack_observation
         from dfc_ros.train.collect import collect_random
 
         data = collect_random(n, seed)
         cam = self.vqvae_camera
-        obs = stack_observation(cam.render_batch(data.prev_state), cam.render_batch(data.state))
-        zq = torch.cat([self.vqvae.quantize(self.encode(torch.from_numpy(obs[i : i + 256])), MAX_BITS)[1]
+        prev, cur = cam.render_batch(data.prev_state), cam.render_batch(data.state)
+        zq = torch.cat([self.vqvae.quantize(self.encode_frames(prev[i : i + 256], cur[i : i + 256]), MAX_BITS)[1]
                         for i in range(0, n, 256)]).reshape(n, -1)
         return zq.mean(0), zq.std(0).clamp_min(min_std)
 
