@@ -38,7 +38,8 @@ class BackgroundEncoder:
         conv1, conv2 = net[0], net[2]
         if not self.fits(encoder, background):
             raise ValueError(f"BackgroundEncoder needs a first conv with kernel = stride + 2, padding 1, over a "
-                             f"frame that its stride tiles, width a multiple of 8 (got {conv1}, {background.shape})")
+                             f"frame that its stride tiles, width a multiple of 8, and a second conv with kernel "
+                             f"<= 2 x stride (got {conv1}, {conv2}, frame {background.shape})")
         self.background = np.ascontiguousarray(background, dtype=np.uint8)
         self._background_words = self.background.view(np.uint64)
         self.height, self.width = background.shape
@@ -79,8 +80,12 @@ class BackgroundEncoder:
         conv1 = encoder.net[0]
         (kh, kw), (sh, sw), (ph, pw) = conv1.kernel_size, conv1.stride, conv1.padding
         h, w = background.shape
+        conv2 = encoder.net[2]
+        # each first-layer cell feeds at most 2 x 2 second-layer outputs (the pair table's 4 slots)
+        feeds_few = all(k <= 2 * s for k, s in zip(conv2.kernel_size, conv2.stride))
         return (ph, pw) == (1, 1) and (kh, kw) == (sh + 2, sw + 2) and h % sh == 0 and w % sw == 0 and w % 8 == 0 \
-            and conv1.in_channels == 2 and conv1.groups == 1 and conv1.dilation == (1, 1)
+            and conv1.in_channels == 2 and conv1.groups == 1 and conv1.dilation == (1, 1) \
+            and isinstance(conv2, nn.Conv2d) and conv2.groups == 1 and conv2.dilation == (1, 1) and feeds_few
 
     def changed_cells(self, prev: np.ndarray, cur: np.ndarray) -> np.ndarray:
         """``(N, OH, OW)`` bool: the first-layer cells whose receptive field (its stride block and
