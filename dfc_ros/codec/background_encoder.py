@@ -4,7 +4,7 @@ encoder is ``nodes/observer_node.py: StepEncoder``).
 
 The same function as ``Encoder.forward`` on the frames / 255, up to float rounding (~1e-6;
 checked in tests, as are identical codeword indices), 2.5-3x faster at a batch of 64 on this
-CPU (``bench/encoder.py``). Cart and pole cover a few percent of a frame; everywhere else the
+CPU (``bench/training_speed.py``). Cart and pole cover a few percent of a frame; everywhere else the
 two stacked frames equal the background, so:
 
 - first conv (2 -> 64, 10x11, stride 8x9: a 20 x 40 grid of cells): only the cells whose

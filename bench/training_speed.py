@@ -1,13 +1,17 @@
-"""The batched encoder of training and evaluation: dense ``VQVAE.encode`` on the stacked float
-observation against ``codec/background_encoder.py`` on the uint8 frames, side by side in one
-run (alternating repeats, so machine-speed drift hits both alike), and what it does to the
-batched remote POMDP's step (``envs/system.py``: observe + transmit with the robust robot,
-random codebooks), the loop every robot and observer is trained and evaluated in.
+"""What training and evaluation's batched loop costs, the faster paths against the plain ones,
+side by side in one run (alternating repeats, so machine-speed drift hits both alike):
 
-Frames come from camera episodes under random actions; both encoders must give the same
-codeword indices at every level, which the script counts.
+- the encoder: dense ``VQVAE.encode`` on the stacked float observation against
+  ``codec/background_encoder.py`` on the uint8 frames (frames of camera episodes under random
+  actions; both must give the same codeword indices at every level, which the script counts);
+- the batched remote POMDP's step (``envs/system.py``: observe + transmit with the robust
+  robot, random codebooks), the loop every robot and observer is trained and evaluated in,
+  with either encoder;
+- the PPO update's recurrent pass (forward + backward over a minibatch of 64-step sequences):
+  ``RecurrentTrunk.sequence`` (nn.LSTM over whole spans between episode starts) against
+  stepping nn.LSTM one step at a time with the memory zeroed at each start, as before.
 
-    .venv/bin/python bench/encoder.py [--batches 1,64,256] [--repeat 15] [--json results/encoder.json]
+    .venv/bin/python bench/training_speed.py [--batches 1,64,256] [--repeat 15] [--json results/training_speed.json]
 """
 
 from __future__ import annotations
@@ -100,8 +104,45 @@ def main() -> None:
     print(f"remote POMDP, {args.system_envs} episodes: dense {sys_row['dense']:.0f} env steps/s  "
           f"background {sys_row['background']:.0f}  x{sys_row['speed-up']:.2f}")
     print(f"codeword indices that differ: {result['index_mismatches']} of {result['indices_compared']}")
+
+    from dfc_ros.agents.recurrent import RecurrentActorCritic
+
+    torch.manual_seed(args.seed)
+    net = RecurrentActorCritic(75, 7)  # an observer's input and actions
+    t_len, envs = 64, 8  # one PPO minibatch (PPOConfig: 64 steps, 64 envs / 8 minibatches)
+    x, state = torch.randn(t_len, envs, 75), net.initial_state(envs)
+
+    def stepwise() -> None:
+        h, c = state
+        outs = []
+        for t in range(t_len):
+            keep = (1.0 - starts[t]).view(1, -1, 1)
+            out, (h, c) = net.trunk.lstm(x[t:t + 1], (h * keep, c * keep))
+            outs.append(out)
+        f = net.trunk.fc(torch.relu(torch.cat(outs)))
+        (net.policy(f).square().sum() + net.value(f).sum()).backward()
+
+    def spans() -> None:
+        logits, value, _ = net.sequence(x, state, starts)
+        (logits.square().sum() + value.sum()).backward()
+
+    result["sequence_ms"] = {}
+    for episode_len in (30, 300):  # early training (short episodes) and later
+        starts = (torch.rand(t_len, envs, generator=torch.Generator().manual_seed(episode_len)) < 1 / episode_len).float()
+        seq_times: dict[str, list[float]] = {"per step": [], "spans": []}
+        for rep in range(args.repeat + 1):
+            for name, f in ((("per step", stepwise), ("spans", spans)) if rep % 2 else (("spans", spans), ("per step", stepwise))):
+                t0 = time.perf_counter()
+                f()
+                if rep:
+                    seq_times[name].append(time.perf_counter() - t0)
+        row = {name: 1000 * float(np.median(v)) for name, v in seq_times.items()}
+        row.update({"speed-up": row["per step"] / row["spans"], "starts": int(starts.sum())})
+        result["sequence_ms"][f"episodes ~{episode_len} steps"] = row
+        print(f"PPO recurrent pass, {envs} x {t_len} steps, {row['starts']} episode starts: per step "
+              f"{row['per step']:.1f} ms  spans {row['spans']:.1f} ms  x{row['speed-up']:.2f}")
     result.update(machine=platform.machine(), torch_threads=torch.get_num_threads(),
-                  command="bench/encoder.py " + " ".join(
+                  command="bench/training_speed.py " + " ".join(
                       f"--{k.replace('_', '-')} {','.join(map(str, v)) if isinstance(v, list) else v}"
                       for k, v in vars(args).items() if k != "json"))
     if args.json:
