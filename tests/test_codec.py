@@ -136,3 +136,34 @@ def test_background_encoder_matches_the_encoder_on_a_batch() -> None:
         enc.encode(empty[:, :100], empty[:, :100])
     assert not BackgroundEncoder.fits(vq.encoder, background[:, :100])
     assert FeatureLink(vq).encode_frames(*batches[0]).shape == (48, 8, 8)
+
+
+def test_decoded_frames_cache_and_measured_episodes_keep_the_psnr() -> None:
+    """The robot-side images from the message cache give the PSNR of decoding every message
+    (a cache of size 0), coarse messages do repeat (cache hits), and leaving episodes out of
+    the measurement changes nothing for the others (theirs is NaN)."""
+    from dfc_ros import checkpoint, models_registry
+    from dfc_ros.agents.robot import Robot
+    from dfc_ros.envs.system import DecodedFrames, RemoteSystem
+
+    vq = VQVAE()
+    checkpoint.load(vq, models_registry.vqvae_path())
+    robot = Robot.load(models_registry.robot_path("robust"))
+    n = 6
+    systems = [RemoteSystem(n, 3, vq, robot, reconstruct=True) for _ in range(3)]
+    systems[0].decoded = DecodedFrames(vq, size=0)  # decodes every message
+    measured = np.array([True, False, True, True, False, True])
+    rng = np.random.default_rng(0)
+    for step in range(15):
+        bits = rng.choice([0, 1, 1, 1, 2, 6], n)
+        results = []
+        for k, system in enumerate(systems):
+            system.observe()
+            results.append(system.transmit(bits, measured=measured if k == 2 else None))
+        ref, cached, part = results
+        assert np.allclose(cached.psnr_db, ref.psnr_db, atol=1e-4)
+        assert np.allclose(part.psnr_db[measured], ref.psnr_db[measured], atol=1e-4)
+        assert np.isnan(part.psnr_db[~measured]).all()
+        assert (cached.action == ref.action).all()
+    assert systems[1].decoded.hits > 0 and systems[0].decoded.hits == 0
+    assert systems[2].decoded.hits + systems[2].decoded.misses < systems[1].decoded.hits + systems[1].decoded.misses

@@ -3,7 +3,7 @@ quantizer -> robot-side memory -> robot action -> physics.
 
 One step, for every episode slot:
   1. ``observe()``: encode the current observation -> ``z`` (the observer's input);
-  2. ``transmit(bits, greedy)``: quantize with the chosen codebook (0 = nothing sent), the
+  2. ``transmit(bits[, measured])``: quantize with the chosen codebook (0 = nothing sent), the
      robot side receives, the Level B estimator and the Level A reconstruction are updated
      (when enabled), the robot acts, physics steps.
 The per-step measurements (``StepResult``) feed the observer rewards of every level and the
@@ -29,6 +29,7 @@ feature; for JPEG it is the real encoded size.
 
 from __future__ import annotations
 
+from collections import OrderedDict
 from dataclasses import dataclass
 
 import numpy as np
@@ -36,7 +37,7 @@ import torch
 
 from dfc_ros.agents.estimator import Estimator, EstimatorRuntime
 from dfc_ros.agents.robot import Robot, RobotRuntime, pick_actions
-from dfc_ros.codec.vqvae import MAX_BITS, VQVAE, psnr
+from dfc_ros.codec.vqvae import EMBED_DIM, MAX_BITS, N_FEATURES, VQVAE, psnr
 from dfc_ros.codec import jpeg
 from dfc_ros.envs.image_link import ImageLink, ImageSetting
 from dfc_ros.envs.remote_pomdp import CameraCartPole, FeatureLink
@@ -78,6 +79,38 @@ class _ObservedEpisodes:
         return self._z
 
 
+class DecodedFrames:
+    """The robot side's decoded images by message. A message (its codebook and 8 indices)
+    always decodes to the same image, and coarse messages repeat a lot (a 1-bit message is one
+    of 256), so the images of the last ``size`` distinct messages are kept (least recently
+    used out) and only the others go through the decoder, in one batch. The same images as
+    decoding every message, up to the decoder's float rounding at another batch size."""
+
+    def __init__(self, vqvae: VQVAE, size: int = 256):
+        self.vqvae, self.size = vqvae, size
+        self._images: OrderedDict[bytes, torch.Tensor] = OrderedDict()
+        self.hits = self.misses = 0
+
+    @torch.no_grad()
+    def decode(self, bits: torch.Tensor, idx: torch.Tensor, zq: torch.Tensor) -> torch.Tensor:
+        """Messages of ``bits (K,)`` per feature with indices ``idx (K, F)`` and features ``zq
+        (K, F * D)`` -> images ``(K, 2, H, W)``."""
+        keys = [bytes([b]) + row.tobytes() for b, row in zip(bits.tolist(), idx.to(torch.int16).numpy())]
+        missing = [k for k, key in enumerate(keys) if key not in self._images]
+        if missing:
+            new = self.vqvae.decode(zq[missing].reshape(len(missing), N_FEATURES, EMBED_DIM))
+            for k, image in zip(missing, new):
+                self._images[keys[k]] = image
+        self.misses += len(missing)
+        self.hits += len(keys) - len(missing)
+        out = torch.stack([self._images[key] for key in keys])
+        for key in keys:
+            self._images.move_to_end(key)
+        while len(self._images) > self.size:
+            self._images.popitem(last=False)
+        return out
+
+
 class RemoteSystem(_ObservedEpisodes):
     def __init__(self, n: int, seed: int, vqvae: VQVAE, robot: Robot, estimator: Estimator | None = None,
                  reconstruct: bool = False, robot_greedy: bool = True, loss: float = 0.0):
@@ -90,16 +123,20 @@ class RemoteSystem(_ObservedEpisodes):
         self.estimator = EstimatorRuntime(estimator, n) if estimator is not None else None
         self.reconstruct = reconstruct
         self.recon: torch.Tensor | None = None
+        self.decoded = DecodedFrames(vqvae) if reconstruct else None
 
     @torch.no_grad()
-    def transmit(self, bits: np.ndarray) -> StepResult:
+    def transmit(self, bits: np.ndarray, measured: np.ndarray | None = None) -> StepResult:
+        """``measured``: the episodes whose PSNR is wanted (evaluation: the unfinished ones;
+        default all). The others' robot-side image is not kept up to date and their
+        ``psnr_db`` is NaN: leave an episode out from some step on, never put it back."""
         assert self._observed, "observe() first"
         sent = np.asarray(bits)
         delivered = sent
         if self.loss > 0:
             delivered = np.where(self._channel_rng.random(self.n) < self.loss, 0, sent)
         bits_t = torch.as_tensor(delivered, dtype=torch.long)  # what the robot side gets
-        _, zq = self.link.quantize(self._z, bits_t)
+        idx, zq = self.link.quantize(self._z, bits_t)
         state = self.env.state.copy()
         action, prob_right, _ = self.robot.act(zq, bits_t)
         psnr_db = state_mse = None
@@ -107,10 +144,13 @@ class RemoteSystem(_ObservedEpisodes):
             # The robot side only decodes when something arrives; otherwise it keeps its image.
             if self.recon is None:
                 self.recon = self.vqvae.decode(self.robot.receiver.held.reshape(self.n, 8, 8))
-            got = bits_t > 0
+            wanted = torch.ones(self.n, dtype=torch.bool) if measured is None else torch.as_tensor(measured)
+            got = (bits_t > 0) & wanted
             if got.any():
-                self.recon[got] = self.vqvae.decode(zq[got].reshape(-1, 8, 8))
-            psnr_db = psnr(self.recon, self.env.obs_tensor()).numpy()
+                self.recon[got] = self.decoded.decode(bits_t[got], idx[got], zq[got])
+            psnr_db = np.full(self.n, np.nan)
+            frames = torch.from_numpy(np.stack([self.env.prev_frame[wanted], self.env.frame[wanted]], 1))
+            psnr_db[wanted.numpy()] = psnr(self.recon[wanted], frames.float().mul_(1.0 / 255.0)).numpy()
         if self.estimator is not None:
             est = self.estimator.estimate(self.robot.receiver).numpy()
             state_mse = ((est - state) ** 2).mean(1)
