@@ -200,8 +200,12 @@ def run(preset_name: str, out_dir: Path, results_file: Path, seed: int = 0, cons
         # Per-model training time from the checkpoints, so a resumed run still reports every stage.
         trained = {str(p.name).removesuffix(".safetensors"): checkpoint.load_meta(p).get("metrics", {}).get("train_seconds")
                    for p in sorted(out_dir.glob("*.safetensors"))}
+        evals = {p.stem: json.loads(p.read_text()).get("eval_seconds") for p in sorted(eval_dir.glob("*.json"))}
+        done = [v for v in (*trained.values(), *evals.values()) if v is not None]
         summary = {"preset": preset_name, "seed": seed, "stage_seconds": {**times, "total": sum(times.values())},
-                   "train_seconds_by_model": trained, "vqvae": vq_metrics, "results": results}
+                   "train_seconds_by_model": trained, "eval_seconds_by_name": evals,
+                   # every stage's own time, whichever run made it (a resumed run's stage_seconds has only its own)
+                   "trained_and_evaluated_seconds": sum(done), "vqvae": vq_metrics, "results": results}
         results_file.parent.mkdir(parents=True, exist_ok=True)
         results_file.write_text(json.dumps(summary, indent=2, default=float) + "\n")
         return summary
