@@ -100,7 +100,7 @@ class DecodedFrames:
         if missing:
             new = self.vqvae.decode(zq[missing].reshape(len(missing), N_FEATURES, EMBED_DIM))
             for k, image in zip(missing, new):
-                self._images[keys[k]] = image
+                self._images[keys[k]] = image.clone()  # its own storage: a view would pin the whole batch
         self.misses += len(missing)
         self.hits += len(keys) - len(missing)
         out = torch.stack([self._images[key] for key in keys])
