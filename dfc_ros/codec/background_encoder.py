@@ -116,7 +116,7 @@ class BackgroundEncoder:
                                  frames.storage_offset() + origin)
         return view[n, i, j].reshape(len(n), self.kh * self.kw)
 
-    @torch.inference_mode()
+    @torch.no_grad()  # not inference_mode: callers may update the features in place, as the dense path's
     def encode(self, prev: np.ndarray, cur: np.ndarray) -> torch.Tensor:
         """``prev``, ``cur``: the previous and current uint8 frames ``(N, H, W)`` (the observation's
         two channels) -> ``(N, F, D)``, as ``Encoder.forward(stack([prev, cur], 1) / 255)``."""
