@@ -144,13 +144,13 @@ class RemoteSystem(_ObservedEpisodes):
             # The robot side only decodes when something arrives; otherwise it keeps its image.
             if self.recon is None:
                 self.recon = self.vqvae.decode(self.robot.receiver.held.reshape(self.n, 8, 8))
-            wanted = torch.ones(self.n, dtype=torch.bool) if measured is None else torch.as_tensor(measured)
-            got = (bits_t > 0) & wanted
+            wanted = np.ones(self.n, bool) if measured is None else np.asarray(measured, bool)
+            got = (bits_t > 0) & torch.from_numpy(wanted)
             if got.any():
                 self.recon[got] = self.decoded.decode(bits_t[got], idx[got], zq[got])
             psnr_db = np.full(self.n, np.nan)
             frames = torch.from_numpy(np.stack([self.env.prev_frame[wanted], self.env.frame[wanted]], 1))
-            psnr_db[wanted.numpy()] = psnr(self.recon[wanted], frames.float().mul_(1.0 / 255.0)).numpy()
+            psnr_db[wanted] = psnr(self.recon[torch.from_numpy(wanted)], frames.float().mul_(1.0 / 255.0)).numpy()
         if self.estimator is not None:
             est = self.estimator.estimate(self.robot.receiver).numpy()
             state_mse = ((est - state) ** 2).mean(1)
@@ -190,7 +190,9 @@ class ImageRemoteSystem(_ObservedEpisodes):
         self.gen = torch.Generator().manual_seed(seed)
 
     @torch.no_grad()
-    def transmit(self, bits: np.ndarray) -> StepResult:
+    def transmit(self, bits: np.ndarray, measured: np.ndarray | None = None) -> StepResult:
+        """``measured``: as ``RemoteSystem.transmit`` (every frame is still decoded: the robot
+        acts on it; only the PSNR is left out, NaN)."""
         assert self._observed, "observe() first"
         sent = np.asarray(bits)
         frame = self.env.frame
@@ -199,8 +201,10 @@ class ImageRemoteSystem(_ObservedEpisodes):
         picked, probs = pick_actions(logits, self.robot_greedy, self.gen)
         action = picked.numpy()
         unit = 1.0 / 255.0
-        psnr_db = psnr(torch.from_numpy(self.image_link.last).float().mul_(unit),
-                       torch.from_numpy(frame).float().mul_(unit)).numpy()
+        wanted = np.ones(self.n, bool) if measured is None else np.asarray(measured, bool)
+        psnr_db = np.full(self.n, np.nan)
+        psnr_db[wanted] = psnr(torch.from_numpy(self.image_link.last[wanted]).float().mul_(unit),
+                               torch.from_numpy(frame[wanted]).float().mul_(unit)).numpy()
         state = self.env.state.copy()
         reward, term, trunc = self.env.step(action)
         done = term | trunc

@@ -88,7 +88,7 @@ def evaluate(cfg: EvalConfig, probe: StepProbe | None = None) -> dict:
     while active.any():
         z = system.observe()
         bits = chooser.choose(z)
-        res = system.transmit(bits, measured=active) if isinstance(system, RemoteSystem) else system.transmit(bits)
+        res = system.transmit(bits, measured=active)
         chooser.robot_acted(res.action)
         a = active
         if probe is not None:
