@@ -7,11 +7,14 @@ side by side in one run (alternating repeats, so machine-speed drift hits both a
 - the batched remote POMDP's step (``envs/system.py``: observe + transmit with the robust
   robot, random codebooks), the loop every robot and observer is trained and evaluated in,
   with either encoder;
+- the decoder of evaluation's PSNR and the Level A reward: ``VQVAE.decode`` (the last transposed
+  conv as ``conv_transpose_by_blocks``) against the plain ``nn.ConvTranspose2d`` stack, on
+  random 6-bit messages, with the largest pixel difference;
 - the PPO update's recurrent pass (forward + backward over a minibatch of 64-step sequences):
   ``RecurrentTrunk.sequence`` (nn.LSTM over whole spans between episode starts) against
   stepping nn.LSTM one step at a time with the memory zeroed at each start, as before.
 
-    .venv/bin/python bench/training_speed.py [--batches 1,64,256] [--repeat 15] [--json results/training_speed.json]
+    .venv/bin/python bench/training_speed.py [--batches 1,64,256] [--repeat 15] [--decode-batch 100] [--json results/training_speed.json]
 """
 
 from __future__ import annotations
@@ -42,12 +45,13 @@ def main() -> None:
     ap.add_argument("--repeat", type=int, default=15, help="timed calls per encoder and batch size")
     ap.add_argument("--system-envs", type=int, default=64, help="episodes in the remote POMDP step (training's 64)")
     ap.add_argument("--system-steps", type=int, default=150, help="timed steps of the remote POMDP per encoder")
+    ap.add_argument("--decode-batch", type=int, default=100, help="messages per decoder call (evaluation's 100 episodes)")
     ap.add_argument("--threads", type=int, default=2, help="torch threads (training uses 2)")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--json", type=Path, default=None, help="also write the numbers here")
     args = ap.parse_args()
-    if args.repeat < 3 or args.system_steps < 10 or args.system_envs < 1:
-        ap.error("--repeat must be >= 3, --system-steps >= 10, --system-envs >= 1")
+    if args.repeat < 3 or args.system_steps < 10 or args.system_envs < 1 or args.decode_batch < 1:
+        ap.error("--repeat must be >= 3, --system-steps >= 10, --system-envs >= 1, --decode-batch >= 1")
 
     from dfc_ros import checkpoint, models_registry
     from dfc_ros.agents.robot import Robot
@@ -104,6 +108,24 @@ def main() -> None:
     print(f"remote POMDP, {args.system_envs} episodes: dense {sys_row['dense']:.0f} env steps/s  "
           f"background {sys_row['background']:.0f}  x{sys_row['speed-up']:.2f}")
     print(f"codeword indices that differ: {result['index_mismatches']} of {result['indices_compared']}")
+
+    dec_times: dict[str, list[float]] = {"nn.ConvTranspose2d": [], "blocks": []}
+    zq = vq.codebook(max(LEVELS)).lookup(torch.from_numpy(rng.integers(0, 2 ** max(LEVELS), (args.decode_batch, 8))))
+    decoders = {"nn.ConvTranspose2d": lambda: torch.sigmoid(vq.decoder(zq)), "blocks": lambda: vq.decode(zq)}
+    with torch.no_grad():
+        for rep in range(args.repeat + 1):
+            for name, f in (decoders.items() if rep % 2 else reversed(decoders.items())):
+                t0 = time.perf_counter()
+                f()
+                if rep:
+                    dec_times[name].append(time.perf_counter() - t0)
+        diff = float((decoders["blocks"]() - decoders["nn.ConvTranspose2d"]()).abs().max())
+    dec_row = {name: 1000 * float(np.median(v)) for name, v in dec_times.items()}
+    dec_row.update({"speed-up": dec_row["nn.ConvTranspose2d"] / dec_row["blocks"], "batch": args.decode_batch,
+                    "max_pixel_difference": diff})
+    result["decoder_ms"] = dec_row
+    print(f"decoder, batch {args.decode_batch}: nn.ConvTranspose2d {dec_row['nn.ConvTranspose2d']:.1f} ms  "
+          f"blocks {dec_row['blocks']:.1f} ms  x{dec_row['speed-up']:.2f}  (largest pixel difference {diff:.1e})")
 
     from dfc_ros.agents.recurrent import RecurrentActorCritic
 

@@ -7,7 +7,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from dfc_ros.codec import wire
-from dfc_ros.codec.vqvae import VQVAE, fit_codebook, perplexity
+from dfc_ros.codec.vqvae import VQVAE, blocks_fit, conv_transpose_by_blocks, fit_codebook, perplexity
 from dfc_ros.envs.remote_pomdp import FeatureLink
 from dfc_ros.train.collect import collect_random
 from dfc_ros.train.vqvae import VQVAEConfig, observations, train
@@ -61,6 +61,32 @@ def test_vqvae_shapes_and_link():
     for b in range(1, 7):
         i = m.quantize(z, b)[0]
         assert i.max() < 2**b
+
+
+def test_decoder_by_blocks_matches_the_transposed_conv() -> None:
+    """The evaluation decoder (last transposed conv as blocks) gives the trained decoder's
+    images, and the block form equals nn.ConvTranspose2d on every kernel/stride/padding it
+    accepts (overhangs of 1 .. stride, odd and even sizes, with and without padding and bias)."""
+    from dfc_ros import checkpoint, models_registry
+
+    vq = VQVAE()
+    checkpoint.load(vq, models_registry.vqvae_path())
+    zq = vq.codebook(6).lookup(torch.randint(0, 64, (7, 8), generator=torch.Generator().manual_seed(0)))
+    with torch.no_grad():
+        plain, blocks = torch.sigmoid(vq.decoder(zq)), vq.decode(zq)
+    assert blocks.shape == plain.shape == (7, 2, 160, 360)
+    assert (blocks - plain).abs().max() < 1e-5
+    torch.manual_seed(1)
+    for kernel, stride, padding in [((10, 11), (8, 9), 1), (4, 3, 0), (3, 2, 1), (6, 3, 2), ((5, 2), (3, 1), (0, 1)), (2, 1, 1)]:
+        for bias in (True, False):
+            layer = torch.nn.ConvTranspose2d(3, 4, kernel, stride=stride, padding=padding, bias=bias)
+            x = torch.randn(2, 3, 5, 6)
+            assert blocks_fit(layer)
+            with torch.no_grad():
+                assert torch.allclose(conv_transpose_by_blocks(x, layer), layer(x), atol=1e-5)
+    for refused in (torch.nn.ConvTranspose2d(3, 4, 3, stride=3), torch.nn.ConvTranspose2d(3, 4, 7, stride=3),
+                    torch.nn.ConvTranspose2d(3, 4, 3, stride=2, output_padding=1), torch.nn.Conv2d(3, 4, 3)):
+        assert not blocks_fit(refused)
 
 
 def test_training_step_lowers_loss():

@@ -72,6 +72,53 @@ class Decoder(nn.Module):
         n = z.shape[0]
         return self.net(z.transpose(1, 2).reshape(n, EMBED_DIM, 2, 4))
 
+    def logits_by_blocks(self, z: torch.Tensor) -> torch.Tensor:
+        """``forward`` with the last transposed conv as ``conv_transpose_by_blocks``: the same
+        logits up to float rounding, ~2x faster on CPU (bench/training_speed.py). Evaluation's
+        and the Level A reward's decoder; training keeps ``forward``."""
+        *body, last = self.net
+        if not blocks_fit(last):
+            return self.forward(z)
+        x = z.transpose(1, 2).reshape(z.shape[0], EMBED_DIM, 2, 4)
+        for layer in body:
+            x = layer(x)
+        return conv_transpose_by_blocks(x, last)
+
+
+def blocks_fit(layer: nn.Module) -> bool:
+    """Whether ``conv_transpose_by_blocks`` computes this layer: a plain 2-D transposed conv
+    whose kernel is longer than its stride but at most twice it."""
+    return (isinstance(layer, nn.ConvTranspose2d) and layer.groups == 1 and layer.dilation == (1, 1)
+            and layer.output_padding == (0, 0) and layer.padding_mode == "zeros"
+            and all(s < k <= 2 * s for s, k in zip(layer.stride, layer.kernel_size)))
+
+
+def conv_transpose_by_blocks(x: torch.Tensor, layer: nn.ConvTranspose2d) -> torch.Tensor:
+    """``layer(x)`` as one matmul and four block copies/adds (``blocks_fit(layer)`` must hold).
+
+    Input cell (i, j) paints a kernel-sized patch at (i s_h, j s_w). With the kernel at most twice
+    the stride, the output is a grid of stride-sized blocks where block (i, j) is the patch's top-left
+    part from cell (i, j) plus the overhanging strips of cells (i-1, j), (i, j-1), (i-1, j-1). So:
+    all patches in one matmul (the channel sums), then the main parts copied into their blocks and
+    the three overhangs added onto the blocks they reach. oneDNN's transposed conv does the same
+    sums but is ~2x slower at the decoder's last layer (64 -> 2 channels, 10x11 kernel)."""
+    n, c, h, w = x.shape
+    (sh, sw), (kh, kw), (ph, pw) = layer.stride, layer.kernel_size, layer.padding
+    co = layer.out_channels
+    patches = x.permute(0, 2, 3, 1).reshape(n * h * w, c) @ layer.weight.reshape(c, co * kh * kw)
+    patches = patches.view(n, h, w, co, kh, kw).permute(0, 3, 1, 4, 2, 5)  # (n, co, i, ki, j, kj)
+    blocks = x.new_empty(n, co, h + 1, sh, w + 1, sw)  # (n, co, block row, row in it, block col, col in it)
+    blocks[:, :, h].zero_()  # the last block row and column only get overhangs
+    blocks[:, :, :h, :, w].zero_()
+    oh, ow = kh - sh, kw - sw
+    blocks[:, :, :h, :, :w].copy_(patches[:, :, :, :sh, :, :sw])
+    blocks[:, :, 1:, :oh, :w] += patches[:, :, :, sh:, :, :sw]
+    blocks[:, :, :h, :, 1:, :ow] += patches[:, :, :, :sh, :, sw:]
+    blocks[:, :, 1:, :oh, 1:, :ow] += patches[:, :, :, sh:, :, sw:]
+    out_h, out_w = (h - 1) * sh + kh - 2 * ph, (w - 1) * sw + kw - 2 * pw
+    full = blocks.view(n, co, (h + 1) * sh, (w + 1) * sw)[:, :, ph:ph + out_h, pw:pw + out_w]
+    return full + layer.bias.view(1, co, 1, 1) if layer.bias is not None else full.contiguous()
+
 
 class Codebook(nn.Module):
     """One quantizer: ``K`` codewords of dimension D, EMA-updated while training jointly."""
@@ -152,8 +199,9 @@ class VQVAE(nn.Module):
         return idx, zq
 
     def decode(self, zq: torch.Tensor) -> torch.Tensor:
-        """Quantized features -> reconstructed observation in [0, 1]."""
-        return torch.sigmoid(self.decoder(zq))
+        """Quantized features -> reconstructed observation in [0, 1] (for evaluation and rewards:
+        the decoder by blocks; training differentiates ``self.decoder`` itself)."""
+        return torch.sigmoid(self.decoder.logits_by_blocks(zq))
 
     def forward_train(self, obs: torch.Tensor, bits: int = MAX_BITS, commitment: float = 0.25):
         """Joint training pass through one codebook: returns (straight-through quantized features,
