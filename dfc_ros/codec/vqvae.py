@@ -74,7 +74,8 @@ class Decoder(nn.Module):
 
     def logits_by_blocks(self, z: torch.Tensor) -> torch.Tensor:
         """``forward`` with the last transposed conv as ``conv_transpose_by_blocks``: the same
-        logits up to float rounding, ~2x faster on CPU (bench/training_speed.py). Evaluation's
+        logits up to float rounding, faster on CPU (the whole decoder x1.28 at batch 100 in
+        bench/training_speed.py). Evaluation's
         and the Level A reward's decoder; training keeps ``forward``."""
         *body, last = self.net
         if not blocks_fit(last):
@@ -101,7 +102,7 @@ def conv_transpose_by_blocks(x: torch.Tensor, layer: nn.ConvTranspose2d) -> torc
     part from cell (i, j) plus the overhanging strips of cells (i-1, j), (i, j-1), (i-1, j-1). So:
     all patches in one matmul (the channel sums), then the main parts copied into their blocks and
     the three overhangs added onto the blocks they reach. oneDNN's transposed conv does the same
-    sums but is ~2x slower at the decoder's last layer (64 -> 2 channels, 10x11 kernel)."""
+    sums but is slower at the decoder's last layer (64 -> 2 channels, 10x11 kernel)."""
     n, c, h, w = x.shape
     (sh, sw), (kh, kw), (ph, pw) = layer.stride, layer.kernel_size, layer.padding
     co = layer.out_channels
