@@ -75,8 +75,8 @@ class Decoder(nn.Module):
     def logits_by_blocks(self, z: torch.Tensor) -> torch.Tensor:
         """``forward`` with the last transposed conv as ``conv_transpose_by_blocks``: the same
         logits up to float rounding, faster on CPU (the whole decoder x1.28 at batch 100 in
-        bench/training_speed.py). Evaluation's
-        and the Level A reward's decoder; training keeps ``forward``."""
+        bench/training_speed.py). The decoder of evaluation and of the Level A reward; training
+        differentiates ``forward``."""
         *body, last = self.net
         if not blocks_fit(last):
             return self.forward(z)
