@@ -78,6 +78,10 @@ class _ObservedEpisodes:
         self._observed = True
         return self._z
 
+    def _measured(self, measured: np.ndarray | None) -> np.ndarray:
+        """The episodes whose PSNR ``transmit`` measures (default: all)."""
+        return np.ones(self.n, bool) if measured is None else np.asarray(measured, bool)
+
 
 class DecodedFrames:
     """The robot side's decoded images by message. A message (its codebook and 8 indices)
@@ -144,13 +148,14 @@ class RemoteSystem(_ObservedEpisodes):
             # The robot side only decodes when something arrives; otherwise it keeps its image.
             if self.recon is None:
                 self.recon = self.vqvae.decode(self.robot.receiver.held.reshape(self.n, 8, 8))
-            wanted = np.ones(self.n, bool) if measured is None else np.asarray(measured, bool)
-            got = (bits_t > 0) & torch.from_numpy(wanted)
+            wanted = self._measured(measured)
+            wanted_t = torch.from_numpy(wanted)
+            got = (bits_t > 0) & wanted_t
             if got.any():
                 self.recon[got] = self.decoded.decode(bits_t[got], idx[got], zq[got])
             psnr_db = np.full(self.n, np.nan)
             frames = torch.from_numpy(np.stack([self.env.prev_frame[wanted], self.env.frame[wanted]], 1))
-            psnr_db[wanted] = psnr(self.recon[torch.from_numpy(wanted)], frames.float().mul_(1.0 / 255.0)).numpy()
+            psnr_db[wanted] = psnr(self.recon[wanted_t], frames.float().mul_(1.0 / 255.0)).numpy()
         if self.estimator is not None:
             est = self.estimator.estimate(self.robot.receiver).numpy()
             state_mse = ((est - state) ** 2).mean(1)
@@ -201,7 +206,7 @@ class ImageRemoteSystem(_ObservedEpisodes):
         picked, probs = pick_actions(logits, self.robot_greedy, self.gen)
         action = picked.numpy()
         unit = 1.0 / 255.0
-        wanted = np.ones(self.n, bool) if measured is None else np.asarray(measured, bool)
+        wanted = self._measured(measured)
         psnr_db = np.full(self.n, np.nan)
         psnr_db[wanted] = psnr(torch.from_numpy(self.image_link.last[wanted]).float().mul_(unit),
                                torch.from_numpy(frame[wanted]).float().mul_(unit)).numpy()
