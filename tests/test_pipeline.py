@@ -27,6 +27,9 @@ def test_quick_pipeline_end_to_end(tmp_path):
         assert (tmp_path / f"{name}.safetensors").is_file(), name
         meta = json.loads((tmp_path / f"{name}.json").read_text())
         assert meta["config"] and "command" in meta
+        if name.startswith("observer") or name in ("robot_robust", "robot_paper", "robot_paper1bit"):
+            # checkpoint selection on validation episodes ran (train/observer.py, train/robot.py)
+            assert "selected_update" in meta["metrics"] and meta["config"]["select_episodes"] == 2, name
     data = json.loads(results.read_text())
     assert {"collect", "vqvae", "estimator", "total"} <= set(data["stage_seconds"])
     schemes = {r["scheme"] for r in data["results"]}

@@ -33,6 +33,12 @@ from dfc_ros.codec.vqvae import MAX_BITS, VQVAE
 from dfc_ros.envs.system import RemoteSystem, StepResult, make_system
 
 
+# Checkpoint selection in training (train/observer.py, train/robot.py) plays its validation
+# episodes from the seed stream VALIDATION_SEED + the config's seed: apart from training's
+# (seeds < 1000) and from the test episodes' (EvalConfig.seed).
+VALIDATION_SEED = 5000
+
+
 @dataclass
 class EvalConfig:
     episodes: int = 100  # test episodes
@@ -79,12 +85,54 @@ def evaluate(cfg: EvalConfig, probe: StepProbe | None = None) -> dict:
         chooser = ObserverRuntime.greedy_with(Observer.load(Path(cfg.observer)), robot, system.link, n)
     if probe is not None:
         probe.attach(system)
+    t0 = time.perf_counter()
+    run = run_episodes(system, chooser, n, probe)
+    steps, sums, length = run.steps, run.sums, run.length
+    out = {
+        "episodes": n,
+        "seed": cfg.seed,
+        "mean_episode_length": float(length.mean()),
+        "sem_episode_length": float(length.std(ddof=1) / np.sqrt(n)) if n > 1 else 0.0,
+        "avg_bits_per_feature": sums["bytes"] / steps,
+        "avg_bits_per_step": 8 * sums["bytes"] / steps,
+        "bytes_per_step": sums["bytes"] / steps,
+        "psnr_db": sums["psnr"] / steps if run.with_psnr else None,
+        "state_mse": sums["mse"] / steps if est is not None else None,
+        "rmsd_angle": float(np.sqrt(sums["th2"] / steps)),
+        "rmsd_position": float(np.sqrt(sums["x2"] / steps)),
+        "level_histogram": (run.hist / run.hist.sum()).tolist(),
+        "loss": cfg.loss,
+        "delivered_fraction": sums["delivered"] / sums["sent"] if sums["sent"] else 1.0,
+        "eval_seconds": time.perf_counter() - t0,
+        "config": asdict(cfg),
+    }
+    return out
+
+
+@dataclass
+class EpisodeSums:
+    """What ``run_episodes`` adds up over every step of every episode."""
+
+    length: np.ndarray  # (n,) steps per episode
+    steps: int  # all steps of all episodes
+    sums: dict[str, float]  # bytes, reward, psnr, mse, x2, th2 (squared x, theta), sent, delivered
+    hist: np.ndarray  # (MAX_BITS + 1,) steps at each codebook level 0..6
+    with_psnr: bool  # whether the system measured PSNR
+
+
+Chooser = ObserverRuntime | StaticObserver | VoIObserver
+
+
+def run_episodes(system: RemoteSystem, chooser: Chooser, n: int, probe: StepProbe | None = None) -> EpisodeSums:
+    """One episode in each of the ``n`` slots of a fresh ``system`` (a slot idles once its
+    episode ends), ``chooser`` picking the codebook each step; the sums of what evaluation reports.
+    Also the observers' and robots' validation during training (train/observer.py, train/robot.py)."""
     active = np.ones(n, bool)
     length = np.zeros(n, np.int64)
-    sums = {"bytes": 0.0, "psnr": 0.0, "mse": 0.0, "x2": 0.0, "th2": 0.0, "sent": 0, "delivered": 0}
+    sums = {"bytes": 0.0, "reward": 0.0, "psnr": 0.0, "mse": 0.0, "x2": 0.0, "th2": 0.0, "sent": 0, "delivered": 0}
     hist = np.zeros(MAX_BITS + 1)
     steps = 0
-    t0 = time.perf_counter()
+    with_psnr = False
     while active.any():
         z = system.observe()
         bits = chooser.choose(z)
@@ -93,10 +141,10 @@ def evaluate(cfg: EvalConfig, probe: StepProbe | None = None) -> dict:
         a = active
         if probe is not None:
             probe.step(z, res, a)
-        k = int(a.sum())
-        steps += k
+        steps += int(a.sum())
         length[a] += 1
         sums["bytes"] += float(res.payload_bytes[a].sum())
+        sums["reward"] += float(res.reward[a].sum())
         hist += np.bincount(res.bits[a], minlength=MAX_BITS + 1)
         sums["sent"] += int((res.bits[a] > 0).sum())
         sums["delivered"] += int((res.delivered_bits[a] > 0).sum())
@@ -113,22 +161,4 @@ def evaluate(cfg: EvalConfig, probe: StepProbe | None = None) -> dict:
             if probe is not None:
                 probe.reset(done)
         active = active & ~done
-    out = {
-        "episodes": n,
-        "seed": cfg.seed,
-        "mean_episode_length": float(length.mean()),
-        "sem_episode_length": float(length.std(ddof=1) / np.sqrt(n)) if n > 1 else 0.0,
-        "avg_bits_per_feature": sums["bytes"] / steps,
-        "avg_bits_per_step": 8 * sums["bytes"] / steps,
-        "bytes_per_step": sums["bytes"] / steps,
-        "psnr_db": sums["psnr"] / steps if with_psnr else None,
-        "state_mse": sums["mse"] / steps if est is not None else None,
-        "rmsd_angle": float(np.sqrt(sums["th2"] / steps)),
-        "rmsd_position": float(np.sqrt(sums["x2"] / steps)),
-        "level_histogram": (hist / hist.sum()).tolist(),
-        "loss": cfg.loss,
-        "delivered_fraction": sums["delivered"] / sums["sent"] if sums["sent"] else 1.0,
-        "eval_seconds": time.perf_counter() - t0,
-        "config": asdict(cfg),
-    }
-    return out
+    return EpisodeSums(length, steps, sums, hist, with_psnr)

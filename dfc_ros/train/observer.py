@@ -18,6 +18,14 @@ rollouts are driven by the value-of-information rule on the replica's prediction
 cheapest level within ``imitate_threshold`` of the 6-bit P(right); ``agents/observer.py:
 VoIObserver``) and the policy is fitted to it by cross-entropy; then PPO on the level's reward
 takes over. From scratch, PPO settles on "1 bit every step" and never finds silence.
+
+Checkpoint selection (``select_every``): every ``select_every`` updates, at the end of the
+warm start and at the end, the greedy policy (what ``dfc eval`` runs) plays ``select_episodes``
+validation episodes (their own seed stream, ``VALIDATION_SEED + seed``: neither training's nor
+the tests'), scored by the level's objective (``validation_score``); the best is what is saved.
+The stochastic training policy and its greedy argmax can differ a lot: a replica observer whose
+training rollouts lasted 489 steps at 1.18 bits went 419 steps at 0.50 bits greedily, worse by
+its own objective than the warm start it began from.
 """
 
 from __future__ import annotations
@@ -32,11 +40,12 @@ from tqdm import tqdm
 
 from dfc_ros import checkpoint
 from dfc_ros.agents.estimator import Estimator
-from dfc_ros.agents.observer import (Observer, ObserverMemory, ObserverSpec, RobotReplica, voi_choice,
-                                     what_if_features)
+from dfc_ros.agents.observer import (Observer, ObserverMemory, ObserverRuntime, ObserverSpec, RobotReplica,
+                                     voi_choice, what_if_features)
 from dfc_ros.agents.robot import Robot
 from dfc_ros.codec.vqvae import VQVAE
 from dfc_ros.envs.system import StepResult, make_system
+from dfc_ros.eval.evaluate import VALIDATION_SEED, EpisodeSums, run_episodes
 from dfc_ros.train import ppo
 
 DEFAULT_GAMMA = {"A": 0.9, "B": 0.9, "C": 0.98}
@@ -59,6 +68,8 @@ class ObserverConfig:
     robot_path: str = ""  # robot checkpoint; default models/robot_<robot>
     estimator: str = str(checkpoint.MODELS_DIR / "estimator")  # Level B estimator checkpoint
     out: str = ""  # checkpoint path; default models/observer_<level>_beta<beta>_<robot>
+    select_every: int = 8  # validate the greedy policy every this many updates, keep the best (0 = keep the last)
+    select_episodes: int = 32  # validation episodes per validation
     ppo: ppo.PPOConfig = field(default_factory=ppo.PPOConfig)
 
 
@@ -74,6 +85,27 @@ def level_reward(level: str, res: StepResult, beta: float) -> np.ndarray:
     else:
         quality = res.reward
     return quality - beta * res.payload_bytes
+
+
+def validation_score(level: str, beta: float, run: EpisodeSums) -> float:
+    """The level's objective of greedy validation episodes: Level C the mean episode return
+    (control reward - beta x bytes, summed over the episode, so a fall costs the steps it cuts
+    off), Levels A and B the mean per step of ``level_reward`` (what they are judged by)."""
+    s = run.sums
+    if level == "C":
+        return (s["reward"] - beta * s["bytes"]) / len(run.length)
+    quality = s["psnr"] if level == "A" else -s["mse"]
+    return (quality - beta * s["bytes"]) / run.steps
+
+
+def validate(cfg: ObserverConfig, observer: Observer, robot: Robot, vq: VQVAE, est: Estimator | None) -> dict:
+    """``observer``'s greedy policy on ``cfg.select_episodes`` validation episodes (the same ones
+    every call): its ``validation_score``, mean episode length and bits per feature."""
+    n = cfg.select_episodes
+    system = make_system(n, VALIDATION_SEED + cfg.seed, vq, robot, est, reconstruct=cfg.level == "A")
+    run = run_episodes(system, ObserverRuntime.greedy_with(observer, robot, system.link, n), n)
+    return {"score": validation_score(cfg.level, cfg.beta, run), "mean_len": float(run.length.mean()),
+            "avg_bits": run.sums["bytes"] / run.steps}
 
 
 def train(cfg: ObserverConfig) -> dict:
@@ -114,6 +146,7 @@ def train(cfg: ObserverConfig) -> dict:
     ep_len = np.zeros(p.num_envs, np.int64)
     finished: list[int] = []
     log = []
+    best: dict | None = None  # the selected checkpoint: its validation, update and weights
     t0 = time.perf_counter()
     bar = tqdm(range(n_updates), desc=f"observer {cfg.level} beta={cfg.beta:g}", mininterval=10)
     for update in bar:
@@ -158,8 +191,18 @@ def train(cfg: ObserverConfig) -> dict:
         mean_len = float(np.mean(recent)) if recent else float(ep_len.mean())
         log.append({"update": update, "imitate": imitate, "mean_len": mean_len, "avg_bits": bits_sum / p.num_steps,
                     "mean_reward": reward_sum / p.num_steps, **stats})
+        imitating_next = (update + 1) * p.num_envs * p.num_steps < cfg.imitate_steps
+        if cfg.select_every and not imitating_next and (
+                imitate or (update + 1) % cfg.select_every == 0 or update == n_updates - 1):
+            log[-1]["validation"] = v = validate(cfg, observer, robot, vq, est)
+            if best is None or v["score"] > best["validation"]["score"]:
+                best = {"validation": v, "update": update,
+                        "weights": {k: t.clone() for k, t in net.state_dict().items()}}
         bar.set_postfix(len=f"{mean_len:.0f}", bits=f"{log[-1]['avg_bits']:.2f}", r=f"{log[-1]['mean_reward']:.3f}")
     metrics = {"train_seconds": time.perf_counter() - t0, **{k: log[-1][k] for k in ("mean_len", "avg_bits", "mean_reward")}}
+    if best is not None:
+        net.load_state_dict(best["weights"])
+        metrics.update(selected_update=best["update"], **{f"validation_{k}": x for k, x in best["validation"].items()})
     cfg_dict = {**asdict(cfg), "out": str(out), "gamma": p.gamma}
     checkpoint.save(observer, out, cfg_dict, metrics, log=log)
     return metrics

@@ -67,6 +67,7 @@ class Preset:
     adapt: dict = field(default_factory=dict)  # AdaptConfig overrides (estimators adapted to each sender)
     observer_steps: int = 300_000
     eval_episodes: int = 100
+    select_episodes: int = 32  # validation episodes of the robots' and observers' checkpoint selection
     betas: dict = field(default_factory=lambda: dict(BETAS))
     replica_betas: dict = field(default_factory=lambda: dict(REPLICA_BETAS))
     replica_imitate_steps: int = 100_000  # replica observers: VoI warm start (train/observer.py)
@@ -88,7 +89,7 @@ PRESETS = {
     "quick": Preset(
         vqvae_transitions=600, vqvae_steps=8, robot_steps={"robust": 2 * 8 * 32, "paper": 2 * 8 * 32, "jpeg": 8 * 32, "neural": 8 * 32,
                                                "jpeg_dynamic": 8 * 32},
-        estimator_chunks=2, estimator_epochs=2, observer_steps=2 * 8 * 32, eval_episodes=4,
+        estimator_chunks=2, estimator_epochs=2, observer_steps=2 * 8 * 32, eval_episodes=4, select_episodes=2,
         adapt={"num_envs": 4, "chunk_steps": 16, "chunks": 2, "test_chunks": 1, "epochs": 2},
         betas={"A": [1.0], "B": [0.005], "C": [0.05]}, replica_betas={"C": [0.05]}, replica_imitate_steps=8 * 32,
         voi_thresholds=[0.1], ppo=PPOConfig(num_envs=8, num_steps=32),
@@ -152,7 +153,7 @@ def run(preset_name: str, out_dir: Path, results_file: Path, seed: int = 0, cons
         t = stage(path.name)
         robot.train(robot.RobotConfig(variant=variant, seed=seed, total_steps=pre.robot_steps[variant],
                                       paper_bits=paper_bits, vqvae=vq_cfg.out, out=str(path),
-                                      ppo=PPOConfig(**vars(pre.ppo))))
+                                      select_episodes=pre.select_episodes, ppo=PPOConfig(**vars(pre.ppo))))
         times[path.name] = time.perf_counter() - t
         return path
 
@@ -246,7 +247,7 @@ def run(preset_name: str, out_dir: Path, results_file: Path, seed: int = 0, cons
                     gamma=pre.replica_gamma if replica else 0.0, seed=seed, total_steps=pre.observer_steps,
                     vqvae=vq_cfg.out,
                     robot_path=str(out_dir / "robot_robust"), estimator=est_cfg.out, out=str(path),
-                    ppo=PPOConfig(**vars(pre.ppo))))
+                    select_episodes=pre.select_episodes, ppo=PPOConfig(**vars(pre.ppo))))
                 times[path.name] = time.perf_counter() - t
             cfg = EvalConfig(observer=str(path), robot=str(out_dir / "robot_robust"), **common)
             r = evaluated(path.name, cfg, scheme=f"dynamic-{level}{'-replica' if replica else ''}", level=level,
@@ -331,8 +332,8 @@ def run(preset_name: str, out_dir: Path, results_file: Path, seed: int = 0, cons
                 t = stage(f"observer {path.name}")
                 observer.train(observer.ObserverConfig(
                     level="C", beta=beta, robot="jpeg_dynamic", seed=seed, total_steps=pre.jpeg_dynamic_observer_steps,
-                    gamma=JPEG_DYNAMIC_GAMMA,
-                    vqvae=vq_cfg.out, robot_path=str(rb), out=str(path), ppo=PPOConfig(**vars(pre.ppo))))
+                    gamma=JPEG_DYNAMIC_GAMMA, vqvae=vq_cfg.out, robot_path=str(rb), out=str(path),
+                    select_episodes=pre.select_episodes, ppo=PPOConfig(**vars(pre.ppo))))
                 times[path.name] = time.perf_counter() - t
             r = evaluated(path.name, EvalConfig(observer=str(path), **image),
                           scheme="dynamic-jpeg", level="C", beta=beta, robot="jpeg_dynamic")

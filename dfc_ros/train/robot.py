@@ -18,6 +18,14 @@ from scratch would take hours). With ``image_schedule="step"`` (the dynamic-JPEG
 observer that picks a JPEG setting or silence per step): each step draws its setting from
 ``codec/jpeg.py: DYNAMIC_PALETTE`` and is skipped with an episode's probability
 ``p ~ U(0, d * max_skip)``, the robust robot's schedule over JPEG frames.
+
+Checkpoint selection (VQ variants, ``select_every``): once the curriculum is over, every
+``select_every`` updates and at the end the greedy robot plays ``select_episodes`` validation
+episodes (seed stream ``eval/evaluate.py: VALIDATION_SEED + seed``) with every message at
+``select_bits`` bits (default: 1 for ``robust``, the coarsest codebook, which the bit-saving
+observers lean on; ``paper_bits`` for ``paper``); the longest-lasting is what is saved. The
+training figure does not tell robots apart there: two robust robots of the same recipe, both
+at ~340 steps on the training channel, lasted 430 and 252 steps on 1-bit messages.
 """
 
 from __future__ import annotations
@@ -32,12 +40,15 @@ import torch
 from tqdm import tqdm
 
 from dfc_ros import checkpoint
+from dfc_ros.agents.observer import StaticObserver
 from dfc_ros.agents.robot import JPEG_SETTING_DIM, Receiver, Robot, RobotSpec
 from dfc_ros.codec import jpeg
 from dfc_ros.codec.vqvae import MAX_BITS, VQVAE
 from dfc_ros.codec.neural import NeuralSetting
 from dfc_ros.envs.image_link import ImageLink, ImageSetting
 from dfc_ros.envs.remote_pomdp import CameraCartPole, FeatureLink
+from dfc_ros.envs.system import RemoteSystem
+from dfc_ros.eval.evaluate import VALIDATION_SEED, run_episodes
 from dfc_ros.train import ppo
 
 
@@ -56,6 +67,9 @@ class RobotConfig:
     image_schedule: str = "episode"  # jpeg variant: "episode" (one GRID setting each) or "step" (palette or skip each step)
     init: str = ""  # start from this robot checkpoint (same variant) instead of random weights
     out: str = ""  # checkpoint path; default models/robot_<variant>
+    select_every: int = 10  # VQ variants: after the curriculum, validate every this many updates, keep the best (0 = the last)
+    select_episodes: int = 32  # validation episodes per validation
+    select_bits: int = 0  # codebook of the validation messages; 0 = 1 for robust, paper_bits for paper
     ppo: ppo.PPOConfig = field(default_factory=ppo.PPOConfig)
 
 
@@ -148,6 +162,14 @@ class ImageMessages:
         self.difficulty = d if self.per_step else 0.0  # one setting per episode: every setting from the start
 
 
+def validate(cfg: RobotConfig, robot: Robot, vq: VQVAE) -> dict:
+    """The greedy ``robot`` on ``cfg.select_episodes`` validation episodes (the same ones every
+    call), every message at the validation codebook: its mean episode length."""
+    n, bits = cfg.select_episodes, cfg.select_bits or (1 if cfg.variant == "robust" else cfg.paper_bits)
+    run = run_episodes(RemoteSystem(n, VALIDATION_SEED + cfg.seed, vq, robot), StaticObserver(bits, n), n)
+    return {"mean_len": float(run.length.mean()), "bits": bits}
+
+
 def train(cfg: RobotConfig) -> dict:
     checkpoint.set_threads(cfg.threads)
     torch.manual_seed(cfg.seed)
@@ -195,6 +217,8 @@ def train(cfg: RobotConfig) -> dict:
     ep_len = np.zeros(p.num_envs, np.int64)
     finished: list[int] = []
     log = []
+    best: dict | None = None  # the selected checkpoint: its validation, update and weights
+    select = cfg.select_every > 0 and cfg.variant != "jpeg"
     t0 = time.perf_counter()
     bar = tqdm(range(n_updates), desc=f"robot {cfg.variant}", mininterval=10)
     for update in bar:
@@ -227,7 +251,16 @@ def train(cfg: RobotConfig) -> dict:
         mean_len = float(np.mean(recent)) if recent else 0.0
         log.append({"update": update, "steps": (update + 1) * p.num_envs * p.num_steps, "mean_len": mean_len,
                     "difficulty": difficulty, **stats})
+        if select and difficulty >= 1.0 and ((update + 1) % cfg.select_every == 0 or update == n_updates - 1):
+            log[-1]["validation"] = v = validate(cfg, robot, vq)
+            if best is None or v["mean_len"] > best["validation"]["mean_len"]:
+                best = {"validation": v, "update": update,
+                        "weights": {k: t.clone() for k, t in net.state_dict().items()}}
         bar.set_postfix(len=f"{mean_len:.0f}", ent=f"{stats['entropy']:.2f}")
     metrics = {"train_seconds": time.perf_counter() - t0, "train_mean_episode_length_last100": log[-1]["mean_len"]}
+    if best is not None:
+        net.load_state_dict(best["weights"])
+        metrics.update(selected_update=best["update"], validation_mean_len=best["validation"]["mean_len"],
+                       validation_bits=best["validation"]["bits"])
     checkpoint.save(robot, out, {**asdict(cfg), "out": str(out)}, metrics, log=log)
     return metrics

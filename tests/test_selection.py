@@ -1,0 +1,106 @@
+"""Checkpoint selection in training: observers and robots validate their greedy policy on
+fixed validation episodes and save the best-scoring weights, not the last."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from dfc_ros import checkpoint
+from dfc_ros.agents.observer import Observer
+from dfc_ros.agents.robot import Robot, RobotSpec
+from dfc_ros.codec.vqvae import VQVAE
+from dfc_ros.eval.evaluate import EpisodeSums
+from dfc_ros.train import observer as observer_train
+from dfc_ros.train import robot as robot_train
+from dfc_ros.train.ppo import PPOConfig
+
+PPO = dict(num_envs=4, num_steps=16)
+
+
+def _models(tmp_path: Path) -> tuple[VQVAE, Robot]:
+    torch.manual_seed(0)
+    vq, robot = VQVAE(), Robot(RobotSpec("robust"))
+    checkpoint.save(vq, tmp_path / "vqvae", {})
+    checkpoint.save(robot, tmp_path / "robot_robust", robot.spec)
+    return vq, robot
+
+
+def _scripted(monkeypatch: pytest.MonkeyPatch, module, net_of, scores: list[float], key: str) -> list[dict]:
+    """Replace ``module.validate`` by the real one whose score is replaced by the next of
+    ``scores``; record the weights each call saw."""
+    real = module.validate
+    seen: list[dict] = []
+
+    def validate(cfg, model, *args):
+        v = real(cfg, model, *args)
+        seen.append({k: t.clone() for k, t in net_of(model).state_dict().items()})
+        return {**v, key: scores[len(seen) - 1]}
+
+    monkeypatch.setattr(module, "validate", validate)
+    return seen
+
+
+def _same(a: dict, b: dict) -> bool:
+    return all(torch.equal(a[k], b[k]) for k in a)
+
+
+def test_validation_score_is_each_levels_objective() -> None:
+    run = EpisodeSums(length=np.array([10, 30]), steps=40, hist=np.zeros(7), with_psnr=True,
+                      sums={"reward": 24.0, "bytes": 80.0, "psnr": 800.0, "mse": 2.0})
+    assert observer_train.validation_score("C", 0.1, run) == pytest.approx((24.0 - 8.0) / 2)  # per episode
+    assert observer_train.validation_score("A", 0.1, run) == pytest.approx((800.0 - 8.0) / 40)  # per step
+    assert observer_train.validation_score("B", 0.01, run) == pytest.approx((-2.0 - 0.8) / 40)
+
+
+def test_observer_saves_its_best_validated_weights(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    vq, robot = _models(tmp_path)
+    cfg = observer_train.ObserverConfig(
+        level="C", beta=0.05, total_steps=4 * 4 * 16, select_every=1, select_episodes=3, threads=1,
+        vqvae=str(tmp_path / "vqvae"), robot_path=str(tmp_path / "robot_robust"), out=str(tmp_path / "observer"),
+        ppo=PPOConfig(**PPO))
+    # The real validation is deterministic: the same weights score the same on the same episodes.
+    fresh = Observer(observer_train.ObserverSpec("C", 0.05))
+    assert observer_train.validate(cfg, fresh, robot, vq, None) == observer_train.validate(cfg, fresh, robot, vq, None)
+    seen = _scripted(monkeypatch, observer_train, lambda o: o.net, [1.0, 3.0, 2.0, 0.5], "score")
+    metrics = observer_train.train(cfg)
+    assert len(seen) == 4 and not _same(seen[1], seen[3])  # training moved on after the best
+    assert metrics["selected_update"] == 1 and metrics["validation_score"] == 3.0
+    assert _same(Observer.load(tmp_path / "observer").net.state_dict(), seen[1])
+    log = checkpoint.load_meta(tmp_path / "observer")["log"]
+    assert [entry["validation"]["score"] for entry in log] == [1.0, 3.0, 2.0, 0.5]
+
+
+def test_warm_started_observer_validates_from_the_end_of_imitation(tmp_path: Path,
+                                                                   monkeypatch: pytest.MonkeyPatch) -> None:
+    """A replica observer: the imitation phase's policies are no candidates, but the one it
+    ends with is (PPO must beat it to be kept)."""
+    _models(tmp_path)
+    cfg = observer_train.ObserverConfig(
+        level="C", beta=0.05, replica=True, imitate_steps=2 * 4 * 16, total_steps=5 * 4 * 16, select_every=2,
+        select_episodes=2, threads=1, vqvae=str(tmp_path / "vqvae"), robot_path=str(tmp_path / "robot_robust"),
+        out=str(tmp_path / "observer"), ppo=PPOConfig(**PPO))
+    seen = _scripted(monkeypatch, observer_train, lambda o: o.net, [5.0, 1.0, 2.0], "score")
+    metrics = observer_train.train(cfg)
+    log = checkpoint.load_meta(tmp_path / "observer")["log"]
+    assert [entry["update"] for entry in log if "validation" in entry] == [1, 3, 4]  # imitation's last, every 2nd, the last
+    assert metrics["selected_update"] == 1
+    assert _same(Observer.load(tmp_path / "observer").net.state_dict(), seen[0])
+
+
+def test_robot_saves_its_best_validated_weights(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    _models(tmp_path)
+    cfg = robot_train.RobotConfig(
+        variant="robust", total_steps=5 * 4 * 16, curriculum=0.4, select_every=1, select_episodes=2, threads=1,
+        vqvae=str(tmp_path / "vqvae"), out=str(tmp_path / "robot"), ppo=PPOConfig(**PPO))
+    seen = _scripted(monkeypatch, robot_train, lambda r: r.net, [7.0, 9.0, 8.0], "mean_len")
+    metrics = robot_train.train(cfg)
+    log = checkpoint.load_meta(tmp_path / "robot")["log"]
+    # Only once the curriculum is over (difficulty 1 from update 2 of 5).
+    assert [entry["update"] for entry in log if "validation" in entry] == [2, 3, 4]
+    assert all(entry["validation"]["bits"] == 1 for entry in log if "validation" in entry)  # robust: 1-bit messages
+    assert metrics["selected_update"] == 3 and metrics["validation_mean_len"] == 9.0
+    assert _same(Robot.load(tmp_path / "robot").net.state_dict(), seen[1]) and not _same(seen[1], seen[2])
