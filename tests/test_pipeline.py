@@ -83,9 +83,47 @@ def test_quick_pipeline_end_to_end(tmp_path):
     # Resume skips every finished stage.
     again = pipeline.run("quick", tmp_path, results, resume=True)
     assert set(again["stage_seconds"]) == {"total"}
+    # `dfc eval --models` on the run's folder reproduces the pipeline's own evaluation.
+    (row,) = [r for r in data["results"] if r["scheme"] == "dynamic-C"]
+    out = tmp_path / "cli_eval.json"
+    subprocess.run(DFC + ["eval", "--models", str(tmp_path), "--level", "C", "--beta", "0.05", "--episodes", "4",
+                          "--json", str(out)], check=True, capture_output=True, timeout=300)
+    cli = json.loads(out.read_text())
+    assert cli["config"]["vqvae"] == str(tmp_path / "vqvae") and cli["config"]["robot"] == str(tmp_path / "robot_robust")
+    for key in ("mean_episode_length", "avg_bits_per_feature", "psnr_db", "state_mse"):
+        assert cli[key] == pytest.approx(row[key]), key
     # A run of some stage groups only (two such runs can share the machine)
     part = pipeline.run("quick", tmp_path, tmp_path / "part.json", resume=True, only=["jpeg", "neural-codec"])
     assert {r["scheme"] for r in part["results"]} == {"jpeg", "neural-codec"}
+
+
+def test_lanes_split_every_group_once():
+    for workers in (1, 2, 3):
+        split = pipeline.lanes(pipeline.STAGE_GROUPS, workers)
+        assert len(split) == workers
+        assert sorted(g for lane in split for g in lane) == sorted(pipeline.STAGE_GROUPS)
+        assert all(lane == sorted(lane, key=pipeline.STAGE_GROUPS.index) for lane in split)  # run order kept
+    assert pipeline.lanes(["C", "A", "B", "statics"], 2) == [["C", "A"], ["statics", "B"]]  # 46 / 37 rough minutes
+    assert pipeline.lanes(["voi"], 2) == [["voi"]]
+
+
+@pytest.mark.slow
+def test_quick_pipeline_in_two_processes(tmp_path):
+    """``workers=2``: the groups after the estimator run as two ``dfc pipeline --lane``
+    processes, then one results file has every group's evaluations."""
+    results = tmp_path / "eval.json"
+    summary = pipeline.run("quick", tmp_path, results, only=["C", "statics", "voi", "C-replica"], workers=2)
+    assert set(summary["lane_seconds"]) == {"statics,C-replica", "C,voi"}  # 23 / 18 rough minutes
+    lanes = summary["lane_seconds"].values()
+    assert max(lanes) <= summary["stage_seconds"]["lanes"] < sum(lanes)  # at the same time
+    schemes = sorted(r["scheme"] for r in summary["results"])
+    assert schemes == ["dynamic-C", "dynamic-C-replica"] + ["static"] * 6 + ["voi"]
+    assert json.loads(results.read_text())["results"] == summary["results"]
+    for k in (0, 1):
+        lane = json.loads((tmp_path / "lanes" / f"lane{k}.json").read_text())
+        assert "vqvae" not in lane["stage_seconds"] and "estimator" not in lane["stage_seconds"]  # the parent's
+    meta = json.loads((tmp_path / "observer_C_beta0.05_robust.json").read_text())
+    assert meta["config"]["threads"] == 1  # 2 threads split over 2 processes
 
 
 def test_config_overrides():
@@ -99,8 +137,10 @@ def test_config_overrides():
 
 @pytest.mark.parametrize("args", [["eval", "--static", "9"], ["eval", "--episodes", "0", "--static", "1"],
                                   ["train", "observer", "--level", "D"], ["train", "robot", "--set", "bogus=1"],
-                                  ["pipeline", "--only", "C,nope"], ["train", "estimator", "--adapt-static", "9"],
-                                  ["eval", "--static", "3", "--estimator", "/nonexistent"]])
+                                  ["pipeline", "--only", "C,nope"], ["pipeline", "--workers", "0"],
+                                  ["train", "estimator", "--adapt-static", "9"],
+                                  ["eval", "--static", "3", "--estimator", "/nonexistent"],
+                                  ["eval", "--static", "1", "--models", "/nonexistent"]])
 def test_bad_cli_arguments_one_line_error(args):
     proc = subprocess.run(DFC + args, capture_output=True, text=True, timeout=120)
     assert proc.returncode == 2

@@ -134,6 +134,7 @@ def test_cli_errors_are_one_line(tmp_path: Path, python_exe: str, repo_root: Pat
         (["run", "--static", "9"], "--static"),
         (["run", "--parallel", "0"], "--parallel"),
         (["run", "--parallel", "2", "--mode", "realtime"], "--parallel"),
+        (["run", "--replica", "--static", "3"], "--replica"),
         (["replay", str(tmp_path / "missing.mcap")], "no such file"),
         (["replay-robot", str(tmp_path / "missing.mcap")], "no such file"),
     ]:
@@ -143,6 +144,8 @@ def test_cli_errors_are_one_line(tmp_path: Path, python_exe: str, repo_root: Pat
         assert "Traceback" not in res.output
     res = runner.invoke(app, ["run", "--vqvae-path", str(tmp_path / "none")])
     assert res.exit_code == 2 and "checkpoint not found" in res.output, res.output
+    res = runner.invoke(app, ["run", "--replica", "--beta", "0.77"])  # no such replica observer
+    assert res.exit_code == 2 and "observer_C_beta0.77_robust_replica" in res.output, res.output
 
 
 def test_bag_info_and_replay(run: dict[str, Any], python_exe: str, repo_root: Path) -> None:

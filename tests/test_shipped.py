@@ -15,6 +15,7 @@ from dfc_ros.eval.evaluate import EvalConfig, evaluate
 from dfc_ros.nodes.qos import TOPIC_FEATURES
 
 OBSERVER = models_registry.observer_path("C", 0.1, "robust")
+REPLICA_OBSERVER = OBSERVER.with_name(f"{OBSERVER.name}_replica")
 ROBOT = models_registry.robot_path("robust")
 
 pytestmark = pytest.mark.skipif(not checkpoint.exists(OBSERVER), reason="shipped Level C observer missing")
@@ -41,12 +42,14 @@ def test_main_job_with_shipped_models(tmp_path):
 
 
 @pytest.mark.slow
-def test_shipped_level_c_observer_balances():
+@pytest.mark.parametrize("observer, at_least", [
+    (REPLICA_OBSERVER, 450),  # the target; ours with a robot replica (README: 499.6 over 100 episodes)
+    (OBSERVER, 300),  # the plain one (README: ~400 over 100 episodes): guards against the pre-fix ~30 steps
+])
+def test_shipped_level_c_observer_balances(observer, at_least):
     common = dict(episodes=20, seed=777, robot=str(ROBOT), psnr=False, estimator="")
-    dynamic = evaluate(EvalConfig(observer=str(OBSERVER), **common))
+    dynamic = evaluate(EvalConfig(observer=str(observer), **common))
     silent = evaluate(EvalConfig(static_bits=0, **common))
     assert dynamic["mean_episode_length"] > silent["mean_episode_length"]
     assert dynamic["avg_bits_per_feature"] > 0
-    # The target is >= 450 steps; the shipped pair measures ~400 over 100 episodes
-    # (README results). This guards against regressions to the pre-fix ~30 steps.
-    assert dynamic["mean_episode_length"] >= 300, dynamic["mean_episode_length"]
+    assert dynamic["mean_episode_length"] >= at_least, dynamic["mean_episode_length"]

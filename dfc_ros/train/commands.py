@@ -148,11 +148,17 @@ def eval_cmd(
              "this observer's or codebook's traffic, `dfc train estimator --adapt-to`) | a checkpoint path")
     ] = "general",
     json_path: Annotated[Optional[Path], typer.Option("--json", help="write the metrics here")] = None,
+    models: Annotated[Optional[Path], typer.Option(
+        help="folder of the VQ-VAE, robots, estimators and observers (default: the shipped models), "
+             "e.g. a `dfc pipeline --out` folder")] = None,
 ):
     """Greedy evaluation: episode length, bits, PSNR, state MSE, RMSDs, level histogram."""
     from dfc_ros.eval.evaluate import EvalConfig, evaluate
     from dfc_ros.train.observer import default_path
 
+    models = models or checkpoint.MODELS_DIR
+    if not models.is_dir():
+        raise typer.BadParameter(f"no folder {models}", param_hint="--models")
     if episodes <= 0:
         raise typer.BadParameter("must be > 0", param_hint="--episodes")
     if static is not None and not 0 <= static <= 6:
@@ -160,10 +166,10 @@ def eval_cmd(
     if not 0.0 <= loss <= 1.0:
         raise typer.BadParameter("must be in 0..1", param_hint="--loss")
     if jpeg is not None or neural_codec is not None:
-        _eval_image_codec(jpeg, neural_codec, episodes, seed, json_path)
+        _eval_image_codec(jpeg, neural_codec, episodes, seed, json_path, models)
         return
-    cfg = EvalConfig(episodes=episodes, seed=seed, psnr=psnr, loss=loss,
-                     robot=str(checkpoint.MODELS_DIR / f"robot_{robot}"))
+    cfg = EvalConfig(episodes=episodes, seed=seed, psnr=psnr, loss=loss, robot=str(models / f"robot_{robot}"),
+                     vqvae=str(models / "vqvae"), estimator=str(models / "estimator"))
     if voi is not None:
         if not 0.0 <= voi <= 1.0:
             raise typer.BadParameter("must be in 0..1", param_hint="--voi")
@@ -174,11 +180,11 @@ def eval_cmd(
         if observer is None:
             if level is None or beta is None:
                 raise typer.BadParameter("give --level and --beta, --observer, or --static")
-            observer = default_path(level, beta, robot)
+            observer = models / default_path(level, beta, robot).name
         if not checkpoint.exists(observer):
             raise typer.BadParameter(f"no observer model at {observer} (see `dfc models`)")
         cfg.observer = str(observer)
-    cfg.estimator = _estimator_for(estimator, cfg)
+    cfg.estimator = _estimator_for(estimator, cfg, models)
     try:
         result = evaluate(cfg)
     except checkpoint.CheckpointError as e:
@@ -193,8 +199,9 @@ def eval_cmd(
         json_path.write_text(json.dumps({**result, "level_histogram": hist, "config": vars(cfg)}, indent=2) + "\n")
 
 
-def _estimator_for(choice: str, cfg) -> str:
-    """The ``--estimator`` choice as a checkpoint path for ``cfg``'s observer or codebook."""
+def _estimator_for(choice: str, cfg, models: Path) -> str:
+    """The ``--estimator`` choice as a checkpoint path for ``cfg``'s observer or codebook (an
+    adapted one in the folder ``models``)."""
     from dfc_ros.train.estimator import adapted_path
 
     if choice == "general":
@@ -202,7 +209,7 @@ def _estimator_for(choice: str, cfg) -> str:
     if choice == "adapted":
         if cfg.voi_threshold >= 0:
             raise typer.BadParameter("no adapted estimator for the VoI baseline", param_hint="--estimator")
-        path = adapted_path(cfg.observer, cfg.static_bits)
+        path = adapted_path(cfg.observer, cfg.static_bits, models)
         how = f"`dfc train estimator --adapt-to {cfg.observer}`" if cfg.observer else \
             f"`dfc train estimator --adapt-static {cfg.static_bits}`"
     else:
@@ -220,7 +227,7 @@ def _metrics_table(result: dict) -> Table:
 
 
 def _eval_image_codec(jpeg: str | None, neural_codec: Path | None, episodes: int, seed: int,
-                      json_path: Path | None) -> None:
+                      json_path: Path | None, models: Path) -> None:
     from dfc_ros.codec.jpeg import JpegSetting
     from dfc_ros.eval.image_codecs import ImageEvalConfig, evaluate_image_codec
 
@@ -230,8 +237,8 @@ def _eval_image_codec(jpeg: str | None, neural_codec: Path | None, episodes: int
         if not checkpoint.exists(neural_codec):
             raise typer.BadParameter(f"no neural codec at {neural_codec} (`dfc train neural-codec`)",
                                      param_hint="--neural-codec")
-        cfg = ImageEvalConfig(neural_codec=str(neural_codec), robot=str(checkpoint.MODELS_DIR / "robot_neural"),
-                              episodes=episodes, seed=seed)
+        cfg = ImageEvalConfig(neural_codec=str(neural_codec), robot=str(models / "robot_neural"),
+                              vqvae=str(models / "vqvae"), episodes=episodes, seed=seed)
         hint, how = "--neural-codec", "`dfc train robot --variant jpeg --set neural_codecs=...` (README)"
     else:
         try:
@@ -240,7 +247,8 @@ def _eval_image_codec(jpeg: str | None, neural_codec: Path | None, episodes: int
         except ValueError as e:
             why = str(e) if "must be" in str(e) else "expected SCALE,QUALITY,GRAY_LEVELS, e.g. 0.25,30,256"
             raise typer.BadParameter(why, param_hint="--jpeg") from None
-        cfg = ImageEvalConfig(setting.scale, setting.quality, setting.gray_levels, episodes=episodes, seed=seed)
+        cfg = ImageEvalConfig(setting.scale, setting.quality, setting.gray_levels, episodes=episodes, seed=seed,
+                              robot=str(models / "robot_jpeg"), vqvae=str(models / "vqvae"))
         hint, how = "--jpeg", "`dfc train robot --variant jpeg`"
     if not checkpoint.exists(cfg.robot):
         raise typer.BadParameter(f"no image-link robot at {cfg.robot} ({how})", param_hint=hint)
@@ -288,6 +296,10 @@ def pipeline_cmd(
     only: Annotated[Optional[str], typer.Option(
         help="comma-separated stage groups after the estimator (see `dfc_ros/train/pipeline.py: STAGE_GROUPS`): "
              "C, statics, voi, B, C-replica, jpeg, A, paper, neural-codec, jpeg-dynamic, paper-retrained")] = None,
+    workers: Annotated[int, typer.Option(
+        help="run the stage groups after the estimator in this many processes at once (threads split between them)")] = 1,
+    threads: Annotated[int, typer.Option(help="torch threads (with --workers N: split over the N processes)")] = 2,
+    lane: Annotated[bool, typer.Option(hidden=True, help="internal: a --workers lane (earlier stages are done)")] = False,
 ):
     """collect -> VQ-VAE -> robots -> estimator -> observers -> eval, printing per-stage times."""
     import tempfile
@@ -304,8 +316,13 @@ def pipeline_cmd(
     if unknown:
         raise typer.BadParameter(f"unknown stage group(s) {unknown}; known: {', '.join(pipeline.STAGE_GROUPS)}",
                                  param_hint="--only")
+    if workers < 1:
+        raise typer.BadParameter("must be >= 1", param_hint="--workers")
+    if threads < 1:
+        raise typer.BadParameter("must be >= 1", param_hint="--threads")
     pipeline.run("quick" if quick else "full", out, results, seed, console, resume=resume,
-                 assemble_only=assemble_only, no_train=no_train, only=groups)
+                 assemble_only=assemble_only, no_train=no_train, only=groups, threads=threads, workers=workers,
+                 lane=lane)
     console.print(f"models in {out}, results in {results}")
 
 

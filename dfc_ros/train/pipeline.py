@@ -11,6 +11,8 @@ sizes (the CI smoke test), writing to its own folder.
 from __future__ import annotations
 
 import json
+import subprocess
+import sys
 import time
 from dataclasses import dataclass, field, replace
 from pathlib import Path
@@ -101,19 +103,77 @@ PRESETS = {
 }
 
 
+# Rough minutes of each stage group in the full preset here (the core ones from the 31dbf91 run,
+# results/pipeline_core.json): only to balance ``lanes``.
+GROUP_MINUTES = {"C": 11, "statics": 16, "voi": 7, "B": 21, "C-replica": 7, "jpeg": 30, "A": 35, "paper": 13,
+                 "neural-codec": 60, "jpeg-dynamic": 60, "paper-retrained": 180}
+
+
+def lanes(groups: Sequence[str], workers: int) -> list[list[str]]:
+    """``groups`` split into at most ``workers`` lanes: the longest (``GROUP_MINUTES``) first,
+    each onto the least loaded lane; every lane in run order."""
+    load, out = [0.0] * workers, [[] for _ in range(workers)]
+    for g in sorted(groups, key=lambda g: -GROUP_MINUTES[g]):
+        k = load.index(min(load))
+        out[k].append(g)
+        load[k] += GROUP_MINUTES[g]
+    return [sorted(lane, key=STAGE_GROUPS.index) for lane in out if lane]
+
+
+def _run_lanes(preset_name: str, out_dir: Path, seed: int, lane_groups: list[list[str]], threads: int,
+               no_train: bool, console: Console) -> dict[str, float]:
+    """Run each lane's groups as its own ``dfc pipeline --lane`` process, all at once; wall
+    seconds per lane. A failed lane fails the run (its log says why)."""
+    log_dir = out_dir / "lanes"
+    log_dir.mkdir(parents=True, exist_ok=True)
+    running = []
+    for k, groups in enumerate(lane_groups):
+        cmd = [sys.executable, "-m", "dfc_ros.cli", "pipeline", "--lane", "--out", str(out_dir),
+               "--results", str(log_dir / f"lane{k}.json"), "--seed", str(seed), "--threads", str(threads),
+               "--only", ",".join(groups)]
+        cmd += ["--quick"] * (preset_name == "quick") + ["--no-train"] * no_train
+        log = (log_dir / f"lane{k}.log").open("w")
+        console.print(f"lane {k}: {', '.join(groups)} ({threads} thread(s); log {log.name})")
+        running.append((",".join(groups), subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT), log,
+                        time.perf_counter()))
+    seconds: dict[str, float] = {}
+    try:
+        while len(seconds) < len(running):
+            for name, proc, log, t0 in running:
+                if name not in seconds and proc.poll() is not None:
+                    seconds[name] = time.perf_counter() - t0
+                    log.close()
+            time.sleep(0.5)
+    finally:
+        for _, proc, _, _ in running:  # interrupted: take the lanes down with us
+            if proc.poll() is None:
+                proc.terminate()
+                proc.wait()
+    failed = [f"{name} (exit {proc.returncode}; {log.name})" for name, proc, log, _ in running if proc.returncode]
+    if failed:
+        raise RuntimeError(f"pipeline lane(s) failed: {'; '.join(failed)}")
+    return seconds
+
+
 def _done(path: Path, resume: bool) -> bool:
     return resume and checkpoint.exists(path)
 
 
 def run(preset_name: str, out_dir: Path, results_file: Path, seed: int = 0, console: Console | None = None,
         resume: bool = False, assemble_only: bool = False, no_train: bool = False,
-        only: Sequence[str] | None = None) -> dict:
+        only: Sequence[str] | None = None, threads: int = 2, workers: int = 1, lane: bool = False) -> dict:
     """Run every stage; with ``resume`` a stage whose checkpoint already exists is skipped
     (long runs survive an interrupted session). ``no_train`` trains nothing and evaluates
     what is trained and not yet evaluated (the baselines included). ``assemble_only`` trains
     and evaluates nothing: it writes the results file from the evaluations already made.
     ``only``: just these of ``STAGE_GROUPS`` (the stages after the estimator); runs on disjoint
-    groups can be separate processes, and ``assemble_only`` then writes the results of all."""
+    groups can be separate processes, and ``assemble_only`` then writes the results of all.
+    ``threads``: torch threads of every stage. ``workers`` > 1: after the estimator, the stage
+    groups run in that many processes at once (``lanes``; ``threads // workers`` threads each,
+    logs in ``OUT/lanes/``), then their results are assembled: on this 2-core CPU, two 1-thread
+    processes train two small-batch RL models in 0.63 of the time one 2-thread process takes for
+    both (and evaluate two models in 0.96). ``lane``: this process is such a lane (the stages
+    before the groups are done)."""
     unknown = set(only or ()) - set(STAGE_GROUPS)
     if unknown:
         raise ValueError(f"unknown pipeline stage group(s) {sorted(unknown)}; known: {', '.join(STAGE_GROUPS)}")
@@ -123,17 +183,19 @@ def run(preset_name: str, out_dir: Path, results_file: Path, seed: int = 0, cons
     quick = preset_name == "quick"
     out_dir.mkdir(parents=True, exist_ok=True)
     times: dict[str, float] = {}
+    lane_times: dict[str, float] = {}  # wall seconds of each lane (``workers`` > 1)
 
     def stage(name: str):
         console.rule(f"[bold]{name}")
         return time.perf_counter()
 
     vq_cfg = vqvae.VQVAEConfig(seed=seed, n_transitions=pre.vqvae_transitions, steps=pre.vqvae_steps,
-                               out=str(out_dir / "vqvae"))
+                               out=str(out_dir / "vqvae"), threads=threads)
     if quick:
         vq_cfg.warmup_steps, vq_cfg.batch_size, vq_cfg.kmeans_samples, vq_cfg.kmeans_iters = 3, 8, 200, 3
         vq_cfg.test_transitions = 100
-    if _done(Path(vq_cfg.out), resume):
+    shared_done = resume or lane  # a lane's parent made the stages up to the estimator
+    if _done(Path(vq_cfg.out), shared_done):
         vq_metrics = checkpoint.load_meta(Path(vq_cfg.out)).get("metrics", {})
     else:
         t = stage("collect")
@@ -146,30 +208,31 @@ def run(preset_name: str, out_dir: Path, results_file: Path, seed: int = 0, cons
         vq_metrics = vqvae.train(vq_cfg, collect.read_bag(train_bag), collect.read_bag(test_bag))
         times["vqvae"] = time.perf_counter() - t
 
-    def train_robot(variant: str, paper_bits: int = MAX_BITS) -> Path:
+    def train_robot(variant: str, paper_bits: int = MAX_BITS, shared: bool = False) -> Path:
         path = out_dir / robot.default_path(variant, paper_bits).name
-        if _done(path, resume) or assemble_only or no_train:
+        if _done(path, shared_done if shared else resume) or assemble_only or no_train:
             return path
         t = stage(path.name)
         robot.train(robot.RobotConfig(variant=variant, seed=seed, total_steps=pre.robot_steps[variant],
                                       paper_bits=paper_bits, vqvae=vq_cfg.out, out=str(path),
-                                      select_episodes=pre.select_episodes, ppo=PPOConfig(**vars(pre.ppo))))
+                                      select_episodes=pre.select_episodes, threads=threads,
+                                      ppo=PPOConfig(**vars(pre.ppo))))
         times[path.name] = time.perf_counter() - t
         return path
 
-    train_robot("robust")  # the estimator and every observer work with it
+    train_robot("robust", shared=True)  # the estimator and every observer work with it
 
     est_cfg = estimator.EstimatorConfig(seed=seed, chunks=pre.estimator_chunks, epochs=pre.estimator_epochs,
                                         vqvae=vq_cfg.out, robot_path=str(out_dir / "robot_robust"),
-                                        out=str(out_dir / "estimator"))
+                                        out=str(out_dir / "estimator"), threads=threads)
     if quick:
         est_cfg.num_envs, est_cfg.chunk_steps, est_cfg.test_chunks = 4, 16, 1
-    if not _done(Path(est_cfg.out), resume) and not assemble_only and not no_train:
+    if not _done(Path(est_cfg.out), shared_done) and not assemble_only and not no_train:
         t = stage("estimator")
         estimator.train(est_cfg)
         times["estimator"] = time.perf_counter() - t
 
-    common = dict(episodes=pre.eval_episodes, vqvae=vq_cfg.out, estimator=est_cfg.out)
+    common = dict(episodes=pre.eval_episodes, vqvae=vq_cfg.out, estimator=est_cfg.out, threads=threads)
     eval_dir = out_dir / "eval"
     results: list[dict] = []
 
@@ -204,6 +267,7 @@ def run(preset_name: str, out_dir: Path, results_file: Path, seed: int = 0, cons
         evals = {p.stem: json.loads(p.read_text()).get("eval_seconds") for p in sorted(eval_dir.glob("*.json"))}
         done = [v for v in (*trained.values(), *evals.values()) if v is not None]
         summary = {"preset": preset_name, "seed": seed, "stage_seconds": {**times, "total": sum(times.values())},
+                   "lane_seconds": lane_times,
                    "train_seconds_by_model": trained, "eval_seconds_by_name": evals,
                    # every stage's own time, whichever run made it (a resumed run's stage_seconds has only its own)
                    "trained_and_evaluated_seconds": sum(done), "vqvae": vq_metrics, "results": results}
@@ -225,7 +289,7 @@ def run(preset_name: str, out_dir: Path, results_file: Path, seed: int = 0, cons
             t = stage(path.name)
             estimator.adapt(estimator.AdaptConfig(observer=cfg.observer, static_bits=cfg.static_bits,
                                                   init=est_cfg.out, vqvae=vq_cfg.out, robot_path=cfg.robot,
-                                                  seed=seed + 2000, out=str(path), **pre.adapt))
+                                                  seed=seed + 2000, out=str(path), threads=threads, **pre.adapt))
             times[path.name] = time.perf_counter() - t
         r = cached_eval(f"{name}_adapted", replace(cfg, estimator=str(path), psnr=False))
         if r is None:
@@ -247,7 +311,7 @@ def run(preset_name: str, out_dir: Path, results_file: Path, seed: int = 0, cons
                     gamma=pre.replica_gamma if replica else 0.0, seed=seed, total_steps=pre.observer_steps,
                     vqvae=vq_cfg.out,
                     robot_path=str(out_dir / "robot_robust"), estimator=est_cfg.out, out=str(path),
-                    select_episodes=pre.select_episodes, ppo=PPOConfig(**vars(pre.ppo))))
+                    select_episodes=pre.select_episodes, threads=threads, ppo=PPOConfig(**vars(pre.ppo))))
                 times[path.name] = time.perf_counter() - t
             cfg = EvalConfig(observer=str(path), robot=str(out_dir / "robot_robust"), **common)
             r = evaluated(path.name, cfg, scheme=f"dynamic-{level}{'-replica' if replica else ''}", level=level,
@@ -278,7 +342,7 @@ def run(preset_name: str, out_dir: Path, results_file: Path, seed: int = 0, cons
             return
         for st in pre.jpeg_grid:
             evaluated(st.name, ImageEvalConfig(st.scale, st.quality, st.gray_levels, episodes=pre.jpeg_episodes,
-                                              robot=str(out_dir / "robot_jpeg"), vqvae=vq_cfg.out),
+                                              robot=str(out_dir / "robot_jpeg"), vqvae=vq_cfg.out, threads=threads),
                       scheme="jpeg", level=None, beta=None, robot="jpeg")
 
     def neural_codec_baseline() -> None:
@@ -288,7 +352,7 @@ def run(preset_name: str, out_dir: Path, results_file: Path, seed: int = 0, cons
                 continue
             t = stage(f"neural codec lambda={lm:g}")
             neural_codec.train(neural_codec.NeuralCodecConfig(**{"lmbda": lm, "seed": seed, "out": str(path),
-                                                                 **pre.neural_codec}))
+                                                                 "threads": threads, **pre.neural_codec}))
             times[path.name] = time.perf_counter() - t
         rb_jpeg, rb_neural = out_dir / "robot_jpeg", out_dir / "robot_neural"
         trained = [str(p) for _, p in codecs if checkpoint.exists(p)]
@@ -296,7 +360,8 @@ def run(preset_name: str, out_dir: Path, results_file: Path, seed: int = 0, cons
             t = stage("robot neural (robot_jpeg fine-tuned on the neural codecs)")
             robot.train(robot.RobotConfig(variant="jpeg", seed=seed, total_steps=pre.robot_steps["neural"],
                                           vqvae=vq_cfg.out, init=str(rb_jpeg), neural_codecs=",".join(trained),
-                                          out=str(rb_neural), ppo=PPOConfig(**{**vars(pre.ppo), "lr": 0.3 * pre.ppo.lr})))
+                                          out=str(rb_neural), threads=threads,
+                                          ppo=PPOConfig(**{**vars(pre.ppo), "lr": 0.3 * pre.ppo.lr})))
             times["robot_neural"] = time.perf_counter() - t
         # The robot trained on its reconstructions at every lambda; the JPEG one as it is (what
         # the fine-tuning buys) at the largest lambda only: a neural decode is ~20 ms a frame.
@@ -305,7 +370,7 @@ def run(preset_name: str, out_dir: Path, results_file: Path, seed: int = 0, cons
                 if checkpoint.exists(rb) and checkpoint.exists(path):
                     evaluated(f"neural_{path.name}_robot_{variant}",
                               ImageEvalConfig(neural_codec=str(path), episodes=pre.neural_episodes, robot=str(rb),
-                                              vqvae=vq_cfg.out),
+                                              vqvae=vq_cfg.out, threads=threads),
                               scheme="neural-codec", level=None, beta=None, robot=variant, lmbda=lm)
 
     def jpeg_dynamic() -> None:
@@ -316,11 +381,12 @@ def run(preset_name: str, out_dir: Path, results_file: Path, seed: int = 0, cons
             t = stage("robot jpeg_dynamic (robot_jpeg fine-tuned on per-step settings and skips)")
             robot.train(robot.RobotConfig(variant="jpeg", image_schedule="step", seed=seed, init=str(rb_jpeg),
                                           total_steps=pre.robot_steps["jpeg_dynamic"], vqvae=vq_cfg.out, out=str(rb),
+                                          threads=threads,
                                           ppo=PPOConfig(**{**vars(pre.ppo), "lr": 0.3 * pre.ppo.lr})))
             times[rb.name] = time.perf_counter() - t
         if not checkpoint.exists(rb):
             return
-        image = dict(episodes=pre.jpeg_episodes, robot=str(rb), vqvae=vq_cfg.out, estimator="")
+        image = dict(episodes=pre.jpeg_episodes, robot=str(rb), vqvae=vq_cfg.out, estimator="", threads=threads)
         for level, st in enumerate(jpeg.DYNAMIC_PALETTE, start=1):
             evaluated(f"{st.name}_robot_jpeg_dynamic", EvalConfig(static_bits=level, **image),
                       scheme="jpeg", level=None, beta=None, robot="jpeg_dynamic", setting=st.name)
@@ -333,7 +399,7 @@ def run(preset_name: str, out_dir: Path, results_file: Path, seed: int = 0, cons
                 observer.train(observer.ObserverConfig(
                     level="C", beta=beta, robot="jpeg_dynamic", seed=seed, total_steps=pre.jpeg_dynamic_observer_steps,
                     gamma=JPEG_DYNAMIC_GAMMA, vqvae=vq_cfg.out, robot_path=str(rb), out=str(path),
-                    select_episodes=pre.select_episodes, ppo=PPOConfig(**vars(pre.ppo))))
+                    select_episodes=pre.select_episodes, threads=threads, ppo=PPOConfig(**vars(pre.ppo))))
                 times[path.name] = time.perf_counter() - t
             r = evaluated(path.name, EvalConfig(observer=str(path), **image),
                           scheme="dynamic-jpeg", level="C", beta=beta, robot="jpeg_dynamic")
@@ -364,9 +430,15 @@ def run(preset_name: str, out_dir: Path, results_file: Path, seed: int = 0, cons
         "paper-retrained": statics_retrained,  # five more robots: the last
     }
     assert tuple(groups) == STAGE_GROUPS
-    for name, run_group in groups.items():
-        if not only or name in only:
-            run_group()
+    selected = [name for name in groups if not only or name in only]
+    if workers > 1 and not assemble_only:
+        t = stage(f"stage groups in {workers} processes")
+        lane_times = _run_lanes(preset_name, out_dir, seed, lanes(selected, workers), max(1, threads // workers),
+                                no_train, console)
+        times["lanes"] = time.perf_counter() - t
+        resume = assemble_only = True  # the lanes trained and evaluated them: now collect their evaluations
+    for name in selected:
+        groups[name]()
     summary = write_results()
     for name, secs in times.items():
         console.print(f"{name:>24s}  {secs:8.1f} s")
