@@ -170,10 +170,9 @@ def run(preset_name: str, out_dir: Path, results_file: Path, seed: int = 0, cons
     groups can be separate processes, and ``assemble_only`` then writes the results of all.
     ``threads``: torch threads of every stage. ``workers`` > 1: after the estimator, the stage
     groups run in that many processes at once (``lanes``; ``threads // workers`` threads each,
-    logs in ``OUT/lanes/``), then their results are assembled: on this 2-core CPU, two 1-thread
-    processes train two small-batch RL models in 0.63 of the time one 2-thread process takes for
-    both (and evaluate two models in 0.96). ``lane``: this process is such a lane (the stages
-    before the groups are done)."""
+    logs in ``OUT/lanes/``), then their results are assembled: small-batch RL training gains
+    much more from a second process than from a second thread (``bench/parallel_processes.py``).
+    ``lane``: this process is such a lane (the stages before the groups are done)."""
     unknown = set(only or ()) - set(STAGE_GROUPS)
     if unknown:
         raise ValueError(f"unknown pipeline stage group(s) {sorted(unknown)}; known: {', '.join(STAGE_GROUPS)}")
