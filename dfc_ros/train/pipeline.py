@@ -103,8 +103,8 @@ PRESETS = {
 }
 
 
-# Rough minutes of each stage group in the full preset here (the core ones from the 31dbf91 run,
-# results/pipeline_core.json): only to balance ``lanes``.
+# Rough minutes of each stage group in the full preset here (the core ones from the sequential
+# 31dbf91 run, results/pipeline_core_31dbf91.json): only to balance ``lanes``.
 GROUP_MINUTES = {"C": 11, "statics": 16, "voi": 7, "B": 21, "C-replica": 7, "jpeg": 30, "A": 35, "paper": 13,
                  "neural-codec": 60, "jpeg-dynamic": 60, "paper-retrained": 180}
 
