@@ -15,7 +15,7 @@ from dfc_ros.eval.evaluate import EvalConfig, evaluate
 from dfc_ros.nodes.qos import TOPIC_FEATURES
 
 OBSERVER = models_registry.observer_path("C", 0.1, "robust")
-REPLICA_OBSERVER = OBSERVER.with_name(f"{OBSERVER.name}_replica")
+REPLICA_OBSERVER = models_registry.observer_path("C", 0.1, "robust", replica=True)
 ROBOT = models_registry.robot_path("robust")
 
 pytestmark = pytest.mark.skipif(not checkpoint.exists(OBSERVER), reason="shipped Level C observer missing")

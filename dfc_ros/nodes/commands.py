@@ -72,8 +72,7 @@ def run_cmd(
                                      param_hint="--replica")
         from dfc_ros import models_registry
 
-        shipped = models_registry.observer_path(level, beta, robot)
-        observer_path = shipped.with_name(f"{shipped.name}_replica")
+        observer_path = models_registry.observer_path(level, beta, robot, replica=True)
     try:
         run_system(episodes, level, beta, robot, mode, bag, json_path, seed,
                    -1 if static is None else static, domain_id, vqvae_path, robot_path,

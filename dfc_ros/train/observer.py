@@ -146,7 +146,7 @@ def train(cfg: ObserverConfig) -> dict:
     ep_len = np.zeros(p.num_envs, np.int64)
     finished: list[int] = []
     log = []
-    best: dict | None = None  # the selected checkpoint: its validation, update and weights
+    best = ppo.BestCheckpoint()
     t0 = time.perf_counter()
     bar = tqdm(range(n_updates), desc=f"observer {cfg.level} beta={cfg.beta:g}", mininterval=10)
     for update in bar:
@@ -195,14 +195,10 @@ def train(cfg: ObserverConfig) -> dict:
         if cfg.select_every and not imitating_next and (
                 imitate or (update + 1) % cfg.select_every == 0 or update == n_updates - 1):
             log[-1]["validation"] = v = validate(cfg, observer, robot, vq, est)
-            if best is None or v["score"] > best["validation"]["score"]:
-                best = {"validation": v, "update": update,
-                        "weights": {k: t.clone() for k, t in net.state_dict().items()}}
+            best.offer(update, net, v, v["score"])
         bar.set_postfix(len=f"{mean_len:.0f}", bits=f"{log[-1]['avg_bits']:.2f}", r=f"{log[-1]['mean_reward']:.3f}")
     metrics = {"train_seconds": time.perf_counter() - t0, **{k: log[-1][k] for k in ("mean_len", "avg_bits", "mean_reward")}}
-    if best is not None:
-        net.load_state_dict(best["weights"])
-        metrics.update(selected_update=best["update"], **{f"validation_{k}": x for k, x in best["validation"].items()})
+    metrics.update(best.restore(net))
     cfg_dict = {**asdict(cfg), "out": str(out), "gamma": p.gamma}
     checkpoint.save(observer, out, cfg_dict, metrics, log=log)
     return metrics

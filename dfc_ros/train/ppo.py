@@ -129,3 +129,27 @@ def update(net: RecurrentActorCritic, opt: torch.optim.Optimizer, buf: Rollout, 
             stats["clipfrac"] += float(((ratio - 1).abs() > cfg.clip_coef).float().mean())
             count += 1
     return {k: v / count for k, v in stats.items()}
+
+
+class BestCheckpoint:
+    """Checkpoint selection: the weights of the best-scoring validation seen so far (the
+    earliest on ties), put back into the network at the end of training."""
+
+    def __init__(self) -> None:
+        self.update: int | None = None
+        self.validation: dict = {}
+        self.score = float("-inf")
+        self.weights: dict[str, torch.Tensor] = {}
+
+    def offer(self, update: int, net: torch.nn.Module, validation: dict, score: float) -> None:
+        if self.update is None or score > self.score:
+            self.update, self.validation, self.score = update, validation, score
+            self.weights = {k: t.clone() for k, t in net.state_dict().items()}
+
+    def restore(self, net: torch.nn.Module) -> dict:
+        """Load the kept weights into ``net``; the metrics saying which they are (none if
+        nothing was offered)."""
+        if self.update is None:
+            return {}
+        net.load_state_dict(self.weights)
+        return {"selected_update": self.update, **{f"validation_{k}": v for k, v in self.validation.items()}}

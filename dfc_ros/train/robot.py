@@ -217,7 +217,7 @@ def train(cfg: RobotConfig) -> dict:
     ep_len = np.zeros(p.num_envs, np.int64)
     finished: list[int] = []
     log = []
-    best: dict | None = None  # the selected checkpoint: its validation, update and weights
+    best = ppo.BestCheckpoint()
     select = cfg.select_every > 0 and cfg.variant != "jpeg"
     t0 = time.perf_counter()
     bar = tqdm(range(n_updates), desc=f"robot {cfg.variant}", mininterval=10)
@@ -253,14 +253,9 @@ def train(cfg: RobotConfig) -> dict:
                     "difficulty": difficulty, **stats})
         if select and difficulty >= 1.0 and ((update + 1) % cfg.select_every == 0 or update == n_updates - 1):
             log[-1]["validation"] = v = validate(cfg, robot, vq)
-            if best is None or v["mean_len"] > best["validation"]["mean_len"]:
-                best = {"validation": v, "update": update,
-                        "weights": {k: t.clone() for k, t in net.state_dict().items()}}
+            best.offer(update, net, v, v["mean_len"])
         bar.set_postfix(len=f"{mean_len:.0f}", ent=f"{stats['entropy']:.2f}")
     metrics = {"train_seconds": time.perf_counter() - t0, "train_mean_episode_length_last100": log[-1]["mean_len"]}
-    if best is not None:
-        net.load_state_dict(best["weights"])
-        metrics.update(selected_update=best["update"], validation_mean_len=best["validation"]["mean_len"],
-                       validation_bits=best["validation"]["bits"])
+    metrics.update(best.restore(net))
     checkpoint.save(robot, out, {**asdict(cfg), "out": str(out)}, metrics, log=log)
     return metrics
