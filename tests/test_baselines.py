@@ -100,3 +100,49 @@ def test_paper_robot_channel_uses_its_codebook() -> None:
     assert default_path("paper", 2).name == "robot_paper2bit" and default_path("paper").name == "robot_paper"
     with pytest.raises(ValueError, match="paper_bits"):
         Channel("paper", 4, 0.7, rng, paper_bits=7)
+
+
+def test_distortion_observer_knows_what_the_robot_holds(tmp_path) -> None:
+    """An observer with distortion inputs: its held copy is exactly the robot side's held
+    features, its what-if latent PSNRs are the distortions of each possible message, the rule
+    on them spans silence to 6 bits with its one knob, and the observer needs the copy to run
+    and round-trips through a checkpoint with it."""
+    from dfc_ros import checkpoint
+    from dfc_ros.agents.observer import (INPUT_DIM, HeldCopy, Observer, ObserverRuntime, ObserverSpec,
+                                         distortion_choice, distortion_features, input_dim)
+
+    torch.manual_seed(0)
+    n = 4
+    vq = VQVAE()
+    system = RemoteSystem(n, seed=2, vqvae=vq, robot=Robot(RobotSpec("robust")))
+    observer = Observer(ObserverSpec("A", 1.0, distortion=True))
+    assert observer.net.trunk.in_dim == input_dim(False, True) == INPUT_DIM + 7
+    assert input_dim(True, True) == INPUT_DIM + 14
+    with pytest.raises(ValueError, match="distortion"):
+        ObserverRuntime(observer, n)
+    held = HeldCopy(vq, n)
+    rt = ObserverRuntime(observer, n, greedy=False, held=held)
+    chosen = []
+    for _ in range(30):
+        z = system.observe()
+        latent_psnr = held.predict(z)
+        _, zq6 = system.link.quantize(z, torch.full((n,), 6))
+        mse6 = (zq6 - z.reshape(n, -1)).pow(2).mean(1)
+        torch.testing.assert_close(latent_psnr[6], -10 * torch.log10(mse6))
+        mse0 = (system.robot.receiver.held - z.reshape(n, -1)).pow(2).mean(1)
+        torch.testing.assert_close(latent_psnr[0], -10 * torch.log10(mse0.clamp_min(1e-8)))
+        feats = distortion_features(latent_psnr)
+        assert feats.shape == (n, 7)
+        assert (distortion_choice(latent_psnr, 1e6) == 0).all()  # bits too dear: silence
+        best = distortion_choice(latent_psnr, 0.0)
+        assert torch.equal(best, latent_psnr.argmax(0))
+        bits = rt.choose(z)  # the sampled policy: a mix of levels
+        chosen.extend(bits.tolist())
+        res = system.transmit(bits)
+        if res.done.any():
+            rt.reset(torch.as_tensor(res.done))
+        assert torch.equal(held.held, system.robot.receiver.held)
+    assert 0 in chosen and len(set(chosen)) > 2
+    checkpoint.save(observer, tmp_path / "obs", ObserverSpec("A", 1.0, distortion=True))
+    loaded = Observer.load(tmp_path / "obs")
+    assert loaded.spec.distortion and not loaded.spec.replica

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import numpy as np
 import pytest
 import torch
 
@@ -30,17 +31,17 @@ def test_sender_traffic_is_the_senders_codebook():
     robot-side features), and episode starts where the episodes begin."""
     vq, robot = _models()
     cfg = estimator.AdaptConfig(static_bits=4, **TINY)
-    x, y, s = estimator.collect_traffic(cfg, vq, robot, 2, seed=5)
+    x, y, s = estimator.collect_traffic(cfg, vq, robot, 2, seed=5, actions=False)
     assert x.shape[:3] == (2, 32, 4) and y.shape == (2, 32, 4, 4) and s.shape == (2, 32, 4)
     assert bool((s[:, 0] == 1).all())  # each sequence starts from a zero memory
-    again = estimator.collect_traffic(cfg, vq, robot, 2, seed=5)
+    again = estimator.collect_traffic(cfg, vq, robot, 2, seed=5, actions=False)
     assert torch.equal(again[0], x) and torch.equal(again[1], y)  # seeded
 
 
 def test_fit_lowers_the_mse_on_its_data():
     vq, robot = _models()
     cfg = estimator.AdaptConfig(static_bits=2, **TINY)
-    data = estimator.collect_traffic(cfg, vq, robot, 2, seed=7)
+    data = estimator.collect_traffic(cfg, vq, robot, 2, seed=7, actions=False)
     est = Estimator.load(M / "estimator")
     before = estimator.mse_on(est, *data)
     log = estimator.fit(est, data, data, epochs=6, lr=1e-3, desc="test")
@@ -64,3 +65,27 @@ def test_adapt_writes_a_loadable_checkpoint_with_its_config(tmp_path: Path):
 def test_adapt_needs_exactly_one_sender(kw):
     with pytest.raises(ValueError):
         estimator.adapt(estimator.AdaptConfig(**kw))
+
+
+def test_action_inputs_are_the_previous_action():
+    """With ``actions`` the inputs gain a one-hot of the robot's previous action: none at an
+    episode's first step, then the action the robot took the step before (the robot side knows
+    what it did; the state of a step follows from the previous push)."""
+    from dfc_ros.envs.system import RemoteSystem
+
+    vq, robot = _models()
+    cfg = estimator.AdaptConfig(static_bits=4, **TINY)
+    x, _, s = estimator.collect_traffic(cfg, vq, robot, 1, seed=5, actions=True)
+    plain, _, _ = estimator.collect_traffic(cfg, vq, robot, 1, seed=5, actions=False)
+    assert x.shape[-1] == plain.shape[-1] + 3 and torch.equal(x[..., :-3], plain)
+    onehot = x[0, :, :, -3:]
+    assert bool((onehot.sum(-1) == 1).all())
+    assert bool((onehot[s[0] == 1][:, 0] == 1).all())  # an episode's first step: no action yet
+    # the same episodes again, recording the actions: step t's one-hot is action t-1
+    system = RemoteSystem(4, 5, vq, robot, robot_greedy=True)
+    actions = []
+    for _ in range(32):
+        system.observe()
+        actions.append(system.transmit(torch.full((4,), 4).numpy()).action)
+    later = s[0, 1:] == 0
+    assert bool((onehot[1:].argmax(-1)[later] == torch.as_tensor(np.array(actions[:-1])).long()[later] + 1).all())

@@ -13,6 +13,13 @@ what the replica predicts each possible message would do: |P(right | v) - P(righ
 for v = 0..5 and P(right | 6 bits). The policy can then learn when a message changes the
 robot's action, the quantity the paper's analysis finds the learnt policies track.
 
+With ``distortion`` (ours): the observer keeps a copy of the features the robot side holds
+(``HeldCopy``: on a lossless channel it knows exactly what it sent) and its input gains how
+far each possible message would leave the robot side from this step's encoder output: the
+latent distortion of keeping the held features (v = 0) and of each codebook, as
+-10 log10(MSE) ("latent PSNR"). That is what a Level A message buys: choosing by it alone
+(``distortion_choice``) already reconstructs nearly as well as 6 bits every step at under 2 bits.
+
 Rewards (``train/observer.py: level_reward``): Level A = PSNR of the robot-side reconstruction, Level B =
 -state MSE of the robot-side estimator, Level C = the robot's control reward; each minus
 ``beta * v``.
@@ -34,15 +41,17 @@ from dfc_ros.agents.recurrent import FusedStep, LSTMState, RecurrentActorCritic
 from dfc_ros.agents.robot import AOI_SCALE, FEATURE_DIM, N_LEVELS, Receiver, Robot, RobotRuntime
 
 if TYPE_CHECKING:  # pragma: no cover - typing only
+    from dfc_ros.codec.vqvae import VQVAE
     from dfc_ros.envs.remote_pomdp import FeatureLink
 
 INPUT_DIM = FEATURE_DIM + 3 + N_LEVELS + 1
 REPLICA_DIM = N_LEVELS  # what-if features of the robot replica
+DISTORTION_DIM = N_LEVELS  # what-if latent distortion of each message
 LEVEL_NAMES = ("A", "B", "C")
 
 
-def input_dim(replica: bool) -> int:
-    return INPUT_DIM + (REPLICA_DIM if replica else 0)
+def input_dim(replica: bool, distortion: bool = False) -> int:
+    return INPUT_DIM + (REPLICA_DIM if replica else 0) + (DISTORTION_DIM if distortion else 0)
 
 
 @dataclass
@@ -52,6 +61,7 @@ class ObserverSpec:
     robot: str = "robust"  # robot variant it was trained with
     hidden: int = 64  # LSTM size
     replica: bool = False  # input includes its robot replica's what-if predictions (ours)
+    distortion: bool = False  # input includes the what-if latent distortion of each message (ours)
 
 
 class Observer(nn.Module):
@@ -60,7 +70,7 @@ class Observer(nn.Module):
         if spec.level not in LEVEL_NAMES:
             raise ValueError(f"observer level must be one of {LEVEL_NAMES}, got {spec.level!r}")
         self.spec = spec
-        self.net = RecurrentActorCritic(input_dim(spec.replica), N_LEVELS, spec.hidden)
+        self.net = RecurrentActorCritic(input_dim(spec.replica, spec.distortion), N_LEVELS, spec.hidden)
 
     @classmethod
     def load(cls, path: Path) -> "Observer":
@@ -68,6 +78,7 @@ class Observer(nn.Module):
         spec = ObserverSpec(
             level=cfg.get("level", "C"), beta=cfg.get("beta", 0.0), robot=cfg.get("robot", "robust"),
             hidden=cfg.get("hidden", 64), replica=bool(cfg.get("replica", False)),
+            distortion=bool(cfg.get("distortion", False)),
         )
         obs = cls(spec)
         checkpoint.load(obs, path)
@@ -169,21 +180,74 @@ def what_if_features(p_right: torch.Tensor) -> torch.Tensor:
     return torch.cat([gaps, p_right[-1:]], 0).T
 
 
+class HeldCopy:
+    """The observer's copy of the features the robot side holds (``Receiver.held``), fed what
+    was sent. ``predict(z)`` gives the latent PSNR, -10 log10(MSE to ``z``) in dB, of what the
+    robot side would hold after each possible message of this step, ``(7, N)`` (level 0 =
+    none: the held features); ``commit(bits)`` then updates the copy with the message sent.
+    As the replica, with no acknowledgements it drifts from the robot side on a lossy channel."""
+
+    def __init__(self, vqvae: VQVAE, n: int):
+        self.vqvae = vqvae
+        self.n = n
+        self.held = torch.zeros(n, FEATURE_DIM)
+        self._pending: torch.Tensor | None = None
+
+    def spawn(self) -> HeldCopy:
+        return HeldCopy(self.vqvae, self.n)
+
+    def reset(self, mask: torch.Tensor | None = None) -> None:
+        if mask is None:
+            self.held.zero_()
+        else:
+            self.held[mask] = 0.0
+        self._pending = None
+
+    @torch.no_grad()
+    def predict(self, z: torch.Tensor) -> torch.Tensor:
+        n = len(z)
+        _, zq = self.vqvae.quantize_all(z)  # (N, 6, F, D)
+        options = torch.cat([self.held.unsqueeze(1), zq.reshape(n, N_LEVELS - 1, FEATURE_DIM)], 1)  # (N, 7, 64)
+        self._pending = options
+        mse = (options - z.reshape(n, 1, FEATURE_DIM)).pow(2).mean(2)
+        return (-10.0 * torch.log10(mse.clamp_min(1e-8))).T
+
+    def commit(self, bits: torch.Tensor) -> None:
+        assert self._pending is not None, "predict() first"
+        self.held = self._pending[torch.arange(self.n), bits.long()].clone()
+        self._pending = None
+
+
+def distortion_choice(latent_psnr: torch.Tensor, lam: float) -> torch.Tensor:
+    """The rule on ``(7, N)`` latent PSNRs: per episode the level maximising latent PSNR -
+    ``lam`` x bits (Level A's objective with the latent PSNR for the image's)."""
+    return (latent_psnr - lam * torch.arange(N_LEVELS, dtype=latent_psnr.dtype).unsqueeze(1)).argmax(0)
+
+
+def distortion_features(latent_psnr: torch.Tensor) -> torch.Tensor:
+    """``(7, N)`` latent PSNRs -> the observer's ``(N, 7)`` input: each cheaper level's gain
+    over the 6-bit one and the 6-bit one itself (scaled to ~1)."""
+    return torch.cat([(latent_psnr[:-1] - latent_psnr[-1]) / 10.0, latent_psnr[-1:] / 30.0], 0).T
+
+
 class ObserverRuntime:
     """An observer choosing codebooks step by step for ``n`` parallel episodes. An observer
     trained with a replica needs one (``RobotReplica`` of the robot it drives)."""
 
     def __init__(self, observer: Observer, n: int = 1, greedy: bool = True, seed: int = 0,
-                 replica: RobotReplica | None = None, fused: bool = False):
+                 replica: RobotReplica | None = None, fused: bool = False, held: HeldCopy | None = None):
         """``fused``: step with ``FusedStep`` (inference only: the nodes' batch-1 case)."""
         if observer.spec.replica and replica is None:
             raise ValueError("this observer was trained with a robot replica: pass replica=RobotReplica(...)")
+        if observer.spec.distortion and held is None:
+            raise ValueError("this observer was trained with distortion inputs: pass held=HeldCopy(...)")
         self.observer = observer
         self.n = n
         self.greedy = greedy
         self.seed = seed
         self.fused = fused
         self.replica = replica if observer.spec.replica else None
+        self.held = held if observer.spec.distortion else None
         self.memory = ObserverMemory(n)
         self.state: LSTMState = observer.net.initial_state(n)
         self.gen = torch.Generator().manual_seed(seed)
@@ -191,28 +255,40 @@ class ObserverRuntime:
 
     @classmethod
     def greedy_with(cls, observer: Observer, robot: Robot, link: FeatureLink, n: int) -> ObserverRuntime:
-        """The greedy runtime that drives ``robot`` over ``link`` (with its replica where the
-        observer was trained with one), as evaluation runs it."""
-        return cls(observer, n, greedy=True, replica=RobotReplica(robot, link, n) if observer.spec.replica else None)
+        """The greedy runtime that drives ``robot`` over ``link`` (with its replica or held copy
+        where the observer was trained with one), as evaluation runs it."""
+        return cls(observer, n, greedy=True, replica=RobotReplica(robot, link, n) if observer.spec.replica else None,
+                   held=HeldCopy(link.vqvae, n) if observer.spec.distortion else None)
 
     def spawn(self, seed: int) -> ObserverRuntime:
         """A new runtime of the same observer (and a new replica), with its own memory."""
         return ObserverRuntime(self.observer, self.n, self.greedy, seed,
-                               self.replica.spawn() if self.replica is not None else None, self.fused)
+                               self.replica.spawn() if self.replica is not None else None, self.fused,
+                               self.held.spawn() if self.held is not None else None)
 
     def reset(self, mask: torch.Tensor | None = None) -> None:
         mask = torch.ones(self.n, dtype=torch.bool) if mask is None else mask
         self.memory.reset(mask)
         if self.replica is not None:
             self.replica.reset(mask)
+        if self.held is not None:
+            self.held.reset(mask)
         keep = (~mask).float().view(1, -1, 1)
         self.state = (self.state[0] * keep, self.state[1] * keep)
+
+    def what_if(self, z: torch.Tensor) -> torch.Tensor | None:
+        """The extra input of an observer trained with a replica and/or distortion inputs."""
+        parts = []
+        if self.replica is not None:
+            parts.append(what_if_features(self.replica.predict(z)))
+        if self.held is not None:
+            parts.append(distortion_features(self.held.predict(z)))
+        return torch.cat(parts, 1) if parts else None
 
     @torch.no_grad()
     def choose(self, z: torch.Tensor) -> np.ndarray:
         """Encoder output ``z (N, 8, 8)`` -> codebook bits per env (0 = no transmission)."""
-        what_if = what_if_features(self.replica.predict(z)) if self.replica is not None else None
-        logits, _, self.state = self.step(self.memory.features(z, what_if), self.state)
+        logits, _, self.state = self.step(self.memory.features(z, self.what_if(z)), self.state)
         if self.greedy:
             bits = logits.argmax(-1)
         else:
@@ -220,6 +296,8 @@ class ObserverRuntime:
         self.memory.sent(bits)
         if self.replica is not None:
             self.replica.commit(bits)
+        if self.held is not None:
+            self.held.commit(bits)
         return bits.numpy()
 
     def robot_acted(self, action: np.ndarray) -> None:

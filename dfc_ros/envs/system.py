@@ -161,6 +161,8 @@ class RemoteSystem(_ObservedEpisodes):
             state_mse = ((est - state) ** 2).mean(1)
         reward, term, trunc = self.env.step(action)
         done = term | trunc
+        if self.estimator is not None:
+            self.estimator.acted(action, done)
         if done.any():
             mask = torch.as_tensor(done)
             self.robot.reset(mask)

@@ -47,7 +47,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from dfc_ros.agents.observer import Observer, ObserverRuntime, RobotReplica, StaticObserver
+from dfc_ros.agents.observer import HeldCopy, Observer, ObserverRuntime, RobotReplica, StaticObserver
 from dfc_ros.codec import wire
 from dfc_ros.codec.vqvae import MAX_BITS, VQVAE, Encoder
 from dfc_ros.nodes.launch import (
@@ -323,7 +323,8 @@ def load_models(level: str, beta: float, robot: str, vqvae_path: str | Path | No
                 seed: int = 0, robot_path: str | Path | None = None
                 ) -> tuple[VQVAE, ObserverRuntime | StaticObserver, dict[str, Any]]:
     """The VQ-VAE and the codebook policy; empty paths mean the shipped defaults. An observer
-    trained with a robot replica also loads the robot it predicts."""
+    trained with a robot replica also loads the robot it predicts; one trained with distortion
+    inputs keeps a copy of the features the robot holds."""
     from dfc_ros import checkpoint, models_registry
 
     vq_p = models_registry.require(vqvae_path or models_registry.vqvae_path(), "VQ-VAE")
@@ -350,7 +351,8 @@ def load_models(level: str, beta: float, robot: str, vqvae_path: str | Path | No
                                            f"robot {observer.spec.robot} (the observer's replica)")
             replica = RobotReplica(Robot.load(rb_p), FeatureLink(vq), 1)
             info["replica_robot"] = str(rb_p)
-        policy = ObserverRuntime(observer, 1, greedy=greedy, seed=seed, replica=replica, fused=True)
+        held = HeldCopy(vq, 1) if observer.spec.distortion else None
+        policy = ObserverRuntime(observer, 1, greedy=greedy, seed=seed, replica=replica, fused=True, held=held)
         info["observer"] = str(ob_p)
     return vq.eval(), policy, info
 

@@ -26,7 +26,7 @@ import torch
 from tqdm import tqdm
 
 from dfc_ros import checkpoint
-from dfc_ros.agents.estimator import Estimator, EstimatorSpec
+from dfc_ros.agents.estimator import Estimator, EstimatorInput, EstimatorSpec
 from dfc_ros.agents.observer import Observer, ObserverRuntime, StaticObserver
 from dfc_ros.agents.robot import Robot
 from dfc_ros.codec.vqvae import MAX_BITS, VQVAE
@@ -40,6 +40,7 @@ Data = tuple[torch.Tensor, torch.Tensor, torch.Tensor]  # robot-side features, s
 @dataclass
 class EstimatorConfig:
     hidden: int = 64  # LSTM size
+    actions: bool = True  # input includes the robot's previous action (ours; the shipped estimators have none)
     seed: int = 0  # data / torch seed
     num_envs: int = 32  # parallel episodes while collecting
     chunk_steps: int = 128  # steps per training sequence
@@ -79,11 +80,12 @@ def adapted_path(observer: str | Path = "", static_bits: int = -1, models_dir: P
 
 @torch.no_grad()
 def rollouts(system: RemoteSystem, chunks: int, chunk_steps: int, choose: Callable[[torch.Tensor, np.ndarray], np.ndarray],
-             after: Callable[[StepResult], None], desc: str) -> Data:
+             after: Callable[[StepResult], None], desc: str, actions: bool) -> Data:
     """``chunks`` sequences of ``chunk_steps`` steps of ``system``'s episodes, each sequence
     starting from a zero memory; ``choose(z, first)`` gives the step's codebook bits,
-    ``after(result)`` sees every step."""
+    ``after(result)`` sees every step; ``actions``: the inputs include the previous action."""
     first = np.ones(system.n, bool)
+    inputs = EstimatorInput(system.n, actions)
     xs, ys, starts = [], [], []
     for _ in tqdm(range(chunks), desc=desc, mininterval=10):
         cx, cy, cs = [], [], []
@@ -91,7 +93,8 @@ def rollouts(system: RemoteSystem, chunks: int, chunk_steps: int, choose: Callab
             z = system.observe()
             res = system.transmit(choose(z, first))
             after(res)
-            cx.append(system.robot.receiver.features(True).clone())
+            cx.append(inputs.features(system.robot.receiver).clone())
+            inputs.acted(res.action, res.done)
             cy.append(torch.as_tensor(res.state, dtype=torch.float32))
             cs.append(torch.as_tensor(first, dtype=torch.float32))
             first = res.done
@@ -107,10 +110,10 @@ def collect(cfg: EstimatorConfig, vq: VQVAE, robot: Robot, chunks: int, seed: in
     system = RemoteSystem(cfg.num_envs, seed, vq, robot, robot_greedy=False)
     channel = Channel("robust", cfg.num_envs, cfg.max_skip, np.random.default_rng(seed))
     return rollouts(system, chunks, cfg.chunk_steps, lambda z, first: channel.bits(first).numpy(),
-                    lambda res: channel.reset(res.done), "estimator data")
+                    lambda res: channel.reset(res.done), "estimator data", cfg.actions)
 
 
-def collect_traffic(cfg: AdaptConfig, vq: VQVAE, robot: Robot, chunks: int, seed: int) -> Data:
+def collect_traffic(cfg: AdaptConfig, vq: VQVAE, robot: Robot, chunks: int, seed: int, actions: bool) -> Data:
     """One sender's traffic: its greedy choices with the greedy robot, as ``dfc eval`` runs them."""
     system = RemoteSystem(cfg.num_envs, seed, vq, robot, robot_greedy=True)
     if cfg.observer:
@@ -124,7 +127,7 @@ def collect_traffic(cfg: AdaptConfig, vq: VQVAE, robot: Robot, chunks: int, seed
         if res.done.any():
             sender.reset(torch.as_tensor(res.done))
 
-    return rollouts(system, chunks, cfg.chunk_steps, lambda z, first: sender.choose(z), after, "sender traffic")
+    return rollouts(system, chunks, cfg.chunk_steps, lambda z, first: sender.choose(z), after, "sender traffic", actions)
 
 
 def mse_on(est: Estimator, x, y, s) -> float:
@@ -170,7 +173,7 @@ def train(cfg: EstimatorConfig) -> dict:
     t0 = time.perf_counter()
     data = collect(cfg, vq, robot, cfg.chunks, cfg.seed)
     test = collect(cfg, vq, robot, cfg.test_chunks, cfg.seed + 1000)
-    est = Estimator(EstimatorSpec(cfg.hidden))
+    est = Estimator(EstimatorSpec(cfg.hidden, cfg.actions))
     est.net.trunk.set_input_norm(*FeatureLink(vq).feature_stats(seed=cfg.seed))
     log = fit(est, data, test, cfg.epochs, cfg.lr, "estimator")
     metrics = {"test_state_mse": log[-1]["test_mse"], "train_seconds": time.perf_counter() - t0}
@@ -190,11 +193,12 @@ def adapt(cfg: AdaptConfig) -> dict:
     vq, robot = _models(cfg.vqvae, cfg.robot_path)
     est = Estimator.load(Path(cfg.init))
     t0 = time.perf_counter()
-    data = collect_traffic(cfg, vq, robot, cfg.chunks, cfg.seed)
-    test = collect_traffic(cfg, vq, robot, cfg.test_chunks, cfg.seed + 1000)
+    data = collect_traffic(cfg, vq, robot, cfg.chunks, cfg.seed, est.spec.actions)
+    test = collect_traffic(cfg, vq, robot, cfg.test_chunks, cfg.seed + 1000, est.spec.actions)
     before = mse_on(est, *test)
     log = fit(est, data, test, cfg.epochs, cfg.lr, "adapt estimator")
     metrics = {"test_state_mse": log[-1]["test_mse"], "test_state_mse_before": before,
                "train_seconds": time.perf_counter() - t0}
-    checkpoint.save(est, out, {**asdict(cfg), "hidden": est.spec.hidden, "out": str(out)}, metrics, log=log)
+    checkpoint.save(est, out, {**asdict(cfg), "hidden": est.spec.hidden, "actions": est.spec.actions, "out": str(out)},
+                    metrics, log=log)
     return metrics

@@ -13,11 +13,14 @@ The optimiser sees the reward divided by a running std of the return
 (``ppo.RewardNormalizer``), which brings the three levels' units to one scale without
 changing the optimal policy.
 
-Warm start (replica observers, ``imitate_steps > 0``): for the first ``imitate_steps`` the
-rollouts are driven by the value-of-information rule on the replica's predictions (the
-cheapest level within ``imitate_threshold`` of the 6-bit P(right); ``agents/observer.py:
-VoIObserver``) and the policy is fitted to it by cross-entropy; then PPO on the level's reward
-takes over. From scratch, PPO settles on "1 bit every step" and never finds silence.
+Warm start (``imitate_steps > 0``): for the first ``imitate_steps`` the rollouts are driven by
+a rule and the policy is fitted to it by cross-entropy; then PPO on the level's reward takes
+over. Replica observers imitate the value-of-information rule on the replica's predictions
+(the cheapest level within ``imitate_threshold`` of the 6-bit P(right); ``agents/observer.py:
+VoIObserver``); from scratch, PPO settles on "1 bit every step" and never finds silence.
+Observers with distortion inputs imitate ``distortion_choice`` (latent PSNR - lambda x bits,
+lambda = ``imitate_lambda`` or beta): from scratch, the Level A observers' bit rates landed
+far from run to run for the same beta (beta 0.3: 2.1 and 3.8 bits).
 
 Checkpoint selection (``select_every``): every ``select_every`` updates, at the end of the
 warm start and at the end, the greedy policy (what ``dfc eval`` runs) plays ``select_episodes``
@@ -40,8 +43,8 @@ from tqdm import tqdm
 
 from dfc_ros import checkpoint
 from dfc_ros.agents.estimator import Estimator
-from dfc_ros.agents.observer import (Observer, ObserverMemory, ObserverRuntime, ObserverSpec, RobotReplica,
-                                     voi_choice, what_if_features)
+from dfc_ros.agents.observer import (HeldCopy, Observer, ObserverMemory, ObserverRuntime, ObserverSpec, RobotReplica,
+                                     distortion_choice, distortion_features, voi_choice, what_if_features)
 from dfc_ros.agents.robot import Robot
 from dfc_ros.codec.vqvae import VQVAE
 from dfc_ros.envs.system import StepResult, make_system
@@ -58,8 +61,10 @@ class ObserverConfig:
     robot: str = "robust"  # robot the observer works with: models/robot_<robot> ("jpeg_dynamic": the JPEG link)
     hidden: int = 64  # LSTM size
     replica: bool = False  # observer input includes a robot replica's what-if predictions (ours)
-    imitate_steps: int = 0  # replica only: first env steps imitate the VoI rule (0 = PPO from scratch)
+    distortion: bool = False  # observer input includes the what-if latent distortion of each message (ours)
+    imitate_steps: int = 0  # first env steps imitate a rule: VoI (replica) or distortion_choice (0 = PPO from scratch)
     imitate_threshold: float = 0.2  # the VoI rule's threshold on |P(right | v) - P(right | 6 bits)|
+    imitate_lambda: float = 0.0  # distortion_choice's cost per bit in latent dB (0 = beta)
     seed: int = 0  # env / torch seed
     total_steps: int = 300_000  # environment steps in all
     gamma: float = 0.0  # 0 = the level's default (DEFAULT_GAMMA)
@@ -73,8 +78,9 @@ class ObserverConfig:
     ppo: ppo.PPOConfig = field(default_factory=ppo.PPOConfig)
 
 
-def default_path(level: str, beta: float, robot: str, replica: bool = False) -> Path:
-    return checkpoint.MODELS_DIR / f"observer_{level}_beta{beta:g}_{robot}{'_replica' if replica else ''}"
+def default_path(level: str, beta: float, robot: str, replica: bool = False, distortion: bool = False) -> Path:
+    suffix = ("_replica" if replica else "") + ("_distortion" if distortion else "")
+    return checkpoint.MODELS_DIR / f"observer_{level}_beta{beta:g}_{robot}{suffix}"
 
 
 def level_reward(level: str, res: StepResult, beta: float) -> np.ndarray:
@@ -114,24 +120,31 @@ def train(cfg: ObserverConfig) -> dict:
     rng = np.random.default_rng(cfg.seed)
     p = cfg.ppo
     p.gamma = cfg.gamma or DEFAULT_GAMMA[cfg.level]
-    out = Path(cfg.out or default_path(cfg.level, cfg.beta, cfg.robot, cfg.replica))
+    out = Path(cfg.out or default_path(cfg.level, cfg.beta, cfg.robot, cfg.replica, cfg.distortion))
     vq = VQVAE()
     checkpoint.load(vq, Path(cfg.vqvae))
     robot = Robot.load(Path(cfg.robot_path or checkpoint.MODELS_DIR / f"robot_{cfg.robot}"))
     est = Estimator.load(Path(cfg.estimator)) if cfg.level == "B" else None
     system = make_system(p.num_envs, cfg.seed + 100, vq, robot, est, reconstruct=cfg.level == "A")
-    observer = Observer(ObserverSpec(cfg.level, cfg.beta, cfg.robot, cfg.hidden, cfg.replica))
+    observer = Observer(ObserverSpec(cfg.level, cfg.beta, cfg.robot, cfg.hidden, cfg.replica, cfg.distortion))
     replica = RobotReplica(robot, system.link, p.num_envs) if cfg.replica else None
-    if cfg.imitate_steps and replica is None:
-        raise ValueError("imitate_steps needs replica=True (the VoI rule reads the replica's predictions)")
+    held = HeldCopy(vq, p.num_envs) if cfg.distortion else None
+    if cfg.imitate_steps and replica is None and held is None:
+        raise ValueError("imitate_steps needs replica=True or distortion=True (the rule it imitates reads them)")
     expert = torch.zeros(p.num_envs, dtype=torch.long)
+    lam = cfg.imitate_lambda or cfg.beta
 
     def observation(z: torch.Tensor) -> torch.Tensor:
-        if replica is None:
-            return memory.features(z)
-        p_right = replica.predict(z)
-        expert.copy_(voi_choice(p_right, cfg.imitate_threshold))  # used while imitating
-        return memory.features(z, what_if_features(p_right))
+        parts = []
+        if replica is not None:
+            p_right = replica.predict(z)
+            expert.copy_(voi_choice(p_right, cfg.imitate_threshold))  # used while imitating
+            parts.append(what_if_features(p_right))
+        if held is not None:
+            latent_psnr = held.predict(z)
+            expert.copy_(distortion_choice(latent_psnr, lam))  # the rule imitated when both are on
+            parts.append(distortion_features(latent_psnr))
+        return memory.features(z, torch.cat(parts, 1) if parts else None)
 
     net = observer.net
     net.trunk.set_input_norm(*system.link.feature_stats(seed=cfg.seed))
@@ -164,6 +177,8 @@ def train(cfg: ObserverConfig) -> dict:
             memory.sent(action)
             if replica is not None:
                 replica.commit(action)
+            if held is not None:
+                held.commit(action)
             memory.robot_acted(torch.as_tensor(res.action))
             reward = level_reward(cfg.level, res, cfg.beta)
             reward_sum += float(reward.mean())
@@ -180,6 +195,8 @@ def train(cfg: ObserverConfig) -> dict:
                 memory.reset(mask)
                 if replica is not None:
                     replica.reset(mask)
+                if held is not None:
+                    held.reset(mask)
                 keep = (~mask).float().view(1, -1, 1)
                 state = (state[0] * keep, state[1] * keep)
             first = done
