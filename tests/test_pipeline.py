@@ -21,7 +21,8 @@ def test_quick_pipeline_end_to_end(tmp_path):
     results = tmp_path / "eval.json"
     summary = pipeline.run("quick", tmp_path, results)
     for name in ("vqvae", "robot_paper", "robot_robust", "robot_jpeg", "estimator", "observer_A_beta1_robust",
-                 "observer_B_beta0.005_robust", "observer_C_beta0.05_robust", "observer_C_beta0.05_robust_replica",
+                 "observer_A_beta1_robust_distortion", "observer_B_beta0.005_robust", "observer_C_beta0.05_robust",
+                 "observer_C_beta0.05_robust_replica",
                  "neural_codec_lmbda0.004", "robot_neural", "robot_paper1bit", "robot_jpeg_dynamic",
                  "observer_C_beta0.001_jpeg_dynamic"):
         assert (tmp_path / f"{name}.safetensors").is_file(), name
@@ -33,8 +34,8 @@ def test_quick_pipeline_end_to_end(tmp_path):
     data = json.loads(results.read_text())
     assert {"collect", "vqvae", "estimator", "total"} <= set(data["stage_seconds"])
     schemes = {r["scheme"] for r in data["results"]}
-    assert schemes == {"dynamic-A", "dynamic-B", "dynamic-C", "dynamic-C-replica", "static", "voi", "jpeg",
-                       "neural-codec", "dynamic-jpeg"}
+    assert schemes == {"dynamic-A", "dynamic-A-distortion", "dynamic-B", "dynamic-C", "dynamic-C-replica", "static",
+                       "voi", "jpeg", "neural-codec", "dynamic-jpeg"}
     # Level B with each sender's own estimator (the general one fine-tuned on its traffic): the
     # robust robot's static rows and the Level B observer.
     adapted = [r for r in data["results"] if r.get("state_mse_adapted") is not None]

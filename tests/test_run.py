@@ -230,21 +230,24 @@ def test_realtime_run_accounts_for_deadlines(tmp_path: Path, tiny_models: dict[s
     assert out["exact"], out
 
 
-def test_replica_observer_runs_as_a_node(tmp_path: Path, tiny_models: dict[str, Path]) -> None:
-    """An observer trained with a robot replica: the observer node loads the robot the system
-    runs for its replica, and the system completes with the robot answering every message."""
+@pytest.mark.parametrize("what_if", ["replica", "distortion"])
+def test_what_if_observer_runs_as_a_node(tmp_path: Path, tiny_models: dict[str, Path], what_if: str) -> None:
+    """An observer trained with a robot replica (the observer node loads the robot the system
+    runs for its replica) or with distortion inputs (the node keeps its copy of what the robot
+    holds): the system completes with the robot answering every message."""
     from dfc_ros.nodes.launch import run_system
 
     torch.manual_seed(4)
-    spec = ObserverSpec("C", 0.1, replica=True)
-    checkpoint.save(Observer(spec), tmp_path / "observer_replica", spec)
+    spec = ObserverSpec("C", 0.1, replica=True) if what_if == "replica" else ObserverSpec("A", 1.0, distortion=True)
+    checkpoint.save(Observer(spec), tmp_path / "observer_what_if", spec)
     s = run_system(episodes=2, mode="lockstep", seed=6, domain_id=next_domain_id(), bag=None,
                    vqvae_path=tiny_models["vqvae"], robot_path=tiny_models["robot"],
-                   observer_path=tmp_path / "observer_replica", workdir=tmp_path / "work", timeout_s=120,
-                   print_summary=False)
+                   observer_path=tmp_path / "observer_what_if", workdir=tmp_path / "work", timeout_s=120,
+                   print_summary=False, parallel_episodes=2)
     assert s["ok"] and all(c == 0 for c in s["exit_codes"].values()), s["exit_codes"]
     obs = json.loads((tmp_path / "work" / "observer.json").read_text())
-    assert obs["models"]["replica_robot"] == str(tiny_models["robot"])
+    if what_if == "replica":
+        assert obs["models"]["replica_robot"] == str(tiny_models["robot"])
     assert obs["decisions"] == s["steps"] and s["rejected_messages"] == 0
 
 

@@ -36,6 +36,8 @@ def run_cmd(
     observer_path: Annotated[Optional[Path], typer.Option(help="observer checkpoint (default: shipped of level/beta/robot)")] = None,
     replica: Annotated[bool, typer.Option(
         help="the shipped observer of level/beta/robot trained with a robot replica (ours; Level C, beta 0.1 and 0.05)")] = False,
+    distortion: Annotated[bool, typer.Option(
+        help="the observer of level/beta/robot trained with distortion inputs (ours; Level A)")] = False,
     timeout: Annotated[Optional[float], typer.Option(help="fail if the run takes longer (s)")] = None,
     channel_loss: Annotated[float, typer.Option(help="channel relay: erasure probability per message, 0..1")] = 0.0,
     channel_delay_ms: Annotated[float, typer.Option(help="channel relay: one-way delay (ms)")] = 0.0,
@@ -66,13 +68,13 @@ def run_cmd(
         raise typer.BadParameter("must be >= 1", param_hint="--parallel")
     if parallel > 1 and mode != "lockstep":
         raise typer.BadParameter("needs --mode lockstep", param_hint="--parallel")
-    if replica:
+    if replica or distortion:
+        flag = "--replica" if replica else "--distortion"
         if observer_path is not None or static is not None:
-            raise typer.BadParameter("picks the observer itself: not with --observer-path or --static",
-                                     param_hint="--replica")
+            raise typer.BadParameter("picks the observer itself: not with --observer-path or --static", param_hint=flag)
         from dfc_ros import models_registry
 
-        observer_path = models_registry.observer_path(level, beta, robot, replica=True)
+        observer_path = models_registry.observer_path(level, beta, robot, replica=replica, distortion=distortion)
     try:
         run_system(episodes, level, beta, robot, mode, bag, json_path, seed,
                    -1 if static is None else static, domain_id, vqvae_path, robot_path,

@@ -37,13 +37,15 @@ RESULTS_FILE = REPO_ROOT / "results" / "eval.json"
 BETAS = {"C": [0.15, 0.1, 0.05, 0.01], "A": [2.0, 1.0, 0.3], "B": [0.01, 0.003, 0.001, 0.0006, 0.0003]}
 # Observers that also run a robot replica (agents/observer.py, ours): Level C only.
 REPLICA_BETAS = {"C": [0.1, 0.05]}
+# Observers with distortion inputs, warm-started on distortion_choice (agents/observer.py, ours).
+DISTORTION_BETAS = {"A": [2.0, 1.0, 0.3]}
 # Neural-codec baseline: rate-distortion weights of the codecs, and the fine-tuning steps of
 # the robot on their reconstructions (from robot_jpeg; a neural decode is ~20 ms a frame here).
 NEURAL_LAMBDAS = (0.00025, 0.001, 0.004)  # ascending: the last is the zero-shot check's
 NEURAL_ROBOT_STEPS = 40_000
 # What ``run(only=...)`` can select, in run order (the stages after the estimator).
-STAGE_GROUPS = ("C", "statics", "voi", "B", "C-replica", "jpeg", "A", "paper", "neural-codec", "jpeg-dynamic",
-                "paper-retrained")
+STAGE_GROUPS = ("C", "statics", "voi", "B", "C-replica", "A-distortion", "jpeg", "A", "paper", "neural-codec",
+                "jpeg-dynamic", "paper-retrained")
 # The value-of-information baseline's one knob (agents/observer.py: VoIObserver), largest first.
 VOI_THRESHOLDS = [0.5, 0.3, 0.2, 0.1, 0.03]
 # Dynamic JPEG (beyond the paper): robot_jpeg fine-tuned on per-step palette settings and skips,
@@ -74,6 +76,8 @@ class Preset:
     replica_betas: dict = field(default_factory=lambda: dict(REPLICA_BETAS))
     replica_imitate_steps: int = 100_000  # replica observers: VoI warm start (train/observer.py)
     replica_gamma: float = 0.995  # replica observers' discount: 0.98 traded episode length for bits
+    distortion_betas: dict = field(default_factory=lambda: dict(DISTORTION_BETAS))
+    distortion_imitate_steps: int = 100_000  # distortion observers: distortion_choice warm start
     voi_thresholds: list = field(default_factory=lambda: list(VOI_THRESHOLDS))
     jpeg_grid: tuple = jpeg.GRID  # JPEG baseline settings (codec/jpeg.py)
     jpeg_episodes: int = 30  # per JPEG setting (18 settings: fewer episodes than the VQ schemes)
@@ -94,6 +98,7 @@ PRESETS = {
         estimator_chunks=2, estimator_epochs=2, observer_steps=2 * 8 * 32, eval_episodes=4, select_episodes=2,
         adapt={"num_envs": 4, "chunk_steps": 16, "chunks": 2, "test_chunks": 1, "epochs": 2},
         betas={"A": [1.0], "B": [0.005], "C": [0.05]}, replica_betas={"C": [0.05]}, replica_imitate_steps=8 * 32,
+        distortion_betas={"A": [1.0]}, distortion_imitate_steps=8 * 32,
         voi_thresholds=[0.1], ppo=PPOConfig(num_envs=8, num_steps=32),
         jpeg_grid=(jpeg.JpegSetting(0.25, 30, 256),), jpeg_episodes=4, neural_episodes=2,
         neural_lambdas=(0.004,), neural_codec={"steps": 3, "n_frames": 64, "test_frames": 4, "batch_size": 2,
@@ -105,7 +110,8 @@ PRESETS = {
 
 # Rough minutes of each stage group in the full preset here (the core ones from the sequential
 # 31dbf91 run, results/pipeline_core_31dbf91.json): only to balance ``lanes``.
-GROUP_MINUTES = {"C": 11, "statics": 16, "voi": 7, "B": 21, "C-replica": 7, "jpeg": 30, "A": 35, "paper": 13,
+GROUP_MINUTES = {"C": 11, "statics": 16, "voi": 7, "B": 21, "C-replica": 7, "A-distortion": 35, "jpeg": 30, "A": 35,
+                 "paper": 13,
                  "neural-codec": 60, "jpeg-dynamic": 60, "paper-retrained": 180}
 
 
@@ -298,23 +304,25 @@ def run(preset_name: str, out_dir: Path, results_file: Path, seed: int = 0, cons
                                          "episodes": r["episodes"], "seed": r["seed"]})
         write_results()
 
-    def observers_of(level: str, replica: bool = False) -> None:
-        for beta in (pre.replica_betas if replica else pre.betas).get(level, []):
-            path = out_dir / observer.default_path(level, beta, "robust", replica).name
+    def observers_of(level: str, replica: bool = False, distortion: bool = False) -> None:
+        betas = pre.replica_betas if replica else pre.distortion_betas if distortion else pre.betas
+        imitate_steps = pre.replica_imitate_steps if replica else pre.distortion_imitate_steps if distortion else 0
+        for beta in betas.get(level, []):
+            path = out_dir / observer.default_path(level, beta, "robust", replica, distortion).name
             if (assemble_only or no_train) and not _done(path, resume):
                 continue
             if not _done(path, resume):
                 t = stage(f"observer {path.name}")
                 observer.train(observer.ObserverConfig(
-                    level=level, beta=beta, replica=replica, imitate_steps=pre.replica_imitate_steps if replica else 0,
+                    level=level, beta=beta, replica=replica, distortion=distortion, imitate_steps=imitate_steps,
                     gamma=pre.replica_gamma if replica else 0.0, seed=seed, total_steps=pre.observer_steps,
                     vqvae=vq_cfg.out,
                     robot_path=str(out_dir / "robot_robust"), estimator=est_cfg.out, out=str(path),
                     select_episodes=pre.select_episodes, threads=threads, ppo=PPOConfig(**vars(pre.ppo))))
                 times[path.name] = time.perf_counter() - t
             cfg = EvalConfig(observer=str(path), robot=str(out_dir / "robot_robust"), **common)
-            r = evaluated(path.name, cfg, scheme=f"dynamic-{level}{'-replica' if replica else ''}", level=level,
-                          beta=beta, robot="robust")
+            scheme = f"dynamic-{level}{'-replica' if replica else ''}{'-distortion' if distortion else ''}"
+            r = evaluated(path.name, cfg, scheme=scheme, level=level, beta=beta, robot="robust")
             if level == "B" and not replica:
                 with_adapted_estimator(path.name, r, cfg)
             if r:
@@ -421,6 +429,7 @@ def run(preset_name: str, out_dir: Path, results_file: Path, seed: int = 0, cons
         "voi": lambda: voi("robust"),
         "B": lambda: observers_of("B"),
         "C-replica": lambda: observers_of("C", replica=True),
+        "A-distortion": lambda: observers_of("A", distortion=True),  # a decode per message, as A
         "jpeg": lambda: (train_robot("jpeg"), jpeg_baseline()),  # the digital-compression baseline
         "A": lambda: observers_of("A"),  # the slowest: a decode per message for the robot-side image
         "paper": lambda: (train_robot("paper"), statics("paper")),  # only the static baselines use it
