@@ -21,7 +21,7 @@ def test_quick_pipeline_end_to_end(tmp_path):
     results = tmp_path / "eval.json"
     summary = pipeline.run("quick", tmp_path, results)
     for name in ("vqvae", "robot_paper", "robot_robust", "robot_jpeg", "estimator", "observer_A_beta1_robust",
-                 "observer_A_beta1_robust_distortion", "observer_B_beta0.005_robust", "observer_C_beta0.05_robust",
+                 "observer_A_beta1_robust_distortion", "observer_B_beta0.005_robust", "observer_B_beta0.001_robust_distortion", "observer_C_beta0.05_robust",
                  "observer_C_beta0.05_robust_replica",
                  "neural_codec_lmbda0.004", "robot_neural", "robot_paper1bit", "robot_jpeg_dynamic",
                  "observer_C_beta0.001_jpeg_dynamic"):
@@ -34,16 +34,19 @@ def test_quick_pipeline_end_to_end(tmp_path):
     data = json.loads(results.read_text())
     assert {"collect", "vqvae", "estimator", "total"} <= set(data["stage_seconds"])
     schemes = {r["scheme"] for r in data["results"]}
-    assert schemes == {"dynamic-A", "dynamic-A-distortion", "dynamic-B", "dynamic-C", "dynamic-C-replica", "static",
-                       "voi", "jpeg", "neural-codec", "dynamic-jpeg"}
+    assert schemes == {"dynamic-A", "dynamic-A-distortion", "dynamic-B", "dynamic-B-distortion", "dynamic-C",
+                       "dynamic-C-replica", "static", "voi", "jpeg", "neural-codec", "dynamic-jpeg"}
     # Level B with each sender's own estimator (the general one fine-tuned on its traffic): the
     # robust robot's static rows and the Level B observer.
     adapted = [r for r in data["results"] if r.get("state_mse_adapted") is not None]
     assert {(r["scheme"], r.get("bits"), r["beta"]) for r in adapted} == (
         {("static", b, None) for b in range(1, 7)} | {("dynamic-B", None, 0.005)})
+    assert json.loads((tmp_path / "estimator.json").read_text())["config"]["actions"]  # knows the robot's actions
+    distortion = json.loads((tmp_path / "observer_B_beta0.001_robust_distortion.json").read_text())["config"]
+    assert distortion["distortion"] and distortion["imitate_lambda"] == pytest.approx(0.6)
     for r in adapted:
         meta = json.loads(Path(r["estimator_adapted"] + ".json").read_text())
-        assert meta["config"]["init"] == str(tmp_path / "estimator")
+        assert meta["config"]["init"] == str(tmp_path / "estimator") and meta["config"]["actions"]
         assert meta["config"]["static_bits"] == (r["bits"] if r["scheme"] == "static" else -1)
     # dynamic JPEG: the robot fine-tuned from robot_jpeg with per-step settings, the palette's
     # static points with it, and the observer; all priced in real JPEG bytes

@@ -295,7 +295,8 @@ def pipeline_cmd(
     no_train: Annotated[bool, typer.Option(help="train nothing; evaluate the trained models and baselines not yet evaluated")] = False,
     only: Annotated[Optional[str], typer.Option(
         help="comma-separated stage groups after the estimator (see `dfc_ros/train/pipeline.py: STAGE_GROUPS`): "
-             "C, statics, voi, B, C-replica, A-distortion, jpeg, A, paper, neural-codec, jpeg-dynamic, paper-retrained")] = None,
+             "C, statics, voi, B, C-replica, A-distortion, B-distortion, jpeg, A, paper, neural-codec, jpeg-dynamic, "
+             "paper-retrained")] = None,
     workers: Annotated[int, typer.Option(
         help="run the stage groups after the estimator in this many processes at once (threads split between them)")] = 1,
     threads: Annotated[int, typer.Option(help="torch threads (with --workers N: split over the N processes)")] = 2,

@@ -34,18 +34,28 @@ RESULTS_FILE = REPO_ROOT / "results" / "eval.json"
 # The paper's five betas per level where our reward scales match theirs; see README.
 # B 0.0003 (session 6), 0.0006 (session 7): tries at the Level B target (MSE at <= 3 bits no
 # worse than static 6-bit).
-BETAS = {"C": [0.15, 0.1, 0.05, 0.01], "A": [2.0, 1.0, 0.3], "B": [0.01, 0.003, 0.001, 0.0006, 0.0003]}
+# Level B's with the estimator that knows the robot's actions (agents/estimator.py), whose
+# errors are ~7x smaller: beta 0.001 and 0.0006 both sent 3 bits every step, 0.0003 4.3 bits,
+# 0.0001 5.3 bits (session 12, shipped VQ-VAE and robot).
+BETAS = {"C": [0.15, 0.1, 0.05, 0.01], "A": [2.0, 1.0, 0.3], "B": [0.01, 0.003, 0.001, 0.0003, 0.0001]}
 # Observers that also run a robot replica (agents/observer.py, ours): Level C only.
 REPLICA_BETAS = {"C": [0.1, 0.05]}
-# Observers with distortion inputs, warm-started on distortion_choice (agents/observer.py, ours).
-DISTORTION_BETAS = {"A": [2.0, 1.0, 0.3]}
+# Observers with distortion inputs, warm-started on distortion_choice (agents/observer.py, ours),
+# whose cost per bit in latent dB is beta x the level's scale: Level A's reward is in dB already;
+# Level B's MSE differences between messages are ~1/600 of the latent dB ones. Level B's PPO
+# phase made its policy worse by its own objective in every try, so checkpoint selection keeps
+# the warm start there, and lambda alone sets the rate, steeply (session 12, shipped VQ-VAE and
+# robot: lambda 0.6 -> 2.49 bits, 0.5 -> 3.25): hence two betas near the 3-bit target. Their
+# receiver is the general estimator only (no adapted one: it knows the actions already).
+DISTORTION_BETAS = {"A": [2.0, 1.0, 0.3], "B": [0.003, 0.001, 0.0009]}
+DISTORTION_LAMBDA_SCALE = {"A": 1.0, "B": 600.0}
 # Neural-codec baseline: rate-distortion weights of the codecs, and the fine-tuning steps of
 # the robot on their reconstructions (from robot_jpeg; a neural decode is ~20 ms a frame here).
 NEURAL_LAMBDAS = (0.00025, 0.001, 0.004)  # ascending: the last is the zero-shot check's
 NEURAL_ROBOT_STEPS = 40_000
 # What ``run(only=...)`` can select, in run order (the stages after the estimator).
-STAGE_GROUPS = ("C", "statics", "voi", "B", "C-replica", "A-distortion", "jpeg", "A", "paper", "neural-codec",
-                "jpeg-dynamic", "paper-retrained")
+STAGE_GROUPS = ("C", "statics", "voi", "B", "C-replica", "A-distortion", "B-distortion", "jpeg", "A", "paper",
+                "neural-codec", "jpeg-dynamic", "paper-retrained")
 # The value-of-information baseline's one knob (agents/observer.py: VoIObserver), largest first.
 VOI_THRESHOLDS = [0.5, 0.3, 0.2, 0.1, 0.03]
 # Dynamic JPEG (beyond the paper): robot_jpeg fine-tuned on per-step palette settings and skips,
@@ -98,7 +108,7 @@ PRESETS = {
         estimator_chunks=2, estimator_epochs=2, observer_steps=2 * 8 * 32, eval_episodes=4, select_episodes=2,
         adapt={"num_envs": 4, "chunk_steps": 16, "chunks": 2, "test_chunks": 1, "epochs": 2},
         betas={"A": [1.0], "B": [0.005], "C": [0.05]}, replica_betas={"C": [0.05]}, replica_imitate_steps=8 * 32,
-        distortion_betas={"A": [1.0]}, distortion_imitate_steps=8 * 32,
+        distortion_betas={"A": [1.0], "B": [0.001]}, distortion_imitate_steps=8 * 32,
         voi_thresholds=[0.1], ppo=PPOConfig(num_envs=8, num_steps=32),
         jpeg_grid=(jpeg.JpegSetting(0.25, 30, 256),), jpeg_episodes=4, neural_episodes=2,
         neural_lambdas=(0.004,), neural_codec={"steps": 3, "n_frames": 64, "test_frames": 4, "batch_size": 2,
@@ -110,7 +120,8 @@ PRESETS = {
 
 # Rough minutes of each stage group in the full preset here (the core ones from the sequential
 # 31dbf91 run, results/pipeline_core_31dbf91.json): only to balance ``lanes``.
-GROUP_MINUTES = {"C": 11, "statics": 16, "voi": 7, "B": 21, "C-replica": 7, "A-distortion": 35, "jpeg": 30, "A": 35,
+GROUP_MINUTES = {"C": 11, "statics": 16, "voi": 7, "B": 21, "C-replica": 7, "A-distortion": 35, "B-distortion": 18,
+                 "jpeg": 30, "A": 35,
                  "paper": 13,
                  "neural-codec": 60, "jpeg-dynamic": 60, "paper-retrained": 180}
 
@@ -315,6 +326,7 @@ def run(preset_name: str, out_dir: Path, results_file: Path, seed: int = 0, cons
                 t = stage(f"observer {path.name}")
                 observer.train(observer.ObserverConfig(
                     level=level, beta=beta, replica=replica, distortion=distortion, imitate_steps=imitate_steps,
+                    imitate_lambda=beta * DISTORTION_LAMBDA_SCALE[level] if distortion else 0.0,
                     gamma=pre.replica_gamma if replica else 0.0, seed=seed, total_steps=pre.observer_steps,
                     vqvae=vq_cfg.out,
                     robot_path=str(out_dir / "robot_robust"), estimator=est_cfg.out, out=str(path),
@@ -323,7 +335,7 @@ def run(preset_name: str, out_dir: Path, results_file: Path, seed: int = 0, cons
             cfg = EvalConfig(observer=str(path), robot=str(out_dir / "robot_robust"), **common)
             scheme = f"dynamic-{level}{'-replica' if replica else ''}{'-distortion' if distortion else ''}"
             r = evaluated(path.name, cfg, scheme=scheme, level=level, beta=beta, robot="robust")
-            if level == "B" and not replica:
+            if level == "B" and not replica and not distortion:
                 with_adapted_estimator(path.name, r, cfg)
             if r:
                 checkpoint.update_metrics(path, {k: r[k] for k in r if k != "config"})
@@ -430,6 +442,7 @@ def run(preset_name: str, out_dir: Path, results_file: Path, seed: int = 0, cons
         "B": lambda: observers_of("B"),
         "C-replica": lambda: observers_of("C", replica=True),
         "A-distortion": lambda: observers_of("A", distortion=True),  # a decode per message, as A
+        "B-distortion": lambda: observers_of("B", distortion=True),
         "jpeg": lambda: (train_robot("jpeg"), jpeg_baseline()),  # the digital-compression baseline
         "A": lambda: observers_of("A"),  # the slowest: a decode per message for the robot-side image
         "paper": lambda: (train_robot("paper"), statics("paper")),  # only the static baselines use it
