@@ -144,7 +144,8 @@ def test_config_overrides():
                                   ["pipeline", "--only", "C,nope"], ["pipeline", "--workers", "0"],
                                   ["train", "estimator", "--adapt-static", "9"],
                                   ["eval", "--static", "3", "--estimator", "/nonexistent"],
-                                  ["eval", "--static", "1", "--models", "/nonexistent"]])
+                                  ["eval", "--static", "1", "--models", "/nonexistent"],
+                                  ["eval", "--distortion-rule", "-1"]])
 def test_bad_cli_arguments_one_line_error(args):
     proc = subprocess.run(DFC + args, capture_output=True, text=True, timeout=120)
     assert proc.returncode == 2

@@ -17,8 +17,8 @@ With ``distortion`` (ours): the observer keeps a copy of the features the robot 
 (``HeldCopy``: on a lossless channel it knows exactly what it sent) and its input gains how
 far each possible message would leave the robot side from this step's encoder output: the
 latent distortion of keeping the held features (v = 0) and of each codebook, as
--10 log10(MSE) ("latent PSNR"). That is what a Level A message buys: choosing by it alone
-(``distortion_choice``) already reconstructs nearly as well as 6 bits every step at under 2 bits.
+-10 log10(MSE) ("latent PSNR"), what a Level A message buys. ``DistortionRule`` is the same
+rule without learning (``distortion_choice``), a baseline as ``VoIObserver`` is for Level C.
 
 Rewards (``train/observer.py: level_reward``): Level A = PSNR of the robot-side reconstruction, Level B =
 -state MSE of the robot-side estimator, Level C = the robot's control reward; each minus
@@ -353,6 +353,32 @@ class VoIObserver:
     def choose(self, z: torch.Tensor) -> np.ndarray:
         bits = voi_choice(self.replica.predict(z), self.threshold)
         self.replica.commit(bits)
+        return bits.numpy()
+
+    def robot_acted(self, action: np.ndarray) -> None:
+        pass
+
+
+class DistortionRule:
+    """Baseline without learning for Levels A and B: each step the level maximising latent PSNR
+    - ``lam`` x bits (``distortion_choice`` on a ``HeldCopy``): nothing is sent while the
+    features the robot holds are still close to what the camera shows. One knob, ``lam`` >= 0
+    (dB per bit per feature)."""
+
+    def __init__(self, vqvae: VQVAE, n: int, lam: float):
+        if lam < 0:
+            raise ValueError(f"distortion rule lambda must be >= 0, got {lam}")
+        self.held = HeldCopy(vqvae, n)
+        self.n = n
+        self.lam = lam
+
+    def reset(self, mask: torch.Tensor | None = None) -> None:
+        self.held.reset(mask)
+
+    @torch.no_grad()
+    def choose(self, z: torch.Tensor) -> np.ndarray:
+        bits = distortion_choice(self.held.predict(z), self.lam)
+        self.held.commit(bits)
         return bits.numpy()
 
     def robot_acted(self, action: np.ndarray) -> None:

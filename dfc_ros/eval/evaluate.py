@@ -27,7 +27,7 @@ import torch
 
 from dfc_ros import checkpoint
 from dfc_ros.agents.estimator import Estimator
-from dfc_ros.agents.observer import Observer, ObserverRuntime, StaticObserver, VoIObserver
+from dfc_ros.agents.observer import DistortionRule, Observer, ObserverRuntime, StaticObserver, VoIObserver
 from dfc_ros.agents.robot import Robot
 from dfc_ros.codec.vqvae import MAX_BITS, VQVAE
 from dfc_ros.envs.system import RemoteSystem, StepResult, make_system
@@ -46,6 +46,7 @@ class EvalConfig:
     observer: str = ""  # observer checkpoint; empty with static_bits >= 0 for a static codebook
     static_bits: int = -1  # fixed codebook 0..6 (a static baseline) instead of an observer
     voi_threshold: float = -1.0  # >= 0: the value-of-information baseline (agents/observer.py: VoIObserver)
+    distortion_lambda: float = -1.0  # >= 0: the distortion-rule baseline (agents/observer.py: DistortionRule)
     robot: str = str(checkpoint.MODELS_DIR / "robot_robust")  # robot checkpoint
     vqvae: str = str(checkpoint.MODELS_DIR / "vqvae")  # VQ-VAE checkpoint
     estimator: str = str(checkpoint.MODELS_DIR / "estimator")  # Level B estimator ("" = skip MSE)
@@ -72,13 +73,15 @@ def evaluate(cfg: EvalConfig, probe: StepProbe | None = None) -> dict:
     robot = Robot.load(Path(cfg.robot))
     n = cfg.episodes
     image_link = robot.spec.variant == "jpeg"  # the JPEG link: no estimator, no VoI (its replica reads VQ)
-    if image_link and cfg.voi_threshold >= 0:
-        raise ValueError("over the JPEG link there is no VoI baseline")
+    if image_link and (cfg.voi_threshold >= 0 or cfg.distortion_lambda >= 0):
+        raise ValueError("over the JPEG link there is no VoI or distortion-rule baseline")
     est = (Estimator.load(Path(cfg.estimator))
            if cfg.estimator and checkpoint.exists(cfg.estimator) and not image_link else None)
     system = make_system(n, cfg.seed, vq, robot, est, reconstruct=cfg.psnr, loss=cfg.loss)
     if cfg.voi_threshold >= 0:
         chooser = VoIObserver(robot, system.link, n, cfg.voi_threshold)
+    elif cfg.distortion_lambda >= 0:
+        chooser = DistortionRule(vq, n, cfg.distortion_lambda)
     elif cfg.static_bits >= 0:
         chooser = StaticObserver(cfg.static_bits, n)
     else:

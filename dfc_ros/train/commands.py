@@ -131,6 +131,8 @@ def eval_cmd(
     beta: Annotated[Optional[float], typer.Option(help="observer beta")] = None,
     static: Annotated[Optional[int], typer.Option(help="fixed codebook bits 0..6 instead of an observer")] = None,
     voi: Annotated[Optional[float], typer.Option(help="value-of-information baseline with this threshold 0..1")] = None,
+    distortion_rule: Annotated[Optional[float], typer.Option(
+        help="distortion-rule baseline (no learning): latent PSNR - LAMBDA x bits, LAMBDA >= 0")] = None,
     jpeg: Annotated[Optional[str], typer.Option(
         help="JPEG baseline SCALE,QUALITY,GRAY_LEVELS (e.g. 0.25,30,256) with robot_jpeg")] = None,
     neural_codec: Annotated[Optional[Path], typer.Option(
@@ -174,6 +176,10 @@ def eval_cmd(
         if not 0.0 <= voi <= 1.0:
             raise typer.BadParameter("must be in 0..1", param_hint="--voi")
         cfg.voi_threshold = voi
+    elif distortion_rule is not None:
+        if distortion_rule < 0:
+            raise typer.BadParameter("must be >= 0", param_hint="--distortion-rule")
+        cfg.distortion_lambda = distortion_rule
     elif static is not None:
         cfg.static_bits = static
     else:

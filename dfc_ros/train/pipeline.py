@@ -43,7 +43,7 @@ REPLICA_BETAS = {"C": [0.1, 0.05]}
 # Observers with distortion inputs, warm-started on distortion_choice (agents/observer.py, ours),
 # whose cost per bit in latent dB is beta x the level's scale: Level A's reward is in dB already;
 # Level B's MSE differences between messages are ~1/600 of the latent dB ones. Level B's PPO
-# phase made its policy worse by its own objective in every try, so checkpoint selection keeps
+# phase made its policy worse by its own objective in both tries, so checkpoint selection keeps
 # the warm start there, and lambda alone sets the rate, steeply (session 12, shipped VQ-VAE and
 # robot: lambda 0.6 -> 2.49 bits, 0.5 -> 3.25): hence two betas near the 3-bit target. Their
 # receiver is the general estimator only (no adapted one: it knows the actions already).
@@ -121,8 +121,7 @@ PRESETS = {
 # Rough minutes of each stage group in the full preset here (the core ones from the sequential
 # 31dbf91 run, results/pipeline_core_31dbf91.json): only to balance ``lanes``.
 GROUP_MINUTES = {"C": 11, "statics": 16, "voi": 7, "B": 21, "C-replica": 7, "A-distortion": 35, "B-distortion": 18,
-                 "jpeg": 30, "A": 35,
-                 "paper": 13,
+                 "jpeg": 30, "A": 35, "paper": 13,
                  "neural-codec": 60, "jpeg-dynamic": 60, "paper-retrained": 180}
 
 
