@@ -42,11 +42,12 @@ BETAS = {"C": [0.15, 0.1, 0.05, 0.01], "A": [2.0, 1.0, 0.3], "B": [0.01, 0.003, 
 REPLICA_BETAS = {"C": [0.1, 0.05]}
 # Observers with distortion inputs, warm-started on distortion_choice (agents/observer.py, ours),
 # whose cost per bit in latent dB is beta x the level's scale: Level A's reward is in dB already;
-# Level B's MSE differences between messages are ~1/600 of the latent dB ones. Level B's PPO
-# phase made its policy worse by its own objective in both tries, so checkpoint selection keeps
-# the warm start there, and lambda alone sets the rate, steeply (session 12, shipped VQ-VAE and
-# robot: lambda 0.6 -> 2.49 bits, 0.5 -> 3.25): hence two betas near the 3-bit target. Their
-# receiver is the general estimator only (no adapted one: it knows the actions already).
+# Level B's MSE differences between messages are ~1/600 of the latent dB ones. With the shipped
+# robot, Level B's PPO phase made its policy worse by its own objective in both tries, so
+# checkpoint selection kept the warm start and lambda set the rate, steeply (lambda 0.6 -> 2.49
+# bits, 0.5 -> 3.25): hence two betas near the 3-bit target. With another robot the same lambdas
+# gave ~1.6 bits (results/distortion_and_actions.json). Their receiver is the general
+# estimator only (no adapted one: it knows the actions already).
 DISTORTION_BETAS = {"A": [2.0, 1.0, 0.3], "B": [0.003, 0.001, 0.0009]}
 DISTORTION_LAMBDA_SCALE = {"A": 1.0, "B": 600.0}
 # Neural-codec baseline: rate-distortion weights of the codecs, and the fine-tuning steps of
