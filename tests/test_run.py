@@ -243,7 +243,7 @@ def test_what_if_observer_runs_as_a_node(tmp_path: Path, tiny_models: dict[str, 
     s = run_system(episodes=2, mode="lockstep", seed=6, domain_id=next_domain_id(), bag=None,
                    vqvae_path=tiny_models["vqvae"], robot_path=tiny_models["robot"],
                    observer_path=tmp_path / "observer_what_if", workdir=tmp_path / "work", timeout_s=120,
-                   print_summary=False, parallel_episodes=2)
+                   print_summary=False, parallel_episodes=1 if what_if == "replica" else 2)  # 2: spawned copies
     assert s["ok"] and all(c == 0 for c in s["exit_codes"].values()), s["exit_codes"]
     obs = json.loads((tmp_path / "work" / "observer.json").read_text())
     if what_if == "replica":
