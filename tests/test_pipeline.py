@@ -21,8 +21,8 @@ def test_quick_pipeline_end_to_end(tmp_path):
     results = tmp_path / "eval.json"
     summary = pipeline.run("quick", tmp_path, results)
     for name in ("vqvae", "robot_paper", "robot_robust", "robot_jpeg", "estimator", "observer_A_beta1_robust",
-                 "observer_A_beta1_robust_distortion", "observer_B_beta0.005_robust", "observer_B_beta0.001_robust_distortion", "observer_C_beta0.05_robust",
-                 "observer_C_beta0.05_robust_replica",
+                 "observer_A_beta1_robust_distortion", "observer_B_beta0.005_robust",
+                 "observer_B_beta0.001_robust_distortion", "observer_C_beta0.05_robust", "observer_C_beta0.05_robust_replica",
                  "neural_codec_lmbda0.004", "robot_neural", "robot_paper1bit", "robot_jpeg_dynamic",
                  "observer_C_beta0.001_jpeg_dynamic"):
         assert (tmp_path / f"{name}.safetensors").is_file(), name
