@@ -46,3 +46,22 @@ def repo_root() -> Path:
 def python_exe() -> str:
     """The interpreter running the tests (the project venv's), for child node processes."""
     return sys.executable
+
+
+def invoke_dfc(args: list[str]) -> tuple[int, str]:
+    """The ``dfc`` command line (every subcommand, as ``dfc_ros/cli.py`` registers them) run
+    in this process: exit code and output (stdout and stderr). For argument checks, where a
+    child process would spend seconds importing; tests that need the real process spawn it."""
+    import typer
+    from typer.testing import CliRunner
+
+    from dfc_ros.eval import commands as eval_commands
+    from dfc_ros.nodes import commands as node_commands
+    from dfc_ros.train import commands as train_commands
+
+    app = typer.Typer(pretty_exceptions_enable=False)
+    for module in (train_commands, node_commands, eval_commands):
+        module.register(app)
+    res = CliRunner().invoke(app, args, env={"COLUMNS": "400"})
+    assert res.exception is None or isinstance(res.exception, SystemExit), (args, repr(res.exception))
+    return res.exit_code, res.output

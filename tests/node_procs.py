@@ -134,9 +134,10 @@ def stop_all(procs: list[NodeProc], timeout: float = 20.0) -> None:
 
 
 def wait_until(predicate: Callable[[], bool], timeout: float, what: str,
-               procs: list[NodeProc] = (), step: Callable[[], None] | None = None) -> None:
+               procs: list[NodeProc] = (), step: Callable[[], None] | None = None,
+               show: list[NodeProc] = ()) -> None:
     """Poll ``predicate`` (calling ``step`` between polls, e.g. a spin); fail on timeout or
-    when one of ``procs`` died."""
+    when one of ``procs`` died. A timeout shows the last output of ``procs`` and ``show``."""
     deadline = time.monotonic() + timeout
     while not predicate():
         for p in procs:
@@ -144,7 +145,8 @@ def wait_until(predicate: Callable[[], bool], timeout: float, what: str,
                 raise AssertionError(f"{p.name} exited (rc={p.proc.returncode}) while waiting for "
                                      f"{what}:\n{p.text()[-3000:]}")
         if time.monotonic() > deadline:
-            raise AssertionError(f"timed out ({timeout:g} s) waiting for {what}")
+            tails = "".join(f"\n--- {p.name} (alive: {p.alive()}), last output:\n{p.text()[-2000:]}" for p in [*procs, *show])
+            raise AssertionError(f"timed out ({timeout:g} s) waiting for {what}{tails}")
         if step is not None:
             step()
         else:

@@ -22,6 +22,11 @@ from dfc_ros.nodes.qos import TOPIC_ACTION, TOPIC_FEATURES, TOPIC_SIM_STATE, qos
 
 TOPICS = (TOPIC_SIM_STATE, TOPIC_FEATURES, TOPIC_ACTION)
 UP_S = 60.0  # start-up (imports + discovery) on a loaded 2-core machine
+# The kill -9 + restart tests run their nodes over UDP only. Fast DDS's shared-memory transport
+# can leave a process restarted after a crash matched but receiving nothing (eProsima/Fast-DDS
+# #5053, #2811): one CI run of the observer restart below never finished although the new
+# observer had matched (not reproduced in 13 runs here since). See README "Faults".
+RESTART_ENV = {"FASTDDS_BUILTIN_TRANSPORTS": "UDPv4"}
 
 
 @pytest.fixture(scope="module")
@@ -164,10 +169,11 @@ def test_kill9_and_restart_resumes(tmp_path: Path, ros_domain: int, models: dict
                                   qos_profile())
     procs: list[NodeProc] = []
     try:
-        recorder = NodeProc("recorder", ros_domain, tmp_path, bag_path=bag)
-        node = {n: NodeProc(n, ros_domain, tmp_path, tag=f"{n}1" if n == victim else None, **args[n])
+        recorder = NodeProc("recorder", ros_domain, tmp_path, env=RESTART_ENV, bag_path=bag)
+        node = {n: NodeProc(n, ros_domain, tmp_path, tag=f"{n}1" if n == victim else None, env=RESTART_ENV,
+                            **args[n])
                 for n in ("robot", "observer")}
-        sim = NodeProc("sim", ros_domain, tmp_path, episodes=episodes, action_timeout_s=timeout_s,
+        sim = NodeProc("sim", ros_domain, tmp_path, env=RESTART_ENV, episodes=episodes, action_timeout_s=timeout_s,
                        **args["sim"])
         procs += [recorder, *node.values(), sim]
         survivor = node["observer" if victim == "robot" else "robot"]
@@ -180,13 +186,14 @@ def test_kill9_and_restart_resumes(tmp_path: Path, ros_domain: int, models: dict
         # interruption does not depend on how fast a restarted node can match.
         wait_until(lambda: "episode interrupted" in sim.text(), UP_S, "the sim's interruption",
                    [survivor, sim, recorder], peer.spin)
-        restarted = NodeProc(victim, ros_domain, tmp_path, tag=f"{victim}2", **args[victim])
+        restarted = NodeProc(victim, ros_domain, tmp_path, tag=f"{victim}2", env=RESTART_ENV, **args[victim])
         procs.append(restarted)
         wait_until(lambda: ready[victim] in restarted.text(), UP_S, f"the new {victim}",
                    [restarted, survivor, sim, recorder], peer.spin)
         t_up = time.time_ns()
         # Spin the peer meanwhile: its queue of states and actions must not overflow.
-        wait_until(lambda: not sim.alive(), 120, "the sim's end", [restarted, survivor, recorder], peer.spin)
+        wait_until(lambda: not sim.alive(), 120, "the sim's end", [restarted, survivor, recorder], peer.spin,
+                   show=[sim])
         assert sim.wait(5) == 0, sim.text()[-3000:]
         peer.spin_for(0.5)
         codes = stop_together([survivor, restarted])
@@ -283,9 +290,9 @@ def test_sim_kill9_and_restart_starts_a_new_run(tmp_path: Path, ros_domain: int,
                                   qos_profile())
     procs: list[NodeProc] = []
     try:
-        robot = NodeProc("robot", ros_domain, tmp_path, **args["robot"])
-        observer = NodeProc("observer", ros_domain, tmp_path, **args["observer"])
-        sim1 = NodeProc("sim", ros_domain, tmp_path, tag="sim1", episodes=1000, **args["sim"])
+        robot = NodeProc("robot", ros_domain, tmp_path, env=RESTART_ENV, **args["robot"])
+        observer = NodeProc("observer", ros_domain, tmp_path, env=RESTART_ENV, **args["observer"])
+        sim1 = NodeProc("sim", ros_domain, tmp_path, tag="sim1", env=RESTART_ENV, episodes=1000, **args["sim"])
         procs += [robot, observer, sim1]
         wait_until(lambda: any(e >= 2 and st >= 2 for _g, e, st, _f in states), UP_S, "episode 2 under way",
                    procs, peer.spin)
@@ -293,9 +300,9 @@ def test_sim_kill9_and_restart_starts_a_new_run(tmp_path: Path, ros_domain: int,
         peer.spin_for(0.5)
         n_before = len(actions)
         generation[0] = 2
-        sim2 = NodeProc("sim", ros_domain, tmp_path, tag="sim2", episodes=3, **args["sim"])
+        sim2 = NodeProc("sim", ros_domain, tmp_path, tag="sim2", env=RESTART_ENV, episodes=3, **args["sim"])
         procs.append(sim2)
-        wait_until(lambda: not sim2.alive(), 120, "the new sim's end", [robot, observer], peer.spin)
+        wait_until(lambda: not sim2.alive(), 120, "the new sim's end", [robot, observer], peer.spin, show=[sim2])
         assert sim2.wait(5) == 0, sim2.text()[-3000:]
         peer.spin_for(0.5)
         codes = stop_together([observer, robot])
@@ -402,7 +409,7 @@ def test_episodes_in_flight_survive_an_interruption(tmp_path: Path, ros_domain: 
     sim = NodeProc("sim", ros_domain, tmp_path, episodes=3, parallel_episodes=2, max_steps=4,
                    action_timeout_s=1.0, state_subscribers=1, action_publishers=1, match_timeout_s=UP_S)
     try:
-        wait_until(lambda: not sim.alive(), UP_S + 30, "the sim's end", [], peer.spin)
+        wait_until(lambda: not sim.alive(), UP_S + 30, "the sim's end", [], peer.spin, show=[sim])
         assert sim.wait(5) == 0, sim.text()[-3000:]
         peer.spin_for(0.3)
     finally:

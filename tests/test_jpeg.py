@@ -3,14 +3,13 @@ evaluation and the `dfc eval --jpeg` command line."""
 
 from __future__ import annotations
 
-import subprocess
-import sys
 from pathlib import Path
 
 import cv2
 import numpy as np
 import pytest
 import torch
+from conftest import invoke_dfc
 
 from dfc_ros import checkpoint
 from dfc_ros.agents.robot import Robot, RobotSpec, input_dim
@@ -191,11 +190,10 @@ def test_jpeg_robot_trains_and_evaluates(tmp_path: Path) -> None:
                                           ("2,30,256", "scale must be in (0, 1]"),
                                           ("0.25,x,256", "SCALE,QUALITY,GRAY_LEVELS")])
 def test_cli_rejects_bad_jpeg_settings(spec: str, needle: str) -> None:
-    res = subprocess.run([sys.executable, "-m", "dfc_ros.cli", "eval", "--jpeg", spec, "--episodes", "1"],
-                         capture_output=True, text=True, timeout=60)
-    assert res.returncode == 2
-    assert needle in " ".join(res.stderr.split()), res.stderr
-    assert "Traceback" not in res.stderr
+    code, out = invoke_dfc(["eval", "--jpeg", spec, "--episodes", "1"])
+    assert code == 2
+    assert needle in " ".join(out.split()), out
+    assert "Traceback" not in out
 
 
 def test_nodes_refuse_image_link_models(tmp_path: Path) -> None:

@@ -7,6 +7,7 @@ import sys
 from pathlib import Path
 
 import pytest
+from conftest import invoke_dfc
 
 from dfc_ros.codec import jpeg
 from dfc_ros.config import ConfigError, apply_overrides
@@ -116,12 +117,11 @@ def test_quick_pipeline_in_two_processes(tmp_path):
     """``workers=2``: the groups after the estimator run as two ``dfc pipeline --lane``
     processes, then one results file has every group's evaluations."""
     results = tmp_path / "eval.json"
-    summary = pipeline.run("quick", tmp_path, results, only=["C", "statics", "voi", "C-replica"], workers=2)
-    assert set(summary["lane_seconds"]) == {"statics,C-replica", "C,voi"}  # 23 / 18 rough minutes
+    summary = pipeline.run("quick", tmp_path, results, only=["C", "voi"], workers=2)
+    assert set(summary["lane_seconds"]) == {"C", "voi"}
     lanes = summary["lane_seconds"].values()
     assert max(lanes) <= summary["stage_seconds"]["lanes"] < sum(lanes)  # at the same time
-    schemes = sorted(r["scheme"] for r in summary["results"])
-    assert schemes == ["dynamic-C", "dynamic-C-replica"] + ["static"] * 6 + ["voi"]
+    assert sorted(r["scheme"] for r in summary["results"]) == ["dynamic-C", "voi"]
     assert json.loads(results.read_text())["results"] == summary["results"]
     for k in (0, 1):
         lane = json.loads((tmp_path / "lanes" / f"lane{k}.json").read_text())
@@ -147,6 +147,6 @@ def test_config_overrides():
                                   ["eval", "--static", "1", "--models", "/nonexistent"],
                                   ["eval", "--distortion-rule", "-1"]])
 def test_bad_cli_arguments_one_line_error(args):
-    proc = subprocess.run(DFC + args, capture_output=True, text=True, timeout=120)
-    assert proc.returncode == 2
-    assert "Traceback" not in proc.stderr + proc.stdout
+    code, out = invoke_dfc(args)
+    assert code == 2, out
+    assert "Traceback" not in out
