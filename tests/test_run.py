@@ -43,7 +43,7 @@ def run(tmp_path_factory: pytest.TempPathFactory, tiny_models: dict[str, Path]) 
 
     d = tmp_path_factory.mktemp("run")
     summary = run_system(
-        episodes=2, mode="lockstep", bag=d / "run.mcap", json_path=d / "summary.json", seed=3,
+        episodes=4, mode="lockstep", bag=d / "run.mcap", json_path=d / "summary.json", seed=3,
         domain_id=next_domain_id(), vqvae_path=tiny_models["vqvae"], robot_path=tiny_models["robot"],
         observer_path=tiny_models["observer"], workdir=d / "work", timeout_s=120, print_summary=False,
     )
@@ -54,10 +54,10 @@ def test_run_summary(run: dict[str, Any]) -> None:
     s = run["summary"]
     on_disk = json.loads(run["json"].read_text())
     assert JSON_KEYS <= set(on_disk)
-    assert on_disk["episodes"] == s["episodes"] == 2
+    assert on_disk["episodes"] == s["episodes"] == 4
     assert all(c == 0 for c in s["exit_codes"].values()), s["exit_codes"]
     lengths = s["episode_lengths"]
-    assert len(lengths) == 2 and s["mean_episode_length"] == sum(lengths) / 2
+    assert len(lengths) == 4 and s["mean_episode_length"] == sum(lengths) / 4
     steps = sum(lengths)
     assert s["steps"] == steps and s["steps_per_second"] > 0
     assert s["rejected_messages"] == 0
@@ -69,7 +69,7 @@ def test_run_summary(run: dict[str, Any]) -> None:
     # Lockstep: one Features and one Action per step, T+1 states per episode of length T.
     assert topics[TOPIC_FEATURES]["messages"] == steps
     assert topics[TOPIC_ACTION]["messages"] == steps
-    assert topics[TOPIC_SIM_STATE]["messages"] == steps + 2
+    assert topics[TOPIC_SIM_STATE]["messages"] == steps + 4
     assert all(v["bytes"] > 0 for v in topics.values())
     # What crossed DDS as the recorder saw it is what the publishers sent.
     for topic, v in topics.items():
@@ -261,7 +261,7 @@ def test_the_other_executor_runs_the_same_episodes(tmp_path: Path, tiny_models: 
 
     other = next(x for x in EXECUTORS if x != DEFAULT_EXECUTOR)
     monkeypatch.setenv("DFC_EXECUTOR", other)
-    common = dict(episodes=2, seed=3, vqvae_path=tiny_models["vqvae"], robot_path=tiny_models["robot"],
+    common = dict(episodes=4, seed=3, vqvae_path=tiny_models["vqvae"], robot_path=tiny_models["robot"],
                   observer_path=tiny_models["observer"], timeout_s=120, print_summary=False)
     s = run_system(mode="lockstep", bag=tmp_path / "other.mcap", domain_id=next_domain_id(),
                    workdir=tmp_path / "lockstep", **common)
@@ -270,13 +270,16 @@ def test_the_other_executor_runs_the_same_episodes(tmp_path: Path, tiny_models: 
     with AnyReader([tmp_path / "other.mcap"]) as reader:
         counts = {c.topic: c.msgcount for c in reader.connections}
     assert counts[TOPIC_FEATURES] == counts[TOPIC_ACTION] == s["steps"]
-    rt = run_system(mode="realtime", bag=None, domain_id=next_domain_id(), workdir=tmp_path / "realtime", **common)
+    rt = run_system(mode="realtime", bag=None, domain_id=next_domain_id(), workdir=tmp_path / "realtime",
+                    **{**common, "episodes": 2})
     assert rt["ok"] and rt["steps_per_second"] == pytest.approx(50.0, rel=0.2)
 
 
-def test_episodes_in_flight_run_the_same_episodes(tmp_path: Path, tiny_models: dict[str, Path]) -> None:
+def test_episodes_in_flight_run_the_same_episodes(tmp_path: Path, tiny_models: dict[str, Path],
+                                                  run: dict[str, Any]) -> None:
     """``parallel_episodes`` = 3 (lockstep, episodes interleaved on the wire): the same seeded
-    episodes as one at a time, each whole in the bag, replayed exactly, and bag info agrees."""
+    episodes as one at a time (the module's run), each whole in the bag, replayed exactly, and
+    bag info agrees."""
     from dfc_ros.bag.info import bag_info
     from dfc_ros.nodes.launch import run_system
     from dfc_ros.nodes.replay import replay_robot
@@ -284,11 +287,10 @@ def test_episodes_in_flight_run_the_same_episodes(tmp_path: Path, tiny_models: d
     common = dict(episodes=4, mode="lockstep", seed=3, vqvae_path=tiny_models["vqvae"],
                   robot_path=tiny_models["robot"], observer_path=tiny_models["observer"], timeout_s=120,
                   print_summary=False)
-    one = run_system(bag=None, domain_id=next_domain_id(), workdir=tmp_path / "one", **common)
     bag = tmp_path / "lanes.mcap"
     s = run_system(bag=bag, domain_id=next_domain_id(), workdir=tmp_path / "lanes", parallel_episodes=3, **common)
     assert s["ok"] and s["parallel_episodes"] == 3, s["exit_codes"]
-    assert s["episode_lengths"] == one["episode_lengths"] and s["episodes"] == 4
+    assert s["episode_lengths"] == run["summary"]["episode_lengths"] and s["episodes"] == 4
     assert s["rejected_messages"] == 0
     got = check_bag_holds_every_episode(bag, s)
     order = [m.episode for m in got[TOPIC_SIM_STATE]]
