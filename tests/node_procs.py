@@ -145,7 +145,8 @@ def wait_until(predicate: Callable[[], bool], timeout: float, what: str,
                 raise AssertionError(f"{p.name} exited (rc={p.proc.returncode}) while waiting for "
                                      f"{what}:\n{p.text()[-3000:]}")
         if time.monotonic() > deadline:
-            tails = "".join(f"\n--- {p.name} (alive: {p.alive()}), last output:\n{p.text()[-2000:]}" for p in [*procs, *show])
+            tails = "".join(f"\n--- {p.name} (alive: {p.alive()}), last output:\n{p.text()[-2000:]}"
+                            for p in [*procs, *show])
             raise AssertionError(f"timed out ({timeout:g} s) waiting for {what}{tails}")
         if step is not None:
             step()

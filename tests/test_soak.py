@@ -1,6 +1,7 @@
-"""A CI-sized soak: a few hundred lockstep episodes of the four-process system (tiny models):
-every node's memory flat over the second half (RSS sampled from /proc), nothing lost in the bag,
-no rejected messages. The long soak with the shipped models is ``bench/soak.py``."""
+"""A CI-sized soak: a few hundred lockstep episodes of the four-process system (tiny models),
+three in flight (as fast as the system goes: one at a time waits on every hop): every node's
+memory flat over the second half (RSS sampled from /proc), nothing lost in the bag, no
+rejected messages. The long soak with the shipped models is ``bench/soak.py``."""
 
 from __future__ import annotations
 
@@ -28,7 +29,8 @@ def test_soak_memory_flat_and_counts_equal(tmp_path: Path):
     sampler = RssSampler(domain, period_s=0.5)
     sampler.start()
     try:
-        s = run_system(episodes=300, mode="lockstep", static_bits=3, bag=tmp_path / "soak.mcap", seed=1,
+        s = run_system(episodes=300, mode="lockstep", static_bits=3, parallel_episodes=3,
+                       bag=tmp_path / "soak.mcap", seed=1,
                        domain_id=domain, vqvae_path=models["vqvae"], robot_path=models["robot"],
                        workdir=tmp_path / "work", timeout_s=400, print_summary=False)
     finally:
