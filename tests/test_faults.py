@@ -25,7 +25,8 @@ UP_S = 60.0  # start-up (imports + discovery) on a loaded 2-core machine
 # The kill -9 + restart tests run their nodes over UDP only. Fast DDS's shared-memory transport
 # can leave a process restarted after a crash matched but receiving nothing (eProsima/Fast-DDS
 # #5053, #2811): one CI run of the observer restart below never finished although the new
-# observer had matched (not reproduced in 13 runs here since). See README "Faults".
+# observer had matched (13 runs here with the default transports did not reproduce it).
+# See README "Faults".
 RESTART_ENV = {"FASTDDS_BUILTIN_TRANSPORTS": "UDPv4"}
 
 
