@@ -290,6 +290,12 @@ def _read_json(path: Path) -> dict[str, Any] | None:
         return None
 
 
+# How long a node gets to exit after SIGTERM before SIGKILL. It normally takes well under a
+# second, but it may first wait ACK_TIMEOUT_S for acknowledgements and then close DDS; a robot
+# on this 2-core machine under a second heavy job once needed more than 10 s.
+STOP_GRACE_S: float = 20.0
+
+
 def _stop_all(procs: dict[str, subprocess.Popen[bytes]], timeout: float) -> dict[str, int]:
     """SIGTERM every process at once, then wait for each (SIGKILL after ``timeout``)."""
     for proc in procs.values():
@@ -453,15 +459,15 @@ def run_system(
         # Producers first, together (each waits until its last messages are acknowledged),
         # then the recorder, which drains what DDS still holds and closes the bag.
         others = {n: p for n, p in procs.items() if n not in ("recorder", "sim")}
-        codes = _stop_all(others, 10.0)
+        codes = _stop_all(others, STOP_GRACE_S)
         if "sim" in procs:
             try:  # a finished sim exits by itself once its last states are acknowledged
                 procs["sim"].wait(5.0 if failure is None else 0.0)
             except subprocess.TimeoutExpired:
                 pass
-            codes = {"sim": _stop_all({"sim": procs["sim"]}, 10.0)["sim"], **codes}
+            codes = {"sim": _stop_all({"sim": procs["sim"]}, STOP_GRACE_S)["sim"], **codes}
         if "recorder" in procs:
-            codes.update(_stop_all({"recorder": procs["recorder"]}, 20.0))
+            codes.update(_stop_all({"recorder": procs["recorder"]}, STOP_GRACE_S))
     wall = time.monotonic() - t0
 
     stats = {n: _read_json(p) for n, p in stats_paths.items() if n in procs}
