@@ -46,8 +46,10 @@ REPLICA_BETAS = {"C": [0.1, 0.05]}
 # robot, Level B's PPO phase made its policy worse by its own objective in both tries, so
 # checkpoint selection kept the warm start and lambda set the rate, steeply (lambda 0.6 -> 2.49
 # bits, 0.5 -> 3.25): hence two betas near the 3-bit target. With another robot the same lambdas
-# gave ~1.6 bits (results/distortion_and_actions.json). Their receiver is the general
-# estimator only (no adapted one: it knows the actions already).
+# gave ~1.6 bits: the rule's own rate was the same (2.79 bits at lambda 0.6), that robot's PPO
+# phase moved to fewer bits (results/distortion_and_actions.json). Their receiver is the
+# general estimator only (no adapted one; adapting would lower its MSE too: with the second
+# robot 0.00246 -> 0.00178, static 6-bit's 0.00163 -> 0.00060).
 DISTORTION_BETAS = {"A": [2.0, 1.0, 0.3], "B": [0.003, 0.001, 0.0009]}
 DISTORTION_LAMBDA_SCALE = {"A": 1.0, "B": 600.0}
 # Neural-codec baseline: rate-distortion weights of the codecs, and the fine-tuning steps of
