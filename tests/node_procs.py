@@ -88,6 +88,14 @@ class NodeProc:
         os.kill(self.proc.pid, signal.SIGKILL)
         self.proc.wait(10)
 
+    def stacks(self) -> str:
+        """Ask a running node where it is: SIGUSR1 makes it print every thread's Python stack
+        (``faulthandler``, registered by ``run_node_main``); returns the log's tail after it."""
+        if self.alive():
+            self.proc.send_signal(signal.SIGUSR1)
+            time.sleep(1.0)
+        return self.text()[-6000:]
+
     def stop(self, sig: int = signal.SIGTERM, timeout: float = 20.0) -> int:
         """Signal the process (if still running) and wait; SIGKILL after ``timeout``."""
         if self.alive():
@@ -95,16 +103,17 @@ class NodeProc:
         try:
             return self.proc.wait(timeout)
         except subprocess.TimeoutExpired:
+            where = self.stacks()
             self.proc.kill()
             self.proc.wait()
-            raise AssertionError(f"{self.name} did not stop within {timeout:g} s:\n{self.text()[-3000:]}")
+            raise AssertionError(f"{self.name} did not stop within {timeout:g} s:\n{where}") from None
 
     def wait(self, timeout: float) -> int:
         try:
             return self.proc.wait(timeout)
         except subprocess.TimeoutExpired:
             raise AssertionError(f"{self.name} still running after {timeout:g} s:\n"
-                                 f"{self.text()[-3000:]}") from None
+                                 f"{self.stacks()}") from None
 
     def stats(self) -> dict[str, Any]:
         return json.loads(self.stats_path.read_text())
@@ -145,8 +154,8 @@ def wait_until(predicate: Callable[[], bool], timeout: float, what: str,
                 raise AssertionError(f"{p.name} exited (rc={p.proc.returncode}) while waiting for "
                                      f"{what}:\n{p.text()[-3000:]}")
         if time.monotonic() > deadline:
-            tails = "".join(f"\n--- {p.name} (alive: {p.alive()}), last output:\n{p.text()[-2000:]}"
-                            for p in [*procs, *show])
+            tails = "".join(f"\n--- {p.name} (alive: {p.alive()}), last output and stacks:\n"
+                            f"{p.stacks()[-4000:]}" for p in [*procs, *show])
             raise AssertionError(f"timed out ({timeout:g} s) waiting for {what}{tails}")
         if step is not None:
             step()

@@ -16,6 +16,7 @@ rclpy, clean exit on SIGINT/SIGTERM); it imports nothing heavy.
 from __future__ import annotations
 
 import argparse
+import faulthandler
 import json
 import os
 import signal
@@ -213,6 +214,9 @@ def run_node_main(prog: str, doc: str | None, parameters: dict[str, tuple[Any, s
         spin_until_shutdown,
     )
 
+    # SIGUSR1 prints every thread's Python stack to stderr: a node that does not stop can be
+    # asked where it is (the tests' NodeProc does so before giving up on one).
+    faulthandler.register(signal.SIGUSR1, all_threads=True)
     stop = ShutdownRequest()
     previous = install_signal_handlers(stop)
     node = None
