@@ -14,6 +14,7 @@ import signal
 import subprocess
 import sys
 import time
+import warnings
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -101,7 +102,9 @@ class NodeProc:
         if self.alive():
             self.proc.send_signal(sig)
         try:
-            return self.proc.wait(timeout)
+            code = self.proc.wait(timeout)
+            self.warn_if_cut_short()
+            return code
         except subprocess.TimeoutExpired:
             where = self.stacks()
             self.proc.kill()
@@ -110,10 +113,20 @@ class NodeProc:
 
     def wait(self, timeout: float) -> int:
         try:
-            return self.proc.wait(timeout)
+            code = self.proc.wait(timeout)
         except subprocess.TimeoutExpired:
             raise AssertionError(f"{self.name} still running after {timeout:g} s:\n"
                                  f"{self.stacks()}") from None
+        self.warn_if_cut_short()
+        return code
+
+    def warn_if_cut_short(self) -> None:
+        """A node whose shutdown its ExitWatchdog had to cut short passes (its work was done),
+        but the test run says so, with the stacks, so that a stuck teardown stays visible."""
+        text = self.text()
+        at = text.find(" did not finish within ")
+        if at >= 0:
+            warnings.warn(f"{self.name}: {text[max(0, at - 200):][:4000]}", stacklevel=3)
 
     def stats(self) -> dict[str, Any]:
         return json.loads(self.stats_path.read_text())

@@ -426,3 +426,23 @@ def test_episodes_in_flight_survive_an_interruption(tmp_path: Path, ros_domain: 
     # Episode 3 (lane 1's second) started only after episode 0's interruption.
     assert states.index((0, 0, False, True)) < states.index((3, 0, False, False))
     assert st["ignored_actions"] == 0
+
+
+# -- a shutdown that hangs is cut short, and says where it hung -------------------------------
+
+def test_exit_watchdog_ends_a_stuck_shutdown_and_shows_where() -> None:
+    """``ExitWatchdog`` (armed by every node's main after its spin): past the deadline the
+    process exits with the node's own exit code and prints each thread's stack."""
+    code = ("import time\n"
+            "from dfc_ros.nodes.launch import ExitWatchdog\n"
+            "w = ExitWatchdog('dfc-test')\n"
+            "w.exit_code = 3\n"
+            "w.arm(0.3, 'the DDS teardown')\n"
+            "def stuck_in_teardown():\n"
+            "    time.sleep(30)\n"
+            "stuck_in_teardown()\n")
+    t0 = time.monotonic()
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=20)
+    assert out.returncode == 3 and time.monotonic() - t0 < 15, out
+    assert "dfc-test: the DDS teardown did not finish within 0.3 s" in out.stderr
+    assert "stuck_in_teardown" in out.stderr  # the stack of the stuck thread

@@ -23,6 +23,7 @@ import signal
 import subprocess
 import sys
 import tempfile
+import threading
 import time
 from collections.abc import Callable, Sequence
 from pathlib import Path
@@ -190,6 +191,41 @@ class SampleWindow:
         return min(self.count, len(self._buf))
 
 
+# A stopping node's DDS teardown (and its wait for acknowledgements, bounded by its own
+# ack_timeout_s) normally takes well under a second. Rarely a node on a loaded machine has not
+# exited 20 s after SIGTERM with its work done; this bounds that time, under STOP_GRACE_S.
+TEARDOWN_LIMIT_S: float = 6.0
+
+
+class ExitWatchdog:
+    """Ends the process if its shutdown outlives a deadline: prints why and every thread's
+    stack (where it was stuck) to stderr, then ``os._exit`` with the node's own exit code (its
+    stats are already written; only the middleware's clean-up is cut short)."""
+
+    def __init__(self, prog: str) -> None:
+        self.prog = prog
+        self.exit_code = 1
+        self._timer: threading.Timer | None = None
+
+    def arm(self, seconds: float, phase: str) -> None:
+        """(Re)start the countdown for ``phase``."""
+        self.cancel()
+        self._timer = threading.Timer(seconds, self._fire, args=(seconds, phase))
+        self._timer.daemon = True
+        self._timer.start()
+
+    def cancel(self) -> None:
+        if self._timer is not None:
+            self._timer.cancel()
+
+    def _fire(self, seconds: float, phase: str) -> None:
+        print(f"{self.prog}: {phase} did not finish within {seconds:g} s; exiting "
+              f"(code {self.exit_code}). Where each thread was:", file=sys.stderr, flush=True)
+        faulthandler.dump_traceback(sys.stderr, all_threads=True)
+        sys.stderr.flush()
+        os._exit(self.exit_code)
+
+
 def run_node_main(prog: str, doc: str | None, parameters: dict[str, tuple[Any, str]],
                   argv: Sequence[str] | None, make_node: Callable[[list[Any], Any], Any]) -> int:
     """The ``main`` of a node process.
@@ -199,7 +235,8 @@ def run_node_main(prog: str, doc: str | None, parameters: dict[str, tuple[Any, s
     ``exit_code`` and ``exit_reason``; it gets the process's stop flag.
     SIGINT/SIGTERM at any time (model loading included) end the process cleanly: stats JSON
     written, exit code 0 unless the node itself failed. Bad parameters / missing models:
-    one line on stderr, exit 2.
+    one line on stderr, exit 2. After the spin, :class:`ExitWatchdog` bounds the wait for
+    acknowledgements (``ack_timeout_s`` + TEARDOWN_LIMIT_S) and the teardown (TEARDOWN_LIMIT_S).
     """
     args, ros_args = parse_node_args(prog, doc, parameters, argv)
     from rclpy.exceptions import ParameterException
@@ -229,6 +266,9 @@ def run_node_main(prog: str, doc: str | None, parameters: dict[str, tuple[Any, s
             return 2
         if not stop.is_set():
             spin_until_shutdown(node, stop, until=node.finished)
+        watchdog = ExitWatchdog(prog)
+        watchdog.arm(getattr(node, "ack_timeout_s", 0.0) + TEARDOWN_LIMIT_S,
+                     "the stats and the wait for acknowledgements")
         # Stats first: the orchestrator takes the file's appearance as "this node is done"
         # and stops the peers while this process still waits for its last acknowledgements.
         stats = node.stats()
@@ -243,6 +283,8 @@ def run_node_main(prog: str, doc: str | None, parameters: dict[str, tuple[Any, s
             write_json_atomic(stats_path, {**stats, "all_acked": acked})
         if node.exit_reason:
             print(f"{prog}: {node.exit_reason}", file=sys.stderr)
+        watchdog.exit_code = int(node.exit_code)
+        watchdog.arm(TEARDOWN_LIMIT_S, "the DDS teardown")
         return int(node.exit_code)
     finally:
         for sig in (signal.SIGINT, signal.SIGTERM):
