@@ -430,19 +430,39 @@ def test_episodes_in_flight_survive_an_interruption(tmp_path: Path, ros_domain: 
 
 # -- a shutdown that hangs is cut short, and says where it hung -------------------------------
 
-def test_exit_watchdog_ends_a_stuck_shutdown_and_shows_where() -> None:
-    """``ExitWatchdog`` (armed by every node's main after its spin): past the deadline the
-    process exits with the node's own exit code and prints each thread's stack."""
-    code = ("import time\n"
+def _stuck_process(arm: str) -> subprocess.Popen[str]:
+    code = ("import signal, sys, time\n"
             "from dfc_ros.nodes.launch import ExitWatchdog\n"
+            "signal.signal(signal.SIGTERM, lambda *_: None)  # a handler that only flags a stop\n"
             "w = ExitWatchdog('dfc-test')\n"
             "w.exit_code = 3\n"
-            "w.arm(0.3, 'the DDS teardown')\n"
+            f"{arm}\n"
+            "print('armed', flush=True)\n"
             "def stuck_in_teardown():\n"
             "    time.sleep(30)\n"
             "stuck_in_teardown()\n")
-    t0 = time.monotonic()
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=20)
-    assert out.returncode == 3 and time.monotonic() - t0 < 15, out
-    assert "dfc-test: the DDS teardown did not finish within 0.3 s" in out.stderr
-    assert "stuck_in_teardown" in out.stderr  # the stack of the stuck thread
+    return subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True)
+
+
+@pytest.mark.parametrize("arm", ["w.arm(0.3, 'the DDS teardown')",
+                                 "w.watch_signals(0.3, 'the DDS teardown')"],
+                         ids=["phase", "after-sigterm"])
+def test_exit_watchdog_ends_a_stuck_shutdown_and_shows_where(arm: str) -> None:
+    """``ExitWatchdog`` (armed by every node's main): past a phase's deadline, or past the
+    deadline after SIGTERM while the main thread stays busy, the process exits with the node's
+    own exit code and prints each thread's stack."""
+    proc = _stuck_process(arm)
+    try:
+        assert proc.stdout.readline() == "armed\n"
+        t0 = time.monotonic()
+        if "watch_signals" in arm:
+            time.sleep(1.0)
+            assert proc.poll() is None  # nothing armed before the signal
+            proc.send_signal(signal.SIGTERM)
+        out, err = proc.communicate(timeout=20)
+    finally:
+        proc.kill()
+    assert proc.returncode == 3 and time.monotonic() - t0 < 15, err
+    assert "dfc-test: the DDS teardown did not finish within 0.3 s" in err
+    assert "stuck_in_teardown" in err  # the stack of the stuck thread

@@ -191,32 +191,63 @@ class SampleWindow:
         return min(self.count, len(self._buf))
 
 
-# A stopping node's DDS teardown (and its wait for acknowledgements, bounded by its own
-# ack_timeout_s) normally takes well under a second. Rarely a node on a loaded machine has not
-# exited 20 s after SIGTERM with its work done; this bounds that time, under STOP_GRACE_S.
+# A stopping node's spin ends within its poll (0.1 s) of SIGTERM, and its wait for
+# acknowledgements (ack_timeout_s) and DDS teardown normally take well under a second. Once, on
+# CI, a robot was still running 20 s after SIGTERM with its work done; ExitWatchdog bounds each
+# phase by this much (beyond ack_timeout_s), under dfc run's STOP_GRACE_S before SIGKILL.
 TEARDOWN_LIMIT_S: float = 6.0
 
 
 class ExitWatchdog:
-    """Ends the process if its shutdown outlives a deadline: prints why and every thread's
-    stack (where it was stuck) to stderr, then ``os._exit`` with the node's own exit code (its
-    stats are already written; only the middleware's clean-up is cut short)."""
+    """Ends the process if a phase of its shutdown outlives a deadline: prints which phase and
+    every thread's stack (where it was stuck) to stderr, then ``os._exit`` with the node's own
+    exit code (``exit_code``: 1 until the node has one; only the clean-up is cut short).
+
+    :meth:`watch_signals` arms it when SIGINT/SIGTERM arrives even while the main thread is
+    stuck in C code (where no Python signal handler can run): the signal's wakeup byte
+    (``signal.set_wakeup_fd``) is read by a thread of its own.
+    """
 
     def __init__(self, prog: str) -> None:
         self.prog = prog
         self.exit_code = 1
         self._timer: threading.Timer | None = None
+        self._lock = threading.Lock()
 
     def arm(self, seconds: float, phase: str) -> None:
         """(Re)start the countdown for ``phase``."""
-        self.cancel()
+        with self._lock:
+            self._arm(seconds, phase)
+
+    def _arm(self, seconds: float, phase: str) -> None:
+        if self._timer is not None:
+            self._timer.cancel()
         self._timer = threading.Timer(seconds, self._fire, args=(seconds, phase))
         self._timer.daemon = True
         self._timer.start()
 
-    def cancel(self) -> None:
-        if self._timer is not None:
-            self._timer.cancel()
+    def watch_signals(self, seconds: float, phase: str) -> None:
+        """On the first SIGINT/SIGTERM, arm ``seconds`` for ``phase`` unless a later phase
+        was armed already (main thread only; the Python handlers stay as they are)."""
+        import socket
+
+        receive, send = socket.socketpair()
+        send.setblocking(False)
+        signal.set_wakeup_fd(send.fileno(), warn_on_full_buffer=False)
+        self._wakeup = (receive, send)  # kept alive with the watchdog
+
+        def wait_for_stop_signal() -> None:
+            while True:
+                data = receive.recv(64)
+                if not data:
+                    return
+                if any(b in (signal.SIGINT, signal.SIGTERM) for b in data):
+                    with self._lock:
+                        if self._timer is None:
+                            self._arm(seconds, phase)
+                    return
+
+        threading.Thread(target=wait_for_stop_signal, name="exit-watchdog", daemon=True).start()
 
     def _fire(self, seconds: float, phase: str) -> None:
         print(f"{self.prog}: {phase} did not finish within {seconds:g} s; exiting "
@@ -235,8 +266,9 @@ def run_node_main(prog: str, doc: str | None, parameters: dict[str, tuple[Any, s
     ``exit_code`` and ``exit_reason``; it gets the process's stop flag.
     SIGINT/SIGTERM at any time (model loading included) end the process cleanly: stats JSON
     written, exit code 0 unless the node itself failed. Bad parameters / missing models:
-    one line on stderr, exit 2. After the spin, :class:`ExitWatchdog` bounds the wait for
-    acknowledgements (``ack_timeout_s`` + TEARDOWN_LIMIT_S) and the teardown (TEARDOWN_LIMIT_S).
+    one line on stderr, exit 2. Once the node is built, :class:`ExitWatchdog` bounds each
+    phase of the stop: the spin's end after a signal (TEARDOWN_LIMIT_S), the stats and the wait
+    for acknowledgements (``ack_timeout_s`` + TEARDOWN_LIMIT_S), the teardown (TEARDOWN_LIMIT_S).
     """
     args, ros_args = parse_node_args(prog, doc, parameters, argv)
     from rclpy.exceptions import ParameterException
@@ -264,9 +296,11 @@ def run_node_main(prog: str, doc: str | None, parameters: dict[str, tuple[Any, s
         except (checkpoint.CheckpointError, ParameterException, ValueError, FileNotFoundError) as e:
             print(f"{prog}: error: {e}", file=sys.stderr)
             return 2
+        watchdog = ExitWatchdog(prog)
+        watchdog.watch_signals(TEARDOWN_LIMIT_S, "the spin's end after the stop signal")
         if not stop.is_set():
             spin_until_shutdown(node, stop, until=node.finished)
-        watchdog = ExitWatchdog(prog)
+        watchdog.exit_code = int(node.exit_code)
         watchdog.arm(getattr(node, "ack_timeout_s", 0.0) + TEARDOWN_LIMIT_S,
                      "the stats and the wait for acknowledgements")
         # Stats first: the orchestrator takes the file's appearance as "this node is done"
@@ -283,7 +317,6 @@ def run_node_main(prog: str, doc: str | None, parameters: dict[str, tuple[Any, s
             write_json_atomic(stats_path, {**stats, "all_acked": acked})
         if node.exit_reason:
             print(f"{prog}: {node.exit_reason}", file=sys.stderr)
-        watchdog.exit_code = int(node.exit_code)
         watchdog.arm(TEARDOWN_LIMIT_S, "the DDS teardown")
         return int(node.exit_code)
     finally:
@@ -291,6 +324,8 @@ def run_node_main(prog: str, doc: str | None, parameters: dict[str, tuple[Any, s
             signal.signal(sig, signal.SIG_IGN)  # a second Ctrl-C while closing: no traceback
         shutdown_ros(node)
         restore_signal_handlers(previous)
+        if threading.current_thread() is threading.main_thread():
+            signal.set_wakeup_fd(-1)
 
 
 # ---------------------------------------------------------------------------------------
