@@ -257,6 +257,12 @@ class ExitWatchdog:
         os._exit(self.exit_code)
 
 
+def enable_stack_dumps() -> None:
+    """SIGUSR1 prints every thread's Python stack to stderr: a node that does not stop can be
+    asked where it is (the tests' NodeProc does so before giving up on one)."""
+    faulthandler.register(signal.SIGUSR1, all_threads=True)
+
+
 def run_node_main(prog: str, doc: str | None, parameters: dict[str, tuple[Any, str]],
                   argv: Sequence[str] | None, make_node: Callable[[list[Any], Any], Any]) -> int:
     """The ``main`` of a node process.
@@ -283,9 +289,7 @@ def run_node_main(prog: str, doc: str | None, parameters: dict[str, tuple[Any, s
         spin_until_shutdown,
     )
 
-    # SIGUSR1 prints every thread's Python stack to stderr: a node that does not stop can be
-    # asked where it is (the tests' NodeProc does so before giving up on one).
-    faulthandler.register(signal.SIGUSR1, all_threads=True)
+    enable_stack_dumps()
     stop = ShutdownRequest()
     previous = install_signal_handlers(stop)
     node = None

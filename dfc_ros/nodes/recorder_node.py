@@ -168,7 +168,10 @@ def parse_args(argv: Sequence[str] | None) -> tuple[argparse.Namespace, list[str
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Console script ``dfc-recorder``."""
+    from dfc_ros.nodes.launch import TEARDOWN_LIMIT_S, ExitWatchdog, enable_stack_dumps
+
     args, ros_args = parse_args(argv)
+    enable_stack_dumps()
     # A signal during start-up (imports, DDS discovery set-up) must still end in a closed
     # bag, not in Python's default SIGTERM death: catch it now, act on it once spinning.
     stop = ShutdownRequest()
@@ -186,17 +189,23 @@ def main(argv: Sequence[str] | None = None) -> int:
     node = None
     try:
         node = _make_node_class()(overrides)
+        watchdog = ExitWatchdog("dfc-recorder")
+        watchdog.watch_signals(TEARDOWN_LIMIT_S, "the spin's end after the stop signal")
         # With raw (serialized) subscriptions rclpy's EventsExecutor failed in spin_once
         # ("SystemError: null argument to internal routine"): always the Python one here.
         spin_until_shutdown(node, stop=stop, executor="single")
         # A second Ctrl-C while closing must not leave a bag without its summary.
         for sig in (signal.SIGINT, signal.SIGTERM):
             signal.signal(sig, signal.SIG_IGN)
+        # drain() takes at most 2 s; closing writes the last chunk and the summary.
+        watchdog.arm(2.0 + 2 * TEARDOWN_LIMIT_S, "taking the last messages and closing the bag")
         drain(node, lambda: node.received)
         stats = node.close()
         for line in node.traffic.format_lines():
             node.get_logger().info(line)
         node.get_logger().info(f"bag closed: {stats['bag']} ({stats['messages']} messages)")
+        watchdog.exit_code = 0
+        watchdog.arm(TEARDOWN_LIMIT_S, "the DDS teardown")
         return 0
     finally:
         if node is not None and not node.writer.closed:
