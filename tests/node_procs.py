@@ -91,7 +91,7 @@ class NodeProc:
 
     def stacks(self) -> str:
         """Ask a running node where it is: SIGUSR1 makes it print every thread's Python stack
-        (``faulthandler``, registered by ``run_node_main``); returns the log's tail after it."""
+        (``faulthandler``, registered by every node's main); returns the log's tail after it."""
         if self.alive():
             self.proc.send_signal(signal.SIGUSR1)
             time.sleep(1.0)

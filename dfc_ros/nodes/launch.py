@@ -231,6 +231,8 @@ class ExitWatchdog:
         was armed already (main thread only; the Python handlers stay as they are)."""
         import socket
 
+        if threading.current_thread() is not threading.main_thread():
+            return  # signals reach the main thread only; its own handlers are not ours to watch
         receive, send = socket.socketpair()
         send.setblocking(False)
         signal.set_wakeup_fd(send.fileno(), warn_on_full_buffer=False)
