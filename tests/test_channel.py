@@ -75,11 +75,14 @@ def test_run_through_lossy_late_relay(tmp_path: Path, mode: str):
     from dfc_ros.nodes.launch import run_system
 
     models = make_tiny_models(tmp_path / "models")
+    # Real time: 4 episodes (~40 steps, 0.8 s); with 2, a node starved for a few hundred ms at
+    # the start (a loaded machine) left the relay nothing to count.
+    episodes = 2 if mode == "lockstep" else 4
     summary = run_system(
-        episodes=2, mode=mode, static_bits=6, bag=tmp_path / "run.mcap", seed=5, domain_id=next_domain_id(),
+        episodes=episodes, mode=mode, static_bits=6, bag=tmp_path / "run.mcap", seed=5, domain_id=next_domain_id(),
         vqvae_path=models["vqvae"], robot_path=models["robot"], workdir=tmp_path / "work", timeout_s=120,
         print_summary=False, channel_loss=0.4, channel_delay_ms=2.0, channel_jitter_ms=3.0, channel_seed=1)
-    assert summary["ok"] and summary["episodes"] == 2, summary["error"]
+    assert summary["ok"] and summary["episodes"] == episodes, summary["error"]
     assert all(c == 0 for c in summary["exit_codes"].values()), summary["exit_codes"]
     ch = summary["channel"]
     bits = _features_bits(tmp_path / "run.mcap")

@@ -209,11 +209,14 @@ def test_realtime_run_accounts_for_deadlines(tmp_path: Path, tiny_models: dict[s
     from dfc_ros.nodes.replay import replay_robot
 
     bag = tmp_path / "rt.mcap"
-    s = run_system(episodes=2, mode="realtime", bag=bag, seed=5, domain_id=next_domain_id(),
+    # 4 episodes (~40 steps, 0.8 s): with 2, a node starved for a few hundred ms at the start
+    # (a loaded machine) left no action in time at all.
+    episodes = 4
+    s = run_system(episodes=episodes, mode="realtime", bag=bag, seed=5, domain_id=next_domain_id(),
                    vqvae_path=tiny_models["vqvae"], robot_path=tiny_models["robot"],
                    observer_path=tiny_models["observer"], workdir=tmp_path / "work", timeout_s=120,
                    print_summary=False)
-    assert s["episodes"] == 2 and all(c == 0 for c in s["exit_codes"].values())
+    assert s["episodes"] == episodes and all(c == 0 for c in s["exit_codes"].values())
     flagged = 0
     n_states = 0
     with AnyReader([bag]) as reader:
@@ -222,7 +225,7 @@ def test_realtime_run_accounts_for_deadlines(tmp_path: Path, tiny_models: dict[s
             m = reader.deserialize(raw, conn.msgtype)
             flagged += int(m.deadline_missed)
             n_states += 1
-    assert n_states == s["steps"] + 2
+    assert n_states == s["steps"] + episodes
     assert flagged == s["deadline_misses"]
     assert s["steps_per_second"] == pytest.approx(50.0, rel=0.2)
     assert 0 < s["latency_ms"]["p50"] < 20.0
