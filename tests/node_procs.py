@@ -123,8 +123,10 @@ class NodeProc:
     def warn_if_cut_short(self) -> None:
         """A node whose shutdown its ExitWatchdog had to cut short passes (its work was done),
         but the test run says so, with the stacks, so that a stuck teardown stays visible."""
+        from dfc_ros.nodes.launch import CUT_SHORT_MARK
+
         text = self.text()
-        at = text.find(" did not finish within ")
+        at = text.find(CUT_SHORT_MARK)
         if at >= 0:
             warnings.warn(f"{self.name}: {text[max(0, at - 200):][:4000]}", stacklevel=3)
 

@@ -466,3 +466,21 @@ def test_exit_watchdog_ends_a_stuck_shutdown_and_shows_where(arm: str) -> None:
     assert proc.returncode == 3 and time.monotonic() - t0 < 15, err
     assert "dfc-test: the DDS teardown did not finish within 0.3 s" in err
     assert "stuck_in_teardown" in err  # the stack of the stuck thread
+
+
+def test_run_summary_names_a_node_whose_shutdown_was_cut_short(tmp_path: Path) -> None:
+    """``dfc run``'s summary lists (and prints) the nodes whose ExitWatchdog fired."""
+    import io
+
+    from rich.console import Console
+
+    from dfc_ros.nodes.launch import CUT_SHORT_MARK, print_run_summary, summarize
+
+    logs = {"robot": tmp_path / "robot.log", "sim": tmp_path / "sim.log"}
+    logs["robot"].write_text(f"dfc-robot: the DDS teardown{CUT_SHORT_MARK}6 s; exiting (code 0).\n")
+    logs["sim"].write_text("[INFO] done\n")
+    summary = summarize({}, None, 1.0, {"robot": 0, "sim": 0}, logs)
+    assert summary["shutdowns_cut_short"] == ["robot"]
+    out = io.StringIO()
+    print_run_summary(summary, Console(file=out, width=200))
+    assert "robot: its shutdown hung and was cut short" in out.getvalue()

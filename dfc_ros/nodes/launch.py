@@ -196,6 +196,8 @@ class SampleWindow:
 # CI, a robot was still running 20 s after SIGTERM with its work done; ExitWatchdog bounds each
 # phase by this much (beyond ack_timeout_s), under dfc run's STOP_GRACE_S before SIGKILL.
 TEARDOWN_LIMIT_S: float = 6.0
+# What ExitWatchdog prints when it fires (the run summary and the tests look for it in the logs).
+CUT_SHORT_MARK: str = " did not finish within "
 
 
 class ExitWatchdog:
@@ -252,7 +254,7 @@ class ExitWatchdog:
         threading.Thread(target=wait_for_stop_signal, name="exit-watchdog", daemon=True).start()
 
     def _fire(self, seconds: float, phase: str) -> None:
-        print(f"{self.prog}: {phase} did not finish within {seconds:g} s; exiting "
+        print(f"{self.prog}: {phase}{CUT_SHORT_MARK}{seconds:g} s; exiting "
               f"(code {self.exit_code}). Where each thread was:", file=sys.stderr, flush=True)
         faulthandler.dump_traceback(sys.stderr, all_threads=True)
         sys.stderr.flush()
@@ -623,8 +625,16 @@ def summarize(stats: dict[str, dict[str, Any] | None], bag: Path | None, wall_s:
         "bag": str(bag) if bag is not None else None,
         "wall_s": wall_s,
         "exit_codes": codes,
+        "shutdowns_cut_short": sorted(n for n, p in logs.items() if _log_has(p, CUT_SHORT_MARK)),
         "logs": {n: str(p) for n, p in logs.items()},
     }
+
+
+def _log_has(path: Path, text: str) -> bool:
+    try:
+        return text in path.read_text(errors="replace")
+    except OSError:
+        return False
 
 
 def print_run_summary(summary: dict[str, Any], console: Any | None = None) -> None:
@@ -671,6 +681,9 @@ def print_run_summary(summary: dict[str, Any], console: Any | None = None) -> No
     console.print(tt)
     if summary.get("bag"):
         console.print(f"bag: [bold]{summary['bag']}[/bold]")
+    for name in summary.get("shutdowns_cut_short") or []:
+        console.print(f"[yellow]{name}: its shutdown hung and was cut short after its work was done; "
+                      f"where it hung: {summary['logs'][name]}[/yellow]")
     if summary.get("error"):
         console.print(f"[red]run failed: {summary['error']}[/red]")
 
