@@ -468,6 +468,18 @@ def test_exit_watchdog_ends_a_stuck_shutdown_and_shows_where(arm: str) -> None:
     assert "stuck_in_teardown" in err  # the stack of the stuck thread
 
 
+def test_exit_watchdog_backstop_ends_a_process_whose_exit_hangs() -> None:
+    """The last resort armed for the DDS teardown: SIGALRM ends the process even where no
+    Python code runs any more (here: a process that never exits)."""
+    code = ("import time\n"
+            "from dfc_ros.nodes.launch import ExitWatchdog\n"
+            "ExitWatchdog.backstop(1.0)\n"
+            "time.sleep(30)\n")
+    t0 = time.monotonic()
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=20)
+    assert out.returncode == -signal.SIGALRM and time.monotonic() - t0 < 15, out
+
+
 def test_run_summary_names_a_node_whose_shutdown_was_cut_short(tmp_path: Path) -> None:
     """``dfc run``'s summary lists (and prints) the nodes whose ExitWatchdog fired."""
     import io

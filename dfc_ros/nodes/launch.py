@@ -18,6 +18,7 @@ from __future__ import annotations
 import argparse
 import faulthandler
 import json
+import math
 import os
 import signal
 import subprocess
@@ -253,6 +254,15 @@ class ExitWatchdog:
 
         threading.Thread(target=wait_for_stop_signal, name="exit-watchdog", daemon=True).start()
 
+    @staticmethod
+    def backstop(seconds: float) -> None:
+        """The kernel ends the process (SIGALRM's default action, exit status -14) if it still
+        runs ``seconds`` from now: this also covers the exit itself, after Python's finalization
+        stopped the watchdog's thread (Fast DDS's static destructors have hung processes at
+        exit, e.g. eProsima/Fast-DDS#1921). Main thread only."""
+        signal.signal(signal.SIGALRM, signal.SIG_DFL)
+        signal.alarm(max(1, math.ceil(seconds)))
+
     def _fire(self, seconds: float, phase: str) -> None:
         print(f"{self.prog}: {phase}{CUT_SHORT_MARK}{seconds:g} s; exiting "
               f"(code {self.exit_code}). Where each thread was:", file=sys.stderr, flush=True)
@@ -326,6 +336,7 @@ def run_node_main(prog: str, doc: str | None, parameters: dict[str, tuple[Any, s
         if node.exit_reason:
             print(f"{prog}: {node.exit_reason}", file=sys.stderr)
         watchdog.arm(TEARDOWN_LIMIT_S, "the DDS teardown")
+        watchdog.backstop(TEARDOWN_LIMIT_S + 2.0)
         return int(node.exit_code)
     finally:
         for sig in (signal.SIGINT, signal.SIGTERM):

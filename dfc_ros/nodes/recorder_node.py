@@ -206,6 +206,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         node.get_logger().info(f"bag closed: {stats['bag']} ({stats['messages']} messages)")
         watchdog.exit_code = 0
         watchdog.arm(TEARDOWN_LIMIT_S, "the DDS teardown")
+        watchdog.backstop(TEARDOWN_LIMIT_S + 2.0)
         return 0
     finally:
         if node is not None and not node.writer.closed:
