@@ -574,6 +574,8 @@ def run_system(
     for name, code in codes.items():
         if failure is None and code != 0:
             failure = f"{name} node exited with code {code}"
+            if code == -signal.SIGALRM:
+                failure += " (SIGALRM: its exit hung after the DDS teardown; see ExitWatchdog.backstop)"
         if failure is None and stats.get(name) is None:
             failure = f"{name} node wrote no stats ({stats_paths[name]})"
     summary = summarize(stats, bag_path, wall, codes, logs)
