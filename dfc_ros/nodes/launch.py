@@ -229,7 +229,8 @@ class ExitWatchdog:
         self._timer.daemon = True
         self._timer.start()
 
-    def watch_signals(self, seconds: float, phase: str) -> None:
+    def watch_signals(self, seconds: float = TEARDOWN_LIMIT_S,
+                      phase: str = "the spin's end after the stop signal") -> None:
         """On the first SIGINT/SIGTERM, arm ``seconds`` for ``phase`` unless a later phase
         was armed already (main thread only; the Python handlers stay as they are)."""
         import socket
@@ -253,6 +254,13 @@ class ExitWatchdog:
                     return
 
         threading.Thread(target=wait_for_stop_signal, name="exit-watchdog", daemon=True).start()
+
+    def teardown(self, exit_code: int) -> None:
+        """The node's work is done (stats written, exit code known): bound what is left, the
+        DDS teardown (TEARDOWN_LIMIT_S) and the process exit (:meth:`backstop`, 2 s later)."""
+        self.exit_code = int(exit_code)
+        self.arm(TEARDOWN_LIMIT_S, "the DDS teardown")
+        self.backstop(TEARDOWN_LIMIT_S + 2.0)
 
     @staticmethod
     def backstop(seconds: float) -> None:
@@ -315,7 +323,7 @@ def run_node_main(prog: str, doc: str | None, parameters: dict[str, tuple[Any, s
             print(f"{prog}: error: {e}", file=sys.stderr)
             return 2
         watchdog = ExitWatchdog(prog)
-        watchdog.watch_signals(TEARDOWN_LIMIT_S, "the spin's end after the stop signal")
+        watchdog.watch_signals()
         if not stop.is_set():
             spin_until_shutdown(node, stop, until=node.finished)
         watchdog.exit_code = int(node.exit_code)
@@ -335,8 +343,7 @@ def run_node_main(prog: str, doc: str | None, parameters: dict[str, tuple[Any, s
             write_json_atomic(stats_path, {**stats, "all_acked": acked})
         if node.exit_reason:
             print(f"{prog}: {node.exit_reason}", file=sys.stderr)
-        watchdog.arm(TEARDOWN_LIMIT_S, "the DDS teardown")
-        watchdog.backstop(TEARDOWN_LIMIT_S + 2.0)
+        watchdog.teardown(node.exit_code)
         return int(node.exit_code)
     finally:
         for sig in (signal.SIGINT, signal.SIGTERM):

@@ -190,7 +190,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     try:
         node = _make_node_class()(overrides)
         watchdog = ExitWatchdog("dfc-recorder")
-        watchdog.watch_signals(TEARDOWN_LIMIT_S, "the spin's end after the stop signal")
+        watchdog.watch_signals()
         # With raw (serialized) subscriptions rclpy's EventsExecutor failed in spin_once
         # ("SystemError: null argument to internal routine"): always the Python one here.
         spin_until_shutdown(node, stop=stop, executor="single")
@@ -204,9 +204,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         for line in node.traffic.format_lines():
             node.get_logger().info(line)
         node.get_logger().info(f"bag closed: {stats['bag']} ({stats['messages']} messages)")
-        watchdog.exit_code = 0
-        watchdog.arm(TEARDOWN_LIMIT_S, "the DDS teardown")
-        watchdog.backstop(TEARDOWN_LIMIT_S + 2.0)
+        watchdog.teardown(0)
         return 0
     finally:
         if node is not None and not node.writer.closed:
