@@ -164,7 +164,10 @@ class StepEncoder:
       and the crop's conv runs as unfold + matmul (2x faster than conv2d at this size);
     - likewise the second conv runs only at the output positions whose patch contains a changed
       cell of the first layer's output; the others keep the background's output (cart and pole
-      touch 2-4 of the 8 positions, and this layer is the encoder's costliest).
+      touch 2-4 of the 8 positions, and this layer is the encoder's costliest). At those, being
+      linear, it adds to the background's output the kernel applied to the first layer's
+      change over the changed rows and columns only (a 12 x 5 block of the 22 x 42 cells,
+      typically), so it reads that part of the weight, not all 4.7 MB.
     """
 
     def __init__(self, encoder: Encoder, background: np.ndarray | None = None):
@@ -184,7 +187,12 @@ class StepEncoder:
             bg = torch.from_numpy(background).float().mul_(1.0 / 255.0)
             with torch.inference_mode():
                 self.h_background = self._padded(torch.relu(self.conv1(torch.stack([bg, bg])[None])))
-                self.h2_background, _ = self._second_layer(self.h_background)
+                hp, wp, c = self.h_background.shape
+                (kh, kw), (sh, sw) = self.k2, self.s2
+                patches = self.h_background.as_strided(((hp - kh) // sh + 1, (wp - kw) // sw + 1, kh, kw * c),
+                                                       (sh * wp * c, sw * c, wp * c, 1))
+                self.h2_background_linear = torch.addmm(self.b2, patches.reshape(-1, kh * kw * c), self.w2t)
+                self.h2_background = torch.relu(self.h2_background_linear)
 
     def _padded(self, h: torch.Tensor) -> torch.Tensor:
         """``(1, C, H, W)`` -> channels-last with the second conv's zero padding."""
@@ -228,8 +236,8 @@ class StepEncoder:
         (kh, kw), (sh, sw) = self.k2, self.s2
         hp, wp, c = h.shape
         oh, ow = (hp - kh) // sh + 1, (wp - kw) // sw + 1
-        patches = h.as_strided((oh, ow, kh, kw * c), (sh * wp * c, sw * c, wp * c, 1))
         if changed is None:
+            patches = h.as_strided((oh, ow, kh, kw * c), (sh * wp * c, sw * c, wp * c, 1))
             return torch.relu(torch.addmm(self.b2, patches.reshape(oh * ow, -1), self.w2t)), (oh, ow)
         r0, r1, c0, c1 = changed
         # output position i reads rows [s i, s i + k - 1]
@@ -237,10 +245,20 @@ class StepEncoder:
         j0, j1 = max(0, -(-(c0 - kw + 1) // sw)), min(ow - 1, c1 // sw)
         if i0 > i1 or j0 > j1:
             return self.h2_background, (oh, ow)
+        # Linear: background output + the kernel over (h - background) in the changed block
+        # inside this position's patch; one bmm whose batch is the block's kernel rows.
         out = self.h2_background.clone()
         grid = out.view(oh, ow, -1)
-        part = patches[i0:i1 + 1, j0:j1 + 1].reshape((i1 - i0 + 1) * (j1 - j0 + 1), -1)
-        grid[i0:i1 + 1, j0:j1 + 1] = torch.relu(torch.addmm(self.b2, part, self.w2t)).view(i1 - i0 + 1, j1 - j0 + 1, -1)
+        linear = self.h2_background_linear.view(oh, ow, -1)
+        diff = h[r0:r1 + 1, c0:c1 + 1] - self.h_background[r0:r1 + 1, c0:c1 + 1]
+        w = self.w2t.view(kh, kw * c, -1)
+        for i in range(i0, i1 + 1):
+            ra, rb = max(r0, sh * i), min(r1, sh * i + kh - 1)
+            for j in range(j0, j1 + 1):
+                ca, cb = max(c0, sw * j), min(c1, sw * j + kw - 1)
+                part = diff[ra - r0:rb - r0 + 1, ca - c0:cb - c0 + 1].reshape(rb - ra + 1, 1, -1)
+                wpart = w[ra - sh * i:rb - sh * i + 1, (ca - sw * j) * c:(cb - sw * j + 1) * c]
+                torch.add(linear[i, j], torch.bmm(part, wpart).sum(0)[0], out=grid[i, j]).relu_()
         return out, (oh, ow)
 
     def __call__(self, obs: torch.Tensor, frames: tuple[np.ndarray, np.ndarray] | None = None) -> torch.Tensor:
