@@ -161,7 +161,8 @@ class StepEncoder:
       from the background: every other cell's output is the background's, computed once. Cart
       and pole cover a small part of the frame, so this skips most of the first conv (the
       changed pixels are found on the uint8 frames with numpy: ~10x cheaper than on tensors),
-      and the crop's conv runs as unfold + matmul (2x faster than conv2d at this size);
+      and the crop's conv runs as one matmul over its patches, gathered by one strided view
+      (unfold where a patch overhangs the frame; either is 2x+ faster than conv2d at this size);
     - likewise the second conv runs only at the output positions whose patch contains a changed
       cell of the first layer's output; the others keep the background's output (cart and pole
       touch 2-4 of the 8 positions, and this layer is the encoder's costliest). At those, being
@@ -218,12 +219,18 @@ class StepEncoder:
         j0, j1 = max(0, -(-(int(cols[0]) + pw - kw + 1) // sw)), min(ow - 1, (int(cols[-1]) + pw) // sw)
         r0, r1 = sh * i0 - ph, sh * i1 - ph + kh  # input rows (exclusive end), may overhang the frame
         c0, c1 = sw * j0 - pw, sw * j1 - pw + kw
-        crop = obs[:, :, max(r0, 0):min(r1, h_in), max(c0, 0):min(c1, w_in)]
-        crop = F.pad(crop, (max(-c0, 0), max(c1 - w_in, 0), max(-r0, 0), max(r1 - h_in, 0)))
-        cells = F.unfold(crop, (kh, kw), stride=(sh, sw))[0]  # (C*kh*kw, cells): faster than conv2d here
+        if r0 >= 0 and c0 >= 0 and r1 <= h_in and c1 <= w_in:  # the patches as one strided view: 2.6x faster than unfold
+            st = obs.stride()
+            cells = obs.as_strided((i1 - i0 + 1, j1 - j0 + 1, obs.shape[1], kh, kw),
+                                   (st[2] * sh, st[3] * sw, st[1], st[2], st[3]),
+                                   obs.storage_offset() + r0 * st[2] + c0 * st[3]).reshape(-1, self.w1t.shape[0])
+        else:  # a patch overhangs the frame: pad the crop
+            crop = obs[:, :, max(r0, 0):min(r1, h_in), max(c0, 0):min(c1, w_in)]
+            crop = F.pad(crop, (max(-c0, 0), max(c1 - w_in, 0), max(-r0, 0), max(r1 - h_in, 0)))
+            cells = F.unfold(crop, (kh, kw), stride=(sh, sw))[0].t()  # (cells, C*kh*kw): faster than conv2d here
         h = self.h_background.clone()
         (qh, qw) = self.p2
-        h[qh + i0:qh + i1 + 1, qw + j0:qw + j1 + 1] = torch.relu(torch.addmm(self.b1, cells.t(), self.w1t)).reshape(
+        h[qh + i0:qh + i1 + 1, qw + j0:qw + j1 + 1] = torch.relu(torch.addmm(self.b1, cells, self.w1t)).reshape(
             i1 - i0 + 1, j1 - j0 + 1, -1)
         return h, (qh + i0, qh + i1, qw + j0, qw + j1)
 
