@@ -102,30 +102,34 @@ def test_quick_pipeline_end_to_end(tmp_path):
     assert {r["scheme"] for r in part["results"]} == {"jpeg", "neural-codec"}
 
 
-def test_lanes_split_every_group_once():
-    for workers in (1, 2, 3):
-        split = pipeline.lanes(pipeline.STAGE_GROUPS, workers)
-        assert len(split) == workers
-        assert sorted(g for lane in split for g in lane) == sorted(pipeline.STAGE_GROUPS)
-        assert all(lane == sorted(lane, key=pipeline.STAGE_GROUPS.index) for lane in split)  # run order kept
-    assert pipeline.lanes(["C", "A", "B", "statics"], 2) == [["C", "A"], ["statics", "B"]]  # 46 / 37 rough minutes
-    assert pipeline.lanes(["voi"], 2) == [["voi"]]
+def test_group_order_takes_every_group_once_longest_first():
+    order = pipeline.group_order(pipeline.STAGE_GROUPS)
+    assert sorted(order) == sorted(pipeline.STAGE_GROUPS)
+    minutes = [pipeline.GROUP_MINUTES[g] for g in order]
+    assert minutes == sorted(minutes, reverse=True)
+    assert pipeline.group_order(["C", "A", "B", "statics"]) == ["A", "B", "statics", "C"]
+    assert pipeline.group_order(["voi"]) == ["voi"]
 
 
 @pytest.mark.slow
 def test_quick_pipeline_in_two_processes(tmp_path):
-    """``workers=2``: the groups after the estimator run as two ``dfc pipeline --lane``
-    processes, then one results file has every group's evaluations."""
+    """``workers=2``: each group after the estimator runs as its own ``dfc pipeline --lane``
+    process, two at a time (the third starts when a worker is free), then one results file has
+    every group's evaluations."""
     results = tmp_path / "eval.json"
-    summary = pipeline.run("quick", tmp_path, results, only=["C", "voi"], workers=2)
-    assert set(summary["lane_seconds"]) == {"C", "voi"}
-    lanes = summary["lane_seconds"].values()
-    assert max(lanes) <= summary["stage_seconds"]["lanes"] < sum(lanes)  # at the same time
-    assert sorted(r["scheme"] for r in summary["results"]) == ["dynamic-C", "voi"]
+    summary = pipeline.run("quick", tmp_path, results, only=["C", "voi", "C-replica"], workers=2)
+    groups = summary["lane_seconds"]
+    assert set(groups) == {"C", "voi", "C-replica"}
+    workers = summary["worker_seconds"]
+    assert set(workers) == {"worker0", "worker1"}
+    assert sum(workers.values()) == pytest.approx(sum(groups.values()))
+    wall = summary["stage_seconds"]["lanes"]
+    assert max(workers.values()) <= wall < sum(groups.values())  # two at a time
+    assert sorted(r["scheme"] for r in summary["results"]) == ["dynamic-C", "dynamic-C-replica", "voi"]
     assert json.loads(results.read_text())["results"] == summary["results"]
-    for k in (0, 1):
-        lane = json.loads((tmp_path / "lanes" / f"lane{k}.json").read_text())
-        assert "vqvae" not in lane["stage_seconds"] and "estimator" not in lane["stage_seconds"]  # the parent's
+    for group in groups:
+        part = json.loads((tmp_path / "lanes" / f"{group}.json").read_text())
+        assert "vqvae" not in part["stage_seconds"] and "estimator" not in part["stage_seconds"]  # the parent's
     meta = json.loads((tmp_path / "observer_C_beta0.05_robust.json").read_text())
     assert meta["config"]["threads"] == 1  # 2 threads split over 2 processes
 

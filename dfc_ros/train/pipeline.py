@@ -16,7 +16,7 @@ import sys
 import time
 from dataclasses import dataclass, field, replace
 from pathlib import Path
-from typing import Sequence
+from typing import IO, Sequence
 
 from rich.console import Console
 
@@ -121,57 +121,75 @@ PRESETS = {
 }
 
 
-# Rough minutes of each stage group in the full preset here (the core ones from the sequential
-# 31dbf91 run, results/pipeline_core_31dbf91.json): only to balance ``lanes``.
-GROUP_MINUTES = {"C": 11, "statics": 16, "voi": 7, "B": 21, "C-replica": 7, "A-distortion": 35, "B-distortion": 18,
-                 "jpeg": 30, "A": 35, "paper": 13,
+# Rough minutes of each stage group in the full preset here, in a 1-thread process beside
+# another (the core ones from the 3abf350 run's lanes, results/pipeline_core.json; the
+# distortion groups estimated): only to order ``group_order``.
+GROUP_MINUTES = {"C": 16.5, "statics": 18, "voi": 8, "B": 32, "C-replica": 12, "A-distortion": 40, "B-distortion": 30,
+                 "jpeg": 30, "A": 42, "paper": 16.5,
                  "neural-codec": 60, "jpeg-dynamic": 60, "paper-retrained": 180}
 
 
-def lanes(groups: Sequence[str], workers: int) -> list[list[str]]:
-    """``groups`` split into at most ``workers`` lanes: the longest (``GROUP_MINUTES``) first,
-    each onto the least loaded lane; every lane in run order."""
-    load, out = [0.0] * workers, [[] for _ in range(workers)]
-    for g in sorted(groups, key=lambda g: -GROUP_MINUTES[g]):
-        k = load.index(min(load))
-        out[k].append(g)
-        load[k] += GROUP_MINUTES[g]
-    return [sorted(lane, key=STAGE_GROUPS.index) for lane in out if lane]
+def group_order(groups: Sequence[str]) -> list[str]:
+    """The order in which the workers take ``groups``: the longest (``GROUP_MINUTES``) first,
+    so that the last to start are short and the workers finish close together."""
+    return sorted(groups, key=lambda g: (-GROUP_MINUTES[g], STAGE_GROUPS.index(g)))
 
 
-def _run_lanes(preset_name: str, out_dir: Path, seed: int, lane_groups: list[list[str]], threads: int,
-               no_train: bool, console: Console) -> dict[str, float]:
-    """Run each lane's groups as its own ``dfc pipeline --lane`` process, all at once; wall
-    seconds per lane. A failed lane fails the run (its log says why)."""
+@dataclass
+class _GroupProcess:
+    group: str
+    worker: int
+    proc: subprocess.Popen
+    log: IO[str]
+    started: float
+
+
+def _run_groups(preset_name: str, out_dir: Path, seed: int, groups: Sequence[str], workers: int, threads: int,
+                no_train: bool, console: Console) -> tuple[dict[str, float], dict[str, float]]:
+    """Run each group as its own ``dfc pipeline --lane --only GROUP`` process, ``workers`` at a
+    time: a worker that finishes takes the next group of ``group_order`` (so the split follows
+    the groups' real durations, not estimates). Wall seconds per group and per worker (its
+    groups back to back). A failed group fails the run once the running ones are done (its log
+    says why); no new group starts after a failure."""
     log_dir = out_dir / "lanes"
     log_dir.mkdir(parents=True, exist_ok=True)
-    running = []
-    for k, groups in enumerate(lane_groups):
-        cmd = [sys.executable, "-m", "dfc_ros.cli", "pipeline", "--lane", "--out", str(out_dir),
-               "--results", str(log_dir / f"lane{k}.json"), "--seed", str(seed), "--threads", str(threads),
-               "--only", ",".join(groups)]
-        cmd += ["--quick"] * (preset_name == "quick") + ["--no-train"] * no_train
-        log = (log_dir / f"lane{k}.log").open("w")
-        console.print(f"lane {k}: {', '.join(groups)} ({threads} thread(s); log {log.name})")
-        running.append((",".join(groups), subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT), log,
-                        time.perf_counter()))
+    queue = group_order(groups)
+    running: list[_GroupProcess] = []
     seconds: dict[str, float] = {}
+    busy = {f"worker{k}": 0.0 for k in range(min(workers, len(queue)))}
+    failed: list[str] = []
     try:
-        while len(seconds) < len(running):
-            for name, proc, log, t0 in running:
-                if name not in seconds and proc.poll() is not None:
-                    seconds[name] = time.perf_counter() - t0
-                    log.close()
+        while queue or running:
+            free = sorted(set(range(len(busy))) - {r.worker for r in running})
+            while queue and free:
+                group, worker = queue.pop(0), free.pop(0)
+                cmd = [sys.executable, "-m", "dfc_ros.cli", "pipeline", "--lane", "--out", str(out_dir),
+                       "--results", str(log_dir / f"{group}.json"), "--seed", str(seed), "--threads", str(threads),
+                       "--only", group]
+                cmd += ["--quick"] * (preset_name == "quick") + ["--no-train"] * no_train
+                log = (log_dir / f"{group}.log").open("w")
+                console.print(f"worker {worker}: {group} ({threads} thread(s); log lanes/{group}.log)")
+                running.append(_GroupProcess(group, worker, subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT),
+                                             log, time.perf_counter()))
             time.sleep(0.5)
+            for r in [r for r in running if r.proc.poll() is not None]:
+                running.remove(r)
+                r.log.close()
+                seconds[r.group] = time.perf_counter() - r.started
+                busy[f"worker{r.worker}"] += seconds[r.group]
+                if r.proc.returncode:
+                    failed.append(f"{r.group} (exit {r.proc.returncode}; lanes/{r.group}.log)")
+                    queue.clear()  # start nothing more
+                else:
+                    console.print(f"worker {r.worker}: {r.group} done in {seconds[r.group] / 60:.1f} min")
     finally:
-        for _, proc, _, _ in running:  # interrupted: take the lanes down with us
-            if proc.poll() is None:
-                proc.terminate()
-                proc.wait()
-    failed = [f"{name} (exit {proc.returncode}; {log.name})" for name, proc, log, _ in running if proc.returncode]
+        for r in running:  # interrupted: take the groups' processes down with us
+            if r.proc.poll() is None:
+                r.proc.terminate()
+                r.proc.wait()
     if failed:
-        raise RuntimeError(f"pipeline lane(s) failed: {'; '.join(failed)}")
-    return seconds
+        raise RuntimeError(f"pipeline stage group(s) failed: {'; '.join(failed)}")
+    return seconds, busy
 
 
 def _done(path: Path, resume: bool) -> bool:
@@ -188,8 +206,9 @@ def run(preset_name: str, out_dir: Path, results_file: Path, seed: int = 0, cons
     ``only``: just these of ``STAGE_GROUPS`` (the stages after the estimator); runs on disjoint
     groups can be separate processes, and ``assemble_only`` then writes the results of all.
     ``threads``: torch threads of every stage. ``workers`` > 1: after the estimator, the stage
-    groups run in that many processes at once (``lanes``; ``threads // workers`` threads each,
-    logs in ``OUT/lanes/``), then their results are assembled: small-batch RL training gains
+    groups run in that many processes at once (``_run_groups``: one process per group, the
+    longest first; ``threads // workers`` threads each, logs in ``OUT/lanes/``), then their
+    results are assembled: small-batch RL training gains
     much more from a second process than from a second thread (``bench/parallel_processes.py``).
     ``lane``: this process is such a lane (the stages before the groups are done)."""
     unknown = set(only or ()) - set(STAGE_GROUPS)
@@ -201,7 +220,8 @@ def run(preset_name: str, out_dir: Path, results_file: Path, seed: int = 0, cons
     quick = preset_name == "quick"
     out_dir.mkdir(parents=True, exist_ok=True)
     times: dict[str, float] = {}
-    lane_times: dict[str, float] = {}  # wall seconds of each lane (``workers`` > 1)
+    lane_times: dict[str, float] = {}  # wall seconds of each stage group's process (``workers`` > 1)
+    worker_times: dict[str, float] = {}  # and of each worker, its groups back to back
 
     def stage(name: str):
         console.rule(f"[bold]{name}")
@@ -285,7 +305,7 @@ def run(preset_name: str, out_dir: Path, results_file: Path, seed: int = 0, cons
         evals = {p.stem: json.loads(p.read_text()).get("eval_seconds") for p in sorted(eval_dir.glob("*.json"))}
         done = [v for v in (*trained.values(), *evals.values()) if v is not None]
         summary = {"preset": preset_name, "seed": seed, "stage_seconds": {**times, "total": sum(times.values())},
-                   "lane_seconds": lane_times,
+                   "lane_seconds": lane_times, "worker_seconds": worker_times,
                    "train_seconds_by_model": trained, "eval_seconds_by_name": evals,
                    # every stage's own time, whichever run made it (a resumed run's stage_seconds has only its own)
                    "trained_and_evaluated_seconds": sum(done), "vqvae": vq_metrics, "results": results}
@@ -456,8 +476,8 @@ def run(preset_name: str, out_dir: Path, results_file: Path, seed: int = 0, cons
     selected = [name for name in groups if not only or name in only]
     if workers > 1 and not assemble_only:
         t = stage(f"stage groups in {workers} processes")
-        lane_times = _run_lanes(preset_name, out_dir, seed, lanes(selected, workers), max(1, threads // workers),
-                                no_train, console)
+        lane_times, worker_times = _run_groups(preset_name, out_dir, seed, selected, workers,
+                                               max(1, threads // workers), no_train, console)
         times["lanes"] = time.perf_counter() - t
         resume = assemble_only = True  # the lanes trained and evaluated them: now collect their evaluations
     for name in selected:
