@@ -9,19 +9,44 @@ Blocks of ``--block`` steps alternate between the paths (each with its weights w
 as in a node); the reference path replays the node path's observations and feedback, and must
 choose the same codebooks and actions, which the script checks.
 
-    .venv/bin/python bench/observer_step.py [--steps 2000] [--json results/observer_step.json]
+``--against REV``: also the observer node path of git revision REV (its
+``nodes/observer_node.py``, with today's other modules), on the same states and feedback in the
+same alternating blocks, which must choose and pack the same: a before/after of a speed change
+that machine-speed drift cannot fake.
+
+    .venv/bin/python bench/observer_step.py [--steps 2000] [--against REV] [--json results/observer_step.json]
 """
 
 from __future__ import annotations
 
 import argparse
+import importlib.util
 import json
 import platform
+import subprocess
+import tempfile
 import time
 from pathlib import Path
+from types import ModuleType
 
 import numpy as np
 import torch
+
+
+def observer_node_at(rev: str) -> ModuleType:
+    """``dfc_ros/nodes/observer_node.py`` as it was at git revision ``rev``, as a module."""
+    root = Path(__file__).resolve().parents[1]
+    try:
+        source = subprocess.run(["git", "show", f"{rev}:dfc_ros/nodes/observer_node.py"], cwd=root, check=True,
+                                capture_output=True, text=True).stdout
+    except subprocess.CalledProcessError as e:
+        raise SystemExit(f"--against {rev}: {e.stderr.strip()}") from None
+    path = Path(tempfile.mkdtemp()) / f"observer_node_{rev.replace('/', '_')}.py"
+    path.write_text(source)
+    spec = importlib.util.spec_from_file_location(path.stem, path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
 
 
 def main() -> None:
@@ -31,6 +56,7 @@ def main() -> None:
     ap.add_argument("--beta", type=float, default=0.1)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--block", type=int, default=100, help="steps per path before switching to the other")
+    ap.add_argument("--against", default=None, help="also time the observer node path of this git revision")
     ap.add_argument("--json", type=Path, default=None, help="also write the numbers here")
     args = ap.parse_args()
     if args.steps < 10 or args.block < 1:
@@ -53,9 +79,17 @@ def main() -> None:
     robot_node = RobotCore(vq, robot)
     ref_robot = RobotRuntime(robot, 1)
     rng = np.random.default_rng(args.seed)
+    against = None
+    if args.against:
+        old_node = observer_node_at(args.against)
+        old_vq, old_policy, _ = old_node.load_models(args.level, args.beta, "robust", None, None, -1)
+        against = old_node.ObserverCore(old_vq, old_policy)
     timings: dict[str, list[float]] = {k: [] for k in ("observer reference", "observer node", "robot reference",
                                                          "robot node")}
     mismatches = {"codebook": 0, "action": 0}
+    if against is not None:
+        timings[f"observer node @{args.against}"] = []
+        mismatches[f"@{args.against}"] = 0
     state = cartpole.reset_states(rng, 1)[0]
     episode, t, action = 0, 0, -1
     with torch.inference_mode():
@@ -71,7 +105,7 @@ def main() -> None:
                 c = time.perf_counter()
                 timings["observer node"].append(b - a)
                 timings["robot node"].append(c - b)
-                record.append((t, node.obs.clone(), bits, payload, step.action))
+                record.append((t, node.obs.clone(), bits, payload, step.action, episode, state, action))
                 action = step.action
                 node.robot_acted(episode, t, action)
                 state = cartpole.step_batch(state[None], np.array([action]))[0]
@@ -79,7 +113,14 @@ def main() -> None:
                 if bool(cartpole.terminated(state[None])[0]) or t >= cartpole.MAX_STEPS:
                     episode, t, action = episode + 1, 0, -1
                     state = cartpole.reset_states(rng, 1)[0]
-            for i, (step_t, obs, bits, payload, node_action) in enumerate(record):
+            if against is not None:  # the same states and feedback through REV's node path
+                for step_t, _, bits, payload, node_action, ep, st, applied in record:
+                    d = time.perf_counter()
+                    old_bits, old_payload = against.step(ep, step_t, float(st[0]), float(st[2]), applied)
+                    timings[f"observer node @{args.against}"].append(time.perf_counter() - d)
+                    against.robot_acted(ep, step_t, node_action)
+                    mismatches[f"@{args.against}"] += (old_bits, old_payload) != (bits, payload)
+            for i, (step_t, obs, bits, payload, node_action, *_) in enumerate(record):
                 d = time.perf_counter()
                 if step_t == 0:
                     ref_policy.reset()
@@ -89,7 +130,7 @@ def main() -> None:
                 e = time.perf_counter()
                 timings["observer reference"].append(e - d)
                 mismatches["codebook"] += ref_bits != bits
-            for step_t, obs, bits, payload, node_action in record:
+            for step_t, obs, bits, payload, node_action, *_ in record:
                 zq = (robot_node.tables[bits][torch.from_numpy(wire.unpack(payload, bits))].reshape(1, -1) if bits
                       else robot_node.zero)
                 f = time.perf_counter()
@@ -104,6 +145,9 @@ def main() -> None:
             for k, v in timings.items()}
     for who in ("observer", "robot"):
         rows[f"{who} speed-up"] = rows[f"{who} reference"]["p50_ms"] / rows[f"{who} node"]["p50_ms"]
+    if against is not None:
+        rows[f"observer node vs @{args.against}"] = (rows[f"observer node @{args.against}"]["p50_ms"]
+                                                     / rows["observer node"]["p50_ms"])
     out = {"steps": args.steps, "episodes": episode + 1, "mismatches": mismatches, "rows": rows,
            "models": {k: v for k, v in info.items()}, "machine": platform.processor() or platform.machine(),
            "torch_threads": 1, "command": "bench/observer_step.py " + " ".join(
