@@ -12,7 +12,10 @@ side by side in one run (alternating repeats, so machine-speed drift hits both a
   random 6-bit messages, with the largest pixel difference;
 - the PPO update's recurrent pass (forward + backward over a minibatch of 64-step sequences):
   ``RecurrentTrunk.sequence`` (nn.LSTM over whole spans between episode starts) against
-  stepping nn.LSTM one step at a time with the memory zeroed at each start, as before.
+  stepping nn.LSTM one step at a time with the memory zeroed at each start, as before;
+- the VQ-VAE's joint training step (``train/vqvae.py: step_loss`` + backward + Adam, a batch of
+  frame pairs of random-policy episodes): the convs in PyTorch's default (contiguous) layout
+  against channels-last (``VQVAEConfig.channels_last``), each on its own copy of a fresh model.
 
     .venv/bin/python bench/training_speed.py [--batches 1,64,256] [--repeat 15] [--decode-batch 100] [--json results/training_speed.json]
 """
@@ -39,6 +42,43 @@ def _batches(text: str) -> list[int]:
     return sizes
 
 
+def vqvae_train_step(batch: int, repeat: int, seed: int) -> dict:
+    """Median ms of the VQ-VAE's joint training step in either memory layout (alternating)."""
+    import copy
+
+    from dfc_ros.codec.vqvae import VQVAE
+    from dfc_ros.train import vqvae as vqvae_train
+    from dfc_ros.train.collect import collect_random
+
+    torch.manual_seed(seed)
+    data = collect_random(4 * batch, seed)
+    cfg = vqvae_train.VQVAEConfig()
+    obs = vqvae_train.observations(data, np.arange(batch))
+    target = torch.as_tensor(data.state[:batch], dtype=torch.float32)
+    base, head = VQVAE(), vqvae_train.StateHead()
+    runs = {}
+    for name, layout in (("contiguous", torch.contiguous_format), ("channels-last", torch.channels_last)):
+        model, state_head = copy.deepcopy(base), copy.deepcopy(head)
+        model.encoder.to(memory_format=layout)
+        model.decoder.to(memory_format=layout)
+        params = [*model.encoder.parameters(), *model.decoder.parameters(), *state_head.parameters()]
+        runs[name] = (model, state_head, torch.optim.Adam(params, lr=cfg.lr), obs.contiguous(memory_format=layout))
+    times: dict[str, list[float]] = {name: [] for name in runs}
+    for rep in range(repeat + 1):
+        for name in (list(runs) if rep % 2 else list(reversed(runs))):
+            model, state_head, opt, x = runs[name]
+            t0 = time.perf_counter()
+            loss = vqvae_train.step_loss(model, state_head, x, target, cfg, warmup=False)[0]
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            opt.step()
+            if rep:  # the first step of each warms up
+                times[name].append(time.perf_counter() - t0)
+    row = {name: 1000 * float(np.median(v)) for name, v in times.items()}
+    row.update({"speed-up": row["contiguous"] / row["channels-last"], "batch": batch})
+    return row
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--batches", type=_batches, default=[1, 64, 256], help="batch sizes to time the encoders at")
@@ -46,12 +86,14 @@ def main() -> None:
     ap.add_argument("--system-envs", type=int, default=64, help="episodes in the remote POMDP step (training's 64)")
     ap.add_argument("--system-steps", type=int, default=150, help="timed steps of the remote POMDP per encoder")
     ap.add_argument("--decode-batch", type=int, default=100, help="messages per decoder call (evaluation's 100 episodes)")
+    ap.add_argument("--vqvae-batch", type=int, default=64, help="frame pairs per VQ-VAE training step (training's 64)")
     ap.add_argument("--threads", type=int, default=2, help="torch threads (training uses 2)")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--json", type=Path, default=None, help="also write the numbers here")
     args = ap.parse_args()
-    if args.repeat < 3 or args.system_steps < 10 or args.system_envs < 1 or args.decode_batch < 1:
-        ap.error("--repeat must be >= 3, --system-steps >= 10, --system-envs >= 1, --decode-batch >= 1")
+    if args.repeat < 3 or args.system_steps < 10 or args.system_envs < 1 or args.decode_batch < 1 or args.vqvae_batch < 1:
+        ap.error("--repeat must be >= 3, --system-steps >= 10, --system-envs >= 1, --decode-batch >= 1, "
+                 "--vqvae-batch >= 1")
 
     from dfc_ros import checkpoint, models_registry
     from dfc_ros.agents.robot import Robot
@@ -163,6 +205,10 @@ def main() -> None:
         result["sequence_ms"][f"episodes ~{episode_len} steps"] = row
         print(f"PPO recurrent pass, {envs} x {t_len} steps, {row['starts']} episode starts: per step "
               f"{row['per step']:.1f} ms  spans {row['spans']:.1f} ms  x{row['speed-up']:.2f}")
+    result["vqvae_train_step_ms"] = vqvae_train_step(args.vqvae_batch, args.repeat, args.seed)
+    row = result["vqvae_train_step_ms"]
+    print(f"VQ-VAE training step, batch {args.vqvae_batch}: contiguous {row['contiguous']:.0f} ms  "
+          f"channels-last {row['channels-last']:.0f} ms  x{row['speed-up']:.2f}")
     result.update(machine=platform.machine(), torch_threads=torch.get_num_threads(),
                   command="bench/training_speed.py " + " ".join(
                       f"--{k.replace('_', '-')} {','.join(map(str, v)) if isinstance(v, list) else v}"

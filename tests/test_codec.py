@@ -116,11 +116,26 @@ def test_fit_codebook_kmeans():
 
 
 def test_vqvae_train_smoke(tmp_path):
-    cfg = VQVAEConfig(n_transitions=200, test_transitions=32, steps=4, warmup_steps=2, batch_size=4,
-                      kmeans_samples=64, kmeans_iters=2, out=str(tmp_path / "vq"))
-    metrics = train(cfg)
-    assert set(f"psnr_db_{b}bit" for b in range(1, 7)) <= set(metrics)
-    assert (tmp_path / "vq.safetensors").is_file() and (tmp_path / "vq.json").is_file()
+    """Training runs and saves a loadable checkpoint in either memory layout of the convs; the
+    layouts compute the same function (the first step's loss, before any update, agrees to
+    float rounding)."""
+    import json
+
+    from dfc_ros import checkpoint
+
+    first_loss = {}
+    for channels_last in (False, True):
+        out = tmp_path / f"vq_{channels_last}"
+        cfg = VQVAEConfig(n_transitions=200, test_transitions=32, steps=4, warmup_steps=2, batch_size=4,
+                          kmeans_samples=64, kmeans_iters=2, channels_last=channels_last, out=str(out))
+        metrics = train(cfg)
+        assert set(f"psnr_db_{b}bit" for b in range(1, 7)) <= set(metrics)
+        assert out.with_suffix(".safetensors").is_file()
+        meta = json.loads(out.with_suffix(".json").read_text())
+        assert meta["config"]["channels_last"] is channels_last
+        first_loss[channels_last] = meta["log"][0]["loss"]
+        checkpoint.load(VQVAE(), out)  # raises on a missing or mis-shaped tensor
+    assert first_loss[True] == pytest.approx(first_loss[False], rel=1e-5)
 
 
 def test_background_encoder_matches_the_encoder_on_a_batch() -> None:

@@ -42,6 +42,7 @@ class VQVAEConfig:
     kmeans_samples: int = 20_000  # frame pairs whose latents fit the 1..5-bit codebooks
     kmeans_iters: int = 60  # Lloyd iterations per codebook
     threads: int = 2  # torch intra-op threads
+    channels_last: bool = True  # train the convs channels-last (oneDNN's faster layout here; false: as before 2026-12-17)
     out: str = str(checkpoint.MODELS_DIR / "vqvae")  # checkpoint path (without suffix)
 
 
@@ -115,6 +116,24 @@ def reconstruction_loss(logits: torch.Tensor, obs: torch.Tensor, fg_weight: floa
     return F.binary_cross_entropy_with_logits(logits, obs, weight=weight) / weight.mean()
 
 
+def step_loss(model: VQVAE, state_head: torch.nn.Module, obs: torch.Tensor, state_target: torch.Tensor, cfg: VQVAEConfig,
+              warmup: bool) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor | None]:
+    """One batch's loss (warm-up: a plain autoencoder; then through the 6-bit codebook with the
+    straight-through estimator and commitment): (loss, logits, indices, latents, state loss)."""
+    if warmup:
+        z = model.encode(obs)
+        zq_st, commit, idx = z, torch.zeros(()), model.codebook(MAX_BITS).indices(z.detach())
+    else:
+        zq_st, commit, idx, z = model.forward_train(obs, MAX_BITS, cfg.commitment)
+    logits = model.decoder(zq_st)
+    loss = reconstruction_loss(logits, obs, cfg.fg_weight) + commit
+    state_loss = None
+    if cfg.state_weight > 0:
+        state_loss = F.mse_loss(state_head(zq_st), state_target)
+        loss = loss + cfg.state_weight * state_loss
+    return loss, logits, idx, z, state_loss
+
+
 def train(cfg: VQVAEConfig, data: Transitions | None = None, test: Transitions | None = None) -> dict:
     checkpoint.set_threads(cfg.threads)
     torch.manual_seed(cfg.seed)
@@ -122,6 +141,9 @@ def train(cfg: VQVAEConfig, data: Transitions | None = None, test: Transitions |
     data = data if data is not None else collect_random(cfg.n_transitions, cfg.data_seed)
     test = test if test is not None else collect_random(cfg.test_transitions, cfg.data_seed + 1000)
     model = VQVAE()
+    layout = torch.channels_last if cfg.channels_last else torch.contiguous_format
+    model.encoder.to(memory_format=layout)  # the same function, another float rounding
+    model.decoder.to(memory_format=layout)
     cb = model.codebook(MAX_BITS)
     cb.decay = cfg.ema_decay
     state_head = StateHead()
@@ -137,24 +159,15 @@ def train(cfg: VQVAEConfig, data: Transitions | None = None, test: Transitions |
     log = []
     for step in bar:
         batch = rng.integers(0, len(data), cfg.batch_size)
-        obs = observations(data, batch)
+        obs = observations(data, batch).contiguous(memory_format=layout)
         if step == cfg.warmup_steps:
             # Codewords start on the k-means centres of the warmed-up latents: a VQ trained from
             # scratch on these sparse frames collapses onto two codewords.
             model.eval()
             fit_codebook(cb, latents(model, data, 4_000).reshape(-1, 8), 30, seed=cfg.seed)
             model.train()
-        if step < cfg.warmup_steps:
-            z = model.encode(obs)
-            zq_st, commit, idx = z, torch.zeros(()), cb.indices(z.detach())
-        else:
-            zq_st, commit, idx, z = model.forward_train(obs, MAX_BITS, cfg.commitment)
-        logits = model.decoder(zq_st)
-        loss = reconstruction_loss(logits, obs, cfg.fg_weight) + commit
-        if cfg.state_weight > 0:
-            target = (torch.as_tensor(data.state[batch], dtype=torch.float32) - state_mean) / state_std
-            state_loss = F.mse_loss(state_head(zq_st), target)
-            loss = loss + cfg.state_weight * state_loss
+        target = (torch.as_tensor(data.state[batch], dtype=torch.float32) - state_mean) / state_std
+        loss, logits, idx, z, state_loss = step_loss(model, state_head, obs, target, cfg, step < cfg.warmup_steps)
         opt.zero_grad(set_to_none=True)
         loss.backward()
         opt.step()
@@ -167,11 +180,12 @@ def train(cfg: VQVAEConfig, data: Transitions | None = None, test: Transitions |
             with torch.no_grad():
                 recon_loss = F.mse_loss(torch.sigmoid(logits), obs)
             p = float(-10 * torch.log10(recon_loss))
-            sl = float(state_loss.detach()) if cfg.state_weight > 0 else None
+            sl = float(state_loss.detach()) if state_loss is not None else None
             log.append({"step": step, "loss": float(loss.detach()), "psnr_db": p, "perplexity": perplexity(idx, cb.size),
                         "state_loss": sl})
             bar.set_postfix(psnr=f"{p:.2f}", perp=f"{log[-1]['perplexity']:.1f}", state=f"{sl or 0:.3f}")
     joint_s = time.perf_counter() - t0
+    model.to(memory_format=torch.contiguous_format)  # what every user of the checkpoint expects
     model.eval()
     z = latents(model, data, cfg.kmeans_samples).reshape(-1, 8)
     for b in LEVELS[:-1]:
