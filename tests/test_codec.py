@@ -7,7 +7,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from dfc_ros.codec import wire
-from dfc_ros.codec.vqvae import VQVAE, blocks_fit, conv_transpose_by_blocks, fit_codebook, perplexity
+from dfc_ros.codec.vqvae import VQVAE, blocks_fit, conv_transpose_by_blocks, fit_codebook, perplexity, psnr
 from dfc_ros.envs.remote_pomdp import FeatureLink
 from dfc_ros.train.collect import collect_random
 from dfc_ros.train.vqvae import VQVAEConfig, observations, train
@@ -179,6 +179,16 @@ def test_background_encoder_matches_the_encoder_on_a_batch() -> None:
     assert FeatureLink(vq).encode_frames(*batches[0]).shape == (48, 8, 8)
 
 
+def test_psnr_into_the_target_buffer_is_the_same_psnr() -> None:
+    torch.manual_seed(0)
+    recon, target = torch.rand(5, 2, 16, 24), torch.rand(5, 2, 16, 24)
+    want = -10 * torch.log10((recon - target).pow(2).flatten(1).mean(1))
+    assert torch.equal(psnr(recon, target), want)
+    scratch = target.clone()
+    assert torch.equal(psnr(recon, scratch, overwrite_target=True), want)
+    assert not torch.equal(scratch, target)  # it did take the differences
+
+
 def test_decoded_frames_cache_and_measured_episodes_keep_the_psnr() -> None:
     """The robot-side images from the message cache give the PSNR of decoding every message
     (a cache of size 0), coarse messages do repeat (cache hits), and leaving episodes out of
@@ -200,8 +210,14 @@ def test_decoded_frames_cache_and_measured_episodes_keep_the_psnr() -> None:
         results = []
         for k, system in enumerate(systems):
             system.observe()
+            if k == 0:  # what the camera saw this step (transmit then steps the env)
+                camera = np.stack([system.env.prev_frame, system.env.frame], 1) / 255.0
             results.append(system.transmit(bits, measured=measured if k == 2 else None))
         ref, cached, part = results
+        live = ~ref.done  # an ended episode's image is reset after the measurement
+        recon = systems[0].recon.numpy().astype(np.float64)[live]  # the definition, in numpy
+        want = -10 * np.log10(((recon - camera[live]) ** 2).reshape(int(live.sum()), -1).mean(1))
+        assert np.allclose(ref.psnr_db[live], want, atol=1e-3)
         assert np.allclose(cached.psnr_db, ref.psnr_db, atol=1e-4)
         assert np.allclose(part.psnr_db[measured], ref.psnr_db[measured], atol=1e-4)
         assert np.isnan(part.psnr_db[~measured]).all()

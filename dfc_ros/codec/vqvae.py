@@ -82,7 +82,7 @@ class Decoder(nn.Module):
             return self.forward(z)
         x = z.transpose(1, 2).reshape(z.shape[0], EMBED_DIM, 2, 4)
         for layer in body:
-            x = layer(x)
+            x = x.relu_() if isinstance(layer, nn.ReLU) else layer(x)  # in place: no fresh 20 MB at batch 100
         return conv_transpose_by_blocks(x, last)
 
 
@@ -202,7 +202,7 @@ class VQVAE(nn.Module):
     def decode(self, zq: torch.Tensor) -> torch.Tensor:
         """Quantized features -> reconstructed observation in [0, 1] (for evaluation and rewards:
         the decoder by blocks; training differentiates ``self.decoder`` itself)."""
-        return torch.sigmoid(self.decoder.logits_by_blocks(zq))
+        return self.decoder.logits_by_blocks(zq).sigmoid_()  # the logits are a fresh tensor
 
     def forward_train(self, obs: torch.Tensor, bits: int = MAX_BITS, commitment: float = 0.25):
         """Joint training pass through one codebook: returns (straight-through quantized features,
@@ -216,9 +216,12 @@ class VQVAE(nn.Module):
         return zq_st, commitment * commit, idx, z
 
 
-def psnr(recon: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
-    """Per-sample PSNR in dB for images in [0, 1]: ``(N, ...)`` -> ``(N,)``."""
-    mse = (recon - target).pow(2).flatten(1).mean(1).clamp_min(1e-10)
+def psnr(recon: torch.Tensor, target: torch.Tensor, overwrite_target: bool = False) -> torch.Tensor:
+    """Per-sample PSNR in dB for images in [0, 1]: ``(N, ...)`` -> ``(N,)``. With
+    ``overwrite_target`` the differences go into ``target`` (no fresh tensor of its size; the
+    same result)."""
+    diff = target.sub_(recon) if overwrite_target else recon - target
+    mse = diff.square_().flatten(1).mean(1).clamp_min(1e-10)
     return -10.0 * torch.log10(mse)
 
 

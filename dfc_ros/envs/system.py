@@ -128,6 +128,23 @@ class RemoteSystem(_ObservedEpisodes):
         self.reconstruct = reconstruct
         self.recon: torch.Tensor | None = None
         self.decoded = DecodedFrames(vqvae) if reconstruct else None
+        self._camera_images: torch.Tensor | None = None  # psnr_db's buffer, kept across steps
+
+    def _psnr(self, wanted: np.ndarray) -> np.ndarray:
+        """PSNR of the robot side's images against the camera's observations, for the
+        ``wanted`` episodes. The observations go into a buffer kept across steps, which then
+        takes the differences: at 100 episodes the fresh 46 MB tensors of each step cost more
+        than the arithmetic (x1.8 for this function)."""
+        k = int(wanted.sum())
+        if self._camera_images is None:
+            self._camera_images = torch.empty(self.n, 2, *self.env.frame.shape[1:])
+        target = self._camera_images[:k]
+        everyone = k == self.n
+        for channel, frames in enumerate((self.env.prev_frame, self.env.frame)):
+            target[:, channel].copy_(torch.from_numpy(frames if everyone else frames[wanted]))
+        target.mul_(1.0 / 255.0)
+        recon = self.recon if everyone else self.recon[torch.from_numpy(wanted)]
+        return psnr(recon, target, overwrite_target=True).numpy()
 
     @torch.no_grad()
     def transmit(self, bits: np.ndarray, measured: np.ndarray | None = None) -> StepResult:
@@ -154,8 +171,7 @@ class RemoteSystem(_ObservedEpisodes):
             if got.any():
                 self.recon[got] = self.decoded.decode(bits_t[got], idx[got], zq[got])
             psnr_db = np.full(self.n, np.nan)
-            frames = torch.from_numpy(np.stack([self.env.prev_frame[wanted], self.env.frame[wanted]], 1))
-            psnr_db[wanted] = psnr(self.recon[wanted_t], frames.float().mul_(1.0 / 255.0)).numpy()
+            psnr_db[wanted] = self._psnr(wanted)
         if self.estimator is not None:
             est = self.estimator.estimate(self.robot.receiver).numpy()
             state_mse = ((est - state) ** 2).mean(1)
