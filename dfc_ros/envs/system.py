@@ -134,7 +134,7 @@ class RemoteSystem(_ObservedEpisodes):
         """PSNR of the robot side's images against the camera's observations, for the
         ``wanted`` episodes. The observations go into a buffer kept across steps, which then
         takes the differences: at 100 episodes the fresh 46 MB tensors of each step cost more
-        than the arithmetic (x1.8 for this function)."""
+        than the arithmetic (README, "Training speed")."""
         k = int(wanted.sum())
         if self._camera_images is None:
             self._camera_images = torch.empty(self.n, 2, *self.env.frame.shape[1:])
