@@ -17,7 +17,8 @@ side by side in one run (alternating repeats, so machine-speed drift hits both a
   frame pairs of random-policy episodes): the convs in PyTorch's default (contiguous) layout
   against channels-last (``VQVAEConfig.channels_last``), each on its own copy of a fresh model.
 
-    .venv/bin/python bench/training_speed.py [--batches 1,64,256] [--repeat 15] [--decode-batch 100] [--json results/training_speed.json]
+    .venv/bin/python bench/training_speed.py [--batches 1,64,256] [--repeat 15] [--decode-batch 100] [--vqvae-batch 64]
+        [--json results/training_speed.json]
 """
 
 from __future__ import annotations
