@@ -58,10 +58,9 @@ def vqvae_train_step(batch: int, repeat: int, seed: int) -> dict:
     target = torch.as_tensor(data.state[:batch], dtype=torch.float32)
     base, head = VQVAE(), vqvae_train.StateHead()
     runs = {}
-    for name, layout in (("contiguous", torch.contiguous_format), ("channels-last", torch.channels_last)):
+    for name, channels_last in (("contiguous", False), ("channels-last", True)):
         model, state_head = copy.deepcopy(base), copy.deepcopy(head)
-        model.encoder.to(memory_format=layout)
-        model.decoder.to(memory_format=layout)
+        layout = vqvae_train.set_layout(model, channels_last)
         params = [*model.encoder.parameters(), *model.decoder.parameters(), *state_head.parameters()]
         runs[name] = (model, state_head, torch.optim.Adam(params, lr=cfg.lr), obs.contiguous(memory_format=layout))
     times: dict[str, list[float]] = {name: [] for name in runs}

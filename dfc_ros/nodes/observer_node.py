@@ -188,11 +188,7 @@ class StepEncoder:
             bg = torch.from_numpy(background).float().mul_(1.0 / 255.0)
             with torch.inference_mode():
                 self.h_background = self._padded(torch.relu(self.conv1(torch.stack([bg, bg])[None])))
-                hp, wp, c = self.h_background.shape
-                (kh, kw), (sh, sw) = self.k2, self.s2
-                patches = self.h_background.as_strided(((hp - kh) // sh + 1, (wp - kw) // sw + 1, kh, kw * c),
-                                                       (sh * wp * c, sw * c, wp * c, 1))
-                self.h2_background_linear = torch.addmm(self.b2, patches.reshape(-1, kh * kw * c), self.w2t)
+                self.h2_background_linear = self._second_conv(self.h_background)  # before its ReLU
                 self.h2_background = torch.relu(self.h2_background_linear)
 
     def _padded(self, h: torch.Tensor) -> torch.Tensor:
@@ -234,6 +230,14 @@ class StepEncoder:
             i1 - i0 + 1, j1 - j0 + 1, -1)
         return h, (qh + i0, qh + i1, qw + j0, qw + j1)
 
+    def _second_conv(self, h: torch.Tensor) -> torch.Tensor:
+        """The second conv (no ReLU) at every output position of the padded channels-last ``h``:
+        ``(positions, C)``, its patches gathered by one strided view."""
+        (kh, kw), (sh, sw) = self.k2, self.s2
+        hp, wp, c = h.shape
+        patches = h.as_strided(((hp - kh) // sh + 1, (wp - kw) // sw + 1, kh, kw * c), (sh * wp * c, sw * c, wp * c, 1))
+        return torch.addmm(self.b2, patches.reshape(-1, kh * kw * c), self.w2t)
+
     def _second_layer(self, h: torch.Tensor, changed: tuple[int, int, int, int] | None = None
                       ) -> tuple[torch.Tensor, tuple[int, int]]:
         """The second conv + ReLU as ``(positions, C)`` from the padded channels-last ``h``,
@@ -244,8 +248,7 @@ class StepEncoder:
         hp, wp, c = h.shape
         oh, ow = (hp - kh) // sh + 1, (wp - kw) // sw + 1
         if changed is None:
-            patches = h.as_strided((oh, ow, kh, kw * c), (sh * wp * c, sw * c, wp * c, 1))
-            return torch.relu(torch.addmm(self.b2, patches.reshape(oh * ow, -1), self.w2t)), (oh, ow)
+            return torch.relu(self._second_conv(h)), (oh, ow)
         r0, r1, c0, c1 = changed
         # output position i reads rows [s i, s i + k - 1]
         i0, i1 = max(0, -(-(r0 - kh + 1) // sh)), min(oh - 1, r1 // sh)
@@ -258,7 +261,7 @@ class StepEncoder:
         grid = out.view(oh, ow, -1)
         linear = self.h2_background_linear.view(oh, ow, -1)
         diff = h[r0:r1 + 1, c0:c1 + 1] - self.h_background[r0:r1 + 1, c0:c1 + 1]
-        w = self.w2t.view(kh, kw * c, -1)
+        w = self.w2t.view(kh, kw * c, -1)  # per kernel row
         for i in range(i0, i1 + 1):
             ra, rb = max(r0, sh * i), min(r1, sh * i + kh - 1)
             for j in range(j0, j1 + 1):

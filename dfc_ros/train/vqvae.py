@@ -116,6 +116,15 @@ def reconstruction_loss(logits: torch.Tensor, obs: torch.Tensor, fg_weight: floa
     return F.binary_cross_entropy_with_logits(logits, obs, weight=weight) / weight.mean()
 
 
+def set_layout(model: VQVAE, channels_last: bool) -> torch.memory_format:
+    """Puts the encoder's and decoder's convs in the training layout (``VQVAEConfig.channels_last``)
+    and returns it, for the batches too."""
+    layout = torch.channels_last if channels_last else torch.contiguous_format
+    model.encoder.to(memory_format=layout)  # the same function, another float rounding
+    model.decoder.to(memory_format=layout)
+    return layout
+
+
 def step_loss(model: VQVAE, state_head: torch.nn.Module, obs: torch.Tensor, state_target: torch.Tensor, cfg: VQVAEConfig,
               warmup: bool) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor | None]:
     """One batch's loss (warm-up: a plain autoencoder; then through the 6-bit codebook with the
@@ -141,9 +150,7 @@ def train(cfg: VQVAEConfig, data: Transitions | None = None, test: Transitions |
     data = data if data is not None else collect_random(cfg.n_transitions, cfg.data_seed)
     test = test if test is not None else collect_random(cfg.test_transitions, cfg.data_seed + 1000)
     model = VQVAE()
-    layout = torch.channels_last if cfg.channels_last else torch.contiguous_format
-    model.encoder.to(memory_format=layout)  # the same function, another float rounding
-    model.decoder.to(memory_format=layout)
+    layout = set_layout(model, cfg.channels_last)
     cb = model.codebook(MAX_BITS)
     cb.decay = cfg.ema_decay
     state_head = StateHead()
