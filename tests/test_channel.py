@@ -3,6 +3,8 @@ a fifth real process between observer and robot (lockstep and real time), read b
 
 from __future__ import annotations
 
+import json
+
 from pathlib import Path
 
 import numpy as np
@@ -99,4 +101,11 @@ def test_run_through_lossy_late_relay(tmp_path: Path, mode: str):
         assert len(rx) == len(sent) - ch["erased"] and all(b == 6 for b in rx)
     robot = summary["received"]["robot"]
     assert robot[TOPIC_FEATURES_RX]["messages"] == len(rx)
-    assert summary["rejected_messages"] == 0
+    if mode == "lockstep":
+        assert summary["rejected_messages"] == 0
+    else:
+        # Jitter may reorder messages held together (a relay starved for a few steps receives
+        # them at once); the robot rejects the stale ones, as documented, and nothing else.
+        reasons = json.loads((tmp_path / "work" / "robot.json").read_text())["rejected_by_reason"]
+        assert set(reasons) <= {"stale_episode", "out_of_order"}, reasons
+        assert sum(reasons.values()) == summary["rejected_messages"] < len(rx)
