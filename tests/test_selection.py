@@ -13,6 +13,7 @@ from dfc_ros import checkpoint
 from dfc_ros.agents.observer import Observer
 from dfc_ros.agents.robot import Robot, RobotSpec
 from dfc_ros.codec.vqvae import VQVAE
+from dfc_ros.envs.system import StepResult
 from dfc_ros.eval.evaluate import EpisodeSums
 from dfc_ros.train import observer as observer_train
 from dfc_ros.train import robot as robot_train
@@ -54,6 +55,26 @@ def test_validation_score_is_each_levels_objective() -> None:
     assert observer_train.validation_score("C", 0.1, run) == pytest.approx((24.0 - 8.0) / 2)  # per episode
     assert observer_train.validation_score("A", 0.1, run) == pytest.approx((800.0 - 8.0) / 40)  # per step
     assert observer_train.validation_score("B", 0.01, run) == pytest.approx((-2.0 - 0.8) / 40)
+    # With Level B's survival reward, the return per episode: a fall costs the steps it cuts off.
+    assert observer_train.validation_score("B", 0.01, run, 0.1) == pytest.approx((-2.0 + 0.1 * 40 - 0.8) / 2)
+    short = EpisodeSums(length=np.array([5, 5]), steps=10, hist=np.zeros(7), with_psnr=True,
+                        sums={"reward": 6.0, "bytes": 0.0, "psnr": 200.0, "mse": 0.1})
+    assert observer_train.validation_score("B", 0.01, short) > observer_train.validation_score("B", 0.01, run)
+    assert observer_train.validation_score("B", 0.01, short, 0.1) < observer_train.validation_score("B", 0.01, run, 0.1)
+
+
+def test_level_b_reward_pays_for_each_step_the_episode_goes_on() -> None:
+    cfg = observer_train.ObserverConfig(level="B")
+    assert observer_train.survival_reward(cfg) == observer_train.DEFAULT_SURVIVAL["B"] > 0
+    assert observer_train.survival_reward(observer_train.ObserverConfig(level="B", survival=0.0)) == 0.0
+    assert observer_train.survival_reward(observer_train.ObserverConfig(level="A")) == 0.0
+    assert observer_train.survival_reward(observer_train.ObserverConfig(level="C")) == 0.0
+    z = np.zeros(2)
+    res = StepResult(bits=np.array([2, 0]), delivered_bits=np.array([2, 0]), state=np.zeros((2, 4)), action=z, prob_right=z,
+                     reward=z, terminated=z.astype(bool), truncated=z.astype(bool), psnr_db=None,
+                     state_mse=np.array([0.02, 0.05]), payload_bytes=np.array([2.0, 0.0]))
+    r = observer_train.level_reward("B", res, 0.01, observer_train.survival_reward(cfg))
+    np.testing.assert_allclose(r, [0.1 - 0.02 - 0.02, 0.1 - 0.05])
 
 
 def test_observer_saves_its_best_validated_weights(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:

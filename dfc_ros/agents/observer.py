@@ -21,8 +21,8 @@ latent distortion of keeping the held features (v = 0) and of each codebook, as
 rule without learning (``distortion_choice``), a baseline as ``VoIObserver`` is for Level C.
 
 Rewards (``train/observer.py: level_reward``): Level A = PSNR of the robot-side reconstruction, Level B =
--state MSE of the robot-side estimator, Level C = the robot's control reward; each minus
-``beta * v``.
+-state MSE of the robot-side estimator plus a survival reward per step (0.1: without it ending
+the episode early paid), Level C = the robot's control reward; each minus ``beta * v``.
 """
 
 from __future__ import annotations

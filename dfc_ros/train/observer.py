@@ -3,13 +3,18 @@
 The robot (greedy, frozen), the VQ-VAE and, for Level B, the estimator are fixed; every step
 the observer picks 0..6 bits per feature and is rewarded
   A: PSNR(robot-side reconstruction, observation) [dB]      - beta * bits
-  B: -MSE(robot-side state estimate, true state)             - beta * bits
+  B: -MSE(robot-side state estimate, true state) + survival  - beta * bits
   C: the robot's control reward                              - beta * bits
 (``beta`` is charged per payload byte, ``StepResult.payload_bytes``: a VQ message of v bits per
 feature is v bytes, so over the VQ link this is the paper's beta x v.) With the dynamic-JPEG
 robot (``robot="jpeg_dynamic"``) the same observer picks skip or a JPEG setting per step over
 ``envs/system.py: ImageRemoteSystem`` (levels A and C; the bytes are the real JPEG sizes).
-The optimiser sees the reward divided by a running std of the return
+Level B's ``survival`` (``DEFAULT_SURVIVAL``, 0.1 per step) plays the part of the control
+reward's survival offset: without it every Level B reward is negative, so ending the episode
+early pays, and a pipeline run's observers learnt to send nothing until the pole fell (beta
+0.003 and 0.01: 11-step episodes at 0.2-0.3 bits, with a state MSE of those first, easy steps
+below static 6-bit's). 0.1 is above a step's MSE + beta x bits of the observers that keep the
+pole up (0.02-0.06), so every step the episode goes on adds to the return. The optimiser sees the reward divided by a running std of the return
 (``ppo.RewardNormalizer``), which brings the three levels' units to one scale without
 changing the optimal policy.
 
@@ -52,6 +57,9 @@ from dfc_ros.eval.evaluate import VALIDATION_SEED, EpisodeSums, run_episodes
 from dfc_ros.train import ppo
 
 DEFAULT_GAMMA = {"A": 0.9, "B": 0.9, "C": 0.98}
+# Reward per step of the episode (see the module doc); Level C's control reward has its own
+# offset (+0.7, envs/cartpole) and Level A's PSNR (~20-25 dB a step) is never near 0.
+DEFAULT_SURVIVAL = {"A": 0.0, "B": 0.1, "C": 0.0}
 
 
 @dataclass
@@ -68,6 +76,7 @@ class ObserverConfig:
     seed: int = 0  # env / torch seed
     total_steps: int = 300_000  # environment steps in all
     gamma: float = 0.0  # 0 = the level's default (DEFAULT_GAMMA)
+    survival: float = -1.0  # reward per step the episode goes on (-1 = the level's default, DEFAULT_SURVIVAL)
     threads: int = 2  # torch intra-op threads
     vqvae: str = str(checkpoint.MODELS_DIR / "vqvae")  # VQ-VAE checkpoint
     robot_path: str = ""  # robot checkpoint; default models/robot_<robot>
@@ -83,24 +92,31 @@ def default_path(level: str, beta: float, robot: str, replica: bool = False, dis
     return checkpoint.MODELS_DIR / f"observer_{level}_beta{beta:g}_{robot}{suffix}"
 
 
-def level_reward(level: str, res: StepResult, beta: float) -> np.ndarray:
+def survival_reward(cfg: ObserverConfig) -> float:
+    return DEFAULT_SURVIVAL[cfg.level] if cfg.survival < 0 else cfg.survival
+
+
+def level_reward(level: str, res: StepResult, beta: float, survival: float = 0.0) -> np.ndarray:
     if level == "A":
         quality = res.psnr_db
     elif level == "B":
         quality = -res.state_mse
     else:
         quality = res.reward
-    return quality - beta * res.payload_bytes
+    return quality + survival - beta * res.payload_bytes
 
 
-def validation_score(level: str, beta: float, run: EpisodeSums) -> float:
-    """The level's objective of greedy validation episodes: Level C the mean episode return
-    (control reward - beta x bytes, summed over the episode, so a fall costs the steps it cuts
-    off), Levels A and B the mean per step of ``level_reward`` (what they are judged by)."""
+def validation_score(level: str, beta: float, run: EpisodeSums, survival: float = 0.0) -> float:
+    """The level's objective of greedy validation episodes. With a survival reward (Level B by
+    default) or for Level C: the mean episode return (``level_reward`` summed over the episode,
+    so a fall costs the steps it cuts off); otherwise (Level A) the mean per step of
+    ``level_reward`` (what it is judged by)."""
     s = run.sums
     if level == "C":
-        return (s["reward"] - beta * s["bytes"]) / len(run.length)
+        return (s["reward"] + survival * run.steps - beta * s["bytes"]) / len(run.length)
     quality = s["psnr"] if level == "A" else -s["mse"]
+    if survival > 0:
+        return (quality + survival * run.steps - beta * s["bytes"]) / len(run.length)
     return (quality - beta * s["bytes"]) / run.steps
 
 
@@ -110,7 +126,7 @@ def validate(cfg: ObserverConfig, observer: Observer, robot: Robot, vq: VQVAE, e
     n = cfg.select_episodes
     system = make_system(n, VALIDATION_SEED + cfg.seed, vq, robot, est, reconstruct=cfg.level == "A")
     run = run_episodes(system, ObserverRuntime.greedy_with(observer, robot, system.link, n), n)
-    return {"score": validation_score(cfg.level, cfg.beta, run), "mean_len": float(run.length.mean()),
+    return {"score": validation_score(cfg.level, cfg.beta, run, survival_reward(cfg)), "mean_len": float(run.length.mean()),
             "avg_bits": run.sums["bytes"] / run.steps}
 
 
@@ -120,6 +136,7 @@ def train(cfg: ObserverConfig) -> dict:
     rng = np.random.default_rng(cfg.seed)
     p = cfg.ppo
     p.gamma = cfg.gamma or DEFAULT_GAMMA[cfg.level]
+    survival = survival_reward(cfg)
     out = Path(cfg.out or default_path(cfg.level, cfg.beta, cfg.robot, cfg.replica, cfg.distortion))
     vq = VQVAE()
     checkpoint.load(vq, Path(cfg.vqvae))
@@ -180,7 +197,7 @@ def train(cfg: ObserverConfig) -> dict:
             if held is not None:
                 held.commit(action)
             memory.robot_acted(torch.as_tensor(res.action))
-            reward = level_reward(cfg.level, res, cfg.beta)
+            reward = level_reward(cfg.level, res, cfg.beta, survival)
             reward_sum += float(reward.mean())
             buf.x[t], buf.actions[t], buf.logprobs[t], buf.values[t] = x, action, logprob, value
             buf.rewards[t] = torch.as_tensor(normalize(reward, res.done), dtype=torch.float32)
@@ -216,6 +233,6 @@ def train(cfg: ObserverConfig) -> dict:
         bar.set_postfix(len=f"{mean_len:.0f}", bits=f"{log[-1]['avg_bits']:.2f}", r=f"{log[-1]['mean_reward']:.3f}")
     metrics = {"train_seconds": time.perf_counter() - t0, **{k: log[-1][k] for k in ("mean_len", "avg_bits", "mean_reward")}}
     metrics.update(best.restore(net))
-    cfg_dict = {**asdict(cfg), "out": str(out), "gamma": p.gamma}
+    cfg_dict = {**asdict(cfg), "out": str(out), "gamma": p.gamma, "survival": survival}
     checkpoint.save(observer, out, cfg_dict, metrics, log=log)
     return metrics
