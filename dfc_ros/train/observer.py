@@ -14,9 +14,9 @@ reward's survival offset: without it every Level B reward is negative, so ending
 early pays, and a pipeline run's observers learnt to send nothing until the pole fell (beta
 0.003 and 0.01: 11-step episodes at 0.2-0.3 bits, with a state MSE of those first, easy steps
 below static 6-bit's). 0.1 is above a step's MSE + beta x bits of the observers that keep the
-pole up (0.02-0.06), so every step the episode goes on adds to the return. The optimiser sees the reward divided by a running std of the return
-(``ppo.RewardNormalizer``), which brings the three levels' units to one scale without
-changing the optimal policy.
+pole up (<= 0.06), so every step the episode goes on adds to the return.
+The optimiser sees the reward divided by a running std of the return (``ppo.RewardNormalizer``),
+which brings the three levels' units to one scale without changing the optimal policy.
 
 Warm start (``imitate_steps > 0``): for the first ``imitate_steps`` the rollouts are driven by
 a rule and the policy is fitted to it by cross-entropy; then PPO on the level's reward takes
@@ -58,7 +58,7 @@ from dfc_ros.train import ppo
 
 DEFAULT_GAMMA = {"A": 0.9, "B": 0.9, "C": 0.98}
 # Reward per step of the episode (see the module doc); Level C's control reward has its own
-# offset (+0.7, envs/cartpole) and Level A's PSNR (~20-25 dB a step) is never near 0.
+# offset (+1, sim/cartpole.py: SURVIVAL_OFFSET), Level A's PSNR (~20-25 dB a step) is never near 0.
 DEFAULT_SURVIVAL = {"A": 0.0, "B": 0.1, "C": 0.0}
 
 
