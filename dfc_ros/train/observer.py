@@ -112,12 +112,9 @@ def validation_score(level: str, beta: float, run: EpisodeSums, survival: float 
     so a fall costs the steps it cuts off); otherwise (Level A) the mean per step of
     ``level_reward`` (what it is judged by)."""
     s = run.sums
-    if level == "C":
-        return (s["reward"] + survival * run.steps - beta * s["bytes"]) / len(run.length)
-    quality = s["psnr"] if level == "A" else -s["mse"]
-    if survival > 0:
-        return (quality + survival * run.steps - beta * s["bytes"]) / len(run.length)
-    return (quality - beta * s["bytes"]) / run.steps
+    quality = s["reward"] if level == "C" else s["psnr"] if level == "A" else -s["mse"]
+    total = quality + survival * run.steps - beta * s["bytes"]
+    return total / (len(run.length) if level == "C" or survival > 0 else run.steps)
 
 
 def validate(cfg: ObserverConfig, observer: Observer, robot: Robot, vq: VQVAE, est: Estimator | None) -> dict:
