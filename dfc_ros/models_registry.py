@@ -48,19 +48,21 @@ def robot_path(variant: str = "robust", models_dir: Path = MODELS_DIR) -> Path:
 
 
 def observer_path(level: str, beta: float, robot: str = "robust", models_dir: Path = MODELS_DIR,
-                  replica: bool = False, distortion: bool = False) -> Path:
+                  replica: bool = False, distortion: bool = False, estimate: bool = False) -> Path:
     """Default observer checkpoint for (level, beta, robot variant).
 
     Prefers ``observer_<level>_beta<beta:g>_<robot>``; falls back to the name without the
     robot variant when only that one exists. Returns the preferred name when neither does.
     ``replica``: the observer trained with a robot replica, ``..._<robot>_replica``;
-    ``distortion``: the one trained with distortion inputs, ``..._<robot>_distortion``.
+    ``distortion``: the one trained with distortion inputs, ``..._<robot>_distortion``;
+    ``estimate`` (with ``replica``): the one with estimate inputs, ``..._<robot>_replica_estimate``.
     """
     if level not in LEVELS:
         raise ValueError(f"observer level must be one of {LEVELS}, got {level!r}")
     with_robot = Path(models_dir) / f"observer_{level}_beta{float(beta):g}_{robot}"
-    if replica or distortion:
-        return with_robot.with_name(with_robot.name + ("_replica" if replica else "") + ("_distortion" if distortion else ""))
+    if replica or distortion or estimate:
+        return with_robot.with_name(with_robot.name + ("_replica" if replica else "") + ("_distortion" if distortion else "")
+                                    + ("_estimate" if estimate else ""))
     plain = Path(models_dir) / f"observer_{level}_beta{float(beta):g}"
     if not exists(with_robot) and exists(plain):
         return plain

@@ -168,3 +168,68 @@ def test_distortion_rule_baseline_on_the_shipped_models():
     assert rule["psnr_db"] > one_bit["psnr_db"] + 2.0
     silent = evaluate(EvalConfig(distortion_lambda=1e6, **dict(common, episodes=1)))
     assert silent["avg_bits_per_feature"] == 0.0
+
+
+def test_estimate_observer_knows_the_robot_sides_estimate(tmp_path) -> None:
+    """An observer with estimate inputs: its estimator copy gives exactly the robot side's Level
+    B estimate after the message it sends, its what-if distances are to the reference estimate
+    of 6-bit messages, the rule on them spans silence to 6 bits and keeps to the VoI
+    constraint, and the observer needs the copy and finds its estimators through its checkpoint."""
+    from dfc_ros import checkpoint
+    from dfc_ros.agents.estimator import Estimator, EstimatorSpec
+    from dfc_ros.agents.observer import (INPUT_DIM, EstimateCopy, EstimatorCopy, Observer, ObserverRuntime, ObserverSpec,
+                                         estimate_choice, estimate_features, input_dim)
+
+    torch.manual_seed(0)
+    n = 4
+    vq = VQVAE()
+    receiver_est, reference_est = Estimator(EstimatorSpec(actions=True)).eval(), Estimator(EstimatorSpec(actions=True)).eval()
+    system = RemoteSystem(n, seed=2, vqvae=vq, robot=Robot(RobotSpec("robust")), estimator=receiver_est)
+    observer = Observer(ObserverSpec("B", 1e-4, estimate=True))
+    assert observer.net.trunk.in_dim == input_dim(False, False, True) == INPUT_DIM + 14
+    with pytest.raises(ValueError, match="estimate"):
+        ObserverRuntime(observer, n)
+    copy = EstimateCopy(receiver_est, reference_est, system.link, n)
+    rt = ObserverRuntime(observer, n, greedy=False, estimate=copy)
+    reference = EstimatorCopy(reference_est, system.link, n)  # fed 6 bits every step
+    chosen = []
+    for _ in range(40):
+        z = system.observe()
+        what_if = copy.copy.predict(z, torch.arange(7))  # (7, N, 4) robot-side estimate after each message
+        distance = copy.predict(z)
+        target = reference.predict(z, torch.arange(7))[6]
+        torch.testing.assert_close(distance, (what_if - target).pow(2).mean(2))
+        pick = estimate_choice(distance, 1e-4)
+        feats = estimate_features(distance, pick)
+        assert feats.shape == (n, 14) and torch.equal(feats[:, 7:].argmax(1), pick)
+        assert (estimate_choice(distance, 1e6) == 0).all()  # bits too dear: silence
+        assert torch.equal(estimate_choice(distance, 0.0), distance.argmin(0))
+        p_right = torch.zeros(7, n)
+        p_right[:6] = 0.9  # every cheaper message would change the action: only 6 bits is allowed
+        assert (estimate_choice(distance, 1e6, p_right, threshold=0.3) == 6).all()
+        bits = rt.choose(z)  # the sampled policy: a mix of levels
+        reference.commit(torch.full((n,), 6))
+        chosen.extend(bits.tolist())
+        res = system.transmit(bits)
+        sent = what_if[torch.as_tensor(bits), torch.arange(n)]
+        np.testing.assert_allclose(((sent.numpy() - res.state) ** 2).mean(1), res.state_mse, rtol=1e-4, atol=1e-7)
+        rt.robot_acted(res.action)
+        reference.acted(res.action)
+        if res.done.any():
+            rt.reset(torch.as_tensor(res.done))
+            reference.reset(torch.as_tensor(res.done))
+        assert torch.equal(copy.copy.receiver.held, system.robot.receiver.held)
+    assert 0 in chosen and len(set(chosen)) > 2
+    checkpoint.save(receiver_est, tmp_path / "estimator", {"actions": True})
+    checkpoint.save(reference_est, tmp_path / "estimator_for_static6", {"actions": True})
+    # The config's paths are elsewhere (another machine's run): found beside the observer by name.
+    checkpoint.save(observer, tmp_path / "obs", {"level": "B", "estimate": True, "estimator": "/elsewhere/estimator",
+                                                 "reference_estimator": "/elsewhere/estimator_for_static6"})
+    loaded = Observer.load(tmp_path / "obs")
+    assert loaded.spec.estimate and not loaded.spec.replica and not loaded.spec.distortion
+    assert loaded.spec.rule_lambda == 0.0 and loaded.spec.rule_threshold == 1.0  # no beta, no threshold in that config
+    found = EstimateCopy.for_observer(tmp_path / "obs", system.link, n)
+    assert found.copy.estimator.spec.actions and found.reference.estimator.spec.actions
+    checkpoint.save(observer, tmp_path / "lost", {"level": "B", "estimate": True, "estimator": "/elsewhere/x"})
+    with pytest.raises(checkpoint.CheckpointError, match="missing"):
+        EstimateCopy.for_observer(tmp_path / "lost", system.link, n)

@@ -23,7 +23,8 @@ def test_quick_pipeline_end_to_end(tmp_path):
     summary = pipeline.run("quick", tmp_path, results)
     for name in ("vqvae", "robot_paper", "robot_robust", "robot_jpeg", "estimator", "observer_A_beta1_robust",
                  "observer_A_beta1_robust_distortion", "observer_B_beta0.005_robust",
-                 "observer_B_beta0.001_robust_distortion", "observer_C_beta0.05_robust", "observer_C_beta0.05_robust_replica",
+                 "observer_B_beta0.001_robust_distortion", "observer_B_beta0.0001_robust_replica_estimate",
+                 "estimator_for_static6", "observer_C_beta0.05_robust", "observer_C_beta0.05_robust_replica",
                  "neural_codec_lmbda0.004", "robot_neural", "robot_paper1bit", "robot_jpeg_dynamic",
                  "observer_C_beta0.001_jpeg_dynamic"):
         assert (tmp_path / f"{name}.safetensors").is_file(), name
@@ -35,8 +36,8 @@ def test_quick_pipeline_end_to_end(tmp_path):
     data = json.loads(results.read_text())
     assert {"collect", "vqvae", "estimator", "total"} <= set(data["stage_seconds"])
     schemes = {r["scheme"] for r in data["results"]}
-    assert schemes == {"dynamic-A", "dynamic-A-distortion", "dynamic-B", "dynamic-B-distortion", "dynamic-C",
-                       "dynamic-C-replica", "static", "voi", "jpeg", "neural-codec", "dynamic-jpeg"}
+    assert schemes == {"dynamic-A", "dynamic-A-distortion", "dynamic-B", "dynamic-B-distortion", "dynamic-B-estimate",
+                       "dynamic-C", "dynamic-C-replica", "static", "voi", "jpeg", "neural-codec", "dynamic-jpeg"}
     # Level B with each sender's own estimator (the general one fine-tuned on its traffic): the
     # robust robot's static rows and the Level B observer.
     adapted = [r for r in data["results"] if r.get("state_mse_adapted") is not None]
@@ -45,6 +46,12 @@ def test_quick_pipeline_end_to_end(tmp_path):
     assert json.loads((tmp_path / "estimator.json").read_text())["config"]["actions"]  # knows the robot's actions
     distortion = json.loads((tmp_path / "observer_B_beta0.001_robust_distortion.json").read_text())["config"]
     assert distortion["distortion"] and distortion["imitate_lambda"] == pytest.approx(0.6)
+    # the estimate observer: its reference is static 6-bit's adapted estimator, made once before
+    # the groups and re-used by the statics group as that codebook's receiver
+    est_obs = json.loads((tmp_path / "observer_B_beta0.0001_robust_replica_estimate.json").read_text())["config"]
+    assert est_obs["estimate"] and est_obs["replica"] and est_obs["imitate_threshold"] == pipeline.ESTIMATE_THRESHOLD
+    assert est_obs["reference_estimator"] == str(tmp_path / "estimator_for_static6")
+    assert "estimator_for_static6" in data["stage_seconds"]
     for r in adapted:
         meta = json.loads(Path(r["estimator_adapted"] + ".json").read_text())
         assert meta["config"]["init"] == str(tmp_path / "estimator") and meta["config"]["actions"]

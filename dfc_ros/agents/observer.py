@@ -20,6 +20,18 @@ latent distortion of keeping the held features (v = 0) and of each codebook, as
 -10 log10(MSE) ("latent PSNR"), what a Level A message buys. ``DistortionRule`` is the same
 rule without learning (``distortion_choice``), a baseline as ``VoIObserver`` is for Level C.
 
+With ``estimate`` (ours; Level B): the observer runs a copy of the robot side's Level B
+estimator (``EstimateCopy``: it knows that estimator and what it has sent) and its own
+reference estimate of the state (an estimator fed the 6-bit message every step), and its input
+gains how far each possible message would leave the robot side's estimate from the reference
+one (the mean squared distance over the 4 state variables) and what the rule
+``estimate_choice`` picks on them (the cheapest message by distance + lambda x bits among those
+that leave the replica's action within a VoI threshold; its knobs are the spec's ``rule_lambda``
+and ``rule_threshold``): the rule is its warm start and, as ``EstimateRule``, a baseline. With
+the distances alone the warm start did not take (its greedy policy sent nothing). A message can steer
+the robot side's estimate towards the reference, so the rule's estimate can be better than the
+6-bit one's with the same estimator (results/level_b_estimate.json).
+
 Rewards (``train/observer.py: level_reward``): Level A = PSNR of the robot-side reconstruction, Level B =
 -state MSE of the robot-side estimator plus a survival reward per step (0.1: without it ending
 the episode early paid), Level C = the robot's control reward; each minus ``beta * v``.
@@ -37,6 +49,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from dfc_ros import checkpoint
+from dfc_ros.agents.estimator import Estimator, EstimatorInput
 from dfc_ros.agents.recurrent import FusedStep, LSTMState, RecurrentActorCritic
 from dfc_ros.agents.robot import AOI_SCALE, FEATURE_DIM, N_LEVELS, Receiver, Robot, RobotRuntime
 
@@ -47,11 +60,13 @@ if TYPE_CHECKING:  # pragma: no cover - typing only
 INPUT_DIM = FEATURE_DIM + 3 + N_LEVELS + 1
 REPLICA_DIM = N_LEVELS  # what-if features of the robot replica
 DISTORTION_DIM = N_LEVELS  # what-if latent distortion of each message
+ESTIMATE_DIM = 2 * N_LEVELS  # what-if state-estimate distance of each message, the estimate rule's pick
 LEVEL_NAMES = ("A", "B", "C")
 
 
-def input_dim(replica: bool, distortion: bool = False) -> int:
-    return INPUT_DIM + (REPLICA_DIM if replica else 0) + (DISTORTION_DIM if distortion else 0)
+def input_dim(replica: bool, distortion: bool = False, estimate: bool = False) -> int:
+    return (INPUT_DIM + (REPLICA_DIM if replica else 0) + (DISTORTION_DIM if distortion else 0)
+            + (ESTIMATE_DIM if estimate else 0))
 
 
 @dataclass
@@ -62,6 +77,9 @@ class ObserverSpec:
     hidden: int = 64  # LSTM size
     replica: bool = False  # input includes its robot replica's what-if predictions (ours)
     distortion: bool = False  # input includes the what-if latent distortion of each message (ours)
+    estimate: bool = False  # input includes the what-if state-estimate distance of each message (ours)
+    rule_lambda: float = 0.0  # estimate: the rule's cost per bit (squared state units)
+    rule_threshold: float = 1.0  # estimate: the rule's VoI threshold (with a replica)
 
 
 class Observer(nn.Module):
@@ -70,7 +88,7 @@ class Observer(nn.Module):
         if spec.level not in LEVEL_NAMES:
             raise ValueError(f"observer level must be one of {LEVEL_NAMES}, got {spec.level!r}")
         self.spec = spec
-        self.net = RecurrentActorCritic(input_dim(spec.replica, spec.distortion), N_LEVELS, spec.hidden)
+        self.net = RecurrentActorCritic(input_dim(spec.replica, spec.distortion, spec.estimate), N_LEVELS, spec.hidden)
 
     @classmethod
     def load(cls, path: Path) -> "Observer":
@@ -78,7 +96,9 @@ class Observer(nn.Module):
         spec = ObserverSpec(
             level=cfg.get("level", "C"), beta=cfg.get("beta", 0.0), robot=cfg.get("robot", "robust"),
             hidden=cfg.get("hidden", 64), replica=bool(cfg.get("replica", False)),
-            distortion=bool(cfg.get("distortion", False)),
+            distortion=bool(cfg.get("distortion", False)), estimate=bool(cfg.get("estimate", False)),
+            rule_lambda=float(cfg.get("imitate_lambda") or cfg.get("beta", 0.0)),
+            rule_threshold=float(cfg.get("imitate_threshold", 1.0)),
         )
         obs = cls(spec)
         checkpoint.load(obs, path)
@@ -230,17 +250,142 @@ def distortion_features(latent_psnr: torch.Tensor) -> torch.Tensor:
     return torch.cat([(latent_psnr[:-1] - latent_psnr[-1]) / 10.0, latent_psnr[-1:] / 30.0], 0).T
 
 
+class EstimatorCopy:
+    """A copy of a Level B estimator and its receiver for ``n`` episodes, fed what was sent:
+    ``predict(z, levels)`` gives its state estimate after each of ``levels`` as this step's
+    message, ``(L, N, 4)``, without advancing; ``commit(choice)`` advances it with
+    ``levels[choice]`` per episode; ``acted`` tells it the robot's action (the estimator's input)."""
+
+    def __init__(self, estimator: Estimator, link: FeatureLink, n: int):
+        self.estimator = estimator
+        self.link = link
+        self.n = n
+        self.receiver = Receiver(n)
+        self.input = EstimatorInput(n, estimator.spec.actions)
+        self.state: LSTMState = estimator.net.initial_state(n)
+        self._pending: tuple[Receiver, LSTMState] | None = None
+
+    def reset(self, mask: torch.Tensor) -> None:
+        self.receiver.reset(mask)
+        self.input.last_action[mask] = 0
+        keep = (~mask).float().view(1, -1, 1)
+        self.state = (self.state[0] * keep, self.state[1] * keep)
+        self._pending = None
+
+    @torch.no_grad()
+    def predict(self, z: torch.Tensor, levels: torch.Tensor) -> torch.Tensor:
+        n, k = len(z), len(levels)
+        rows_levels = levels.repeat_interleave(n)  # level-major, as RobotReplica
+        _, zq = self.link.quantize(z.repeat(k, 1, 1), rows_levels)
+        what_if = Receiver(k * n)
+        what_if.held = self.receiver.held.repeat(k, 1)
+        what_if.aoi = self.receiver.aoi.repeat(k)
+        what_if.receive(zq, rows_levels)
+        x = what_if.features(True)
+        if self.input.actions:
+            x = torch.cat([x, F.one_hot(self.input.last_action.repeat(k), 3).float()], 1)
+        est, new_state = self.estimator.step(x, (self.state[0].repeat(1, k, 1), self.state[1].repeat(1, k, 1)))
+        self._pending = (what_if, new_state)
+        return est.view(k, n, -1)
+
+    def commit(self, choice: torch.Tensor) -> None:
+        assert self._pending is not None, "predict() first"
+        what_if, new_state = self._pending
+        rows = choice.long() * self.n + torch.arange(self.n)
+        self.receiver.held, self.receiver.aoi, self.receiver.bits = what_if.held[rows], what_if.aoi[rows], what_if.bits[rows]
+        self.state = (new_state[0][:, rows], new_state[1][:, rows])
+        self._pending = None
+
+    def acted(self, action: torch.Tensor | np.ndarray) -> None:
+        self.input.last_action = torch.as_tensor(action).long() + 1
+
+
+class EstimateCopy:
+    """The observer's view of the robot side's Level B estimate: a copy of its estimator
+    (``receiver``) fed what was sent, and a ``reference`` estimator fed the 6-bit message every
+    step, the observer's own estimate of the state. ``predict(z)`` gives the mean squared
+    distance (raw units, over the 4 state variables) of the robot side's estimate after each
+    possible message of this step (level 0 = none .. 6 bits) to the reference estimate,
+    ``(7, N)``; ``commit(bits)`` then advances both. As the replica, with no acknowledgements
+    it drifts from the robot side on a lossy channel."""
+
+    def __init__(self, receiver: Estimator, reference: Estimator, link: FeatureLink, n: int):
+        self.copy = EstimatorCopy(receiver, link, n)
+        self.reference = EstimatorCopy(reference, link, n)
+        self.n = n
+        self._levels = torch.arange(N_LEVELS)
+        self._six = torch.tensor([N_LEVELS - 1])
+
+    @classmethod
+    def for_observer(cls, observer_path: Path, link: FeatureLink, n: int) -> EstimateCopy:
+        """The copy an observer trained with ``estimate`` inputs was trained with: the estimator
+        and reference of its config, found where the config says or else beside the observer."""
+        cfg = checkpoint.load_meta(observer_path).get("config", {})
+
+        def find(key: str) -> Path:
+            p = Path(cfg.get(key) or "")
+            if not checkpoint.exists(p) and checkpoint.exists(Path(observer_path).parent / p.name):
+                p = Path(observer_path).parent / p.name
+            if not checkpoint.exists(p):
+                raise checkpoint.CheckpointError(f"{observer_path}: its {key} checkpoint {p} is missing")
+            return p
+
+        return cls(Estimator.load(find("estimator")), Estimator.load(find("reference_estimator")), link, n)
+
+    def spawn(self) -> EstimateCopy:
+        return EstimateCopy(self.copy.estimator, self.reference.estimator, self.copy.link, self.n)
+
+    def reset(self, mask: torch.Tensor | None = None) -> None:
+        mask = torch.ones(self.n, dtype=torch.bool) if mask is None else mask
+        self.copy.reset(mask)
+        self.reference.reset(mask)
+
+    @torch.no_grad()
+    def predict(self, z: torch.Tensor) -> torch.Tensor:
+        target = self.reference.predict(z, self._six)[0]
+        return (self.copy.predict(z, self._levels) - target).pow(2).mean(2)
+
+    def commit(self, bits: torch.Tensor) -> None:
+        self.copy.commit(bits)
+        self.reference.commit(torch.zeros(self.n, dtype=torch.long))  # its one level, 6 bits
+
+    def acted(self, action: torch.Tensor | np.ndarray) -> None:
+        self.copy.acted(action)
+        self.reference.acted(action)
+
+
+def estimate_choice(distance: torch.Tensor, lam: float, p_right: torch.Tensor | None = None,
+                    threshold: float = 1.0) -> torch.Tensor:
+    """The rule on ``(7, N)`` estimate distances: per episode the level minimising distance +
+    ``lam`` x bits, among the levels whose replica P(right) (``p_right``, ``(7, N)``) is within
+    ``threshold`` of the 6-bit one (6 bits always is): the message changes the estimate, not
+    what the robot does."""
+    cost = distance + lam * torch.arange(N_LEVELS, dtype=distance.dtype).unsqueeze(1)
+    if p_right is not None:
+        cost = cost.masked_fill((p_right - p_right[-1]).abs() > threshold, float("inf"))
+    return cost.argmin(0)
+
+
+def estimate_features(distance: torch.Tensor, pick: torch.Tensor) -> torch.Tensor:
+    """``(7, N)`` estimate distances and the rule's ``(N,)`` pick -> the observer's ``(N, 14)``
+    input: the distances log-scaled to ~[-1, 1] (1e-6 -> -1, 1e-2 -> 1), a one-hot of the pick."""
+    return torch.cat([((torch.log10(distance + 1e-6) + 4.0) / 2.0).T, F.one_hot(pick, N_LEVELS).float()], 1)
+
+
 class ObserverRuntime:
     """An observer choosing codebooks step by step for ``n`` parallel episodes. An observer
     trained with a replica needs one (``RobotReplica`` of the robot it drives)."""
 
     def __init__(self, observer: Observer, n: int = 1, greedy: bool = True, seed: int = 0,
-                 replica: RobotReplica | None = None, fused: bool = False, held: HeldCopy | None = None):
+                 replica: RobotReplica | None = None, fused: bool = False, held: HeldCopy | None = None,
+                 estimate: EstimateCopy | None = None):
         """``fused``: step with ``FusedStep`` (inference only: the nodes' batch-1 case)."""
         if observer.spec.replica and replica is None:
             raise ValueError("this observer was trained with a robot replica: pass replica=RobotReplica(...)")
         if observer.spec.distortion and held is None:
             raise ValueError("this observer was trained with distortion inputs: pass held=HeldCopy(...)")
+        if observer.spec.estimate and estimate is None:
+            raise ValueError("this observer was trained with estimate inputs: pass estimate=EstimateCopy(...)")
         self.observer = observer
         self.n = n
         self.greedy = greedy
@@ -248,23 +393,28 @@ class ObserverRuntime:
         self.fused = fused
         self.replica = replica if observer.spec.replica else None
         self.held = held if observer.spec.distortion else None
+        self.estimate = estimate if observer.spec.estimate else None
         self.memory = ObserverMemory(n)
         self.state: LSTMState = observer.net.initial_state(n)
         self.gen = torch.Generator().manual_seed(seed)
         self.step = FusedStep(observer.net) if fused else observer.net.step
 
     @classmethod
-    def greedy_with(cls, observer: Observer, robot: Robot, link: FeatureLink, n: int) -> ObserverRuntime:
+    def greedy_with(cls, observer: Observer, robot: Robot, link: FeatureLink, n: int,
+                    estimate: EstimateCopy | None = None) -> ObserverRuntime:
         """The greedy runtime that drives ``robot`` over ``link`` (with its replica or held copy
-        where the observer was trained with one), as evaluation runs it."""
+        where the observer was trained with one), as evaluation runs it. An observer with
+        estimate inputs needs ``estimate`` (``EstimateCopy.for_observer``: the estimators it was
+        trained with)."""
         return cls(observer, n, greedy=True, replica=RobotReplica(robot, link, n) if observer.spec.replica else None,
-                   held=HeldCopy(link.vqvae, n) if observer.spec.distortion else None)
+                   held=HeldCopy(link.vqvae, n) if observer.spec.distortion else None, estimate=estimate)
 
     def spawn(self, seed: int) -> ObserverRuntime:
         """A new runtime of the same observer (and a new replica), with its own memory."""
         return ObserverRuntime(self.observer, self.n, self.greedy, seed,
                                self.replica.spawn() if self.replica is not None else None, self.fused,
-                               self.held.spawn() if self.held is not None else None)
+                               self.held.spawn() if self.held is not None else None,
+                               self.estimate.spawn() if self.estimate is not None else None)
 
     def reset(self, mask: torch.Tensor | None = None) -> None:
         mask = torch.ones(self.n, dtype=torch.bool) if mask is None else mask
@@ -273,16 +423,23 @@ class ObserverRuntime:
             self.replica.reset(mask)
         if self.held is not None:
             self.held.reset(mask)
+        if self.estimate is not None:
+            self.estimate.reset(mask)
         keep = (~mask).float().view(1, -1, 1)
         self.state = (self.state[0] * keep, self.state[1] * keep)
 
     def what_if(self, z: torch.Tensor) -> torch.Tensor | None:
-        """The extra input of an observer trained with a replica and/or distortion inputs."""
-        parts = []
+        """The extra input of an observer trained with a replica, distortion and/or estimate inputs."""
+        parts, p_right, spec = [], None, self.observer.spec
         if self.replica is not None:
-            parts.append(what_if_features(self.replica.predict(z)))
+            p_right = self.replica.predict(z)
+            parts.append(what_if_features(p_right))
         if self.held is not None:
             parts.append(distortion_features(self.held.predict(z)))
+        if self.estimate is not None:
+            distance = self.estimate.predict(z)
+            pick = estimate_choice(distance, spec.rule_lambda, p_right, spec.rule_threshold)
+            parts.append(estimate_features(distance, pick))
         return torch.cat(parts, 1) if parts else None
 
     @torch.no_grad()
@@ -298,10 +455,14 @@ class ObserverRuntime:
             self.replica.commit(bits)
         if self.held is not None:
             self.held.commit(bits)
+        if self.estimate is not None:
+            self.estimate.commit(bits)
         return bits.numpy()
 
     def robot_acted(self, action: np.ndarray) -> None:
         self.memory.robot_acted(torch.as_tensor(action))
+        if self.estimate is not None:
+            self.estimate.acted(action)
 
 
 class StaticObserver:
@@ -383,3 +544,36 @@ class DistortionRule:
 
     def robot_acted(self, action: np.ndarray) -> None:
         pass
+
+
+class EstimateRule:
+    """Baseline without learning for Level B: each step ``estimate_choice`` on an
+    ``EstimateCopy`` (the message that brings the robot side's estimate closest to the reference
+    estimate, + ``lam`` x bits), among the messages that leave a robot replica's P(right)
+    within ``threshold`` of the 6-bit one. Knobs: ``lam`` >= 0 (squared state units per bit per
+    feature) and ``threshold`` in [0, 1] (1 = no control constraint)."""
+
+    def __init__(self, estimate: EstimateCopy, robot: Robot, link: FeatureLink, n: int, lam: float, threshold: float):
+        if lam < 0:
+            raise ValueError(f"estimate rule lambda must be >= 0, got {lam}")
+        if not 0.0 <= threshold <= 1.0:
+            raise ValueError(f"estimate rule threshold must be in [0, 1], got {threshold}")
+        self.estimate = estimate
+        self.replica = RobotReplica(robot, link, n)
+        self.n = n
+        self.lam = lam
+        self.threshold = threshold
+
+    def reset(self, mask: torch.Tensor | None = None) -> None:
+        self.estimate.reset(mask)
+        self.replica.reset(mask)
+
+    @torch.no_grad()
+    def choose(self, z: torch.Tensor) -> np.ndarray:
+        bits = estimate_choice(self.estimate.predict(z), self.lam, self.replica.predict(z), self.threshold)
+        self.estimate.commit(bits)
+        self.replica.commit(bits)
+        return bits.numpy()
+
+    def robot_acted(self, action: np.ndarray) -> None:
+        self.estimate.acted(action)

@@ -27,7 +27,8 @@ import torch
 
 from dfc_ros import checkpoint
 from dfc_ros.agents.estimator import Estimator
-from dfc_ros.agents.observer import DistortionRule, Observer, ObserverRuntime, StaticObserver, VoIObserver
+from dfc_ros.agents.observer import (DistortionRule, EstimateCopy, EstimateRule, Observer, ObserverRuntime, StaticObserver,
+                                     VoIObserver)
 from dfc_ros.agents.robot import Robot
 from dfc_ros.codec.vqvae import MAX_BITS, VQVAE
 from dfc_ros.envs.system import RemoteSystem, StepResult, make_system
@@ -47,6 +48,9 @@ class EvalConfig:
     static_bits: int = -1  # fixed codebook 0..6 (a static baseline) instead of an observer
     voi_threshold: float = -1.0  # >= 0: the value-of-information baseline (agents/observer.py: VoIObserver)
     distortion_lambda: float = -1.0  # >= 0: the distortion-rule baseline (agents/observer.py: DistortionRule)
+    estimate_lambda: float = -1.0  # >= 0: the Level B estimate-rule baseline (agents/observer.py: EstimateRule)
+    estimate_threshold: float = 0.3  # the estimate rule's VoI threshold on the robot replica's P(right)
+    reference_estimator: str = str(checkpoint.MODELS_DIR / "estimator_for_static6")  # the estimate rule's reference
     robot: str = str(checkpoint.MODELS_DIR / "robot_robust")  # robot checkpoint
     vqvae: str = str(checkpoint.MODELS_DIR / "vqvae")  # VQ-VAE checkpoint
     estimator: str = str(checkpoint.MODELS_DIR / "estimator")  # Level B estimator ("" = skip MSE)
@@ -73,8 +77,8 @@ def evaluate(cfg: EvalConfig, probe: StepProbe | None = None) -> dict:
     robot = Robot.load(Path(cfg.robot))
     n = cfg.episodes
     image_link = robot.spec.variant == "jpeg"  # the JPEG link: no estimator, no VoI (its replica reads VQ)
-    if image_link and (cfg.voi_threshold >= 0 or cfg.distortion_lambda >= 0):
-        raise ValueError("over the JPEG link there is no VoI or distortion-rule baseline")
+    if image_link and (cfg.voi_threshold >= 0 or cfg.distortion_lambda >= 0 or cfg.estimate_lambda >= 0):
+        raise ValueError("over the JPEG link there is no VoI, distortion- or estimate-rule baseline")
     est = (Estimator.load(Path(cfg.estimator))
            if cfg.estimator and checkpoint.exists(cfg.estimator) and not image_link else None)
     system = make_system(n, cfg.seed, vq, robot, est, reconstruct=cfg.psnr, loss=cfg.loss)
@@ -82,10 +86,17 @@ def evaluate(cfg: EvalConfig, probe: StepProbe | None = None) -> dict:
         chooser = VoIObserver(robot, system.link, n, cfg.voi_threshold)
     elif cfg.distortion_lambda >= 0:
         chooser = DistortionRule(vq, n, cfg.distortion_lambda)
+    elif cfg.estimate_lambda >= 0:
+        if est is None:
+            raise ValueError("the estimate rule needs the Level B estimator (--estimator)")
+        copy = EstimateCopy(est, Estimator.load(Path(cfg.reference_estimator)), system.link, n)
+        chooser = EstimateRule(copy, robot, system.link, n, cfg.estimate_lambda, cfg.estimate_threshold)
     elif cfg.static_bits >= 0:
         chooser = StaticObserver(cfg.static_bits, n)
     else:
-        chooser = ObserverRuntime.greedy_with(Observer.load(Path(cfg.observer)), robot, system.link, n)
+        observer = Observer.load(Path(cfg.observer))
+        copy = EstimateCopy.for_observer(Path(cfg.observer), system.link, n) if observer.spec.estimate else None
+        chooser = ObserverRuntime.greedy_with(observer, robot, system.link, n, copy)
     if probe is not None:
         probe.attach(system)
     t0 = time.perf_counter()
@@ -123,7 +134,7 @@ class EpisodeSums:
     with_psnr: bool  # whether the system measured PSNR
 
 
-Chooser = ObserverRuntime | StaticObserver | VoIObserver
+Chooser = ObserverRuntime | StaticObserver | VoIObserver | DistortionRule | EstimateRule
 
 
 def run_episodes(system: RemoteSystem, chooser: Chooser, n: int, probe: StepProbe | None = None) -> EpisodeSums:

@@ -43,13 +43,14 @@ RESULTS_FILE = REPO_ROOT / "results" / "eval.json"
 MARK_START = "<!-- results:start -->"
 MARK_END = "<!-- results:end -->"
 
-SCHEME_ORDER = ("dynamic-A", "dynamic-A-distortion", "dynamic-B", "dynamic-B-distortion", "dynamic-C", "dynamic-C-replica", "static", "jpeg", "neural-codec", "voi", "dynamic-jpeg")
+SCHEME_ORDER = ("dynamic-A", "dynamic-A-distortion", "dynamic-B", "dynamic-B-distortion", "dynamic-B-estimate", "dynamic-C",
+                "dynamic-C-replica", "static", "jpeg", "neural-codec", "voi", "dynamic-jpeg")
 ROBOT_ORDER = ("robust", "paper")
 # (colour, marker) per series label; unknown labels take the next free colour.
 STYLE = {
     "dynamic-A": ("tab:blue", "o"), "dynamic-B": ("tab:green", "s"), "dynamic-C": ("tab:red", "^"),
     "dynamic-C-replica": ("darkred", "*"), "dynamic-A-distortion": ("navy", "p"),
-    "dynamic-B-distortion": ("darkgreen", "H"),
+    "dynamic-B-distortion": ("darkgreen", "H"), "dynamic-B-estimate": ("limegreen", "d"),
     "static (robot_paper)": ("0.35", "D"), "static (robot_robust)": ("tab:purple", "v"),
 }
 _EXTRA_COLOURS = ("tab:orange", "tab:brown", "tab:pink", "tab:olive", "tab:cyan", "0.6")

@@ -47,7 +47,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from dfc_ros.agents.observer import HeldCopy, Observer, ObserverRuntime, RobotReplica, StaticObserver
+from dfc_ros.agents.observer import EstimateCopy, HeldCopy, Observer, ObserverRuntime, RobotReplica, StaticObserver
 from dfc_ros.codec import wire
 from dfc_ros.codec.vqvae import MAX_BITS, VQVAE, Encoder
 from dfc_ros.nodes.launch import (
@@ -352,7 +352,8 @@ def load_models(level: str, beta: float, robot: str, vqvae_path: str | Path | No
                 ) -> tuple[VQVAE, ObserverRuntime | StaticObserver, dict[str, Any]]:
     """The VQ-VAE and the codebook policy; empty paths mean the shipped defaults. An observer
     trained with a robot replica also loads the robot it predicts; one trained with distortion
-    inputs keeps a copy of the features the robot holds."""
+    inputs keeps a copy of the features the robot holds; one with estimate inputs loads the
+    estimators it was trained with (``EstimateCopy.for_observer``)."""
     from dfc_ros import checkpoint, models_registry
 
     vq_p = models_registry.require(vqvae_path or models_registry.vqvae_path(), "VQ-VAE")
@@ -380,7 +381,13 @@ def load_models(level: str, beta: float, robot: str, vqvae_path: str | Path | No
             replica = RobotReplica(Robot.load(rb_p), FeatureLink(vq), 1)
             info["replica_robot"] = str(rb_p)
         held = HeldCopy(vq, 1) if observer.spec.distortion else None
-        policy = ObserverRuntime(observer, 1, greedy=greedy, seed=seed, replica=replica, fused=True, held=held)
+        estimate = None
+        if observer.spec.estimate:
+            from dfc_ros.envs.remote_pomdp import FeatureLink
+
+            estimate = EstimateCopy.for_observer(ob_p, FeatureLink(vq), 1)
+        policy = ObserverRuntime(observer, 1, greedy=greedy, seed=seed, replica=replica, fused=True, held=held,
+                                 estimate=estimate)
         info["observer"] = str(ob_p)
     return vq.eval(), policy, info
 

@@ -133,6 +133,11 @@ def eval_cmd(
     voi: Annotated[Optional[float], typer.Option(help="value-of-information baseline with this threshold 0..1")] = None,
     distortion_rule: Annotated[Optional[float], typer.Option(
         help="distortion-rule baseline (no learning): latent PSNR - LAMBDA x bits, LAMBDA >= 0")] = None,
+    estimate_rule: Annotated[Optional[float], typer.Option(
+        help="Level B estimate-rule baseline (no learning): distance of the robot side's estimate to the "
+             "observer's 6-bit one (estimator_for_static6) + LAMBDA x bits, LAMBDA >= 0")] = None,
+    estimate_threshold: Annotated[float, typer.Option(
+        help="the estimate rule's VoI threshold 0..1 on the robot replica's P(right)")] = 0.3,
     jpeg: Annotated[Optional[str], typer.Option(
         help="JPEG baseline SCALE,QUALITY,GRAY_LEVELS (e.g. 0.25,30,256) with robot_jpeg")] = None,
     neural_codec: Annotated[Optional[Path], typer.Option(
@@ -180,6 +185,16 @@ def eval_cmd(
         if distortion_rule < 0:
             raise typer.BadParameter("must be >= 0", param_hint="--distortion-rule")
         cfg.distortion_lambda = distortion_rule
+    elif estimate_rule is not None:
+        if estimate_rule < 0:
+            raise typer.BadParameter("must be >= 0", param_hint="--estimate-rule")
+        if not 0.0 <= estimate_threshold <= 1.0:
+            raise typer.BadParameter("must be in 0..1", param_hint="--estimate-threshold")
+        reference = models / "estimator_for_static6"
+        if not checkpoint.exists(reference):
+            raise typer.BadParameter(f"no reference estimator at {reference} (`dfc train estimator --adapt-static 6`)",
+                                     param_hint="--estimate-rule")
+        cfg.estimate_lambda, cfg.estimate_threshold, cfg.reference_estimator = estimate_rule, estimate_threshold, str(reference)
     elif static is not None:
         cfg.static_bits = static
     else:

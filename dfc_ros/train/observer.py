@@ -25,7 +25,10 @@ over. Replica observers imitate the value-of-information rule on the replica's p
 VoIObserver``); from scratch, PPO settles on "1 bit every step" and never finds silence.
 Observers with distortion inputs imitate ``distortion_choice`` (latent PSNR - lambda x bits,
 lambda = ``imitate_lambda`` or beta): from scratch, the Level A observers' bit rates landed
-far from run to run for the same beta (beta 0.3: 2.1 and 3.8 bits).
+far from run to run for the same beta (beta 0.3: 2.1 and 3.8 bits). Observers with estimate
+inputs (Level B) imitate ``estimate_choice`` (the distance of the robot side's estimate to the
+observer's reference estimate + lambda x bits, under the replica's VoI constraint when it has
+one: with no constraint the rule let the pole fall).
 
 Checkpoint selection (``select_every``): every ``select_every`` updates, at the end of the
 warm start and at the end, the greedy policy (what ``dfc eval`` runs) plays ``select_episodes``
@@ -48,8 +51,9 @@ from tqdm import tqdm
 
 from dfc_ros import checkpoint
 from dfc_ros.agents.estimator import Estimator
-from dfc_ros.agents.observer import (HeldCopy, Observer, ObserverMemory, ObserverRuntime, ObserverSpec, RobotReplica,
-                                     distortion_choice, distortion_features, voi_choice, what_if_features)
+from dfc_ros.agents.observer import (EstimateCopy, HeldCopy, Observer, ObserverMemory, ObserverRuntime, ObserverSpec,
+                                     RobotReplica, distortion_choice, distortion_features, estimate_choice,
+                                     estimate_features, voi_choice, what_if_features)
 from dfc_ros.agents.robot import Robot
 from dfc_ros.codec.vqvae import VQVAE
 from dfc_ros.envs.system import StepResult, make_system
@@ -70,9 +74,10 @@ class ObserverConfig:
     hidden: int = 64  # LSTM size
     replica: bool = False  # observer input includes a robot replica's what-if predictions (ours)
     distortion: bool = False  # observer input includes the what-if latent distortion of each message (ours)
-    imitate_steps: int = 0  # first env steps imitate a rule: VoI (replica) or distortion_choice (0 = PPO from scratch)
-    imitate_threshold: float = 0.2  # the VoI rule's threshold on |P(right | v) - P(right | 6 bits)|
-    imitate_lambda: float = 0.0  # distortion_choice's cost per bit in latent dB (0 = beta)
+    estimate: bool = False  # observer input includes the what-if Level B estimate distance of each message and the rule's pick (ours)
+    imitate_steps: int = 0  # first env steps imitate a rule: VoI (replica), distortion_ or estimate_choice (0 = PPO from scratch)
+    imitate_threshold: float = 0.2  # the VoI rule's threshold on |P(right | v) - P(right | 6 bits)| (estimate_choice's too)
+    imitate_lambda: float = 0.0  # distortion_ / estimate_choice's cost per bit, latent dB / squared state units (0 = beta)
     seed: int = 0  # env / torch seed
     total_steps: int = 300_000  # environment steps in all
     gamma: float = 0.0  # 0 = the level's default (DEFAULT_GAMMA)
@@ -81,14 +86,16 @@ class ObserverConfig:
     vqvae: str = str(checkpoint.MODELS_DIR / "vqvae")  # VQ-VAE checkpoint
     robot_path: str = ""  # robot checkpoint; default models/robot_<robot>
     estimator: str = str(checkpoint.MODELS_DIR / "estimator")  # Level B estimator checkpoint
+    reference_estimator: str = str(checkpoint.MODELS_DIR / "estimator_for_static6")  # estimate inputs: the observer's own
     out: str = ""  # checkpoint path; default models/observer_<level>_beta<beta>_<robot>
     select_every: int = 8  # validate the greedy policy every this many updates, keep the best (0 = keep the last)
     select_episodes: int = 32  # validation episodes per validation
     ppo: ppo.PPOConfig = field(default_factory=ppo.PPOConfig)
 
 
-def default_path(level: str, beta: float, robot: str, replica: bool = False, distortion: bool = False) -> Path:
-    suffix = ("_replica" if replica else "") + ("_distortion" if distortion else "")
+def default_path(level: str, beta: float, robot: str, replica: bool = False, distortion: bool = False,
+                 estimate: bool = False) -> Path:
+    suffix = ("_replica" if replica else "") + ("_distortion" if distortion else "") + ("_estimate" if estimate else "")
     return checkpoint.MODELS_DIR / f"observer_{level}_beta{beta:g}_{robot}{suffix}"
 
 
@@ -117,12 +124,22 @@ def validation_score(level: str, beta: float, run: EpisodeSums, survival: float 
     return total / (len(run.length) if level == "C" or survival > 0 else run.steps)
 
 
+def estimate_copy(cfg: ObserverConfig, est: Estimator | None, link, n: int) -> EstimateCopy | None:
+    """With ``cfg.estimate``: the observer's copy of the robot side's estimator ``est`` and its reference."""
+    if not cfg.estimate:
+        return None
+    if est is None:
+        raise ValueError("estimate inputs are Level B's (they read the Level B estimator)")
+    return EstimateCopy(est, Estimator.load(Path(cfg.reference_estimator)), link, n)
+
+
 def validate(cfg: ObserverConfig, observer: Observer, robot: Robot, vq: VQVAE, est: Estimator | None) -> dict:
     """``observer``'s greedy policy on ``cfg.select_episodes`` validation episodes (the same ones
     every call): its ``validation_score``, mean episode length and bits per feature."""
     n = cfg.select_episodes
     system = make_system(n, VALIDATION_SEED + cfg.seed, vq, robot, est, reconstruct=cfg.level == "A")
-    run = run_episodes(system, ObserverRuntime.greedy_with(observer, robot, system.link, n), n)
+    chooser = ObserverRuntime.greedy_with(observer, robot, system.link, n, estimate_copy(cfg, est, system.link, n))
+    run = run_episodes(system, chooser, n)
     return {"score": validation_score(cfg.level, cfg.beta, run, survival_reward(cfg)), "mean_len": float(run.length.mean()),
             "avg_bits": run.sums["bytes"] / run.steps}
 
@@ -134,22 +151,24 @@ def train(cfg: ObserverConfig) -> dict:
     p = cfg.ppo
     p.gamma = cfg.gamma or DEFAULT_GAMMA[cfg.level]
     survival = survival_reward(cfg)
-    out = Path(cfg.out or default_path(cfg.level, cfg.beta, cfg.robot, cfg.replica, cfg.distortion))
+    lam = cfg.imitate_lambda or cfg.beta
+    out = Path(cfg.out or default_path(cfg.level, cfg.beta, cfg.robot, cfg.replica, cfg.distortion, cfg.estimate))
     vq = VQVAE()
     checkpoint.load(vq, Path(cfg.vqvae))
     robot = Robot.load(Path(cfg.robot_path or checkpoint.MODELS_DIR / f"robot_{cfg.robot}"))
     est = Estimator.load(Path(cfg.estimator)) if cfg.level == "B" else None
     system = make_system(p.num_envs, cfg.seed + 100, vq, robot, est, reconstruct=cfg.level == "A")
-    observer = Observer(ObserverSpec(cfg.level, cfg.beta, cfg.robot, cfg.hidden, cfg.replica, cfg.distortion))
+    observer = Observer(ObserverSpec(cfg.level, cfg.beta, cfg.robot, cfg.hidden, cfg.replica, cfg.distortion,
+                                     cfg.estimate, rule_lambda=lam, rule_threshold=cfg.imitate_threshold))
     replica = RobotReplica(robot, system.link, p.num_envs) if cfg.replica else None
     held = HeldCopy(vq, p.num_envs) if cfg.distortion else None
-    if cfg.imitate_steps and replica is None and held is None:
-        raise ValueError("imitate_steps needs replica=True or distortion=True (the rule it imitates reads them)")
+    copy = estimate_copy(cfg, est, system.link, p.num_envs)
+    if cfg.imitate_steps and replica is None and held is None and copy is None:
+        raise ValueError("imitate_steps needs replica, distortion or estimate inputs (the rule it imitates reads them)")
     expert = torch.zeros(p.num_envs, dtype=torch.long)
-    lam = cfg.imitate_lambda or cfg.beta
 
     def observation(z: torch.Tensor) -> torch.Tensor:
-        parts = []
+        parts, p_right = [], None
         if replica is not None:
             p_right = replica.predict(z)
             expert.copy_(voi_choice(p_right, cfg.imitate_threshold))  # used while imitating
@@ -158,6 +177,10 @@ def train(cfg: ObserverConfig) -> dict:
             latent_psnr = held.predict(z)
             expert.copy_(distortion_choice(latent_psnr, lam))  # the rule imitated when both are on
             parts.append(distortion_features(latent_psnr))
+        if copy is not None:
+            distance = copy.predict(z)
+            expert.copy_(estimate_choice(distance, lam, p_right, cfg.imitate_threshold))  # under the replica's constraint
+            parts.append(estimate_features(distance, expert))
         return memory.features(z, torch.cat(parts, 1) if parts else None)
 
     net = observer.net
@@ -193,6 +216,9 @@ def train(cfg: ObserverConfig) -> dict:
                 replica.commit(action)
             if held is not None:
                 held.commit(action)
+            if copy is not None:
+                copy.commit(action)
+                copy.acted(res.action)
             memory.robot_acted(torch.as_tensor(res.action))
             reward = level_reward(cfg.level, res, cfg.beta, survival)
             reward_sum += float(reward.mean())
@@ -211,6 +237,8 @@ def train(cfg: ObserverConfig) -> dict:
                     replica.reset(mask)
                 if held is not None:
                     held.reset(mask)
+                if copy is not None:
+                    copy.reset(mask)
                 keep = (~mask).float().view(1, -1, 1)
                 state = (state[0] * keep, state[1] * keep)
             first = done

@@ -52,12 +52,20 @@ REPLICA_BETAS = {"C": [0.1, 0.05]}
 # robot 0.00246 -> 0.00178, static 6-bit's 0.00163 -> 0.00060).
 DISTORTION_BETAS = {"A": [2.0, 1.0, 0.3], "B": [0.003, 0.001, 0.0009]}
 DISTORTION_LAMBDA_SCALE = {"A": 1.0, "B": 600.0}
+# Level B observers with estimate inputs (agents/observer.py: EstimateCopy, ours), warm-started
+# on estimate_choice with lambda = beta under the robot replica's VoI constraint (threshold
+# below); their reference estimate is the general estimator adapted to 6-bit messages, made
+# right after the estimator. The rule alone on a clean run's models (20 episodes, lambda 1e-4,
+# threshold 0.3): 0.00075 at 2.19 bits/feature against static 6-bit's 0.00169, 500 steps; with
+# no constraint it let the pole fall (219 steps).
+ESTIMATE_BETAS = {"B": [0.0003, 0.0001]}
+ESTIMATE_THRESHOLD = 0.3
 # Neural-codec baseline: rate-distortion weights of the codecs, and the fine-tuning steps of
 # the robot on their reconstructions (from robot_jpeg; a neural decode is ~20 ms a frame here).
 NEURAL_LAMBDAS = (0.00025, 0.001, 0.004)  # ascending: the last is the zero-shot check's
 NEURAL_ROBOT_STEPS = 40_000
 # What ``run(only=...)`` can select, in run order (the stages after the estimator).
-STAGE_GROUPS = ("C", "statics", "voi", "B", "C-replica", "A-distortion", "B-distortion", "jpeg", "A", "paper",
+STAGE_GROUPS = ("C", "statics", "voi", "B", "C-replica", "A-distortion", "B-distortion", "B-estimate", "jpeg", "A", "paper",
                 "neural-codec", "jpeg-dynamic", "paper-retrained")
 # The value-of-information baseline's one knob (agents/observer.py: VoIObserver), largest first.
 VOI_THRESHOLDS = [0.5, 0.3, 0.2, 0.1, 0.03]
@@ -91,6 +99,8 @@ class Preset:
     replica_gamma: float = 0.995  # replica observers' discount: 0.98 traded episode length for bits
     distortion_betas: dict = field(default_factory=lambda: dict(DISTORTION_BETAS))
     distortion_imitate_steps: int = 100_000  # distortion observers: distortion_choice warm start
+    estimate_betas: dict = field(default_factory=lambda: dict(ESTIMATE_BETAS))
+    estimate_imitate_steps: int = 100_000  # estimate observers: estimate_choice warm start
     voi_thresholds: list = field(default_factory=lambda: list(VOI_THRESHOLDS))
     jpeg_grid: tuple = jpeg.GRID  # JPEG baseline settings (codec/jpeg.py)
     jpeg_episodes: int = 30  # per JPEG setting (18 settings: fewer episodes than the VQ schemes)
@@ -112,6 +122,7 @@ PRESETS = {
         adapt={"num_envs": 4, "chunk_steps": 16, "chunks": 2, "test_chunks": 1, "epochs": 2},
         betas={"A": [1.0], "B": [0.005], "C": [0.05]}, replica_betas={"C": [0.05]}, replica_imitate_steps=8 * 32,
         distortion_betas={"A": [1.0], "B": [0.001]}, distortion_imitate_steps=8 * 32,
+        estimate_betas={"B": [0.0001]}, estimate_imitate_steps=8 * 32,
         voi_thresholds=[0.1], ppo=PPOConfig(num_envs=8, num_steps=32),
         jpeg_grid=(jpeg.JpegSetting(0.25, 30, 256),), jpeg_episodes=4, neural_episodes=2,
         neural_lambdas=(0.004,), neural_codec={"steps": 3, "n_frames": 64, "test_frames": 4, "batch_size": 2,
@@ -125,7 +136,7 @@ PRESETS = {
 # another (the core ones from the 3abf350 run's lanes, results/pipeline_core.json; the
 # distortion groups estimated): only to order ``group_order``.
 GROUP_MINUTES = {"C": 16.5, "statics": 18, "voi": 8, "B": 32, "C-replica": 12, "A-distortion": 40, "B-distortion": 30,
-                 "jpeg": 30, "A": 42, "paper": 16.5,
+                 "B-estimate": 16, "jpeg": 30, "A": 42, "paper": 16.5,
                  "neural-codec": 60, "jpeg-dynamic": 60, "paper-retrained": 180}
 
 
@@ -270,6 +281,18 @@ def run(preset_name: str, out_dir: Path, results_file: Path, seed: int = 0, cons
         estimator.train(est_cfg)
         times["estimator"] = time.perf_counter() - t
 
+    # The estimate observers' reference: the general estimator adapted to 6-bit messages, which
+    # is also static 6-bit's adapted receiver (the statics group re-uses it).
+    reference = estimator.adapted_path(static_bits=MAX_BITS, models_dir=out_dir)
+    reference_made = False
+    if (not only or "B-estimate" in only) and not _done(reference, shared_done) and not assemble_only and not no_train:
+        t = stage(reference.name)
+        estimator.adapt(estimator.AdaptConfig(static_bits=MAX_BITS, init=est_cfg.out, vqvae=vq_cfg.out,
+                                              robot_path=str(out_dir / "robot_robust"), seed=seed + 2000,
+                                              out=str(reference), threads=threads, **pre.adapt))
+        times[reference.name] = time.perf_counter() - t
+        reference_made = True
+
     common = dict(episodes=pre.eval_episodes, vqvae=vq_cfg.out, estimator=est_cfg.out, threads=threads)
     eval_dir = out_dir / "eval"
     results: list[dict] = []
@@ -321,7 +344,8 @@ def run(preset_name: str, out_dir: Path, results_file: Path, seed: int = 0, cons
         if not row:
             return
         path = estimator.adapted_path(cfg.observer, cfg.static_bits, out_dir)
-        if not _done(path, resume):
+        made_before = path == reference and (reference_made or (lane and checkpoint.exists(path)))
+        if not (made_before or _done(path, resume)):
             if assemble_only or no_train:
                 return
             t = stage(path.name)
@@ -337,25 +361,32 @@ def run(preset_name: str, out_dir: Path, results_file: Path, seed: int = 0, cons
                                          "episodes": r["episodes"], "seed": r["seed"]})
         write_results()
 
-    def observers_of(level: str, replica: bool = False, distortion: bool = False) -> None:
-        betas = pre.replica_betas if replica else pre.distortion_betas if distortion else pre.betas
-        imitate_steps = pre.replica_imitate_steps if replica else pre.distortion_imitate_steps if distortion else 0
+    def observers_of(level: str, replica: bool = False, distortion: bool = False, estimate: bool = False) -> None:
+        """``estimate``: the estimate observers (with a replica for the rule's VoI constraint)."""
+        betas = (pre.estimate_betas if estimate else pre.replica_betas if replica else pre.distortion_betas if distortion
+                 else pre.betas)
+        imitate_steps = (pre.estimate_imitate_steps if estimate else pre.replica_imitate_steps if replica
+                         else pre.distortion_imitate_steps if distortion else 0)
+        replica = replica or estimate
         for beta in betas.get(level, []):
-            path = out_dir / observer.default_path(level, beta, "robust", replica, distortion).name
+            path = out_dir / observer.default_path(level, beta, "robust", replica, distortion, estimate).name
             if (assemble_only or no_train) and not _done(path, resume):
                 continue
             if not _done(path, resume):
                 t = stage(f"observer {path.name}")
                 observer.train(observer.ObserverConfig(
-                    level=level, beta=beta, replica=replica, distortion=distortion, imitate_steps=imitate_steps,
+                    level=level, beta=beta, replica=replica, distortion=distortion, estimate=estimate,
+                    imitate_steps=imitate_steps,
                     imitate_lambda=beta * DISTORTION_LAMBDA_SCALE[level] if distortion else 0.0,
-                    gamma=pre.replica_gamma if replica else 0.0, seed=seed, total_steps=pre.observer_steps,
-                    vqvae=vq_cfg.out,
-                    robot_path=str(out_dir / "robot_robust"), estimator=est_cfg.out, out=str(path),
+                    **({"imitate_threshold": ESTIMATE_THRESHOLD} if estimate else {}),
+                    gamma=pre.replica_gamma if replica and not estimate else 0.0, seed=seed,
+                    total_steps=pre.observer_steps, vqvae=vq_cfg.out, robot_path=str(out_dir / "robot_robust"),
+                    estimator=est_cfg.out, reference_estimator=str(reference), out=str(path),
                     select_episodes=pre.select_episodes, threads=threads, ppo=PPOConfig(**vars(pre.ppo))))
                 times[path.name] = time.perf_counter() - t
             cfg = EvalConfig(observer=str(path), robot=str(out_dir / "robot_robust"), **common)
-            scheme = f"dynamic-{level}{'-replica' if replica else ''}{'-distortion' if distortion else ''}"
+            scheme = ("dynamic-B-estimate" if estimate else
+                      f"dynamic-{level}{'-replica' if replica else ''}{'-distortion' if distortion else ''}")
             r = evaluated(path.name, cfg, scheme=scheme, level=level, beta=beta, robot="robust")
             if level == "B" and not replica and not distortion:
                 with_adapted_estimator(path.name, r, cfg)
@@ -465,6 +496,7 @@ def run(preset_name: str, out_dir: Path, results_file: Path, seed: int = 0, cons
         "C-replica": lambda: observers_of("C", replica=True),
         "A-distortion": lambda: observers_of("A", distortion=True),  # a decode per message, as A
         "B-distortion": lambda: observers_of("B", distortion=True),
+        "B-estimate": lambda: observers_of("B", estimate=True),
         "jpeg": lambda: (train_robot("jpeg"), jpeg_baseline()),  # the digital-compression baseline
         "A": lambda: observers_of("A"),  # the slowest: a decode per message for the robot-side image
         "paper": lambda: (train_robot("paper"), statics("paper")),  # only the static baselines use it
