@@ -89,6 +89,7 @@ class Observer(nn.Module):
             raise ValueError(f"observer level must be one of {LEVEL_NAMES}, got {spec.level!r}")
         self.spec = spec
         self.net = RecurrentActorCritic(input_dim(spec.replica, spec.distortion, spec.estimate), N_LEVELS, spec.hidden)
+        self.path: Path | None = None  # the checkpoint it was loaded from
 
     @classmethod
     def load(cls, path: Path) -> "Observer":
@@ -102,6 +103,7 @@ class Observer(nn.Module):
         )
         obs = cls(spec)
         checkpoint.load(obs, path)
+        obs.path = Path(path)
         return obs.eval()
 
 
@@ -404,8 +406,10 @@ class ObserverRuntime:
                     estimate: EstimateCopy | None = None) -> ObserverRuntime:
         """The greedy runtime that drives ``robot`` over ``link`` (with its replica or held copy
         where the observer was trained with one), as evaluation runs it. An observer with
-        estimate inputs needs ``estimate`` (``EstimateCopy.for_observer``: the estimators it was
-        trained with)."""
+        estimate inputs gets ``estimate`` or, loaded from a checkpoint, the estimators it was
+        trained with (``EstimateCopy.for_observer``)."""
+        if observer.spec.estimate and estimate is None and observer.path is not None:
+            estimate = EstimateCopy.for_observer(observer.path, link, n)
         return cls(observer, n, greedy=True, replica=RobotReplica(robot, link, n) if observer.spec.replica else None,
                    held=HeldCopy(link.vqvae, n) if observer.spec.distortion else None, estimate=estimate)
 

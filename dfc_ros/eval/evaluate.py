@@ -94,9 +94,7 @@ def evaluate(cfg: EvalConfig, probe: StepProbe | None = None) -> dict:
     elif cfg.static_bits >= 0:
         chooser = StaticObserver(cfg.static_bits, n)
     else:
-        observer = Observer.load(Path(cfg.observer))
-        copy = EstimateCopy.for_observer(Path(cfg.observer), system.link, n) if observer.spec.estimate else None
-        chooser = ObserverRuntime.greedy_with(observer, robot, system.link, n, copy)
+        chooser = ObserverRuntime.greedy_with(Observer.load(Path(cfg.observer)), robot, system.link, n)
     if probe is not None:
         probe.attach(system)
     t0 = time.perf_counter()

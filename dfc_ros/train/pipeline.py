@@ -55,10 +55,11 @@ DISTORTION_LAMBDA_SCALE = {"A": 1.0, "B": 600.0}
 # Level B observers with estimate inputs (agents/observer.py: EstimateCopy, ours), warm-started
 # on estimate_choice with lambda = beta under the robot replica's VoI constraint (threshold
 # below); their reference estimate is the general estimator adapted to 6-bit messages, made
-# right after the estimator. The rule alone on a clean run's models (20 episodes, lambda 1e-4,
-# threshold 0.3): 0.00075 at 2.19 bits/feature against static 6-bit's 0.00169, 500 steps; with
-# no constraint it let the pole fall (219 steps).
-ESTIMATE_BETAS = {"B": [0.0003, 0.0001]}
+# right after the estimator. The rule alone on a clean run's models (100 episodes, threshold
+# 0.3; results/level_b_estimate.json): lambda 1e-3 -> 1.05 bits/feature, 3e-4 -> 1.49, 1e-4 ->
+# 2.20 (state MSE 0.00075 against static 6-bit's 0.00161), 3e-5 -> 3.15, all 500 steps; with no
+# constraint it let the pole fall (219 steps at 1e-4, 20 episodes).
+ESTIMATE_BETAS = {"B": [0.001, 0.0003, 0.0001, 0.00003]}
 ESTIMATE_THRESHOLD = 0.3
 # Neural-codec baseline: rate-distortion weights of the codecs, and the fine-tuning steps of
 # the robot on their reconstructions (from robot_jpeg; a neural decode is ~20 ms a frame here).
@@ -136,7 +137,7 @@ PRESETS = {
 # another (the core ones from the 3abf350 run's lanes, results/pipeline_core.json; the
 # distortion groups estimated): only to order ``group_order``.
 GROUP_MINUTES = {"C": 16.5, "statics": 18, "voi": 8, "B": 32, "C-replica": 12, "A-distortion": 40, "B-distortion": 30,
-                 "B-estimate": 16, "jpeg": 30, "A": 42, "paper": 16.5,
+                 "B-estimate": 30, "jpeg": 30, "A": 42, "paper": 16.5,
                  "neural-codec": 60, "jpeg-dynamic": 60, "paper-retrained": 180}
 
 
