@@ -139,6 +139,11 @@ def test_quick_pipeline_in_two_processes(tmp_path):
         assert "vqvae" not in part["stage_seconds"] and "estimator" not in part["stage_seconds"]  # the parent's
     meta = json.loads((tmp_path / "observer_C_beta0.05_robust.json").read_text())
     assert meta["config"]["threads"] == 1  # 2 threads split over 2 processes
+    # Resumed, the lanes skip what is made: no checkpoint is written again.
+    made = {p.name: p.stat().st_mtime_ns for p in tmp_path.glob("*.safetensors")}
+    again = pipeline.run("quick", tmp_path, results, only=["C", "voi", "C-replica"], workers=2, resume=True)
+    assert {p.name: p.stat().st_mtime_ns for p in tmp_path.glob("*.safetensors")} == made
+    assert again["results"] == summary["results"]
 
 
 def test_config_overrides():

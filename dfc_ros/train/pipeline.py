@@ -157,12 +157,12 @@ class _GroupProcess:
 
 
 def _run_groups(preset_name: str, out_dir: Path, seed: int, groups: Sequence[str], workers: int, threads: int,
-                no_train: bool, console: Console) -> tuple[dict[str, float], dict[str, float]]:
+                no_train: bool, console: Console, resume: bool = False) -> tuple[dict[str, float], dict[str, float]]:
     """Run each group as its own ``dfc pipeline --lane --only GROUP`` process, ``workers`` at a
     time: a worker that finishes takes the next group of ``group_order`` (so the split follows
     the groups' real durations, not estimates). Wall seconds per group and per worker (its
     groups back to back). A failed group fails the run once the running ones are done (its log
-    says why); no new group starts after a failure."""
+    says why); no new group starts after a failure. ``resume``: the groups skip what is made too."""
     log_dir = out_dir / "lanes"
     log_dir.mkdir(parents=True, exist_ok=True)
     queue = group_order(groups)
@@ -178,7 +178,7 @@ def _run_groups(preset_name: str, out_dir: Path, seed: int, groups: Sequence[str
                 cmd = [sys.executable, "-m", "dfc_ros.cli", "pipeline", "--lane", "--out", str(out_dir),
                        "--results", str(log_dir / f"{group}.json"), "--seed", str(seed), "--threads", str(threads),
                        "--only", group]
-                cmd += ["--quick"] * (preset_name == "quick") + ["--no-train"] * no_train
+                cmd += ["--quick"] * (preset_name == "quick") + ["--no-train"] * no_train + ["--resume"] * resume
                 log = (log_dir / f"{group}.log").open("w")
                 console.print(f"worker {worker}: {group} ({threads} thread(s); log lanes/{group}.log)")
                 running.append(_GroupProcess(group, worker, subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT),
@@ -510,7 +510,7 @@ def run(preset_name: str, out_dir: Path, results_file: Path, seed: int = 0, cons
     if workers > 1 and not assemble_only:
         t = stage(f"stage groups in {workers} processes")
         lane_times, worker_times = _run_groups(preset_name, out_dir, seed, selected, workers,
-                                               max(1, threads // workers), no_train, console)
+                                               max(1, threads // workers), no_train, console, resume)
         times["lanes"] = time.perf_counter() - t
         resume = assemble_only = True  # the lanes trained and evaluated them: now collect their evaluations
     for name in selected:
