@@ -77,7 +77,7 @@ class ObserverSpec:
     hidden: int = 64  # LSTM size
     replica: bool = False  # input includes its robot replica's what-if predictions (ours)
     distortion: bool = False  # input includes the what-if latent distortion of each message (ours)
-    estimate: bool = False  # input includes the what-if state-estimate distance of each message (ours)
+    estimate: bool = False  # input includes the what-if state-estimate distance of each message, the rule's pick (ours)
     rule_lambda: float = 0.0  # estimate: the rule's cost per bit (squared state units)
     rule_threshold: float = 1.0  # estimate: the rule's VoI threshold (with a replica)
 
@@ -139,6 +139,19 @@ class ObserverMemory:
         self.aoi[mask] = 0.0
 
 
+def what_if_receiver(receiver: Receiver, link: FeatureLink, z: torch.Tensor, levels: torch.Tensor) -> Receiver:
+    """``receiver`` after each of ``levels`` as this step's message for encoder output ``z``:
+    a new ``Receiver`` of ``len(levels) x N`` rows, level-major (row ``l * N + i``)."""
+    n, k = len(z), len(levels)
+    rows_levels = levels.repeat_interleave(n)
+    _, zq = link.quantize(z.repeat(k, 1, 1), rows_levels)
+    what_if = Receiver(k * n)
+    what_if.held = receiver.held.repeat(k, 1)
+    what_if.aoi = receiver.aoi.repeat(k)
+    what_if.receive(zq, rows_levels)
+    return what_if
+
+
 class RobotReplica:
     """The observer's copy of the robot (greedy, the same weights), fed what was sent.
 
@@ -165,12 +178,7 @@ class RobotReplica:
     @torch.no_grad()
     def predict(self, z: torch.Tensor) -> torch.Tensor:
         n, rt = len(z), self.runtime
-        levels = torch.arange(N_LEVELS).repeat_interleave(n)  # (7n,): level-major
-        _, zq = self.link.quantize(z.repeat(N_LEVELS, 1, 1), levels)
-        what_if = Receiver(N_LEVELS * n)
-        what_if.held = rt.receiver.held.repeat(N_LEVELS, 1)
-        what_if.aoi = rt.receiver.aoi.repeat(N_LEVELS)
-        what_if.receive(zq, levels)
+        what_if = what_if_receiver(rt.receiver, self.link, z, torch.arange(N_LEVELS))
         state = (rt.state[0].repeat(1, N_LEVELS, 1), rt.state[1].repeat(1, N_LEVELS, 1))
         logits, _, new_state = rt.robot.net.step(what_if.features(rt.robot.spec.with_level), state)
         self._pending = (what_if, new_state)
@@ -276,19 +284,14 @@ class EstimatorCopy:
 
     @torch.no_grad()
     def predict(self, z: torch.Tensor, levels: torch.Tensor) -> torch.Tensor:
-        n, k = len(z), len(levels)
-        rows_levels = levels.repeat_interleave(n)  # level-major, as RobotReplica
-        _, zq = self.link.quantize(z.repeat(k, 1, 1), rows_levels)
-        what_if = Receiver(k * n)
-        what_if.held = self.receiver.held.repeat(k, 1)
-        what_if.aoi = self.receiver.aoi.repeat(k)
-        what_if.receive(zq, rows_levels)
+        k = len(levels)
+        what_if = what_if_receiver(self.receiver, self.link, z, levels)
         x = what_if.features(True)
         if self.input.actions:
             x = torch.cat([x, F.one_hot(self.input.last_action.repeat(k), 3).float()], 1)
         est, new_state = self.estimator.step(x, (self.state[0].repeat(1, k, 1), self.state[1].repeat(1, k, 1)))
         self._pending = (what_if, new_state)
-        return est.view(k, n, -1)
+        return est.view(k, len(z), -1)
 
     def commit(self, choice: torch.Tensor) -> None:
         assert self._pending is not None, "predict() first"
