@@ -144,7 +144,9 @@ def what_if_receiver(receiver: Receiver, link: FeatureLink, z: torch.Tensor, lev
     a new ``Receiver`` of ``len(levels) x N`` rows, level-major (row ``l * N + i``)."""
     n, k = len(z), len(levels)
     rows_levels = levels.repeat_interleave(n)
-    _, zq = link.quantize(z.repeat(k, 1, 1), rows_levels)
+    _, zq_all = link.vqvae.quantize_all(z)  # every codebook once, not once per what-if row
+    options = torch.cat([torch.zeros(n, 1, FEATURE_DIM), zq_all.reshape(n, N_LEVELS - 1, FEATURE_DIM)], 1)
+    zq = options[:, levels].transpose(0, 1).reshape(k * n, FEATURE_DIM)  # level 0: unused (nothing received)
     what_if = Receiver(k * n)
     what_if.held = receiver.held.repeat(k, 1)
     what_if.aoi = receiver.aoi.repeat(k)

@@ -371,21 +371,19 @@ def load_models(level: str, beta: float, robot: str, vqvae_path: str | Path | No
         if observer.spec.robot not in models_registry.ROBOT_VARIANTS:
             raise checkpoint.CheckpointError(f"{ob_p} chooses for a {observer.spec.robot!r} robot (not the VQ link's "
                                   f"{' / '.join(models_registry.ROBOT_VARIANTS)}): evaluate it with `dfc eval`")
+        from dfc_ros.envs.remote_pomdp import FeatureLink
+
+        link = FeatureLink(vq) if observer.spec.replica or observer.spec.estimate else None  # what their copies quantize with
         replica = None
         if observer.spec.replica:
             from dfc_ros.agents.robot import Robot
-            from dfc_ros.envs.remote_pomdp import FeatureLink
 
             rb_p = models_registry.require(robot_path or models_registry.robot_path(observer.spec.robot),
                                            f"robot {observer.spec.robot} (the observer's replica)")
-            replica = RobotReplica(Robot.load(rb_p), FeatureLink(vq), 1)
+            replica = RobotReplica(Robot.load(rb_p), link, 1)
             info["replica_robot"] = str(rb_p)
         held = HeldCopy(vq, 1) if observer.spec.distortion else None
-        estimate = None
-        if observer.spec.estimate:
-            from dfc_ros.envs.remote_pomdp import FeatureLink
-
-            estimate = EstimateCopy.for_observer(ob_p, FeatureLink(vq), 1)
+        estimate = EstimateCopy.for_observer(ob_p, link, 1) if observer.spec.estimate else None
         policy = ObserverRuntime(observer, 1, greedy=greedy, seed=seed, replica=replica, fused=True, held=held,
                                  estimate=estimate)
         info["observer"] = str(ob_p)
