@@ -112,10 +112,25 @@ def test_quick_pipeline_end_to_end(tmp_path):
 def test_group_order_takes_every_group_once_longest_first():
     order = pipeline.group_order(pipeline.STAGE_GROUPS)
     assert sorted(order) == sorted(pipeline.STAGE_GROUPS)
-    minutes = [pipeline.GROUP_MINUTES[g] for g in order]
+    free = [g for g in order if g not in pipeline.GROUP_NEEDS and g != "jpeg"]
+    minutes = [pipeline.GROUP_MINUTES[g] for g in free]
     assert minutes == sorted(minutes, reverse=True)
     assert pipeline.group_order(["C", "A", "B", "statics"]) == ["A", "B", "statics", "C"]
     assert pipeline.group_order(["voi"]) == ["voi"]
+    # robot_jpeg's group (30 min) goes before the two 60-min groups that fine-tune its robot
+    assert pipeline.group_order(["A", "neural-codec", "jpeg", "jpeg-dynamic"]) == [
+        "jpeg", "neural-codec", "jpeg-dynamic", "A"]
+    for group, needs in pipeline.GROUP_NEEDS.items():
+        assert all(order.index(n) < order.index(group) for n in needs)
+
+
+def test_next_group_waits_for_the_groups_it_needs():
+    assert pipeline.next_group(["jpeg", "neural-codec", "A"], running=[]) == "jpeg"
+    # jpeg running: its dependents wait, a free group goes first
+    assert pipeline.next_group(["neural-codec", "jpeg-dynamic", "A"], running=["jpeg"]) == "A"
+    assert pipeline.next_group(["neural-codec", "jpeg-dynamic"], running=["jpeg", "C"]) is None
+    assert pipeline.next_group(["neural-codec", "jpeg-dynamic"], running=["C"]) == "neural-codec"
+    assert pipeline.next_group([], running=["C"]) is None
 
 
 @pytest.mark.slow

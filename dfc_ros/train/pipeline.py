@@ -141,10 +141,27 @@ GROUP_MINUTES = {"C": 16.5, "statics": 18, "voi": 8, "B": 32, "C-replica": 12, "
                  "neural-codec": 60, "jpeg-dynamic": 60, "paper-retrained": 180}
 
 
+# A group that fine-tunes another group's robot starts once that group is done (``_run_groups``).
+GROUP_NEEDS = {"neural-codec": ("jpeg",), "jpeg-dynamic": ("jpeg",)}  # both start from robot_jpeg
+
+
+def _path_minutes(group: str) -> float:
+    """``GROUP_MINUTES`` of ``group`` and of the longest chain of groups that need it."""
+    after = [g for g, needs in GROUP_NEEDS.items() if group in needs]
+    return GROUP_MINUTES[group] + max(map(_path_minutes, after), default=0.0)
+
+
 def group_order(groups: Sequence[str]) -> list[str]:
-    """The order in which the workers take ``groups``: the longest (``GROUP_MINUTES``) first,
-    so that the last to start are short and the workers finish close together."""
-    return sorted(groups, key=lambda g: (-GROUP_MINUTES[g], STAGE_GROUPS.index(g)))
+    """The order in which the workers take ``groups``: the longest first (``GROUP_MINUTES``,
+    counting the groups that wait for a group as its own), so that the last to start are short
+    and the workers finish close together; a group comes after the groups it needs."""
+    return sorted(groups, key=lambda g: (-_path_minutes(g), -GROUP_MINUTES[g], STAGE_GROUPS.index(g)))
+
+
+def next_group(queue: Sequence[str], running: Sequence[str]) -> str | None:
+    """The first group of ``queue`` that needs no group still queued or running (None: all wait)."""
+    unfinished = {*queue, *running}
+    return next((g for g in queue if not unfinished & set(GROUP_NEEDS.get(g, ()))), None)
 
 
 @dataclass
@@ -159,9 +176,9 @@ class _GroupProcess:
 def _run_groups(preset_name: str, out_dir: Path, seed: int, groups: Sequence[str], workers: int, threads: int,
                 no_train: bool, console: Console, resume: bool = False) -> tuple[dict[str, float], dict[str, float]]:
     """Run each group as its own ``dfc pipeline --lane --only GROUP`` process, ``workers`` at a
-    time: a worker that finishes takes the next group of ``group_order`` (so the split follows
-    the groups' real durations, not estimates). Wall seconds per group and per worker (its
-    groups back to back). A failed group fails the run once the running ones are done (its log
+    time: a worker that finishes takes the next group of ``group_order`` whose ``GROUP_NEEDS``
+    are done (``next_group``), so the split follows the groups' real durations, not estimates.
+    Wall seconds per group and per worker (its groups back to back). A failed group fails the run once the running ones are done (its log
     says why); no new group starts after a failure. ``resume``: the groups skip what is made too."""
     log_dir = out_dir / "lanes"
     log_dir.mkdir(parents=True, exist_ok=True)
@@ -173,8 +190,9 @@ def _run_groups(preset_name: str, out_dir: Path, seed: int, groups: Sequence[str
     try:
         while queue or running:
             free = sorted(set(range(len(busy))) - {r.worker for r in running})
-            while queue and free:
-                group, worker = queue.pop(0), free.pop(0)
+            while free and (group := next_group(queue, [r.group for r in running])):
+                queue.remove(group)
+                worker = free.pop(0)
                 cmd = [sys.executable, "-m", "dfc_ros.cli", "pipeline", "--lane", "--out", str(out_dir),
                        "--results", str(log_dir / f"{group}.json"), "--seed", str(seed), "--threads", str(threads),
                        "--only", group]
