@@ -230,6 +230,16 @@ def test_estimate_observer_knows_the_robot_sides_estimate(tmp_path) -> None:
     assert loaded.spec.rule_lambda == 0.0 and loaded.spec.rule_threshold == 1.0  # no beta, no threshold in that config
     found = EstimateCopy.for_observer(tmp_path / "obs", system.link, n)
     assert found.copy.estimator.spec.actions and found.reference.estimator.spec.actions
+    # The config's path holds another run's estimator too (a user's run under logs/ beside a
+    # shipped observer): the one beside the observer is its own.
+    other = Estimator(EstimatorSpec(actions=True))
+    checkpoint.save(other, tmp_path / "other" / "estimator", {"actions": True})
+    checkpoint.save(observer, tmp_path / "obs2", {"level": "B", "estimate": True,
+                                                  "estimator": str(tmp_path / "other" / "estimator"),
+                                                  "reference_estimator": "/elsewhere/estimator_for_static6"})
+    own = EstimateCopy.for_observer(tmp_path / "obs2", system.link, n).copy.estimator.state_dict()
+    assert all(torch.equal(v, receiver_est.state_dict()[k]) for k, v in own.items())
+    assert not all(torch.equal(v, other.state_dict()[k]) for k, v in own.items())
     checkpoint.save(observer, tmp_path / "lost", {"level": "B", "estimate": True, "estimator": "/elsewhere/x"})
     with pytest.raises(checkpoint.CheckpointError, match="missing"):
         EstimateCopy.for_observer(tmp_path / "lost", system.link, n)

@@ -326,12 +326,14 @@ class EstimateCopy:
     @classmethod
     def for_observer(cls, observer_path: Path, link: FeatureLink, n: int) -> EstimateCopy:
         """The copy an observer trained with ``estimate`` inputs was trained with: the estimator
-        and reference of its config, found where the config says or else beside the observer."""
+        and reference of its config, found beside the observer (a shipped or moved run folder
+        holds its own; the config's path may then name another run's) or else where the config
+        says."""
         cfg = checkpoint.load_meta(observer_path).get("config", {})
 
         def find(key: str) -> Path:
             p = Path(cfg.get(key) or "")
-            if not checkpoint.exists(p) and checkpoint.exists(Path(observer_path).parent / p.name):
+            if checkpoint.exists(Path(observer_path).parent / p.name):
                 p = Path(observer_path).parent / p.name
             if not checkpoint.exists(p):
                 raise checkpoint.CheckpointError(f"{observer_path}: its {key} checkpoint {p} is missing")
