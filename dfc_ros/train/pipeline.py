@@ -178,8 +178,8 @@ def _run_groups(preset_name: str, out_dir: Path, seed: int, groups: Sequence[str
     """Run each group as its own ``dfc pipeline --lane --only GROUP`` process, ``workers`` at a
     time: a worker that finishes takes the next group of ``group_order`` whose ``GROUP_NEEDS``
     are done (``next_group``), so the split follows the groups' real durations, not estimates.
-    Wall seconds per group and per worker (its groups back to back). A failed group fails the run once the running ones are done (its log
-    says why); no new group starts after a failure. ``resume``: the groups skip what is made too."""
+    Wall seconds per group and per worker (its groups back to back). A failed group fails the
+    run once the running ones are done (its log says why); no new group starts after a failure. ``resume``: the groups skip what is made too."""
     log_dir = out_dir / "lanes"
     log_dir.mkdir(parents=True, exist_ok=True)
     queue = group_order(groups)
