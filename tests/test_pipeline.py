@@ -117,7 +117,7 @@ def test_group_order_takes_every_group_once_longest_first():
     assert minutes == sorted(minutes, reverse=True)
     assert pipeline.group_order(["C", "A", "B", "statics"]) == ["A", "B", "statics", "C"]
     assert pipeline.group_order(["voi"]) == ["voi"]
-    # robot_jpeg's group (73 min) goes before the two 60-min groups that fine-tune its robot
+    # robot_jpeg's group (73 min) goes before the two groups that fine-tune its robot (103, 61 min)
     assert pipeline.group_order(["A", "neural-codec", "jpeg", "jpeg-dynamic"]) == [
         "jpeg", "neural-codec", "jpeg-dynamic", "A"]
     for group, needs in pipeline.GROUP_NEEDS.items():

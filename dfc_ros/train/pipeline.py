@@ -134,12 +134,12 @@ PRESETS = {
 
 
 # Rough minutes of each stage group in the full preset here, in a 1-thread process beside
-# another (the core ones from the 3abf350 run's lanes, results/pipeline_core.json; jpeg and
-# paper-retrained from staging/pipeline_core/lanes; the distortion groups estimated): only to
-# order ``group_order``.
+# another (the core ones from the 3abf350 run's lanes, results/pipeline_core.json; jpeg,
+# paper-retrained, neural-codec and jpeg-dynamic from staging/pipeline_core/lanes; the
+# distortion groups estimated): only to order ``group_order``.
 GROUP_MINUTES = {"C": 16.5, "statics": 18, "voi": 8, "B": 32, "C-replica": 12, "A-distortion": 40, "B-distortion": 30,
                  "B-estimate": 30, "jpeg": 73, "A": 42, "paper": 16.5,
-                 "neural-codec": 60, "jpeg-dynamic": 60, "paper-retrained": 109}
+                 "neural-codec": 103, "jpeg-dynamic": 61, "paper-retrained": 109}
 
 
 # A group that fine-tunes another group's robot starts once that group is done (``_run_groups``).
