@@ -41,8 +41,10 @@ def test_sender_traffic_is_the_senders_codebook():
 def test_fit_lowers_the_mse_on_its_data():
     vq, robot = _models()
     cfg = estimator.AdaptConfig(static_bits=2, **TINY)
-    data = estimator.collect_traffic(cfg, vq, robot, 2, seed=7, actions=False)
-    est = Estimator.load(M / "estimator")
+    spec = Estimator.load(M / "estimator").spec
+    data = estimator.collect_traffic(cfg, vq, robot, 2, seed=7, actions=spec.actions)  # its input
+    torch.manual_seed(0)
+    est = Estimator(spec)  # untrained: a good trained one can get worse on 256 steps at this lr
     before = estimator.mse_on(est, *data)
     log = estimator.fit(est, data, data, epochs=6, lr=1e-3, desc="test")
     assert log[-1]["test_mse"] < before and not est.training
