@@ -134,9 +134,9 @@ PRESETS = {
 
 
 # Rough minutes of each stage group in the full preset here, in a 1-thread process beside
-# another (the groups made whole in staging/pipeline_core's lanes from there, the others from
-# the 3abf350 run's lanes, results/pipeline_core.json; A-distortion estimated): only to order
-# ``group_order``.
+# another (the groups made whole in the shipped set's run, results/pipeline_core_shipped.json,
+# from its lanes, the others from the 3abf350 run's, results/pipeline_core.json; A-distortion
+# estimated): only to order ``group_order``.
 GROUP_MINUTES = {"C": 16.5, "statics": 18, "voi": 5, "B": 32, "C-replica": 10, "A-distortion": 40, "B-distortion": 15,
                  "B-estimate": 30, "jpeg": 73, "A": 38, "paper": 16.5,
                  "neural-codec": 103, "jpeg-dynamic": 61, "paper-retrained": 109}
