@@ -133,6 +133,32 @@ def test_next_group_waits_for_the_groups_it_needs():
     assert pipeline.next_group([], running=["C"]) is None
 
 
+def _pipeline_budget():
+    import importlib.util
+    path = Path(__file__).parents[1] / "bench" / "pipeline_budget.py"
+    spec = importlib.util.spec_from_file_location("pipeline_budget", path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_pipeline_budget_replays_the_scheduler():
+    budget = _pipeline_budget()
+    # jpeg first (its dependents wait for it), A beside it, then neural-codec once jpeg is done
+    assert budget.makespan({"jpeg": 10.0, "neural-codec": 5.0, "A": 3.0}, ["A", "neural-codec", "jpeg"], 2) == 15.0
+    assert budget.makespan({"jpeg": 10.0, "neural-codec": 5.0, "A": 3.0}, ["A", "neural-codec", "jpeg"], 1) == 18.0
+    # every model and evaluation of the shipped set's run has its group, and every group is there
+    run = json.loads((Path(__file__).parents[1] / "results" / "pipeline_core_shipped.json").read_text())
+    assert set(budget.group_minutes(run)) == {*pipeline.STAGE_GROUPS, "shared"}
+    with pytest.raises(ValueError):
+        budget.stage_group("something_else")
+    # a lower bound: the 3abf350 run took its wall_seconds with every stage of it in the file
+    old = json.loads((Path(__file__).parents[1] / "results" / "pipeline_core.json").read_text())
+    minutes = budget.group_minutes(old)
+    groups = [g for g in pipeline.STAGE_GROUPS if g in minutes]
+    assert 0.9 * old["wall_seconds"] / 60 < minutes["shared"] + budget.makespan(minutes, groups, 2) <= old["wall_seconds"] / 60
+
+
 @pytest.mark.slow
 def test_quick_pipeline_in_two_processes(tmp_path):
     """``workers=2``: each group after the estimator runs as its own ``dfc pipeline --lane``

@@ -1,0 +1,106 @@
+"""How long `dfc pipeline --workers N` takes for a scope, from a run's measured stage times.
+
+A resumed run's wall time says little (it skips what is made), but its results file keeps every
+model's own training time (``train_seconds_by_model``) and every evaluation's
+(``eval_seconds_by_name``). This sums them per stage group and replays the pipeline's own
+scheduler (``group_order`` / ``next_group`` over N workers, ``train/pipeline.py``) with those
+durations: the shared stages (VQ-VAE, robust robot, estimator, its 6-bit reference) one after
+another, then the groups. Process start-up and data collection are not in the stage times, so
+the result is a lower bound for a run at that run's machine speed.
+
+    .venv/bin/python bench/pipeline_budget.py results/pipeline_core_shipped.json
+    .venv/bin/python bench/pipeline_budget.py results/pipeline_core_shipped.json --only C,statics,voi,B,C-replica,A,paper,A-distortion,B-distortion,B-estimate
+"""
+
+from __future__ import annotations
+
+import argparse
+import heapq
+import json
+import re
+import sys
+from pathlib import Path
+
+from dfc_ros.train.pipeline import STAGE_GROUPS, group_order, next_group
+
+SHARED = ("vqvae", "robot_robust", "estimator", "estimator_for_static6")
+# The targets' scope: the paper's schemes and the recipes of ours that meet the A/B/C targets.
+TARGET_SCOPE = ("C", "statics", "voi", "B", "C-replica", "A", "paper", "A-distortion", "B-distortion", "B-estimate")
+
+
+def stage_group(name: str) -> str:
+    """The stage group (or "shared") a checkpoint or evaluation name of a pipeline run belongs to."""
+    rules = [
+        (lambda n: n in SHARED, "shared"),
+        (lambda n: "jpeg_dynamic" in n, "jpeg-dynamic"),
+        (lambda n: n.startswith("jpeg") or n == "robot_jpeg", "jpeg"),
+        (lambda n: "neural" in n, "neural-codec"),
+        (lambda n: "retrained" in n or re.fullmatch(r"robot_paper\dbit", n) is not None, "paper-retrained"),
+        (lambda n: n == "robot_paper" or re.fullmatch(r"static\d_paper", n) is not None, "paper"),
+        (lambda n: n.startswith(("static", "estimator_for_static")), "statics"),
+        (lambda n: n.startswith("voi"), "voi"),
+        (lambda n: "_distortion" in n and "_A_" in n, "A-distortion"),
+        (lambda n: "_distortion" in n and "_B_" in n, "B-distortion"),
+        (lambda n: "_estimate" in n, "B-estimate"),
+        (lambda n: "_replica" in n, "C-replica"),
+        (lambda n: "observer_A_" in n, "A"),
+        (lambda n: "_B_" in n, "B"),  # observers and their adapted estimators
+        (lambda n: "observer_C_" in n, "C"),
+    ]
+    for test, group in rules:
+        if test(name):
+            return group
+    raise ValueError(f"no stage group for {name!r}")
+
+
+def group_minutes(run: dict) -> dict[str, float]:
+    minutes: dict[str, float] = {}
+    for times in (run["train_seconds_by_model"], run["eval_seconds_by_name"]):
+        for name, seconds in times.items():
+            g = stage_group(name)
+            minutes[g] = minutes.get(g, 0.0) + seconds / 60
+    return minutes
+
+
+def makespan(minutes: dict[str, float], groups: list[str], workers: int) -> float:
+    """Minutes until the last group ends when ``workers`` processes take ``groups`` as
+    ``_run_groups`` does (the order of ``group_order``, a group only after those it needs)."""
+    queue, running, now = group_order(groups), [], 0.0  # running: heap of (end, group)
+    while queue or running:
+        pick = next_group(queue, [g for _, g in running]) if len(running) < workers else None
+        if pick is not None:
+            queue.remove(pick)
+            heapq.heappush(running, (now + minutes.get(pick, 0.0), pick))
+            continue
+        now, _ = heapq.heappop(running)
+    return now
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("results", type=Path, help="a pipeline results file (train_seconds_by_model, eval_seconds_by_name)")
+    ap.add_argument("--only", default="", help="comma-separated stage groups (default: every group the run made)")
+    ap.add_argument("--workers", type=int, default=2, help="processes taking the groups (dfc pipeline --workers)")
+    args = ap.parse_args(argv)
+    try:
+        run = json.loads(args.results.read_text())
+        minutes = group_minutes(run)
+    except (OSError, ValueError, KeyError) as e:
+        print(f"pipeline_budget: cannot read {args.results}: {e}", file=sys.stderr)
+        return 2
+    groups = [g for g in args.only.split(",") if g] or [g for g in STAGE_GROUPS if g in minutes]
+    unknown = sorted(set(groups) - set(STAGE_GROUPS))
+    if unknown or args.workers < 1:
+        print(f"pipeline_budget: unknown group(s) {unknown} or --workers < 1", file=sys.stderr)
+        return 2
+    shared = minutes.get("shared", 0.0)
+    for g in sorted(groups, key=lambda g: -minutes.get(g, 0.0)):
+        print(f"{g:16s} {minutes.get(g, 0.0):6.1f} min")
+    span = makespan(minutes, groups, args.workers)
+    print(f"groups: {sum(minutes.get(g, 0.0) for g in groups):.1f} min in all; {args.workers} worker(s): {span:.1f} min")
+    print(f"shared stages: {shared:.1f} min; total at least {shared + span:.1f} min ({(shared + span) / 60:.2f} h)")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
