@@ -302,7 +302,7 @@ def models_cmd(json_out: Annotated[bool, typer.Option("--json", help="print JSON
     for r in rows:
         table.add_row(r["name"], r["kind"], r["level"] or "-", f(r["beta"], "g"), r["robot"] or "-",
                       f(r["size_bytes"] / 1024, ".0f"), f(r["mean_episode_length"], ".1f"),
-                      f(r["avg_bits_per_feature"], ".2f"), f(r["psnr_db"], ".2f"), f(r["state_mse"], ".4f"))
+                      f(r["avg_bits_per_feature"], ".2f"), f(r["psnr_db"], ".2f"), f(r["state_mse"], ".3g"))
     console.print(table)
 
 
