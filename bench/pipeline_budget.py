@@ -24,33 +24,34 @@ from pathlib import Path
 from dfc_ros.train.pipeline import STAGE_GROUPS, group_order, next_group
 
 SHARED = ("vqvae", "robot_robust", "estimator", "estimator_for_static6")
-# The targets' scope: the paper's schemes and the recipes of ours that meet the A/B/C targets.
-TARGET_SCOPE = ("C", "statics", "voi", "B", "C-replica", "A", "paper", "A-distortion", "B-distortion", "B-estimate")
+
+# (pattern searched in the name, group), the first match wins: the groups' checkpoint and
+# evaluation names as ``train/pipeline.py`` writes them.
+GROUP_PATTERNS = (
+    (rf"^({'|'.join(SHARED)})$", "shared"),
+    (r"jpeg_dynamic", "jpeg-dynamic"),
+    (r"^jpeg|^robot_jpeg$", "jpeg"),
+    (r"neural", "neural-codec"),
+    (r"retrained|^robot_paper\dbit$", "paper-retrained"),
+    (r"^(robot_paper|static\d_paper)$", "paper"),
+    (r"^(static|estimator_for_static)", "statics"),
+    (r"^voi", "voi"),
+    (r"_A_.*_distortion", "A-distortion"),
+    (r"_B_.*_distortion", "B-distortion"),
+    (r"_estimate", "B-estimate"),
+    (r"_replica", "C-replica"),
+    (r"^observer_A_", "A"),
+    (r"_B_", "B"),  # observers and their adapted estimators
+    (r"^observer_C_", "C"),
+)
 
 
 def stage_group(name: str) -> str:
     """The stage group (or "shared") a checkpoint or evaluation name of a pipeline run belongs to."""
-    rules = [
-        (lambda n: n in SHARED, "shared"),
-        (lambda n: "jpeg_dynamic" in n, "jpeg-dynamic"),
-        (lambda n: n.startswith("jpeg") or n == "robot_jpeg", "jpeg"),
-        (lambda n: "neural" in n, "neural-codec"),
-        (lambda n: "retrained" in n or re.fullmatch(r"robot_paper\dbit", n) is not None, "paper-retrained"),
-        (lambda n: n == "robot_paper" or re.fullmatch(r"static\d_paper", n) is not None, "paper"),
-        (lambda n: n.startswith(("static", "estimator_for_static")), "statics"),
-        (lambda n: n.startswith("voi"), "voi"),
-        (lambda n: "_distortion" in n and "_A_" in n, "A-distortion"),
-        (lambda n: "_distortion" in n and "_B_" in n, "B-distortion"),
-        (lambda n: "_estimate" in n, "B-estimate"),
-        (lambda n: "_replica" in n, "C-replica"),
-        (lambda n: "observer_A_" in n, "A"),
-        (lambda n: "_B_" in n, "B"),  # observers and their adapted estimators
-        (lambda n: "observer_C_" in n, "C"),
-    ]
-    for test, group in rules:
-        if test(name):
-            return group
-    raise ValueError(f"no stage group for {name!r}")
+    group = next((g for pattern, g in GROUP_PATTERNS if re.search(pattern, name)), None)
+    if group is None:
+        raise ValueError(f"no stage group for {name!r}")
+    return group
 
 
 def group_minutes(run: dict) -> dict[str, float]:
