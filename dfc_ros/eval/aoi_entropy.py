@@ -26,7 +26,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from dfc_ros import checkpoint
+from dfc_ros import checkpoint, models_registry
 from dfc_ros.agents.observer import RobotReplica
 from dfc_ros.agents.robot import N_LEVELS
 from dfc_ros.envs.system import RemoteSystem, StepResult
@@ -37,8 +37,8 @@ from dfc_ros.eval.policy_maps import binary_entropy, write_data
 @dataclass
 class AoiEntropyConfig:
     observers: dict[str, str] = field(default_factory=dict)  # label -> observer checkpoint
-    robot: str = str(checkpoint.MODELS_DIR / "robot_robust")  # the robot the observers drive
-    vqvae: str = str(checkpoint.MODELS_DIR / "vqvae")
+    robot: str = str(models_registry.robot_path("robust"))  # the robot the observers drive
+    vqvae: str = str(models_registry.vqvae_path())
     episodes: int = 30  # test episodes per observer
     seed: int = 10_000  # episode seed (training uses seeds < 1000)
     max_aoi: int = 4  # AoI panels 0..max_aoi

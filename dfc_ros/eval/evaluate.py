@@ -25,7 +25,7 @@ from typing import Protocol
 import numpy as np
 import torch
 
-from dfc_ros import checkpoint
+from dfc_ros import checkpoint, models_registry
 from dfc_ros.agents.estimator import Estimator
 from dfc_ros.agents.observer import (DistortionRule, EstimateCopy, EstimateRule, Observer, ObserverRuntime, StaticObserver,
                                      VoIObserver)
@@ -50,10 +50,10 @@ class EvalConfig:
     distortion_lambda: float = -1.0  # >= 0: the distortion-rule baseline (agents/observer.py: DistortionRule)
     estimate_lambda: float = -1.0  # >= 0: the Level B estimate-rule baseline (agents/observer.py: EstimateRule)
     estimate_threshold: float = 0.3  # the estimate rule's VoI threshold on the robot replica's P(right)
-    reference_estimator: str = str(checkpoint.MODELS_DIR / "estimator_for_static6")  # the estimate rule's reference
-    robot: str = str(checkpoint.MODELS_DIR / "robot_robust")  # robot checkpoint
-    vqvae: str = str(checkpoint.MODELS_DIR / "vqvae")  # VQ-VAE checkpoint
-    estimator: str = str(checkpoint.MODELS_DIR / "estimator")  # Level B estimator ("" = skip MSE)
+    reference_estimator: str = str(models_registry.model_path(models_registry.adapted_estimator_name(static_bits=6)))  # the estimate rule's reference
+    robot: str = str(models_registry.robot_path("robust"))  # robot checkpoint
+    vqvae: str = str(models_registry.vqvae_path())  # VQ-VAE checkpoint
+    estimator: str = str(models_registry.estimator_path())  # Level B estimator ("" = skip MSE)
     psnr: bool = True  # measure the robot-side reconstruction PSNR (costs a decode per message)
     loss: float = 0.0  # channel erasure probability per sent message (see envs/system.py)
     threads: int = 2  # torch threads

@@ -19,7 +19,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from dfc_ros import checkpoint
+from dfc_ros import checkpoint, models_registry
 from dfc_ros.agents.robot import Robot
 from dfc_ros.codec import jpeg
 from dfc_ros.codec.vqvae import VQVAE, psnr
@@ -36,8 +36,8 @@ class ImageEvalConfig:
     neural_codec: str = ""  # neural codec checkpoint: evaluate it instead of the JPEG setting
     episodes: int = 100  # test episodes
     seed: int = 10_000  # episode seed (training uses seeds < 1000)
-    robot: str = str(checkpoint.MODELS_DIR / "robot_jpeg")  # robot trained on decoded JPEG frames
-    vqvae: str = str(checkpoint.MODELS_DIR / "vqvae")  # its (frozen) perception encoder
+    robot: str = str(models_registry.model_path(models_registry.robot_name("jpeg")))  # robot trained on decoded JPEG frames
+    vqvae: str = str(models_registry.vqvae_path())  # its (frozen) perception encoder
     threads: int = 2  # torch threads
 
 

@@ -25,7 +25,7 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from dfc_ros import checkpoint
+from dfc_ros import checkpoint, models_registry
 from dfc_ros.agents.estimator import Estimator, EstimatorInput, EstimatorSpec
 from dfc_ros.agents.observer import Observer, ObserverRuntime, StaticObserver
 from dfc_ros.agents.robot import Robot
@@ -50,16 +50,16 @@ class EstimatorConfig:
     lr: float = 1e-3  # Adam learning rate (cosine-decayed)
     max_skip: float = 0.7  # channel: per-episode skip probability ~ U(0, max_skip)
     threads: int = 2  # torch threads
-    vqvae: str = str(checkpoint.MODELS_DIR / "vqvae")  # VQ-VAE checkpoint
-    robot_path: str = str(checkpoint.MODELS_DIR / "robot_robust")  # robot that drives the episodes
-    out: str = str(checkpoint.MODELS_DIR / "estimator")  # checkpoint path
+    vqvae: str = str(models_registry.vqvae_path())  # VQ-VAE checkpoint
+    robot_path: str = str(models_registry.robot_path("robust"))  # robot that drives the episodes
+    out: str = str(models_registry.estimator_path())  # checkpoint path
 
 
 @dataclass
 class AdaptConfig:
     observer: str = ""  # observer checkpoint whose traffic to adapt to ("" = static_bits)
     static_bits: int = -1  # or this fixed codebook 1..6
-    init: str = str(checkpoint.MODELS_DIR / "estimator")  # the general estimator to start from
+    init: str = str(models_registry.estimator_path())  # the general estimator to start from
     seed: int = 2000  # data seed (evaluation uses 10000; the general estimator 0 and 1000)
     num_envs: int = 32  # parallel episodes while collecting
     chunk_steps: int = 128  # steps per training sequence
@@ -68,14 +68,14 @@ class AdaptConfig:
     epochs: int = 8  # passes over the collected data
     lr: float = 3e-4  # Adam learning rate (cosine-decayed)
     threads: int = 2  # torch threads
-    vqvae: str = str(checkpoint.MODELS_DIR / "vqvae")  # VQ-VAE checkpoint
-    robot_path: str = str(checkpoint.MODELS_DIR / "robot_robust")  # robot that acts (greedy, as at evaluation)
+    vqvae: str = str(models_registry.vqvae_path())  # VQ-VAE checkpoint
+    robot_path: str = str(models_registry.robot_path("robust"))  # robot that acts (greedy, as at evaluation)
     out: str = ""  # checkpoint path (default: adapted_path of the observer / codebook)
 
 
 def adapted_path(observer: str | Path = "", static_bits: int = -1, models_dir: Path = checkpoint.MODELS_DIR) -> Path:
     """``estimator_for_<observer file name>`` or ``estimator_for_static<v>``."""
-    return models_dir / f"estimator_for_{Path(observer).name if observer else f'static{static_bits}'}"
+    return models_registry.model_path(models_registry.adapted_estimator_name(observer, static_bits), models_dir)
 
 
 @torch.no_grad()

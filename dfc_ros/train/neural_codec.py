@@ -20,7 +20,7 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from dfc_ros import checkpoint
+from dfc_ros import checkpoint, models_registry
 from dfc_ros.codec.neural import NeuralCodec, NeuralCodecSpec
 from dfc_ros.codec.vqvae import psnr
 from dfc_ros.sim.render import DEFAULT_CAMERA
@@ -47,7 +47,7 @@ class NeuralCodecConfig:
 
 
 def default_path(lmbda: float) -> Path:
-    return checkpoint.MODELS_DIR / f"neural_codec_lmbda{lmbda:g}"
+    return models_registry.model_path(models_registry.neural_codec_name(lmbda))
 
 
 def frames(data: Transitions, idx: np.ndarray) -> np.ndarray:

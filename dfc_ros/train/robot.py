@@ -39,7 +39,7 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from dfc_ros import checkpoint
+from dfc_ros import checkpoint, models_registry
 from dfc_ros.agents.observer import StaticObserver
 from dfc_ros.agents.robot import JPEG_SETTING_DIM, Receiver, Robot, RobotSpec
 from dfc_ros.codec import jpeg
@@ -62,7 +62,7 @@ class RobotConfig:
     max_skip: float = 0.7  # robust, jpeg per step: per-episode skip probability drawn from U(0, max_skip)
     curriculum: float = 0.4  # robust: fraction of training over which the channel gets harder
     threads: int = 2  # torch intra-op threads
-    vqvae: str = str(checkpoint.MODELS_DIR / "vqvae")  # VQ-VAE checkpoint
+    vqvae: str = str(models_registry.vqvae_path())  # VQ-VAE checkpoint
     neural_codecs: str = ""  # jpeg variant: comma-separated neural codec checkpoints instead of the JPEG grid
     image_schedule: str = "episode"  # jpeg variant: "episode" (one GRID setting each) or "step" (palette or skip each step)
     init: str = ""  # start from this robot checkpoint (same variant) instead of random weights
@@ -79,10 +79,7 @@ IMAGE_SCHEDULES = ("episode", "step")
 def default_path(variant: str, paper_bits: int = MAX_BITS, image_schedule: str = "episode") -> Path:
     """``robot_<variant>``; a paper robot of another codebook than 6 bits: ``robot_paper<v>bit``;
     the dynamic-JPEG robot (``image_schedule="step"``): ``robot_jpeg_dynamic``."""
-    suffix = f"{paper_bits}bit" if variant == "paper" and paper_bits != MAX_BITS else ""
-    if variant == "jpeg" and image_schedule == "step":
-        suffix = "_dynamic"
-    return checkpoint.MODELS_DIR / f"robot_{variant}{suffix}"
+    return models_registry.model_path(models_registry.robot_name(variant, paper_bits, image_schedule))
 
 
 class Channel:

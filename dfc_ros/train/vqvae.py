@@ -17,7 +17,7 @@ import torch
 import torch.nn.functional as F
 from tqdm import tqdm
 
-from dfc_ros import checkpoint
+from dfc_ros import checkpoint, models_registry
 from dfc_ros.codec.vqvae import LEVELS, MAX_BITS, VQVAE, fit_codebook, perplexity, psnr
 from dfc_ros.sim.render import DEFAULT_CAMERA, stack_observation
 from dfc_ros.train.collect import Transitions, collect_random
@@ -43,7 +43,7 @@ class VQVAEConfig:
     kmeans_iters: int = 60  # Lloyd iterations per codebook
     threads: int = 2  # torch intra-op threads
     channels_last: bool = True  # train the convs channels-last (oneDNN's faster layout here; false: as before 2026-12-17)
-    out: str = str(checkpoint.MODELS_DIR / "vqvae")  # checkpoint path (without suffix)
+    out: str = str(models_registry.vqvae_path())  # checkpoint path (without suffix)
 
 
 def observations(data: Transitions, idx: np.ndarray) -> torch.Tensor:
