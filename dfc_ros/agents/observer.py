@@ -41,7 +41,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Protocol
 
 import numpy as np
 import torch
@@ -196,6 +196,9 @@ class RobotReplica:
         rt.state = (new_state[0][:, rows], new_state[1][:, rows])
         self._pending = None
 
+    def acted(self, action: torch.Tensor | np.ndarray) -> None:
+        pass  # the copy is greedy on what it was sent: the real robot's action tells it nothing
+
 
 def voi_choice(p_right: torch.Tensor, threshold: float) -> torch.Tensor:
     """The value-of-information rule on ``(7, N)`` replica predictions: per episode, the
@@ -248,6 +251,9 @@ class HeldCopy:
         assert self._pending is not None, "predict() first"
         self.held = self._pending[torch.arange(self.n), bits.long()].clone()
         self._pending = None
+
+    def acted(self, action: torch.Tensor | np.ndarray) -> None:
+        pass
 
 
 def distortion_choice(latent_psnr: torch.Tensor, lam: float) -> torch.Tensor:
@@ -381,28 +387,113 @@ def estimate_features(distance: torch.Tensor, pick: torch.Tensor) -> torch.Tenso
     return torch.cat([((torch.log10(distance + 1e-6) + 4.0) / 2.0).T, F.one_hot(pick, N_LEVELS).float()], 1)
 
 
+class SideInput(Protocol):
+    """One of the observer's copies of the robot side (``RobotReplica``, ``HeldCopy``,
+    ``EstimateCopy``), fed what was sent: ``predict(z)`` gives its ``(7, N)`` what-if figures
+    for each possible message of this step without advancing; ``commit(bits)`` then advances it
+    with the message sent; ``acted`` tells it the robot's action; ``spawn`` makes a fresh copy."""
+
+    def predict(self, z: torch.Tensor) -> torch.Tensor: ...
+
+    def commit(self, bits: torch.Tensor) -> None: ...
+
+    def reset(self, mask: torch.Tensor | None = None) -> None: ...
+
+    def acted(self, action: torch.Tensor | np.ndarray) -> None: ...
+
+    def spawn(self) -> SideInput: ...
+
+
+@dataclass
+class SideInputs:
+    """The side inputs of one observer, the runtime's and training's alike: its robot
+    ``replica``, ``held`` copy and ``estimate`` copy (each optional), and the knobs of the rules
+    on them (the observer spec's ``rule_lambda`` / ``rule_threshold``)."""
+
+    replica: RobotReplica | None = None
+    held: HeldCopy | None = None
+    estimate: EstimateCopy | None = None
+    rule_lambda: float = 0.0
+    rule_threshold: float = 1.0
+
+    @classmethod
+    def for_spec(cls, spec: ObserverSpec, robot: Robot | None, link: FeatureLink | None, n: int,
+                 replica: RobotReplica | None = None, held: HeldCopy | None = None,
+                 estimate: EstimateCopy | None = None) -> SideInputs:
+        """The side inputs ``spec`` was trained with: the given ones, or made here (a replica of
+        ``robot`` over ``link``, a held copy of ``link``'s VQ-VAE); an estimate copy must be given
+        (it needs the estimators). Copies the spec does not read are dropped."""
+        if spec.replica and replica is None:
+            if robot is None or link is None:
+                raise ValueError("this observer was trained with a robot replica: pass replica=RobotReplica(...)")
+            replica = RobotReplica(robot, link, n)
+        if spec.distortion and held is None:
+            if link is None:
+                raise ValueError("this observer was trained with distortion inputs: pass held=HeldCopy(...)")
+            held = HeldCopy(link.vqvae, n)
+        if spec.estimate and estimate is None:
+            raise ValueError("this observer was trained with estimate inputs: pass estimate=EstimateCopy(...)")
+        return cls(replica if spec.replica else None, held if spec.distortion else None,
+                   estimate if spec.estimate else None, spec.rule_lambda, spec.rule_threshold)
+
+    @property
+    def parts(self) -> list[SideInput]:
+        return [p for p in (self.replica, self.held, self.estimate) if p is not None]
+
+    def what_if(self, z: torch.Tensor, rule: bool = False) -> tuple[torch.Tensor | None, torch.Tensor | None]:
+        """The observer's extra input for encoder output ``z`` (``(N, k)``, None with no side
+        inputs) and, with ``rule`` (or estimate inputs, whose features include it), the rule's
+        pick: the last of VoI (replica), distortion (held copy), estimate (estimate copy, under
+        the replica's VoI constraint when there is one), the one a warm start imitates."""
+        parts, p_right, pick = [], None, None
+        if self.replica is not None:
+            p_right = self.replica.predict(z)
+            parts.append(what_if_features(p_right))
+            if rule:
+                pick = voi_choice(p_right, self.rule_threshold)
+        if self.held is not None:
+            latent_psnr = self.held.predict(z)
+            parts.append(distortion_features(latent_psnr))
+            if rule:
+                pick = distortion_choice(latent_psnr, self.rule_lambda)
+        if self.estimate is not None:
+            distance = self.estimate.predict(z)
+            pick = estimate_choice(distance, self.rule_lambda, p_right, self.rule_threshold)
+            parts.append(estimate_features(distance, pick))
+        return (torch.cat(parts, 1) if parts else None), pick
+
+    def commit(self, bits: torch.Tensor) -> None:
+        for p in self.parts:
+            p.commit(bits)
+
+    def reset(self, mask: torch.Tensor | None = None) -> None:
+        for p in self.parts:
+            p.reset(mask)
+
+    def acted(self, action: torch.Tensor | np.ndarray) -> None:
+        for p in self.parts:
+            p.acted(action)
+
+    def spawn(self) -> SideInputs:
+        return SideInputs(*(None if p is None else p.spawn() for p in (self.replica, self.held, self.estimate)),
+                          self.rule_lambda, self.rule_threshold)
+
+
 class ObserverRuntime:
-    """An observer choosing codebooks step by step for ``n`` parallel episodes. An observer
-    trained with a replica needs one (``RobotReplica`` of the robot it drives)."""
+    """An observer choosing codebooks step by step for ``n`` parallel episodes, with the side
+    inputs it was trained with (``SideInputs``: e.g. a ``RobotReplica`` of the robot it drives)."""
 
     def __init__(self, observer: Observer, n: int = 1, greedy: bool = True, seed: int = 0,
                  replica: RobotReplica | None = None, fused: bool = False, held: HeldCopy | None = None,
-                 estimate: EstimateCopy | None = None):
-        """``fused``: step with ``FusedStep`` (inference only: the nodes' batch-1 case)."""
-        if observer.spec.replica and replica is None:
-            raise ValueError("this observer was trained with a robot replica: pass replica=RobotReplica(...)")
-        if observer.spec.distortion and held is None:
-            raise ValueError("this observer was trained with distortion inputs: pass held=HeldCopy(...)")
-        if observer.spec.estimate and estimate is None:
-            raise ValueError("this observer was trained with estimate inputs: pass estimate=EstimateCopy(...)")
+                 estimate: EstimateCopy | None = None, side: SideInputs | None = None):
+        """``fused``: step with ``FusedStep`` (inference only: the nodes' batch-1 case). The side
+        inputs: ``side``, or the ``replica`` / ``held`` / ``estimate`` copies given one by one."""
         self.observer = observer
         self.n = n
         self.greedy = greedy
         self.seed = seed
         self.fused = fused
-        self.replica = replica if observer.spec.replica else None
-        self.held = held if observer.spec.distortion else None
-        self.estimate = estimate if observer.spec.estimate else None
+        self.side = side or SideInputs.for_spec(observer.spec, None, None, n, replica, held, estimate)
         self.memory = ObserverMemory(n)
         self.state: LSTMState = observer.net.initial_state(n)
         self.gen = torch.Generator().manual_seed(seed)
@@ -417,41 +508,34 @@ class ObserverRuntime:
         trained with (``EstimateCopy.for_observer``)."""
         if observer.spec.estimate and estimate is None and observer.path is not None:
             estimate = EstimateCopy.for_observer(observer.path, link, n)
-        return cls(observer, n, greedy=True, replica=RobotReplica(robot, link, n) if observer.spec.replica else None,
-                   held=HeldCopy(link.vqvae, n) if observer.spec.distortion else None, estimate=estimate)
+        return cls(observer, n, greedy=True, side=SideInputs.for_spec(observer.spec, robot, link, n, estimate=estimate))
+
+    @property
+    def replica(self) -> RobotReplica | None:
+        return self.side.replica
+
+    @property
+    def held(self) -> HeldCopy | None:
+        return self.side.held
+
+    @property
+    def estimate(self) -> EstimateCopy | None:
+        return self.side.estimate
 
     def spawn(self, seed: int) -> ObserverRuntime:
-        """A new runtime of the same observer (and a new replica), with its own memory."""
-        return ObserverRuntime(self.observer, self.n, self.greedy, seed,
-                               self.replica.spawn() if self.replica is not None else None, self.fused,
-                               self.held.spawn() if self.held is not None else None,
-                               self.estimate.spawn() if self.estimate is not None else None)
+        """A new runtime of the same observer (and new side inputs), with its own memory."""
+        return ObserverRuntime(self.observer, self.n, self.greedy, seed, fused=self.fused, side=self.side.spawn())
 
     def reset(self, mask: torch.Tensor | None = None) -> None:
         mask = torch.ones(self.n, dtype=torch.bool) if mask is None else mask
         self.memory.reset(mask)
-        if self.replica is not None:
-            self.replica.reset(mask)
-        if self.held is not None:
-            self.held.reset(mask)
-        if self.estimate is not None:
-            self.estimate.reset(mask)
+        self.side.reset(mask)
         keep = (~mask).float().view(1, -1, 1)
         self.state = (self.state[0] * keep, self.state[1] * keep)
 
     def what_if(self, z: torch.Tensor) -> torch.Tensor | None:
         """The extra input of an observer trained with a replica, distortion and/or estimate inputs."""
-        parts, p_right, spec = [], None, self.observer.spec
-        if self.replica is not None:
-            p_right = self.replica.predict(z)
-            parts.append(what_if_features(p_right))
-        if self.held is not None:
-            parts.append(distortion_features(self.held.predict(z)))
-        if self.estimate is not None:
-            distance = self.estimate.predict(z)
-            pick = estimate_choice(distance, spec.rule_lambda, p_right, spec.rule_threshold)
-            parts.append(estimate_features(distance, pick))
-        return torch.cat(parts, 1) if parts else None
+        return self.side.what_if(z)[0]
 
     @torch.no_grad()
     def choose(self, z: torch.Tensor) -> np.ndarray:
@@ -462,18 +546,12 @@ class ObserverRuntime:
         else:
             bits = torch.multinomial(torch.softmax(logits, -1), 1, generator=self.gen).squeeze(1)
         self.memory.sent(bits)
-        if self.replica is not None:
-            self.replica.commit(bits)
-        if self.held is not None:
-            self.held.commit(bits)
-        if self.estimate is not None:
-            self.estimate.commit(bits)
+        self.side.commit(bits)
         return bits.numpy()
 
     def robot_acted(self, action: np.ndarray) -> None:
         self.memory.robot_acted(torch.as_tensor(action))
-        if self.estimate is not None:
-            self.estimate.acted(action)
+        self.side.acted(action)
 
 
 class StaticObserver:

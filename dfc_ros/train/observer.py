@@ -49,11 +49,9 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from dfc_ros import checkpoint
+from dfc_ros import checkpoint, models_registry
 from dfc_ros.agents.estimator import Estimator
-from dfc_ros.agents.observer import (EstimateCopy, HeldCopy, Observer, ObserverMemory, ObserverRuntime, ObserverSpec,
-                                     RobotReplica, distortion_choice, distortion_features, estimate_choice,
-                                     estimate_features, voi_choice, what_if_features)
+from dfc_ros.agents.observer import EstimateCopy, Observer, ObserverMemory, ObserverRuntime, ObserverSpec, SideInputs
 from dfc_ros.agents.robot import Robot
 from dfc_ros.codec.vqvae import VQVAE
 from dfc_ros.envs.system import StepResult, make_system
@@ -83,10 +81,10 @@ class ObserverConfig:
     gamma: float = 0.0  # 0 = the level's default (DEFAULT_GAMMA)
     survival: float = -1.0  # reward per step the episode goes on (-1 = the level's default, DEFAULT_SURVIVAL)
     threads: int = 2  # torch intra-op threads
-    vqvae: str = str(checkpoint.MODELS_DIR / "vqvae")  # VQ-VAE checkpoint
+    vqvae: str = str(models_registry.vqvae_path())  # VQ-VAE checkpoint
     robot_path: str = ""  # robot checkpoint; default models/robot_<robot>
-    estimator: str = str(checkpoint.MODELS_DIR / "estimator")  # Level B estimator checkpoint
-    reference_estimator: str = str(checkpoint.MODELS_DIR / "estimator_for_static6")  # estimate inputs: the observer's own
+    estimator: str = str(models_registry.estimator_path())  # Level B estimator checkpoint
+    reference_estimator: str = str(models_registry.model_path(models_registry.adapted_estimator_name(static_bits=6)))  # estimate inputs: the observer's own
     out: str = ""  # checkpoint path; default models/observer_<level>_beta<beta>_<robot>
     select_every: int = 8  # validate the greedy policy every this many updates, keep the best (0 = keep the last)
     select_episodes: int = 32  # validation episodes per validation
@@ -95,8 +93,7 @@ class ObserverConfig:
 
 def default_path(level: str, beta: float, robot: str, replica: bool = False, distortion: bool = False,
                  estimate: bool = False) -> Path:
-    suffix = ("_replica" if replica else "") + ("_distortion" if distortion else "") + ("_estimate" if estimate else "")
-    return checkpoint.MODELS_DIR / f"observer_{level}_beta{beta:g}_{robot}{suffix}"
+    return models_registry.model_path(models_registry.observer_name(level, beta, robot, replica, distortion, estimate))
 
 
 def survival_reward(cfg: ObserverConfig) -> float:
@@ -155,33 +152,22 @@ def train(cfg: ObserverConfig) -> dict:
     out = Path(cfg.out or default_path(cfg.level, cfg.beta, cfg.robot, cfg.replica, cfg.distortion, cfg.estimate))
     vq = VQVAE()
     checkpoint.load(vq, Path(cfg.vqvae))
-    robot = Robot.load(Path(cfg.robot_path or checkpoint.MODELS_DIR / f"robot_{cfg.robot}"))
+    robot = Robot.load(Path(cfg.robot_path or models_registry.model_path(models_registry.robot_name(cfg.robot))))
     est = Estimator.load(Path(cfg.estimator)) if cfg.level == "B" else None
     system = make_system(p.num_envs, cfg.seed + 100, vq, robot, est, reconstruct=cfg.level == "A")
     observer = Observer(ObserverSpec(cfg.level, cfg.beta, cfg.robot, cfg.hidden, cfg.replica, cfg.distortion,
                                      cfg.estimate, rule_lambda=lam, rule_threshold=cfg.imitate_threshold))
-    replica = RobotReplica(robot, system.link, p.num_envs) if cfg.replica else None
-    held = HeldCopy(vq, p.num_envs) if cfg.distortion else None
-    copy = estimate_copy(cfg, est, system.link, p.num_envs)
-    if cfg.imitate_steps and replica is None and held is None and copy is None:
+    side = SideInputs.for_spec(observer.spec, robot, system.link, p.num_envs,
+                               estimate=estimate_copy(cfg, est, system.link, p.num_envs))
+    if cfg.imitate_steps and not side.parts:
         raise ValueError("imitate_steps needs replica, distortion or estimate inputs (the rule it imitates reads them)")
     expert = torch.zeros(p.num_envs, dtype=torch.long)
 
     def observation(z: torch.Tensor) -> torch.Tensor:
-        parts, p_right = [], None
-        if replica is not None:
-            p_right = replica.predict(z)
-            expert.copy_(voi_choice(p_right, cfg.imitate_threshold))  # used while imitating
-            parts.append(what_if_features(p_right))
-        if held is not None:
-            latent_psnr = held.predict(z)
-            expert.copy_(distortion_choice(latent_psnr, lam))  # the rule imitated when both are on
-            parts.append(distortion_features(latent_psnr))
-        if copy is not None:
-            distance = copy.predict(z)
-            expert.copy_(estimate_choice(distance, lam, p_right, cfg.imitate_threshold))  # under the replica's constraint
-            parts.append(estimate_features(distance, expert))
-        return memory.features(z, torch.cat(parts, 1) if parts else None)
+        what_if, pick = side.what_if(z, rule=True)
+        if pick is not None:
+            expert.copy_(pick)  # the rule's message, imitated during the warm start
+        return memory.features(z, what_if)
 
     net = observer.net
     net.trunk.set_input_norm(*system.link.feature_stats(seed=cfg.seed))
@@ -212,13 +198,8 @@ def train(cfg: ObserverConfig) -> dict:
                 action = expert.clone()
             res = system.transmit(action.numpy())
             memory.sent(action)
-            if replica is not None:
-                replica.commit(action)
-            if held is not None:
-                held.commit(action)
-            if copy is not None:
-                copy.commit(action)
-                copy.acted(res.action)
+            side.commit(action)
+            side.acted(res.action)
             memory.robot_acted(torch.as_tensor(res.action))
             reward = level_reward(cfg.level, res, cfg.beta, survival)
             reward_sum += float(reward.mean())
@@ -233,12 +214,7 @@ def train(cfg: ObserverConfig) -> dict:
                 ep_len[done] = 0
                 mask = torch.as_tensor(done)
                 memory.reset(mask)
-                if replica is not None:
-                    replica.reset(mask)
-                if held is not None:
-                    held.reset(mask)
-                if copy is not None:
-                    copy.reset(mask)
+                side.reset(mask)
                 keep = (~mask).float().view(1, -1, 1)
                 state = (state[0] * keep, state[1] * keep)
             first = done
