@@ -84,7 +84,7 @@ def run_cmd(
     except (CheckpointError, ValueError) as e:
         raise _fail(str(e), 2) from None
     except RunError as e:
-        raise _fail(str(e), 1) from None
+        raise _fail(str(e), e.exit_code) from None
 
 
 def replay_cmd(

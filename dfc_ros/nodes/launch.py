@@ -362,7 +362,50 @@ NODES = ("recorder", "robot", "channel", "observer", "sim")
 
 
 class RunError(RuntimeError):
-    """A run that could not start or whose nodes failed (message says which and why)."""
+    """A run that could not start or whose nodes failed (message says which and why).
+    ``exit_code``: what the command exits with (128 + signal number when a signal stopped it)."""
+
+    def __init__(self, message: str, exit_code: int = 1) -> None:
+        super().__init__(message)
+        self.exit_code = exit_code
+
+
+class RunStopped(Exception):
+    """SIGINT / SIGTERM / SIGHUP reached the launcher: stop every node, report, exit non-zero."""
+
+    def __init__(self, signum: int) -> None:
+        super().__init__(signal.Signals(signum).name)
+        self.signum = signum
+
+
+STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)
+
+
+def _stop_on_signals() -> tuple[dict[int, Any], list[int]]:
+    """Make the first SIGINT/SIGTERM/SIGHUP raise :class:`RunStopped` in the launcher (main
+    thread only); later ones are remembered, not raised, so the clean-up runs to its end.
+    Returns the previous handlers and the list the signals are appended to."""
+    received: list[int] = []
+    if threading.current_thread() is not threading.main_thread():
+        return {}, received
+
+    def handler(signum: int, _frame: Any) -> None:
+        received.append(signum)
+        if len(received) == 1:
+            raise RunStopped(signum)
+
+    return {sig: signal.signal(sig, handler) for sig in STOP_SIGNALS}, received
+
+
+def _die_with_parent() -> None:
+    """In a node's child process before exec: the kernel sends it SIGTERM if the launcher dies
+    without stopping it (SIGKILL, a crash), so no node outlives its run (Linux prctl)."""
+    import ctypes
+
+    try:
+        ctypes.CDLL(None, use_errno=True).prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
+    except (OSError, AttributeError):  # not Linux: the launcher's own stop is all there is
+        pass
 
 
 def node_command(node: str, args: dict[str, Any], python: str | None = None) -> list[str]:
@@ -537,13 +580,16 @@ def run_system(
     logs: dict[str, Path] = {}
     t0 = time.monotonic()
     failure: str | None = None
+    stop_signal: int | None = None
+    previous_handlers, signals = _stop_on_signals()
     try:
         for name in nodes:
             logs[name] = work / f"{name}.log"
             with open(logs[name], "wb") as log:
                 procs[name] = subprocess.Popen(
                     node_command(name, node_args[name], python), env=env, stdout=log,
-                    stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL, start_new_session=True)
+                    stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL, start_new_session=True,
+                    preexec_fn=_die_with_parent)
         sim = procs["sim"]
         # The sim writes its stats JSON when its last episode is done (then it waits for its
         # last states to be acknowledged and exits): either ends the run.
@@ -560,8 +606,9 @@ def run_system(
             time.sleep(0.05)
         if failure is None and sim.poll() is not None and sim.returncode != 0:
             failure = f"sim node failed (code {sim.returncode})"
-    except KeyboardInterrupt:
-        failure = "interrupted"
+    except (KeyboardInterrupt, RunStopped) as e:
+        stop_signal = e.signum if isinstance(e, RunStopped) else signal.SIGINT
+        failure = f"stopped by {signal.Signals(stop_signal).name}"
     finally:
         # Producers first, together (each waits until its last messages are acknowledged),
         # then the recorder, which drains what DDS still holds and closes the bag.
@@ -575,6 +622,11 @@ def run_system(
             codes = {"sim": _stop_all({"sim": procs["sim"]}, STOP_GRACE_S)["sim"], **codes}
         if "recorder" in procs:
             codes.update(_stop_all({"recorder": procs["recorder"]}, STOP_GRACE_S))
+        for sig, handler in previous_handlers.items():
+            signal.signal(sig, handler)
+    if stop_signal is None and signals:  # it came while the nodes were being stopped anyway
+        stop_signal = signals[0]
+        failure = failure or f"stopped by {signal.Signals(stop_signal).name}"
     wall = time.monotonic() - t0
 
     stats = {n: _read_json(p) for n, p in stats_paths.items() if n in procs}
@@ -594,7 +646,8 @@ def run_system(
                     "static_bits": static_bits, "domain_id": domain, "workdir": str(work),
                     "models": {"vqvae": str(vq_p), "robot": str(rb_p),
                                "observer": str(ob_p) if ob_p else f"static {static_bits} bits"},
-                    "ok": failure is None, "error": failure})
+                    "ok": failure is None, "error": failure,
+                    "stop_signal": signal.Signals(stop_signal).name if stop_signal is not None else None})
     if json_path is not None:
         write_json_atomic(json_path, summary)
     if print_summary:
@@ -602,9 +655,10 @@ def run_system(
     if failure is not None:
         details = []
         for name, code in codes.items():
-            if code != 0 and name in logs:
+            if code not in (0, -signal.SIGTERM if stop_signal is not None else 0) and name in logs:
                 details.append(f"--- {name} (exit {code}) {logs[name]} ---\n{_tail(logs[name])}")
-        err = RunError(failure + ("\n" + "\n".join(details) if details else ""))
+        err = RunError(failure + ("\n" + "\n".join(details) if details else ""),
+                       128 + stop_signal if stop_signal is not None else 1)
         err.summary = summary  # type: ignore[attr-defined]
         raise err
     return summary

@@ -18,7 +18,10 @@ benchmark uses too):
    ``wire.pack`` the 8 indices into v bytes;
 5. publish Features(e, t, v, payload) stamped with the state's stamp. In ``lockstep`` mode a
    skipped step (v = 0) is an explicit message with an empty payload; in ``realtime`` mode it
-   is silence (nothing is published).
+   is silence (nothing is published), except at step 0: the robot never sees the state, so
+   an episode's first message (empty if v = 0, no payload bits) is what tells it a new
+   episode began (without it the robot stays silent until the first non-empty message and the
+   sim falls back on deadline misses).
 Final states (terminated / truncated) and the sim's interruption markers get no features: the
 episode is over.
 
@@ -478,7 +481,7 @@ def _make_node_class() -> type:
             self.core_s.append(time.perf_counter() - t1)
             self.decisions += 1
             self.sum_bits += bits
-            if bits or self.mode == "lockstep":
+            if bits or self.mode == "lockstep" or s.step == 0:
                 m = self._msg
                 m.header.stamp = s.header.stamp
                 m.episode, m.step, m.codebook_bits = s.episode, s.step, bits

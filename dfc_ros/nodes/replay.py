@@ -162,17 +162,23 @@ def replay_robot(
             recorded[key] = a
             # The message the robot acted on: the first well-formed one of this step with the
             # action's bit width (malformed ones and duplicates were rejected). None: the
-            # robot acted on silence (or the message came too late), i.e. "no transmission".
-            bits, payload = 0, b""
+            # robot acted on silence (real time: provisionally, or again after a revision).
+            message = None
             for f in features.get(key, ()):
                 fb, fp = int(f.codebook_bits), bytes(f.payload)
                 if fb == int(a.codebook_bits) and 0 <= fb <= 6 and len(fp) == fb:
-                    bits, payload = fb, fp
+                    message = (fb, fp)
                     break
-            if core.reason(key[0], key[1], bits, len(payload)) is not None:
+            if message is None or (core.episode == key[0] and key[1] <= core.last_message_step):
+                if int(a.codebook_bits) != 0:
+                    unreplayable += 1
+                    continue
+                replayed[key] = core.silence(key[0], key[1])
+                continue
+            if core.reason(key[0], key[1], message[0], len(message[1])) is not None:
                 unreplayable += 1
                 continue
-            replayed[key] = core.receive(key[0], key[1], bits, payload)
+            replayed[key] = core.receive(key[0], key[1], *message)
     finally:
         torch.set_num_threads(threads)
 

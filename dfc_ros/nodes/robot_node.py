@@ -24,10 +24,15 @@ Modes:
   it also keeps the sim's 50 Hz clock, phase-locked to the stamps (= sim state stamps) of the
   messages it received: if no message for step t has arrived ``silence_grace`` x tau after
   the expected state time of step t, it acts for step t with "no transmission" (bits 0) so
-  that the sim still gets an action before its deadline. A message that arrives for a step
-  the robot already answered that way is too late: it is dropped and counted as late (not as
-  rejected). Silence acting stops at the 500-step cap; a new episode is recognised from its
-  first received message (steps of it before that are bridged as above).
+  that the sim still gets an action before its deadline. Such an action is provisional: the
+  sim applies the last action for step t it has at its tick, and a message for step t (or
+  an earlier step acted on that way) that arrives later is not dropped: the robot takes its
+  memory back to the last message it had, acts on the new one at its step, replays the
+  silent steps after it, and publishes the revised action (counted in ``revised_steps``).
+  So the robot's memory is a function of the messages it received, whatever their timing,
+  as in lockstep and as the observer's robot replica assumes; timing only decides which of
+  the actions for a step the sim applied. Silence acting stops at the 500-step cap; a new
+  episode is recognised from its first message (the observer always sends step 0).
 
 Episodes in flight (``parallel_episodes`` K > 1, lockstep; see ``sim_node``): one
 ``RobotCore`` (memory and checks) per lane; a message of episode e goes to lane ``e % K``,
@@ -154,8 +159,13 @@ class RobotCore:
         self.zero = torch.zeros(1, FEATURE_DIM)
         self.max_steps = max_steps
         self.episode: int | None = None
-        self.last_step = -1
+        self.last_step = -1  # the last step acted for (on a message or on silence)
+        self.last_message_step = -1  # the last step acted for on a message
+        # Memory after the last message (LSTM state, held features, bits, AoI): where a
+        # message for a step already acted on in silence takes the robot back to.
+        self._after_message: tuple[Any, ...] | None = None
         self.bridged_steps = 0  # "no transmission" steps inserted for gaps
+        self.revised_steps = 0  # messages for steps already acted on in silence (real time)
         self.episodes_seen = 0
 
     def check_restart(self, episode: int, step: int, stamp_ns: int, now: float) -> bool:
@@ -166,13 +176,13 @@ class RobotCore:
         an older stamp -- or nothing was accepted for ``restart_gap_s`` (a sim whose clock is
         behind, e.g. a replayed bag)."""
         if (self.episode is None or step != 0 or self.last_valid_t is None
-                or (episode, step) > (self.episode, self.last_step)):
+                or (episode, step) > (self.episode, self.last_message_step)):
             return False
         if stamp_ns <= self.last_valid_stamp_ns and now - self.last_valid_t < self.restart_gap_s:
             return False
         self.restarts += 1
         self.episode = None  # the next receive() begins the new run's episode
-        self.last_step = -1
+        self.last_step = self.last_message_step = -1
         return True
 
     def reason(self, episode: int, step: int, bits: int, payload_len: int) -> tuple[str, str] | None:
@@ -186,23 +196,38 @@ class RobotCore:
         if self.episode is not None:
             if episode < self.episode:
                 return "stale_episode", f"episode {episode} older than the current episode {self.episode}"
-            if episode == self.episode and step <= self.last_step:
+            if episode == self.episode and step <= self.last_message_step:
                 return "out_of_order", (
-                    f"step {step} of episode {episode} not after the last handled step {self.last_step}"
+                    f"step {step} of episode {episode} not after the last handled step {self.last_message_step}"
                 )
         return None
 
-    def _begin(self, episode: int, step: int) -> None:
-        """New episode (reset memory) and/or bridge a step gap with no-transmission steps."""
+    def _begin(self, episode: int, step: int, revising: bool = False) -> None:
+        """New episode (reset memory) and/or bridge a step gap with no-transmission steps
+        (``revising``: steps it had acted on in silence, not counted as bridged)."""
         if episode != self.episode:
             self.runtime.reset()
             self.episode = episode
-            self.last_step = -1
+            self.last_step = self.last_message_step = -1
+            self._after_message = None
             self.episodes_seen += 1
         while self.last_step + 1 < step:
             self._act(self.zero, 0)
             self.last_step += 1
-            self.bridged_steps += 1
+            self.bridged_steps += not revising
+
+    def _save(self) -> None:
+        rt = self.runtime
+        self._after_message = (rt.state, rt.receiver.held, rt.receiver.bits, rt.receiver.aoi)
+
+    def _restore(self) -> None:
+        """Back to the memory after the last message (or the episode's start)."""
+        rt = self.runtime
+        if self._after_message is None:
+            rt.reset()
+        else:  # the tensors are never modified in place, so the saved ones are as they were
+            rt.state, rt.receiver.held, rt.receiver.bits, rt.receiver.aoi = self._after_message
+        self.last_step = self.last_message_step
 
     def _act(self, zq: torch.Tensor, bits: int) -> tuple[int, float, float]:
         action, prob, value = self.runtime.act(zq, self.bits_t[bits])
@@ -210,16 +235,33 @@ class RobotCore:
 
     @torch.inference_mode()
     def receive(self, episode: int, step: int, bits: int, payload: bytes) -> RobotStep:
-        """Act on one validated message (call :meth:`reason` first)."""
+        """Act on one validated message (call :meth:`reason` first). A message for a step
+        the robot already acted on in silence (real time) revises it: see :meth:`catch_up`."""
         if bits:
             idx = torch.from_numpy(wire.unpack(payload, bits))
             zq = self.tables[bits][idx].reshape(1, FEATURE_DIM)
         else:
             zq = self.zero
-        self._begin(episode, step)
+        revising = episode == self.episode and step <= self.last_step
+        if revising:
+            self._restore()
+            self.revised_steps += 1
+        self._begin(episode, step, revising)
         a, p, v = self._act(zq, bits)
-        self.last_step = step
+        self.last_step = self.last_message_step = step
+        self._save()
         return RobotStep(episode, step, a, p, v, bits)
+
+    @torch.inference_mode()
+    def catch_up(self, step: int) -> RobotStep | None:
+        """After a revising :meth:`receive`, act in silence again up to ``step`` (the last
+        step acted for before it); the action for ``step``, or None if nothing was replayed."""
+        if self.episode is None or step <= self.last_step:
+            return None
+        r = None
+        while self.last_step < step:
+            r = self.silence(self.episode, self.last_step + 1)
+        return r
 
     @torch.inference_mode()
     def silence(self, episode: int, step: int) -> RobotStep:
@@ -277,7 +319,6 @@ def _make_node_class() -> type:
             self.traffic = TrafficCounter()
             self.received = TrafficCounter(feature_topics=())  # bytes only: payloads may be malformed
             self.rejected: Counter[str] = Counter()
-            self.late = 0
             self.silence_actions = 0
             self.core_s = SampleWindow()  # unpack + lookup + act
             self.callback_s = SampleWindow()  # the whole callback (deserialize .. publish)
@@ -356,20 +397,20 @@ def _make_node_class() -> type:
             stamp_ns = msg.header.stamp.sec * 1_000_000_000 + msg.header.stamp.nanosec
             if 0 <= bits <= MAX_BITS and len(payload) == bits:
                 core.check_restart(episode, step, stamp_ns, now)
-            if (self.mode == "realtime" and core.episode == episode and step <= core.last_step
-                    and 0 <= bits <= MAX_BITS):
-                self.late += 1
-                return
             why = core.reason(episode, step, bits, len(payload))
             if why is not None:
                 self._reject(*why)
                 return
             core.last_valid_t = now
             core.last_valid_stamp_ns = stamp_ns
+            acted_until = core.last_step if core.episode == episode else -1
             t1 = time.perf_counter()
             r = core.receive(episode, step, bits, payload)
+            later = core.catch_up(acted_until)  # a revision (real time): the steps after it again
             self.core_s.append(time.perf_counter() - t1)
             self._publish(r)
+            if later is not None:
+                self._publish(later)
             if self.mode == "realtime":
                 stamp = msg.header.stamp.sec * 1_000_000_000 + msg.header.stamp.nanosec
                 self._ref = (episode, step, stamp)
@@ -409,7 +450,7 @@ def _make_node_class() -> type:
                 "actions": self.traffic.get(TOPIC_ACTION).messages,
                 "rejected_messages": sum(self.rejected.values()),
                 "rejected_by_reason": dict(self.rejected),
-                "late_messages": self.late,
+                "revised_steps": sum(c.revised_steps for c in self.cores),
                 "silence_actions": self.silence_actions,
                 "bridged_steps": sum(c.bridged_steps for c in self.cores),
                 "sim_restarts": max(c.restarts for c in self.cores),  # every lane sees each restart

@@ -12,9 +12,12 @@ Modes:
 - ``lockstep``: publish state (e, t), wait for the Action (e, t), step, publish (e, t+1).
   As fast as the three processes go. Actions for other (e, t) are ignored and counted.
 - ``realtime``: a 50 Hz timer (tau = 0.02 s). State t is published at a tick; the action
-  for step t must arrive before the next tick. If it has not, that is a **deadline miss**:
-  the fallback repeats the previously applied action (push left before any action of the
-  run), the resulting SimState has ``deadline_missed = true`` and the miss is counted. An
+  for step t must arrive before the next tick, and the last one for step t that arrived by
+  then is applied (the robot may revise a provisional action: see ``robot_node``; an action
+  for step t + 1 that arrives before state t + 1 is published, when this timer runs late, is
+  kept for it). If none has, that is a **deadline miss**:
+  the fallback repeats the previously applied action of the episode (push left before its
+  first action, so an episode does not depend on the one before), the resulting SimState has ``deadline_missed = true`` and the miss is counted. An
   action that arrives after its tick is discarded (counted as late).
 
 Start-up (no fixed sleeps): the sim does not publish until ``/dfc/sim_state`` has at least
@@ -102,7 +105,9 @@ class Lane:
     step_idx: int = 0
     ep_return: float = 0.0
     pending_action: int | None = None  # the action applied (lockstep) / to apply (realtime) this step
+    early_action: int | None = None  # realtime: an action for the next step, received before its state
     publish_t: float = 0.0  # perf_counter when its current state was published
+    last_action: int = 0  # realtime fallback: the episode's last applied action (0 before its first)
 
 
 def _make_node_class() -> type:
@@ -137,12 +142,13 @@ def _make_node_class() -> type:
 
             self.lanes = [Lane(CartPoleEnv(), j) for j in range(self.parallel_episodes)]
             self._lane_of: dict[int, Lane] = {}  # episode id -> its lane while it runs (a retired lane has none)
-            self.last_action = 0  # realtime fallback before any action arrived
             self.lengths_by_episode: dict[int, int] = {}
             self.returns_by_episode: dict[int, float] = {}
             self.total_steps = 0
             self.deadline_misses = 0
             self.late_actions = 0
+            self.revised_actions = 0  # realtime: a later action for the same step replaced the first
+            self.early_actions = 0  # realtime: an action for the next step before its state
             self.ignored_actions = 0
             self.latencies_s = SampleWindow()
             self.t_start: float | None = None
@@ -233,7 +239,8 @@ def _make_node_class() -> type:
             if self.episodes_wanted and episode >= self.episodes_wanted + len(self.interrupted):
                 return
             lane.episode, lane.next_episode = episode, episode + self.parallel_episodes
-            lane.step_idx, lane.ep_return, lane.pending_action = 0, 0.0, None
+            lane.step_idx, lane.ep_return, lane.pending_action, lane.last_action = 0, 0.0, None, 0
+            lane.early_action = None
             lane.env.reset(seed=self.seed + episode)
             self._lane_of[episode] = lane
             self._publish_state(lane, -1, 0.0, False, False, False)
@@ -274,7 +281,7 @@ def _make_node_class() -> type:
             lane.env.step(int(action))
             lane.step_idx += 1
             self.total_steps += 1
-            self.last_action = int(action)
+            lane.last_action = int(action)
             state = np.asarray(lane.env.state, dtype=np.float64)
             terminated = bool(cartpole.terminated(state[None])[0])
             truncated = not terminated and lane.step_idx >= self.max_steps
@@ -282,7 +289,7 @@ def _make_node_class() -> type:
             lane.ep_return += reward
             self._publish_state(lane, action, reward, terminated, truncated, missed)
             if not (terminated or truncated):
-                lane.pending_action = None
+                lane.pending_action, lane.early_action = lane.early_action, None
                 return
             self.lengths_by_episode[lane.episode] = lane.step_idx
             self.returns_by_episode[lane.episode] = lane.ep_return
@@ -307,19 +314,33 @@ def _make_node_class() -> type:
                 return
             msg = self._deserialize(data, self._action_type)
             lane = self._lane_of.get(msg.episode)
-            if lane is None or msg.step != lane.step_idx:
-                if self.mode == "realtime" and (msg.episode, msg.step) < (self.lanes[0].episode, self.lanes[0].step_idx):
-                    self.late_actions += 1
-                else:
-                    self.ignored_actions += 1
+            if self.mode == "realtime":
+                self._on_realtime_action(msg, t_recv)
                 return
-            if lane.pending_action is not None:  # a duplicate for this step
-                self.ignored_actions += 1
+            if lane is None or msg.step != lane.step_idx or lane.pending_action is not None:
+                self.ignored_actions += 1  # another step's, or a duplicate for this one
                 return
             self.latencies_s.append(t_recv - lane.publish_t)
             lane.pending_action = int(msg.action)
-            if self.mode == "lockstep":
-                self._advance(lane, int(msg.action))
+            self._advance(lane, int(msg.action))
+
+        def _on_realtime_action(self, msg: Any, t_recv: float) -> None:
+            """The last action for the current step before the tick wins (see the module doc)."""
+            lane = self.lanes[0]  # real time runs one lane
+            key, current = (int(msg.episode), int(msg.step)), (lane.episode, lane.step_idx)
+            if key < current:
+                self.late_actions += 1
+            elif key == current:
+                if lane.pending_action is None:
+                    self.latencies_s.append(t_recv - lane.publish_t)
+                else:
+                    self.revised_actions += 1
+                lane.pending_action = int(msg.action)
+            elif key == (lane.episode, lane.step_idx + 1):
+                lane.early_action = int(msg.action)
+                self.early_actions += 1
+            else:
+                self.ignored_actions += 1
 
         def _tick(self) -> None:
             lane = self.lanes[0]  # real time runs one lane
@@ -327,7 +348,7 @@ def _make_node_class() -> type:
                 return
             if lane.pending_action is None:
                 self.deadline_misses += 1
-                self._advance(lane, self.last_action, missed=True)
+                self._advance(lane, lane.last_action, missed=True)
             else:
                 self._advance(lane, lane.pending_action)
 
@@ -357,6 +378,8 @@ def _make_node_class() -> type:
                 "steps_per_second": self.total_steps / wall if wall > 0 else 0.0,
                 "deadline_misses": self.deadline_misses,
                 "late_actions": self.late_actions,
+                "revised_actions": self.revised_actions,
+                "early_actions": self.early_actions,
                 "ignored_actions": self.ignored_actions,
                 "interrupted_episodes": len(self.interrupted),
                 "interrupted": self.interrupted,
