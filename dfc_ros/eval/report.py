@@ -618,7 +618,7 @@ def headline_markdown(prov: Mapping, levels: Sequence[Mapping], files: Mapping[s
             "length where it is under 500). The paper's observer: `dynamic-<level>`, the paper's recipe; our "
             "best observer: our recipes for that level (`dynamic-<level>-*`); all with the robust robot and "
             "the general Level B estimator. The authors' points come from their own system (their plot "
-            "scripts), so compare within a column, not across."]
+            "scripts): compare how each side's dynamic point stands to its static one, not our values with theirs."]
     return "\n".join(out).rstrip() + "\n"
 
 
@@ -862,13 +862,9 @@ def make_report(results_json: str | Path = RESULTS_FILE, out_dir: str | Path = "
         results_name = _rel(results_json, readme)
     except ValueError:  # another drive (Windows)
         results_name = str(results_json)
-    report_path = out_dir / REPORT_NAME
-    try:
-        report_results_name = _rel(results_json, report_path)
-    except ValueError:
-        report_results_name = str(results_json)
+    report_path = out_dir / REPORT_NAME  # names the results file as the README does (from the checkout)
     report_path.write_text(report_markdown(data, prov, table, dominance, claims, files, report_path,
-                                           report_results_name, notes))
+                                           results_name, notes))
     levels = headline_rows(rows)
     section = headline_markdown(prov, levels, files, readme, report_path, results_name)
     (out_dir / "README-section.md").write_text(section)
