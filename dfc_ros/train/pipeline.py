@@ -15,12 +15,13 @@ import subprocess
 import sys
 import time
 from dataclasses import dataclass, field, replace
+from functools import partial
 from pathlib import Path
-from typing import IO, Sequence
+from typing import IO, Any, Callable, Sequence
 
 from rich.console import Console
 
-from dfc_ros import checkpoint
+from dfc_ros import checkpoint, models_registry
 from dfc_ros.codec import jpeg
 from dfc_ros.codec.vqvae import MAX_BITS
 from dfc_ros.eval.evaluate import EvalConfig, evaluate
@@ -223,318 +224,459 @@ def _run_groups(preset_name: str, out_dir: Path, seed: int, groups: Sequence[str
     return seconds, busy
 
 
-def _done(path: Path, resume: bool) -> bool:
-    return resume and checkpoint.exists(path)
+# --- The stage table ------------------------------------------------------------------------
 
 
-def run(preset_name: str, out_dir: Path, results_file: Path, seed: int = 0, console: Console | None = None,
-        resume: bool = False, assemble_only: bool = False, no_train: bool = False,
-        only: Sequence[str] | None = None, threads: int = 2, workers: int = 1, lane: bool = False) -> dict:
-    """Run every stage; with ``resume`` a stage whose checkpoint already exists is skipped
-    (long runs survive an interrupted session). ``no_train`` trains nothing and evaluates
-    what is trained and not yet evaluated (the baselines included). ``assemble_only`` trains
-    and evaluates nothing: it writes the results file from the evaluations already made.
-    ``only``: just these of ``STAGE_GROUPS`` (the stages after the estimator); runs on disjoint
-    groups can be separate processes, and ``assemble_only`` then writes the results of all.
-    ``threads``: torch threads of every stage. ``workers`` > 1: after the estimator, the stage
-    groups run in that many processes at once (``_run_groups``: one process per group, the
-    longest first; ``threads // workers`` threads each, logs in ``OUT/lanes/``), then their
-    results are assembled: small-batch RL training gains
-    much more from a second process than from a second thread (``bench/parallel_processes.py``).
-    ``lane``: this process is such a lane (the stages before the groups are done)."""
-    unknown = set(only or ()) - set(STAGE_GROUPS)
-    if unknown:
-        raise ValueError(f"unknown pipeline stage group(s) {sorted(unknown)}; known: {', '.join(STAGE_GROUPS)}")
-    resume = resume or assemble_only or no_train
-    console = console or Console()
-    pre = PRESETS[preset_name]
-    quick = preset_name == "quick"
-    out_dir.mkdir(parents=True, exist_ok=True)
-    times: dict[str, float] = {}
-    lane_times: dict[str, float] = {}  # wall seconds of each stage group's process (``workers`` > 1)
-    worker_times: dict[str, float] = {}  # and of each worker, its groups back to back
+@dataclass(frozen=True)
+class Evaluation:
+    """One greedy evaluation, cached in ``OUT/eval/NAME.json`` with its ``labels`` (the row's
+    first columns): a results row, or, with ``adapts``, the Level B figures of the sender
+    ``adapts`` names with the receiver adapted to it (``state_mse_adapted``). ``metrics_of``: the
+    checkpoint whose metrics get the row (``metrics_keys`` of it; all but the config when empty)."""
 
-    def stage(name: str):
-        console.rule(f"[bold]{name}")
-        return time.perf_counter()
+    name: str
+    cfg: EvalConfig | ImageEvalConfig
+    labels: dict = field(default_factory=dict)
+    adapts: str = ""
+    metrics_of: str = ""
+    metrics_keys: tuple[str, ...] = ()
 
+    def run(self) -> dict:
+        cfg = self.cfg
+        return {**self.labels, **(evaluate_image_codec(cfg) if isinstance(cfg, ImageEvalConfig) else evaluate(cfg))}
+
+
+ADAPTED_METRICS = ("state_mse", "avg_bits_per_feature", "episodes", "seed")  # an adapted estimator's, from its evaluation
+
+
+@dataclass(frozen=True)
+class Stage:
+    """One row of the stage table: ``train`` (a picklable call with no arguments: a trainer
+    and its config) writes the files ``outputs``; ``evaluations`` are then run on what it made.
+    ``needs``: the stages whose outputs it reads. ``groups``: the ``--only`` groups that select
+    it (none: every run's). ``shared``: made before the groups (with ``--workers``: by the parent
+    process, which the lanes rely on). ``scratch``: its outputs only feed the stages that need
+    it, so it runs only when one of them trains."""
+
+    name: str
+    needs: tuple[str, ...] = ()
+    outputs: tuple[Path, ...] = ()
+    train: Callable[[], Any] | None = None
+    evaluations: tuple[Evaluation, ...] = ()
+    groups: tuple[str, ...] = ()
+    shared: bool = False
+    scratch: bool = False
+
+    def made(self) -> bool:
+        return all(p.is_file() for p in self.outputs)
+
+
+def _weights(path: Path) -> tuple[Path, ...]:
+    return (checkpoint.weights_path(path),)
+
+
+def _collect(n_transitions: int, test_transitions: int, data_seed: int, train_bag: Path, test_bag: Path) -> None:
+    collect.write_bag(collect.collect_random(n_transitions, data_seed), train_bag)
+    collect.write_bag(collect.collect_random(test_transitions, data_seed + 1000), test_bag)
+
+
+def _train_vqvae(cfg: vqvae.VQVAEConfig, train_bag: Path, test_bag: Path) -> dict:
+    return vqvae.train(cfg, collect.read_bag(train_bag), collect.read_bag(test_bag))
+
+
+def stage_table(preset_name: str, out_dir: Path, seed: int = 0, threads: int = 2) -> list[Stage]:
+    """Every stage of the pipeline in run order (each after the stages it needs; the groups in
+    ``STAGE_GROUPS`` order, most important first, so an interrupted run has the headline
+    models), with the configs of ``preset_name`` writing into ``out_dir``."""
+    pre, quick = PRESETS[preset_name], preset_name == "quick"
+    model = lambda name: models_registry.model_path(name, out_dir)  # noqa: E731
     vq_cfg = vqvae.VQVAEConfig(seed=seed, n_transitions=pre.vqvae_transitions, steps=pre.vqvae_steps,
-                               out=str(out_dir / "vqvae"), threads=threads)
+                               out=str(model(models_registry.VQVAE)), threads=threads)
     if quick:
         vq_cfg.warmup_steps, vq_cfg.batch_size, vq_cfg.kmeans_samples, vq_cfg.kmeans_iters = 3, 8, 200, 3
         vq_cfg.test_transitions = 100
-    shared_done = resume or lane  # a lane's parent made the stages up to the estimator
-    if _done(Path(vq_cfg.out), shared_done):
-        vq_metrics = checkpoint.load_meta(Path(vq_cfg.out)).get("metrics", {})
-    else:
-        t = stage("collect")
-        bag_dir = out_dir / "bags"
-        train_bag, test_bag = bag_dir / "vqvae_train.mcap", bag_dir / "vqvae_test.mcap"
-        collect.write_bag(collect.collect_random(pre.vqvae_transitions, vq_cfg.data_seed), train_bag)
-        collect.write_bag(collect.collect_random(vq_cfg.test_transitions, vq_cfg.data_seed + 1000), test_bag)
-        times["collect"] = time.perf_counter() - t
-        t = stage("vqvae")
-        vq_metrics = vqvae.train(vq_cfg, collect.read_bag(train_bag), collect.read_bag(test_bag))
-        times["vqvae"] = time.perf_counter() - t
-
-    def train_robot(variant: str, paper_bits: int = MAX_BITS, shared: bool = False) -> Path:
-        path = out_dir / robot.default_path(variant, paper_bits).name
-        if _done(path, shared_done if shared else resume) or assemble_only or no_train:
-            return path
-        t = stage(path.name)
-        robot.train(robot.RobotConfig(variant=variant, seed=seed, total_steps=pre.robot_steps[variant],
-                                      paper_bits=paper_bits, vqvae=vq_cfg.out, out=str(path),
-                                      select_episodes=pre.select_episodes, threads=threads,
-                                      ppo=PPOConfig(**vars(pre.ppo))))
-        times[path.name] = time.perf_counter() - t
-        return path
-
-    train_robot("robust", shared=True)  # the estimator and every observer work with it
-
+    rb_robust = model(models_registry.robot_name("robust"))
     est_cfg = estimator.EstimatorConfig(seed=seed, chunks=pre.estimator_chunks, epochs=pre.estimator_epochs,
-                                        vqvae=vq_cfg.out, robot_path=str(out_dir / "robot_robust"),
-                                        out=str(out_dir / "estimator"), threads=threads)
+                                        vqvae=vq_cfg.out, robot_path=str(rb_robust),
+                                        out=str(model(models_registry.ESTIMATOR)), threads=threads)
     if quick:
         est_cfg.num_envs, est_cfg.chunk_steps, est_cfg.test_chunks = 4, 16, 1
-    if not _done(Path(est_cfg.out), shared_done) and not assemble_only and not no_train:
-        t = stage("estimator")
-        estimator.train(est_cfg)
-        times["estimator"] = time.perf_counter() - t
+    vq, est = vq_cfg.out, est_cfg.out
+    core = (models_registry.VQVAE, rb_robust.name, models_registry.ESTIMATOR)  # what every VQ evaluation reads
+    common = dict(episodes=pre.eval_episodes, vqvae=vq, estimator=est, threads=threads)
+    ppo = lambda **kw: PPOConfig(**{**vars(pre.ppo), **kw})  # noqa: E731  (a trainer may change its own copy)
+    stages: list[Stage] = []
 
-    # The estimate observers' reference: the general estimator adapted to 6-bit messages, which
-    # is also static 6-bit's adapted receiver (the statics group re-uses it).
-    reference = estimator.adapted_path(static_bits=MAX_BITS, models_dir=out_dir)
-    reference_made = False
-    if (not only or "B-estimate" in only) and not _done(reference, shared_done) and not assemble_only and not no_train:
-        t = stage(reference.name)
-        estimator.adapt(estimator.AdaptConfig(static_bits=MAX_BITS, init=est_cfg.out, vqvae=vq_cfg.out,
-                                              robot_path=str(out_dir / "robot_robust"), seed=seed + 2000,
-                                              out=str(reference), threads=threads, **pre.adapt))
-        times[reference.name] = time.perf_counter() - t
-        reference_made = True
+    def robot_stage(variant: str, groups: tuple[str, ...], paper_bits: int = MAX_BITS, **kw) -> Stage:
+        path = model(models_registry.robot_name(variant, paper_bits))
+        cfg = robot.RobotConfig(variant=variant, seed=seed, total_steps=pre.robot_steps[variant], paper_bits=paper_bits,
+                                vqvae=vq, out=str(path), select_episodes=pre.select_episodes, threads=threads, ppo=ppo())
+        return Stage(path.name, (models_registry.VQVAE,), _weights(path), partial(robot.train, cfg), groups=groups, **kw)
 
-    common = dict(episodes=pre.eval_episodes, vqvae=vq_cfg.out, estimator=est_cfg.out, threads=threads)
-    eval_dir = out_dir / "eval"
-    results: list[dict] = []
-
-    def cached_eval(name: str, cfg: EvalConfig | ImageEvalConfig, **labels) -> dict | None:
-        """Evaluate once (cached in eval/NAME.json, so a resumed run re-uses it); None when
-        assembling and it was never made."""
-        cache = eval_dir / f"{name}.json"
-        if resume and cache.is_file():
-            return json.loads(cache.read_text())
-        if assemble_only:
-            return None
-        t = stage(f"eval {name}")
-        r = {**labels, **(evaluate_image_codec(cfg) if isinstance(cfg, ImageEvalConfig) else evaluate(cfg))}
-        eval_dir.mkdir(parents=True, exist_ok=True)
-        cache.write_text(json.dumps(r, indent=2, default=float) + "\n")
-        times[f"eval_{name}"] = time.perf_counter() - t
-        return r
-
-    def evaluated(name: str, cfg: EvalConfig | ImageEvalConfig, **labels) -> dict:
-        """A results row: the model's evaluation (``cached_eval``) with its labels."""
-        r = cached_eval(name, cfg, **labels)
-        if r is None:
-            return {}
-        results.append(r)
-        write_results()
-        return r
-
-    def write_results() -> dict:
-        # Per-model training time from the checkpoints, so a resumed run still reports every stage.
-        trained = {str(p.name).removesuffix(".safetensors"): checkpoint.load_meta(p).get("metrics", {}).get("train_seconds")
-                   for p in sorted(out_dir.glob("*.safetensors"))}
-        evals = {p.stem: json.loads(p.read_text()).get("eval_seconds") for p in sorted(eval_dir.glob("*.json"))}
-        done = [v for v in (*trained.values(), *evals.values()) if v is not None]
-        summary = {"preset": preset_name, "seed": seed, "stage_seconds": {**times, "total": sum(times.values())},
-                   "lane_seconds": lane_times, "worker_seconds": worker_times,
-                   "train_seconds_by_model": trained, "eval_seconds_by_name": evals,
-                   # every stage's own time, whichever run made it (a resumed run's stage_seconds has only its own)
-                   "trained_and_evaluated_seconds": sum(done), "vqvae": vq_metrics, "results": results}
-        results_file.parent.mkdir(parents=True, exist_ok=True)
-        results_file.write_text(json.dumps(summary, indent=2, default=float) + "\n")
-        return summary
-
-    def with_adapted_estimator(name: str, row: dict, cfg: EvalConfig) -> None:
-        """Level B with the receiver adapted to this sender (train/estimator.py: ``adapt``): the
-        general estimator fine-tuned on the traffic of ``cfg``'s observer or static codebook, then
-        the evaluation ``name`` again as ``<name>_adapted`` (no PSNR: it does not depend on the
-        estimator); its MSE joins ``row`` as ``state_mse_adapted``."""
-        if not row:
-            return
+    def adapted(sender: str, cfg: EvalConfig, groups: tuple[str, ...], train: bool = True) -> Stage:
+        """Level B with the receiver adapted to the sender of ``cfg`` (an observer or a static
+        codebook; train/estimator.py: ``adapt``), evaluated again as ``<sender>_adapted`` (no
+        PSNR: it does not depend on the estimator). ``train=False``: the adapted estimator is
+        another stage's (static 6-bit's is the estimate observers' reference)."""
         path = estimator.adapted_path(cfg.observer, cfg.static_bits, out_dir)
-        made_before = path == reference and (reference_made or (lane and checkpoint.exists(path)))
-        if not (made_before or _done(path, resume)):
-            if assemble_only or no_train:
-                return
-            t = stage(path.name)
-            estimator.adapt(estimator.AdaptConfig(observer=cfg.observer, static_bits=cfg.static_bits,
-                                                  init=est_cfg.out, vqvae=vq_cfg.out, robot_path=cfg.robot,
-                                                  seed=seed + 2000, out=str(path), threads=threads, **pre.adapt))
-            times[path.name] = time.perf_counter() - t
-        r = cached_eval(f"{name}_adapted", replace(cfg, estimator=str(path), psnr=False))
-        if r is None:
-            return
-        row.update(state_mse_adapted=r["state_mse"], estimator_adapted=str(path))
-        checkpoint.update_metrics(path, {"state_mse": r["state_mse"], "avg_bits_per_feature": r["avg_bits_per_feature"],
-                                         "episodes": r["episodes"], "seed": r["seed"]})
-        write_results()
+        ev = Evaluation(f"{sender}_adapted", replace(cfg, estimator=str(path), psnr=False), adapts=sender,
+                        metrics_of=str(path), metrics_keys=ADAPTED_METRICS)
+        if not train:
+            return Stage(ev.name, (path.name,), evaluations=(ev,), groups=groups)
+        acfg = estimator.AdaptConfig(observer=cfg.observer, static_bits=cfg.static_bits, init=est, vqvae=vq,
+                                     robot_path=cfg.robot, seed=seed + 2000, out=str(path), threads=threads, **pre.adapt)
+        return Stage(path.name, (*core, *([Path(cfg.observer).name] if cfg.observer else [])), _weights(path),
+                     partial(estimator.adapt, acfg), (ev,), groups)
 
-    def observers_of(level: str, replica: bool = False, distortion: bool = False, estimate: bool = False) -> None:
+    # The models every group reads.
+    bags = (out_dir / "bags" / "vqvae_train.mcap", out_dir / "bags" / "vqvae_test.mcap")
+    stages.append(Stage("collect", (), bags, partial(_collect, pre.vqvae_transitions, vq_cfg.test_transitions,
+                                                     vq_cfg.data_seed, *bags), shared=True, scratch=True))
+    stages.append(Stage(models_registry.VQVAE, ("collect",), _weights(Path(vq)), partial(_train_vqvae, vq_cfg, *bags),
+                        shared=True))
+    stages.append(robot_stage("robust", (), shared=True))  # the estimator and every observer work with it
+    stages.append(Stage(models_registry.ESTIMATOR, (models_registry.VQVAE, rb_robust.name), _weights(Path(est)),
+                        partial(estimator.train, est_cfg), shared=True))
+    # The estimate observers' reference: the general estimator adapted to 6-bit messages, which
+    # is also static 6-bit's adapted receiver.
+    reference = estimator.adapted_path(static_bits=MAX_BITS, models_dir=out_dir)
+    stages.append(Stage(reference.name, core, _weights(reference), partial(estimator.adapt, estimator.AdaptConfig(
+        static_bits=MAX_BITS, init=est, vqvae=vq, robot_path=str(rb_robust), seed=seed + 2000, out=str(reference),
+        threads=threads, **pre.adapt)), groups=("statics", "B-estimate"), shared=True))
+
+    def observers(level: str, group: str, replica: bool = False, distortion: bool = False,
+                  estimate: bool = False) -> None:
         """``estimate``: the estimate observers (with a replica for the rule's VoI constraint)."""
         betas = (pre.estimate_betas if estimate else pre.replica_betas if replica else pre.distortion_betas if distortion
                  else pre.betas)
         imitate_steps = (pre.estimate_imitate_steps if estimate else pre.replica_imitate_steps if replica
                          else pre.distortion_imitate_steps if distortion else 0)
         replica = replica or estimate
+        scheme = ("dynamic-B-estimate" if estimate else
+                  f"dynamic-{level}{'-replica' if replica else ''}{'-distortion' if distortion else ''}")
         for beta in betas.get(level, []):
-            path = out_dir / observer.default_path(level, beta, "robust", replica, distortion, estimate).name
-            if (assemble_only or no_train) and not _done(path, resume):
-                continue
-            if not _done(path, resume):
-                t = stage(f"observer {path.name}")
-                observer.train(observer.ObserverConfig(
-                    level=level, beta=beta, replica=replica, distortion=distortion, estimate=estimate,
-                    imitate_steps=imitate_steps,
-                    imitate_lambda=beta * DISTORTION_LAMBDA_SCALE[level] if distortion else 0.0,
-                    **({"imitate_threshold": ESTIMATE_THRESHOLD} if estimate else {}),
-                    gamma=pre.replica_gamma if replica and not estimate else 0.0, seed=seed,
-                    total_steps=pre.observer_steps, vqvae=vq_cfg.out, robot_path=str(out_dir / "robot_robust"),
-                    estimator=est_cfg.out, reference_estimator=str(reference), out=str(path),
-                    select_episodes=pre.select_episodes, threads=threads, ppo=PPOConfig(**vars(pre.ppo))))
-                times[path.name] = time.perf_counter() - t
-            cfg = EvalConfig(observer=str(path), robot=str(out_dir / "robot_robust"), **common)
-            scheme = ("dynamic-B-estimate" if estimate else
-                      f"dynamic-{level}{'-replica' if replica else ''}{'-distortion' if distortion else ''}")
-            r = evaluated(path.name, cfg, scheme=scheme, level=level, beta=beta, robot="robust")
+            path = model(models_registry.observer_name(level, beta, "robust", replica, distortion, estimate))
+            cfg = observer.ObserverConfig(
+                level=level, beta=beta, replica=replica, distortion=distortion, estimate=estimate,
+                imitate_steps=imitate_steps, imitate_lambda=beta * DISTORTION_LAMBDA_SCALE[level] if distortion else 0.0,
+                **({"imitate_threshold": ESTIMATE_THRESHOLD} if estimate else {}),
+                gamma=pre.replica_gamma if replica and not estimate else 0.0, seed=seed,
+                total_steps=pre.observer_steps, vqvae=vq, robot_path=str(rb_robust), estimator=est,
+                reference_estimator=str(reference), out=str(path), select_episodes=pre.select_episodes,
+                threads=threads, ppo=ppo())
+            eval_cfg = EvalConfig(observer=str(path), robot=str(rb_robust), **common)
+            ev = Evaluation(path.name, eval_cfg, dict(scheme=scheme, level=level, beta=beta, robot="robust"),
+                            metrics_of=str(path))
+            stages.append(Stage(path.name, (*core, *([reference.name] if estimate else [])), _weights(path),
+                                partial(observer.train, cfg), (ev,), (group,)))
             if level == "B" and not replica and not distortion:
-                with_adapted_estimator(path.name, r, cfg)
-            if r:
-                checkpoint.update_metrics(path, {k: r[k] for k in r if k != "config"})
+                stages.append(adapted(path.name, eval_cfg, (group,)))
 
-    def statics(variant: str) -> None:
-        if not checkpoint.exists(out_dir / f"robot_{variant}"):  # assemble-only before it was trained
-            return
-        for bits in range(6, 0, -1):  # the paper's 6-bit baseline first
-            cfg = EvalConfig(static_bits=bits, robot=str(out_dir / f"robot_{variant}"), **common)
+    def statics(variant: str, group: str, adapt: bool) -> None:
+        rb = model(models_registry.robot_name(variant))
+        for bits in range(MAX_BITS, 0, -1):  # the paper's 6-bit baseline first
             name = f"static{bits}_{variant}"
-            r = evaluated(name, cfg, scheme="static", level=None, beta=None, robot=variant, bits=bits)
-            if variant == "robust":  # the robot the estimator reads the messages of
-                with_adapted_estimator(name, r, cfg)
+            cfg = EvalConfig(static_bits=bits, robot=str(rb), **common)
+            labels = dict(scheme="static", level=None, beta=None, robot=variant, bits=bits)
+            stages.append(Stage(name, (models_registry.VQVAE, rb.name, models_registry.ESTIMATOR),
+                                evaluations=(Evaluation(name, cfg, labels),), groups=(group,)))
+            if adapt:  # the robot the estimator reads the messages of
+                stages.append(adapted(name, cfg, (group,), train=bits != MAX_BITS))
 
-    def voi(variant: str) -> None:
-        for th in pre.voi_thresholds:
-            evaluated(f"voi{th:g}_{variant}",
-                      EvalConfig(voi_threshold=th, robot=str(out_dir / f"robot_{variant}"), **common),
-                      scheme="voi", level=None, beta=None, robot=variant, threshold=th)
+    observers("C", "C")
+    statics("robust", "statics", adapt=True)
+    for th in pre.voi_thresholds:
+        name = f"voi{th:g}_robust"
+        stages.append(Stage(name, core, evaluations=(Evaluation(
+            name, EvalConfig(voi_threshold=th, robot=str(rb_robust), **common),
+            dict(scheme="voi", level=None, beta=None, robot="robust", threshold=th)),), groups=("voi",)))
+    observers("B", "B")
+    observers("C", "C-replica", replica=True)
+    observers("A", "A-distortion", distortion=True)  # a decode per message, as A
+    observers("B", "B-distortion", distortion=True)
+    observers("B", "B-estimate", estimate=True)
 
-    def jpeg_baseline() -> None:
-        if not checkpoint.exists(out_dir / "robot_jpeg"):
+    # The digital-compression baseline: a robot on decoded JPEG frames, each setting of the grid.
+    rb_jpeg = model(models_registry.robot_name("jpeg"))
+    stages.append(replace(robot_stage("jpeg", ("jpeg",)), evaluations=tuple(
+        Evaluation(st.name, ImageEvalConfig(st.scale, st.quality, st.gray_levels, episodes=pre.jpeg_episodes,
+                                            robot=str(rb_jpeg), vqvae=vq, threads=threads),
+                   dict(scheme="jpeg", level=None, beta=None, robot="jpeg")) for st in pre.jpeg_grid)))
+    observers("A", "A")  # the slowest: a decode per message for the robot-side image
+    # The paper robot: only the static baselines use it (and the retrained one at 6 bits).
+    stages.append(robot_stage("paper", ("paper",) + (("paper-retrained",) if MAX_BITS in pre.retrained_bits else ())))
+    statics("paper", "paper", adapt=False)
+
+    # Neural-codec baseline: the codecs, robot_jpeg fine-tuned on their reconstructions,
+    # evaluated at every lambda; robot_jpeg as it is (what the fine-tuning buys) at the largest
+    # lambda only: a neural decode is ~20 ms a frame.
+    codecs = [(lm, model(models_registry.neural_codec_name(lm))) for lm in pre.neural_lambdas]
+    for lm, path in codecs:
+        cfg = neural_codec.NeuralCodecConfig(**{"lmbda": lm, "seed": seed, "out": str(path), "threads": threads,
+                                                **pre.neural_codec})
+        stages.append(Stage(path.name, (), _weights(path), partial(neural_codec.train, cfg), groups=("neural-codec",)))
+    rb_neural = model(models_registry.robot_name("neural"))
+    neural_cfg = robot.RobotConfig(variant="jpeg", seed=seed, total_steps=pre.robot_steps["neural"], vqvae=vq,
+                                   init=str(rb_jpeg), neural_codecs=",".join(str(p) for _, p in codecs),
+                                   out=str(rb_neural), threads=threads, ppo=ppo(lr=0.3 * pre.ppo.lr))
+
+    def neural_eval(rb: Path, variant: str, lm: float, path: Path) -> Evaluation:
+        return Evaluation(f"neural_{path.name}_robot_{variant}",
+                          ImageEvalConfig(neural_codec=str(path), episodes=pre.neural_episodes, robot=str(rb), vqvae=vq,
+                                          threads=threads),
+                          dict(scheme="neural-codec", level=None, beta=None, robot=variant, lmbda=lm))
+
+    stages.append(Stage(rb_neural.name, (models_registry.VQVAE, rb_jpeg.name, *(p.name for _, p in codecs)),
+                        _weights(rb_neural), partial(robot.train, neural_cfg),
+                        tuple(neural_eval(rb_neural, "neural", lm, p) for lm, p in codecs), ("neural-codec",)))
+    for lm, path in codecs[-1:]:
+        ev = neural_eval(rb_jpeg, "jpeg", lm, path)
+        stages.append(Stage(ev.name, (models_registry.VQVAE, rb_jpeg.name, path.name), evaluations=(ev,),
+                            groups=("neural-codec",)))
+
+    # Dynamic JPEG (the paper's "any codec with a quality knob" claim): robot_jpeg fine-tuned on
+    # per-step settings and skips, the palette's static points with it, the observers over it.
+    rb_dyn = model(models_registry.robot_name("jpeg", image_schedule="step"))
+    image = dict(episodes=pre.jpeg_episodes, robot=str(rb_dyn), vqvae=vq, estimator="", threads=threads)
+    dyn_cfg = robot.RobotConfig(variant="jpeg", image_schedule="step", seed=seed, init=str(rb_jpeg),
+                                total_steps=pre.robot_steps["jpeg_dynamic"], vqvae=vq, out=str(rb_dyn), threads=threads,
+                                ppo=ppo(lr=0.3 * pre.ppo.lr))
+    stages.append(Stage(rb_dyn.name, (models_registry.VQVAE, rb_jpeg.name), _weights(rb_dyn), partial(robot.train, dyn_cfg),
+                        tuple(Evaluation(f"{st.name}_{rb_dyn.name}", EvalConfig(static_bits=level, **image),
+                                         dict(scheme="jpeg", level=None, beta=None, robot="jpeg_dynamic", setting=st.name))
+                              for level, st in enumerate(jpeg.DYNAMIC_PALETTE, start=1)), ("jpeg-dynamic",)))
+    for beta in pre.jpeg_dynamic_betas:
+        path = model(models_registry.observer_name("C", beta, "jpeg_dynamic"))
+        cfg = observer.ObserverConfig(level="C", beta=beta, robot="jpeg_dynamic", seed=seed,
+                                      total_steps=pre.jpeg_dynamic_observer_steps, gamma=JPEG_DYNAMIC_GAMMA, vqvae=vq,
+                                      robot_path=str(rb_dyn), out=str(path), select_episodes=pre.select_episodes,
+                                      threads=threads, ppo=ppo())
+        ev = Evaluation(path.name, EvalConfig(observer=str(path), **image),
+                        dict(scheme="dynamic-jpeg", level="C", beta=beta, robot="jpeg_dynamic"), metrics_of=str(path))
+        stages.append(Stage(path.name, (models_registry.VQVAE, rb_dyn.name), _weights(path), partial(observer.train, cfg),
+                            (ev,), ("jpeg-dynamic",)))
+
+    # The paper's other static baseline: each codebook with a paper robot trained on it (five
+    # more robots: the last).
+    for bits in pre.retrained_bits:
+        path = model(models_registry.robot_name("paper", bits))
+        name = f"static{bits}_{path.name.removeprefix('robot_')}_retrained"
+        ev = Evaluation(name, EvalConfig(static_bits=bits, robot=str(path), **common),
+                        dict(scheme="static", level=None, beta=None, robot="paper-retrained", bits=bits))
+        if bits == MAX_BITS:  # robot_paper, the paper group's
+            stages.append(Stage(name, (models_registry.VQVAE, path.name, models_registry.ESTIMATOR), evaluations=(ev,),
+                                groups=("paper-retrained",)))
+        else:
+            stages.append(replace(robot_stage("paper", ("paper-retrained",), bits), evaluations=(ev,)))
+    _check_table(stages)
+    return stages
+
+
+def _check_table(stages: Sequence[Stage]) -> None:
+    """Names unique, each stage after the stages it needs, the groups known and in run order."""
+    seen: set[str] = set()
+    for s in stages:
+        assert s.name not in seen, f"two stages named {s.name}"
+        assert set(s.needs) <= seen, f"{s.name} comes before {sorted(set(s.needs) - seen)}"
+        assert set(s.groups) <= set(STAGE_GROUPS), s.groups
+        seen.add(s.name)
+    first = list(dict.fromkeys(s.groups[0] for s in stages if s.groups and not s.shared))
+    assert first == [g for g in STAGE_GROUPS if g in first], first
+
+
+def group_needs(stages: Sequence[Stage]) -> dict[str, set[str]]:
+    """The groups each group's stages need a stage of (besides the shared ones and their own):
+    what ``GROUP_NEEDS`` states for the ``--workers`` lanes."""
+    by_name = {s.name: s for s in stages}
+    out: dict[str, set[str]] = {}
+    for s in stages:
+        for group in s.groups:
+            for need in s.needs:
+                other = by_name[need]
+                if not other.shared and group not in other.groups:
+                    out.setdefault(group, set()).update(other.groups)
+    return out
+
+
+# --- The runner -----------------------------------------------------------------------------
+
+
+class Runner:
+    """Runs stages of a table in this process, one at a time, in the table's order (the first
+    of ``ready``), with per-stage times and the results file written after each.
+
+    A stage trains when it is selected (``only``: one of its groups; shared and group-less stages
+    always), it has not been made yet or the run is not a ``resume``, the run trains
+    (``no_train`` and ``assemble_only`` train nothing), and the outputs of the stages it needs
+    exist (else it is skipped). A ``lane`` (a ``--workers`` process) takes the shared stages as
+    made. Its evaluations run once its inputs and outputs exist, or come from the cache with
+    ``resume``; ``assemble_only`` runs none and only collects the cached ones."""
+
+    def __init__(self, stages: Sequence[Stage], out_dir: Path, results_file: Path, preset_name: str, seed: int,
+                 console: Console, only: Sequence[str] | None = None, resume: bool = False, no_train: bool = False,
+                 assemble_only: bool = False, lane: bool = False):
+        self.stages = list(stages)
+        self.by_name = {s.name: s for s in self.stages}
+        self.selected = [s for s in self.stages if not only or not s.groups or set(s.groups) & set(only)]
+        self.out_dir, self.results_file, self.preset_name, self.seed = out_dir, results_file, preset_name, seed
+        self.console = console
+        self.assemble_only = assemble_only
+        self.no_train = no_train or assemble_only
+        self.resume = resume or self.no_train
+        self.lane = lane
+        self.eval_dir = out_dir / "eval"
+        self.times: dict[str, float] = {}
+        self.lane_seconds: dict[str, float] = {}  # wall seconds of each stage group's process (``--workers``)
+        self.worker_seconds: dict[str, float] = {}  # and of each worker, its groups back to back
+        self.evaluations = {ev.name: ev for s in self.selected for ev in s.evaluations}  # in table order
+        self.adapted = {ev.adapts: ev for ev in self.evaluations.values() if ev.adapts}  # by the sender's row
+        self.got: dict[str, dict] = {}  # the evaluations made or re-used in this run, by name
+
+    # -- which stages can run
+
+    def ready(self, pending: Sequence[Stage], finished: set[str]) -> list[Stage]:
+        """The stages of ``pending`` whose needs among ``pending`` are all ``finished`` (a need
+        outside ``pending`` is taken as it is on disk), in table order."""
+        waiting = {s.name for s in pending} - finished
+        return [s for s in pending if s.name not in finished and not (set(s.needs) & waiting)]
+
+    def _trains(self, stage: Stage) -> bool:
+        """Whether ``stage`` is to train (before its inputs are checked)."""
+        if stage.train is None or self.no_train:
+            return False
+        made_before = self.resume or (self.lane and stage.shared)
+        if made_before and stage.made():
+            return False
+        if stage.scratch:
+            return any(self._trains(s) for s in self.selected if stage.name in s.needs)
+        return True
+
+    def _inputs_made(self, stage: Stage) -> bool:
+        return all(self.by_name[n].made() for n in stage.needs)
+
+    # -- running
+
+    def run(self, stages: Sequence[Stage]) -> None:
+        finished: set[str] = set()
+        while ready := self.ready(stages, finished):
+            stage = ready[0]
+            self.run_stage(stage)
+            finished.add(stage.name)
+
+    def run_stage(self, stage: Stage) -> None:
+        if self._trains(stage):
+            if not self._inputs_made(stage):
+                missing = [n for n in stage.needs if not self.by_name[n].made()]
+                self.console.print(f"{stage.name}: not trained, it needs {', '.join(missing)}")
+                return
+            t = self._rule(stage.name)
+            assert stage.train is not None
+            stage.train()
+            self.times[stage.name] = time.perf_counter() - t
+        if stage.evaluations and stage.made() and self._inputs_made(stage):
+            for ev in stage.evaluations:
+                self._evaluate(ev)
+            self.write_results()
+
+    def _rule(self, title: str) -> float:
+        self.console.rule(f"[bold]{title}")
+        return time.perf_counter()
+
+    def _evaluate(self, ev: Evaluation) -> None:
+        """Evaluate once (cached in eval/NAME.json, so a resumed run re-uses it)."""
+        cache = self.eval_dir / f"{ev.name}.json"
+        if self.resume and cache.is_file():
+            r = json.loads(cache.read_text())
+        elif self.assemble_only:
             return
-        for st in pre.jpeg_grid:
-            evaluated(st.name, ImageEvalConfig(st.scale, st.quality, st.gray_levels, episodes=pre.jpeg_episodes,
-                                              robot=str(out_dir / "robot_jpeg"), vqvae=vq_cfg.out, threads=threads),
-                      scheme="jpeg", level=None, beta=None, robot="jpeg")
+        else:
+            t = self._rule(f"eval {ev.name}")
+            r = ev.run()
+            self.eval_dir.mkdir(parents=True, exist_ok=True)
+            cache.write_text(json.dumps(r, indent=2, default=float) + "\n")
+            self.times[f"eval_{ev.name}"] = time.perf_counter() - t
+        self.got[ev.name] = r
+        # The checkpoints that keep their evaluation: this one's, and the sender's whose row it joins.
+        for e in (ev, self.evaluations.get(ev.adapts)):
+            if e is not None and e.metrics_of and e.name in self.got:
+                row = self._row(e)
+                keys = e.metrics_keys or [k for k in row if k != "config"]
+                checkpoint.update_metrics(Path(e.metrics_of), {k: row[k] for k in keys})
 
-    def neural_codec_baseline() -> None:
-        codecs = [(lm, out_dir / neural_codec.default_path(lm).name) for lm in pre.neural_lambdas]
-        for lm, path in codecs:
-            if _done(path, resume) or assemble_only or no_train:
-                continue
-            t = stage(f"neural codec lambda={lm:g}")
-            neural_codec.train(neural_codec.NeuralCodecConfig(**{"lmbda": lm, "seed": seed, "out": str(path),
-                                                                 "threads": threads, **pre.neural_codec}))
-            times[path.name] = time.perf_counter() - t
-        rb_jpeg, rb_neural = out_dir / "robot_jpeg", out_dir / "robot_neural"
-        trained = [str(p) for _, p in codecs if checkpoint.exists(p)]
-        if trained and checkpoint.exists(rb_jpeg) and not (_done(rb_neural, resume) or assemble_only or no_train):
-            t = stage("robot neural (robot_jpeg fine-tuned on the neural codecs)")
-            robot.train(robot.RobotConfig(variant="jpeg", seed=seed, total_steps=pre.robot_steps["neural"],
-                                          vqvae=vq_cfg.out, init=str(rb_jpeg), neural_codecs=",".join(trained),
-                                          out=str(rb_neural), threads=threads,
-                                          ppo=PPOConfig(**{**vars(pre.ppo), "lr": 0.3 * pre.ppo.lr})))
-            times["robot_neural"] = time.perf_counter() - t
-        # The robot trained on its reconstructions at every lambda; the JPEG one as it is (what
-        # the fine-tuning buys) at the largest lambda only: a neural decode is ~20 ms a frame.
-        for rb, variant, which in ((rb_neural, "neural", codecs), (rb_jpeg, "jpeg", codecs[-1:])):
-            for lm, path in which:
-                if checkpoint.exists(rb) and checkpoint.exists(path):
-                    evaluated(f"neural_{path.name}_robot_{variant}",
-                              ImageEvalConfig(neural_codec=str(path), episodes=pre.neural_episodes, robot=str(rb),
-                                              vqvae=vq_cfg.out, threads=threads),
-                              scheme="neural-codec", level=None, beta=None, robot=variant, lmbda=lm)
+    # -- results
 
-    def jpeg_dynamic() -> None:
-        """The observer RL over JPEG settings and silence (the paper's "any codec with a quality
-        knob" claim): its robot, the palette's static points with that robot, the observers."""
-        rb_jpeg, rb = out_dir / "robot_jpeg", out_dir / "robot_jpeg_dynamic"
-        if checkpoint.exists(rb_jpeg) and not (_done(rb, resume) or assemble_only or no_train):
-            t = stage("robot jpeg_dynamic (robot_jpeg fine-tuned on per-step settings and skips)")
-            robot.train(robot.RobotConfig(variant="jpeg", image_schedule="step", seed=seed, init=str(rb_jpeg),
-                                          total_steps=pre.robot_steps["jpeg_dynamic"], vqvae=vq_cfg.out, out=str(rb),
-                                          threads=threads,
-                                          ppo=PPOConfig(**{**vars(pre.ppo), "lr": 0.3 * pre.ppo.lr})))
-            times[rb.name] = time.perf_counter() - t
-        if not checkpoint.exists(rb):
-            return
-        image = dict(episodes=pre.jpeg_episodes, robot=str(rb), vqvae=vq_cfg.out, estimator="", threads=threads)
-        for level, st in enumerate(jpeg.DYNAMIC_PALETTE, start=1):
-            evaluated(f"{st.name}_robot_jpeg_dynamic", EvalConfig(static_bits=level, **image),
-                      scheme="jpeg", level=None, beta=None, robot="jpeg_dynamic", setting=st.name)
-        for beta in pre.jpeg_dynamic_betas:
-            path = out_dir / observer.default_path("C", beta, "jpeg_dynamic").name
-            if (assemble_only or no_train) and not _done(path, resume):
-                continue
-            if not _done(path, resume):
-                t = stage(f"observer {path.name}")
-                observer.train(observer.ObserverConfig(
-                    level="C", beta=beta, robot="jpeg_dynamic", seed=seed, total_steps=pre.jpeg_dynamic_observer_steps,
-                    gamma=JPEG_DYNAMIC_GAMMA, vqvae=vq_cfg.out, robot_path=str(rb), out=str(path),
-                    select_episodes=pre.select_episodes, threads=threads, ppo=PPOConfig(**vars(pre.ppo))))
-                times[path.name] = time.perf_counter() - t
-            r = evaluated(path.name, EvalConfig(observer=str(path), **image),
-                          scheme="dynamic-jpeg", level="C", beta=beta, robot="jpeg_dynamic")
-            if r:
-                checkpoint.update_metrics(path, {k: r[k] for k in r if k != "config"})
+    def _row(self, ev: Evaluation) -> dict:
+        """A results row: the evaluation, with the Level B figures of its adapted receiver."""
+        row = dict(self.got[ev.name])
+        adapted = self.adapted.get(ev.name)
+        if adapted is not None and adapted.name in self.got:
+            row.update(state_mse_adapted=self.got[adapted.name]["state_mse"],
+                       estimator_adapted=str(adapted.cfg.estimator))  # type: ignore[union-attr]
+        return row
 
-    def statics_retrained() -> None:
-        """The paper's other static baseline: each codebook with a paper robot trained on it."""
-        for bits in pre.retrained_bits:
-            path = train_robot("paper", bits)
-            if checkpoint.exists(path):
-                evaluated(f"static{bits}_{path.name.removeprefix('robot_')}_retrained",
-                          EvalConfig(static_bits=bits, robot=str(path), **common),
-                          scheme="static", level=None, beta=None, robot="paper-retrained", bits=bits)
+    def write_results(self) -> dict:
+        out_dir = self.out_dir
+        # Per-model training time from the checkpoints, so a resumed run still reports every stage.
+        trained = {str(p.name).removesuffix(".safetensors"): checkpoint.load_meta(p).get("metrics", {}).get("train_seconds")
+                   for p in sorted(out_dir.glob("*.safetensors"))}
+        evals = {p.stem: json.loads(p.read_text()).get("eval_seconds") for p in sorted(self.eval_dir.glob("*.json"))}
+        done = [v for v in (*trained.values(), *evals.values()) if v is not None]
+        vq = models_registry.vqvae_path(out_dir)
+        summary = {"preset": self.preset_name, "seed": self.seed,
+                   "stage_seconds": {**self.times, "total": sum(self.times.values())},
+                   "lane_seconds": self.lane_seconds, "worker_seconds": self.worker_seconds,
+                   "train_seconds_by_model": trained, "eval_seconds_by_name": evals,
+                   # every stage's own time, whichever run made it (a resumed run's stage_seconds has only its own)
+                   "trained_and_evaluated_seconds": sum(done),
+                   "vqvae": checkpoint.load_meta(vq).get("metrics", {}) if checkpoint.exists(vq) else {},
+                   "results": [self._row(ev) for ev in self.evaluations.values() if ev.name in self.got and not ev.adapts]}
+        self.results_file.parent.mkdir(parents=True, exist_ok=True)
+        self.results_file.write_text(json.dumps(summary, indent=2, default=float) + "\n")
+        return summary
 
-    # Most important first, so an interrupted run has shipped the headline models.
-    groups = {
-        "C": lambda: observers_of("C"),
-        "statics": lambda: statics("robust"),
-        "voi": lambda: voi("robust"),
-        "B": lambda: observers_of("B"),
-        "C-replica": lambda: observers_of("C", replica=True),
-        "A-distortion": lambda: observers_of("A", distortion=True),  # a decode per message, as A
-        "B-distortion": lambda: observers_of("B", distortion=True),
-        "B-estimate": lambda: observers_of("B", estimate=True),
-        "jpeg": lambda: (train_robot("jpeg"), jpeg_baseline()),  # the digital-compression baseline
-        "A": lambda: observers_of("A"),  # the slowest: a decode per message for the robot-side image
-        "paper": lambda: (train_robot("paper"), statics("paper")),  # only the static baselines use it
-        "neural-codec": neural_codec_baseline,
-        "jpeg-dynamic": jpeg_dynamic,
-        "paper-retrained": statics_retrained,  # five more robots: the last
-    }
-    assert tuple(groups) == STAGE_GROUPS
-    selected = [name for name in groups if not only or name in only]
+
+def stage_groups(names: Sequence[str]) -> list[str]:
+    """``names`` (empty ones dropped) if each is one of ``STAGE_GROUPS``, else a ValueError."""
+    groups = [g for g in names if g]
+    unknown = sorted(set(groups) - set(STAGE_GROUPS))
+    if unknown:
+        raise ValueError(f"unknown stage group(s) {unknown}; known: {', '.join(STAGE_GROUPS)}")
+    return groups
+
+
+def run(preset_name: str, out_dir: Path, results_file: Path, seed: int = 0, console: Console | None = None,
+        resume: bool = False, assemble_only: bool = False, no_train: bool = False,
+        only: Sequence[str] | None = None, threads: int = 2, workers: int = 1, lane: bool = False) -> dict:
+    """Run the stage table (``stage_table``) with a ``Runner``: ``resume`` skips a stage whose
+    checkpoint already exists and re-uses cached evaluations (long runs survive an interrupted
+    session); ``no_train`` trains nothing and evaluates what is trained and not yet evaluated
+    (the baselines included); ``assemble_only`` trains and evaluates nothing: it writes the
+    results file from the evaluations already made. ``only``: just these of ``STAGE_GROUPS``
+    (the stages after the estimator); runs on disjoint groups can be separate processes, and
+    ``assemble_only`` then writes the results of all. ``threads``: torch threads of every stage.
+    ``workers`` > 1: after the shared stages, the groups run in that many processes at once
+    (``_run_groups``: one ``lane`` process per group, the longest first; ``threads // workers``
+    threads each, logs in ``OUT/lanes/``), then their results are assembled: small-batch RL
+    training gains much more from a second process than from a second thread
+    (``bench/parallel_processes.py``). ``lane``: this process is such a lane."""
+    only = stage_groups(only) if only else None
+    console = console or Console()
+    out_dir.mkdir(parents=True, exist_ok=True)
+    runner = Runner(stage_table(preset_name, out_dir, seed, threads), out_dir, results_file, preset_name, seed, console,
+                    only, resume, no_train, assemble_only, lane)
     if workers > 1 and not assemble_only:
-        t = stage(f"stage groups in {workers} processes")
-        lane_times, worker_times = _run_groups(preset_name, out_dir, seed, selected, workers,
-                                               max(1, threads // workers), no_train, console, resume)
-        times["lanes"] = time.perf_counter() - t
-        resume = assemble_only = True  # the lanes trained and evaluated them: now collect their evaluations
-    for name in selected:
-        groups[name]()
-    summary = write_results()
-    for name, secs in times.items():
+        runner.run([s for s in runner.selected if s.shared])
+        t = runner._rule(f"stage groups in {workers} processes")
+        groups = [g for g in STAGE_GROUPS if not only or g in only]
+        runner.lane_seconds, runner.worker_seconds = _run_groups(preset_name, out_dir, seed, groups, workers,
+                                                                 max(1, threads // workers), no_train, console, resume)
+        runner.times["lanes"] = time.perf_counter() - t
+        # the lanes trained and evaluated them: now collect their evaluations
+        runner.resume = runner.no_train = runner.assemble_only = True
+        runner.run([s for s in runner.selected if not s.shared])
+    else:
+        runner.run(runner.selected)
+    summary = runner.write_results()
+    for name, secs in runner.times.items():
         console.print(f"{name:>24s}  {secs:8.1f} s")
     return summary
