@@ -39,3 +39,43 @@ def apply_overrides(cfg: Any, sets: list[str] | None) -> Any:
             raise ConfigError(f"unknown config key {key!r} (known: {', '.join(sorted(names))})")
         setattr(target, name, _convert(value, getattr(target, name)))
     return cfg
+
+
+def field_help(cls: type) -> dict[str, str]:
+    """The help of each field of the dataclass ``cls``: its ``metadata["help"]``, else the
+    comment after it in the class source (``x: int = 3  # what x is``, tyro's convention)."""
+    import inspect
+    import io
+    import tokenize
+
+    helps: dict[str, str] = {}
+    try:
+        source = inspect.getsource(cls)
+    except (OSError, TypeError):
+        source = ""
+    current: str | None = None  # the field whose logical line this is
+    tokens = list(tokenize.generate_tokens(io.StringIO(source).readline)) if source else []
+    for i, tok in enumerate(tokens):
+        if tok.type == tokenize.NEWLINE:
+            current = None
+        elif (tok.type == tokenize.NAME and i + 1 < len(tokens) and tokens[i + 1].string == ":"
+              and tokens[i - 1].type in (tokenize.NEWLINE, tokenize.INDENT, tokenize.NL, tokenize.DEDENT)):
+            current = tok.string
+        elif tok.type == tokenize.COMMENT and current is not None and current not in helps:
+            helps[current] = tok.string.lstrip("#").strip()
+    fields = dataclasses.fields(cls)
+    return {f.name: f.metadata.get("help") or helps.get(f.name, "") for f in fields}
+
+
+def describe(cfg: Any, prefix: str = "") -> list[tuple[str, Any, str]]:
+    """Every ``--set`` key of the config ``cfg`` (nested ones as ``ppo.lr``) with its value in
+    ``cfg`` and its help (``field_help``)."""
+    rows: list[tuple[str, Any, str]] = []
+    helps = field_help(type(cfg))
+    for f in dataclasses.fields(cfg):
+        value = getattr(cfg, f.name)
+        if dataclasses.is_dataclass(value):
+            rows += describe(value, f"{prefix}{f.name}.")
+        else:
+            rows.append((f"{prefix}{f.name}", value, helps[f.name]))
+    return rows

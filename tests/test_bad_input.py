@@ -363,12 +363,14 @@ def test_robot_core_only_ever_rejects(loaded: tuple[Any, Any], messages: list[tu
 
 @pytest.fixture(scope="module")
 def cli() -> typer.Typer:
+    from dfc_ros.eval.commands import register as register_eval
     from dfc_ros.nodes.commands import register as register_nodes
     from dfc_ros.train.commands import register as register_train
 
     app = typer.Typer(pretty_exceptions_enable=False)
     register_nodes(app)
     register_train(app)
+    register_eval(app)
     return app
 
 

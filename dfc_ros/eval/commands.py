@@ -1,11 +1,170 @@
-"""``dfc report``: figures, table, Pareto statements and the README results section."""
+"""``dfc eval`` (one model or baseline), ``dfc report`` (figures, table, Pareto statements and
+the README results section), ``dfc channel-sweep``. Each option's range is checked where it is
+declared (``min`` / ``max``, choices); what depends on files is checked before anything loads."""
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
-from typing import Annotated
+from typing import TYPE_CHECKING, Annotated, Any, Literal, Optional
 
 import typer
+from rich.console import Console
+from rich.table import Table
+
+from dfc_ros import checkpoint, models_registry
+
+if TYPE_CHECKING:  # pragma: no cover - typing only
+    from dfc_ros.codec.jpeg import JpegSetting
+    from dfc_ros.eval.evaluate import EvalConfig
+
+console = Console()
+
+
+def _jpeg_setting(value: Optional[str]) -> Any:
+    """``--jpeg SCALE,QUALITY,GRAY_LEVELS`` as a ``JpegSetting`` (its own checks say what is
+    wrong; typer reads this signature, so no forward reference in it)."""
+    if value is None:
+        return None
+    from dfc_ros.codec.jpeg import JpegSetting
+
+    try:
+        scale, quality, levels = value.split(",")
+        return JpegSetting(float(scale), int(quality), int(levels))
+    except ValueError as e:
+        why = str(e) if "must be" in str(e) else "expected SCALE,QUALITY,GRAY_LEVELS, e.g. 0.25,30,256"
+        raise typer.BadParameter(why) from None
+
+
+def eval_cmd(
+    level: Annotated[Optional[Literal["A", "B", "C"]], typer.Option(help="observer level")] = None,
+    beta: Annotated[Optional[float], typer.Option(help="observer beta")] = None,
+    static: Annotated[Optional[int], typer.Option(min=0, max=6, help="fixed codebook bits instead of an observer")] = None,
+    voi: Annotated[Optional[float], typer.Option(
+        min=0.0, max=1.0, help="value-of-information baseline with this threshold")] = None,
+    distortion_rule: Annotated[Optional[float], typer.Option(
+        min=0.0, help="distortion-rule baseline (no learning): latent PSNR - LAMBDA x bits")] = None,
+    estimate_rule: Annotated[Optional[float], typer.Option(
+        min=0.0, help="Level B estimate-rule baseline (no learning): distance of the robot side's estimate to the "
+                      "observer's 6-bit one (estimator_for_static6) + LAMBDA x bits")] = None,
+    estimate_threshold: Annotated[float, typer.Option(
+        min=0.0, max=1.0, help="the estimate rule's VoI threshold on the robot replica's P(right)")] = 0.3,
+    jpeg: Annotated[Optional[str], typer.Option(
+        callback=_jpeg_setting, help="JPEG baseline SCALE,QUALITY,GRAY_LEVELS (e.g. 0.25,30,256) with robot_jpeg")] = None,
+    neural_codec: Annotated[Optional[Path], typer.Option(
+        help="neural-codec baseline: this codec checkpoint, with robot_neural")] = None,
+    robot: Annotated[str, typer.Option(
+        help="robot models/robot_ROBOT: paper | robust | jpeg_dynamic (the JPEG link: level v = the v-th DYNAMIC_PALETTE setting)")
+    ] = "robust",
+    observer: Annotated[Optional[Path], typer.Option(help="observer checkpoint (overrides level/beta)")] = None,
+    episodes: Annotated[int, typer.Option(min=1, help="test episodes")] = 100,
+    seed: Annotated[int, typer.Option(help="test seed (training seeds are < 1000)")] = 10_000,
+    psnr: Annotated[bool, typer.Option(help="measure robot-side reconstruction PSNR")] = True,
+    loss: Annotated[float, typer.Option(min=0.0, max=1.0, help="channel erasure probability per message")] = 0.0,
+    estimator: Annotated[str, typer.Option(
+        help="Level B estimator for state_mse: general (models/estimator) | adapted (the one fine-tuned on "
+             "this observer's or codebook's traffic, `dfc train estimator --adapt-to`) | a checkpoint path")
+    ] = "general",
+    json_path: Annotated[Optional[Path], typer.Option("--json", help="write the metrics here")] = None,
+    models: Annotated[Optional[Path], typer.Option(
+        exists=True, file_okay=False, help="folder of the VQ-VAE, robots, estimators and observers (default: the "
+                                            "shipped models), e.g. a `dfc pipeline --out` folder")] = None,
+):
+    """Greedy evaluation: episode length, bits, PSNR, state MSE, RMSDs, level histogram."""
+    from dfc_ros.eval.evaluate import EvalConfig, evaluate
+
+    models = models or checkpoint.MODELS_DIR
+    if jpeg is not None or neural_codec is not None:
+        _eval_image_codec(jpeg, neural_codec, episodes, seed, json_path, models)  # type: ignore[arg-type]
+        return
+    cfg = EvalConfig(episodes=episodes, seed=seed, psnr=psnr, loss=loss,
+                     robot=str(models_registry.model_path(models_registry.robot_name(robot), models)),
+                     vqvae=str(models_registry.vqvae_path(models)), estimator=str(models_registry.estimator_path(models)))
+    if voi is not None:
+        cfg.voi_threshold = voi
+    elif distortion_rule is not None:
+        cfg.distortion_lambda = distortion_rule
+    elif estimate_rule is not None:
+        reference = models_registry.model_path(models_registry.adapted_estimator_name(static_bits=6), models)
+        if not checkpoint.exists(reference):
+            raise typer.BadParameter(f"no reference estimator at {reference} (`dfc train estimator --adapt-static 6`)",
+                                     param_hint="--estimate-rule")
+        cfg.estimate_lambda, cfg.estimate_threshold, cfg.reference_estimator = estimate_rule, estimate_threshold, str(reference)
+    elif static is not None:
+        cfg.static_bits = static
+    else:
+        if observer is None:
+            if level is None or beta is None:
+                raise typer.BadParameter("give --level and --beta, --observer, or --static")
+            observer = models_registry.model_path(models_registry.observer_name(level, beta, robot), models)
+        if not checkpoint.exists(observer):
+            raise typer.BadParameter(f"no observer model at {observer} (see `dfc models`)")
+        cfg.observer = str(observer)
+    cfg.estimator = _estimator_for(estimator, cfg, models)
+    try:
+        result = evaluate(cfg)
+    except checkpoint.CheckpointError as e:
+        console.print(f"[red]error:[/red] {e}")
+        raise typer.Exit(1) from None
+    hist = result.pop("level_histogram")
+    result.pop("config")
+    table = _metrics_table(result)
+    table.add_row("levels 0..6", " ".join(f"{h:.2f}" for h in hist))
+    console.print(table)
+    if json_path:
+        json_path.write_text(json.dumps({**result, "level_histogram": hist, "config": vars(cfg)}, indent=2) + "\n")
+
+
+def _estimator_for(choice: str, cfg: EvalConfig, models: Path) -> str:
+    """The ``--estimator`` choice as a checkpoint path for ``cfg``'s observer or codebook (an
+    adapted one in the folder ``models``)."""
+    if choice == "general":
+        return cfg.estimator
+    if choice == "adapted":
+        if cfg.voi_threshold >= 0:
+            raise typer.BadParameter("no adapted estimator for the VoI baseline", param_hint="--estimator")
+        path = models_registry.model_path(models_registry.adapted_estimator_name(cfg.observer, cfg.static_bits), models)
+        how = f"`dfc train estimator --adapt-to {cfg.observer}`" if cfg.observer else \
+            f"`dfc train estimator --adapt-static {cfg.static_bits}`"
+    else:
+        path, how = Path(choice), "a checkpoint path, general or adapted"
+    if not checkpoint.exists(path):
+        raise typer.BadParameter(f"no estimator at {path} ({how})", param_hint="--estimator")
+    return str(path)
+
+
+def _metrics_table(result: dict) -> Table:
+    table = Table("metric", "value")
+    for k, v in result.items():
+        table.add_row(k, "-" if v is None else f"{v:.4g}" if isinstance(v, float) else str(v))
+    return table
+
+
+def _eval_image_codec(setting: JpegSetting | None, neural_codec: Path | None, episodes: int, seed: int,
+                      json_path: Path | None, models: Path) -> None:
+    from dfc_ros.eval.image_codecs import ImageEvalConfig, evaluate_image_codec
+
+    if setting is not None and neural_codec is not None:
+        raise typer.BadParameter("give one of --jpeg and --neural-codec", param_hint="--neural-codec")
+    vqvae = str(models_registry.vqvae_path(models))
+    if neural_codec is not None:
+        if not checkpoint.exists(neural_codec):
+            raise typer.BadParameter(f"no neural codec at {neural_codec} (`dfc train neural-codec`)",
+                                     param_hint="--neural-codec")
+        cfg = ImageEvalConfig(neural_codec=str(neural_codec), episodes=episodes, seed=seed, vqvae=vqvae,
+                              robot=str(models_registry.model_path(models_registry.robot_name("neural"), models)))
+        hint, how = "--neural-codec", "`dfc train robot --variant jpeg --set neural_codecs=...` (README)"
+    else:
+        assert setting is not None
+        cfg = ImageEvalConfig(setting.scale, setting.quality, setting.gray_levels, episodes=episodes, seed=seed,
+                              vqvae=vqvae, robot=str(models_registry.model_path(models_registry.robot_name("jpeg"), models)))
+        hint, how = "--jpeg", "`dfc train robot --variant jpeg`"
+    if not checkpoint.exists(cfg.robot):
+        raise typer.BadParameter(f"no image-link robot at {cfg.robot} ({how})", param_hint=hint)
+    result = evaluate_image_codec(cfg)
+    console.print(_metrics_table({k: v for k, v in result.items() if k != "config"}))
+    if json_path:
+        json_path.write_text(json.dumps(result, indent=2) + "\n")
 
 
 def report_cmd(
@@ -33,25 +192,29 @@ def report_cmd(
         raise typer.Exit(2) from None
 
 
+def _losses(value: str) -> list[float]:
+    try:
+        values = [float(x) for x in value.split(",") if x.strip()]
+    except ValueError:
+        raise typer.BadParameter(f"not a list of numbers: {value!r}") from None
+    if not values or not all(0.0 <= x <= 1.0 for x in values):
+        raise typer.BadParameter("each loss must be in 0..1")
+    return values
+
+
 def channel_sweep_cmd(
-    losses: Annotated[str, typer.Option(help="comma-separated erasure probabilities")] = "0,0.05,0.1,0.3",
-    episodes: Annotated[int, typer.Option(help="episodes per point")] = 50,
+    losses: Annotated[str, typer.Option(callback=_losses, help="comma-separated erasure probabilities, each 0..1")
+                      ] = "0,0.05,0.1,0.3",
+    episodes: Annotated[int, typer.Option(min=1, help="episodes per point")] = 50,
     seed: Annotated[int, typer.Option(help="episode seed")] = 20_000,
-    robot: Annotated[str, typer.Option(help="robot variant paper | robust")] = "robust",
+    robot: Annotated[Literal["paper", "robust"], typer.Option(help="robot variant")] = "robust",
     out: Annotated[Path, typer.Option(help="folder for channel_sweep.json / .md and channel_loss.png")] = Path("results"),
 ):
     """Mean episode length and bits vs channel erasure probability, static and dynamic schemes."""
     from dfc_ros.checkpoint import CheckpointError
     from dfc_ros.eval import channel_sweep
 
-    try:
-        values = [float(x) for x in losses.split(",") if x.strip()]
-    except ValueError:
-        raise typer.BadParameter(f"not a list of numbers: {losses!r}", param_hint="--losses") from None
-    if not values or not all(0.0 <= x <= 1.0 for x in values):
-        raise typer.BadParameter("each loss must be in 0..1", param_hint="--losses")
-    if episodes <= 0:
-        raise typer.BadParameter("must be > 0", param_hint="--episodes")
+    values: list[float] = losses  # type: ignore[assignment]  # as _losses parsed it
     try:
         result = channel_sweep.sweep(values, episodes, seed, robot, echo=typer.echo)
     except CheckpointError as e:
@@ -63,5 +226,6 @@ def channel_sweep_cmd(
 
 
 def register(app: typer.Typer) -> None:
+    app.command("eval")(eval_cmd)
     app.command("report")(report_cmd)
     app.command("channel-sweep")(channel_sweep_cmd)
