@@ -27,10 +27,9 @@ def schemes(models_dir: Path = checkpoint.MODELS_DIR, robot: str = "robust",
     """The static codebooks, the VoI baseline and every shipped Level C observer for ``robot``."""
     out: list[dict[str, Any]] = [{"scheme": f"static-{b}", "static_bits": b} for b in static_bits]
     out.append({"scheme": f"voi threshold={VOI_THRESHOLD:g}", "voi_threshold": VOI_THRESHOLD})
-    for path in sorted(models_dir.glob(f"observer_C_beta*_{robot}.safetensors")):
+    for path in models_registry.plain_observers("C", robot, models_dir):
         beta = float(checkpoint.load_meta(path).get("config", {}).get("beta"))
-        out.append({"scheme": f"dynamic-C beta={beta:g}", "observer": str(path.parent / path.name.removesuffix(".safetensors")),
-                    "beta": beta})
+        out.append({"scheme": f"dynamic-C beta={beta:g}", "observer": str(path), "beta": beta})
     return out
 
 
