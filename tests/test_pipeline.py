@@ -4,6 +4,7 @@ then the CLI's eval/models on its output, and config overrides."""
 import json
 import subprocess
 import sys
+from functools import partial
 from pathlib import Path
 
 import pytest
@@ -207,3 +208,99 @@ def test_bad_cli_arguments_one_line_error(args):
     code, out = invoke_dfc(args)
     assert code == 2, out
     assert "Traceback" not in out
+
+
+def test_stage_table_declares_its_dependencies():
+    """Every stage comes after what it needs; the groups' needs the ``--workers`` lanes wait
+    for are the ones the table's stages declare; every model has one stage."""
+    from dfc_ros import models_registry
+
+    for preset in ("full", "quick"):
+        stages = pipeline.stage_table(preset, Path("/nonexistent"))
+        assert pipeline.group_needs(stages) == {g: set(n) for g, n in pipeline.GROUP_NEEDS.items()}
+        names = [s.name for s in stages]
+        assert len(names) == len(set(names))
+        assert [s.name for s in stages if s.shared and not s.scratch] == [
+            models_registry.VQVAE, "robot_robust", models_registry.ESTIMATOR, "estimator_for_static6"]
+    full = {s.name: s for s in pipeline.stage_table("full", Path("/nonexistent"))}
+    assert set(full["robot_paper"].groups) == {"paper", "paper-retrained"}  # one robot_paper, not two
+    assert full["robot_neural"].needs[:2] == (models_registry.VQVAE, "robot_jpeg")
+    assert "estimator_for_static6" in full["observer_B_beta0.0001_robust_replica_estimate"].needs
+
+
+def _fake_table(tmp_path, made):
+    """Stages that write a file each (no training): a -> b -> c, with a scratch stage before a."""
+    def write(name):
+        made.append(name)
+        (tmp_path / name).write_text(name)
+
+    def stage(name, needs=(), **kw):
+        return pipeline.Stage(name, needs, (tmp_path / name,), partial(write, name), **kw)
+
+    return [stage("scratch", shared=True, scratch=True), stage("a", ("scratch",), shared=True),
+            stage("b", ("a",), groups=("C",)), stage("c", ("b",), groups=("voi",)), stage("d", ("a",), groups=("B",))]
+
+
+def _runner(tmp_path, stages, **kw):
+    from rich.console import Console
+
+    return pipeline.Runner(stages, tmp_path, tmp_path / "r.json", "quick", 0, Console(quiet=True), **kw)
+
+
+def test_runner_rules(tmp_path):
+    made: list[str] = []
+    stages = _fake_table(tmp_path, made)
+    runner = _runner(tmp_path, stages)
+    assert [s.name for s in runner.ready(runner.selected, set())] == ["scratch"]
+    assert [s.name for s in runner.ready(runner.selected, {"scratch", "a"})] == ["b", "d"]  # what could run at once
+    runner.run(runner.selected)
+    assert made == ["scratch", "a", "b", "c", "d"]
+    made.clear()
+    runner = _runner(tmp_path, stages, resume=True)  # all made: nothing trains, the scratch stage neither
+    runner.run(runner.selected)
+    assert made == [] and runner.times == {}
+    (tmp_path / "c").unlink()
+    (tmp_path / "scratch").unlink()
+    for kw in ({"no_train": True}, {"assemble_only": True}):
+        runner = _runner(tmp_path, stages, **kw)
+        runner.run(runner.selected)
+        assert made == []
+    runner = _runner(tmp_path, stages, resume=True, only=["voi"])  # only c; the scratch stage is not needed
+    runner.run(runner.selected)
+    assert made == ["c"]
+    made.clear()
+    runner = _runner(tmp_path, stages, only=["B"])  # not resumed: the shared stages and d again
+    runner.run(runner.selected)
+    assert made == ["scratch", "a", "d"]
+    made.clear()
+    runner = _runner(tmp_path, stages, only=["B"], lane=True)  # a lane: the shared stages are made
+    runner.run(runner.selected)
+    assert made == ["d"]
+    made.clear()
+    (tmp_path / "b").unlink()
+    runner = _runner(tmp_path, stages, resume=True, only=["voi"])  # c needs b, which is missing: skipped
+    (tmp_path / "c").unlink()
+    runner.run(runner.selected)
+    assert made == []
+
+
+def test_train_help_lists_the_config_keys():
+    code, out = invoke_dfc(["train", "observer", "--help"])
+    assert code == 0
+    text = " ".join(out.split())
+    assert "imitate_threshold=0.2: the VoI rule's threshold" in text and "ppo.lr=" in text
+
+
+def test_model_names_in_one_place():
+    from dfc_ros import models_registry as mr
+    from dfc_ros.codec.vqvae import MAX_BITS
+    from dfc_ros.train import neural_codec, robot
+    from dfc_ros.train.observer import default_path
+
+    assert mr.FULL_BITS == MAX_BITS
+    assert mr.robot_name("paper") == "robot_paper" and mr.robot_name("paper", 2) == "robot_paper2bit"
+    assert mr.robot_name("jpeg", image_schedule="step") == "robot_jpeg_dynamic" == robot.default_path("jpeg", 6, "step").name
+    assert mr.observer_name("B", 1e-4, "robust", True, estimate=True) == "observer_B_beta0.0001_robust_replica_estimate"
+    assert default_path("C", 0.1, "robust").name == mr.observer_name("C", 0.1) == mr.observer_path("C", 0.1).name
+    assert mr.adapted_estimator_name("x/observer_B_beta0.001_robust") == "estimator_for_observer_B_beta0.001_robust"
+    assert neural_codec.default_path(0.004).name == mr.neural_codec_name(0.004) == "neural_codec_lmbda0.004"
