@@ -288,65 +288,103 @@ def stage_table(preset_name: str, out_dir: Path, seed: int = 0, threads: int = 2
     """Every stage of the pipeline in run order (each after the stages it needs; the groups in
     ``STAGE_GROUPS`` order, most important first, so an interrupted run has the headline
     models), with the configs of ``preset_name`` writing into ``out_dir``."""
-    pre, quick = PRESETS[preset_name], preset_name == "quick"
-    model = lambda name: models_registry.model_path(name, out_dir)  # noqa: E731
-    vq_cfg = vqvae.VQVAEConfig(seed=seed, n_transitions=pre.vqvae_transitions, steps=pre.vqvae_steps,
-                               out=str(model(models_registry.VQVAE)), threads=threads)
-    if quick:
-        vq_cfg.warmup_steps, vq_cfg.batch_size, vq_cfg.kmeans_samples, vq_cfg.kmeans_iters = 3, 8, 200, 3
-        vq_cfg.test_transitions = 100
-    rb_robust = model(models_registry.robot_name("robust"))
-    est_cfg = estimator.EstimatorConfig(seed=seed, chunks=pre.estimator_chunks, epochs=pre.estimator_epochs,
-                                        vqvae=vq_cfg.out, robot_path=str(rb_robust),
-                                        out=str(model(models_registry.ESTIMATOR)), threads=threads)
-    if quick:
-        est_cfg.num_envs, est_cfg.chunk_steps, est_cfg.test_chunks = 4, 16, 1
-    vq, est = vq_cfg.out, est_cfg.out
-    core = (models_registry.VQVAE, rb_robust.name, models_registry.ESTIMATOR)  # what every VQ evaluation reads
-    common = dict(episodes=pre.eval_episodes, vqvae=vq, estimator=est, threads=threads)
-    ppo = lambda **kw: PPOConfig(**{**vars(pre.ppo), **kw})  # noqa: E731  (a trainer may change its own copy)
-    stages: list[Stage] = []
+    t = _Table(PRESETS[preset_name], preset_name == "quick", out_dir, seed, threads)
+    stages = [
+        *t.shared(),
+        *t.observers("C", "C"),
+        *t.statics("robust", "statics", adapt=True),
+        *t.voi("voi"),
+        *t.observers("B", "B"),
+        *t.observers("C", "C-replica", replica=True),
+        *t.observers("A", "A-distortion", distortion=True),  # a decode per message, as A
+        *t.observers("B", "B-distortion", distortion=True),
+        *t.observers("B", "B-estimate", estimate=True),
+        *t.jpeg("jpeg"),  # the digital-compression baseline
+        *t.observers("A", "A"),  # the slowest: a decode per message for the robot-side image
+        t.robot("paper", ("paper",) + (("paper-retrained",) if MAX_BITS in t.pre.retrained_bits else ())),
+        *t.statics("paper", "paper", adapt=False),  # only the static baselines use the paper robot
+        *t.neural_codec("neural-codec"),
+        *t.jpeg_dynamic("jpeg-dynamic"),
+        *t.paper_retrained("paper-retrained"),  # five more robots: the last
+    ]
+    _check_table(stages)
+    return stages
 
-    def robot_stage(variant: str, groups: tuple[str, ...], paper_bits: int = MAX_BITS, **kw) -> Stage:
-        path = model(models_registry.robot_name(variant, paper_bits))
-        cfg = robot.RobotConfig(variant=variant, seed=seed, total_steps=pre.robot_steps[variant], paper_bits=paper_bits,
-                                vqvae=vq, out=str(path), select_episodes=pre.select_episodes, threads=threads, ppo=ppo())
+
+class _Table:
+    """The stages of each group for one preset, output folder, seed and thread count."""
+
+    def __init__(self, pre: Preset, quick: bool, out_dir: Path, seed: int, threads: int):
+        self.pre, self.out_dir, self.seed, self.threads = pre, out_dir, seed, threads
+        self.vq_cfg = vqvae.VQVAEConfig(seed=seed, n_transitions=pre.vqvae_transitions, steps=pre.vqvae_steps,
+                                        out=str(self.model(models_registry.VQVAE)), threads=threads)
+        if quick:
+            self.vq_cfg.warmup_steps, self.vq_cfg.batch_size, self.vq_cfg.kmeans_samples = 3, 8, 200
+            self.vq_cfg.kmeans_iters, self.vq_cfg.test_transitions = 3, 100
+        self.rb_robust = self.model(models_registry.robot_name("robust"))
+        self.est_cfg = estimator.EstimatorConfig(seed=seed, chunks=pre.estimator_chunks, epochs=pre.estimator_epochs,
+                                                 vqvae=self.vq_cfg.out, robot_path=str(self.rb_robust),
+                                                 out=str(self.model(models_registry.ESTIMATOR)), threads=threads)
+        if quick:
+            self.est_cfg.num_envs, self.est_cfg.chunk_steps, self.est_cfg.test_chunks = 4, 16, 1
+        self.vq, self.est = self.vq_cfg.out, self.est_cfg.out
+        # The estimate observers' reference: the general estimator adapted to 6-bit messages,
+        # which is also static 6-bit's adapted receiver.
+        self.reference = estimator.adapted_path(static_bits=MAX_BITS, models_dir=out_dir)
+        self.core = (models_registry.VQVAE, self.rb_robust.name, models_registry.ESTIMATOR)  # what VQ evaluations read
+        self.common = dict(episodes=pre.eval_episodes, vqvae=self.vq, estimator=self.est, threads=threads)
+
+    def model(self, name: str) -> Path:
+        return models_registry.model_path(name, self.out_dir)
+
+    def ppo(self, **kw: Any) -> PPOConfig:
+        return PPOConfig(**{**vars(self.pre.ppo), **kw})  # each trainer its own (it sets its gamma)
+
+    def robot(self, variant: str, groups: tuple[str, ...], paper_bits: int = MAX_BITS, **kw: Any) -> Stage:
+        path = self.model(models_registry.robot_name(variant, paper_bits))
+        cfg = robot.RobotConfig(variant=variant, seed=self.seed, total_steps=self.pre.robot_steps[variant],
+                                paper_bits=paper_bits, vqvae=self.vq, out=str(path),
+                                select_episodes=self.pre.select_episodes, threads=self.threads, ppo=self.ppo())
         return Stage(path.name, (models_registry.VQVAE,), _weights(path), partial(robot.train, cfg), groups=groups, **kw)
 
-    def adapted(sender: str, cfg: EvalConfig, groups: tuple[str, ...], train: bool = True) -> Stage:
+    def shared(self) -> list[Stage]:
+        """The models every group reads."""
+        bags = (self.out_dir / "bags" / "vqvae_train.mcap", self.out_dir / "bags" / "vqvae_test.mcap")
+        vq_cfg, pre = self.vq_cfg, self.pre
+        adapt = estimator.AdaptConfig(static_bits=MAX_BITS, init=self.est, vqvae=self.vq, robot_path=str(self.rb_robust),
+                                      seed=self.seed + 2000, out=str(self.reference), threads=self.threads, **pre.adapt)
+        return [
+            Stage("collect", (), bags, partial(_collect, pre.vqvae_transitions, vq_cfg.test_transitions,
+                                               vq_cfg.data_seed, *bags), shared=True, scratch=True),
+            Stage(models_registry.VQVAE, ("collect",), _weights(Path(self.vq)), partial(_train_vqvae, vq_cfg, *bags),
+                  shared=True),
+            self.robot("robust", (), shared=True),  # the estimator and every observer work with it
+            Stage(models_registry.ESTIMATOR, (models_registry.VQVAE, self.rb_robust.name), _weights(Path(self.est)),
+                  partial(estimator.train, self.est_cfg), shared=True),
+            Stage(self.reference.name, self.core, _weights(self.reference), partial(estimator.adapt, adapt),
+                  groups=("statics", "B-estimate"), shared=True),
+        ]
+
+    def adapted(self, sender: str, cfg: EvalConfig, groups: tuple[str, ...], train: bool = True) -> Stage:
         """Level B with the receiver adapted to the sender of ``cfg`` (an observer or a static
         codebook; train/estimator.py: ``adapt``), evaluated again as ``<sender>_adapted`` (no
         PSNR: it does not depend on the estimator). ``train=False``: the adapted estimator is
         another stage's (static 6-bit's is the estimate observers' reference)."""
-        path = estimator.adapted_path(cfg.observer, cfg.static_bits, out_dir)
+        path = estimator.adapted_path(cfg.observer, cfg.static_bits, self.out_dir)
         ev = Evaluation(f"{sender}_adapted", replace(cfg, estimator=str(path), psnr=False), adapts=sender,
                         metrics_of=str(path), metrics_keys=ADAPTED_METRICS)
         if not train:
             return Stage(ev.name, (path.name,), evaluations=(ev,), groups=groups)
-        acfg = estimator.AdaptConfig(observer=cfg.observer, static_bits=cfg.static_bits, init=est, vqvae=vq,
-                                     robot_path=cfg.robot, seed=seed + 2000, out=str(path), threads=threads, **pre.adapt)
-        return Stage(path.name, (*core, *([Path(cfg.observer).name] if cfg.observer else [])), _weights(path),
+        acfg = estimator.AdaptConfig(observer=cfg.observer, static_bits=cfg.static_bits, init=self.est, vqvae=self.vq,
+                                     robot_path=cfg.robot, seed=self.seed + 2000, out=str(path), threads=self.threads,
+                                     **self.pre.adapt)
+        return Stage(path.name, (*self.core, *([Path(cfg.observer).name] if cfg.observer else [])), _weights(path),
                      partial(estimator.adapt, acfg), (ev,), groups)
 
-    # The models every group reads.
-    bags = (out_dir / "bags" / "vqvae_train.mcap", out_dir / "bags" / "vqvae_test.mcap")
-    stages.append(Stage("collect", (), bags, partial(_collect, pre.vqvae_transitions, vq_cfg.test_transitions,
-                                                     vq_cfg.data_seed, *bags), shared=True, scratch=True))
-    stages.append(Stage(models_registry.VQVAE, ("collect",), _weights(Path(vq)), partial(_train_vqvae, vq_cfg, *bags),
-                        shared=True))
-    stages.append(robot_stage("robust", (), shared=True))  # the estimator and every observer work with it
-    stages.append(Stage(models_registry.ESTIMATOR, (models_registry.VQVAE, rb_robust.name), _weights(Path(est)),
-                        partial(estimator.train, est_cfg), shared=True))
-    # The estimate observers' reference: the general estimator adapted to 6-bit messages, which
-    # is also static 6-bit's adapted receiver.
-    reference = estimator.adapted_path(static_bits=MAX_BITS, models_dir=out_dir)
-    stages.append(Stage(reference.name, core, _weights(reference), partial(estimator.adapt, estimator.AdaptConfig(
-        static_bits=MAX_BITS, init=est, vqvae=vq, robot_path=str(rb_robust), seed=seed + 2000, out=str(reference),
-        threads=threads, **pre.adapt)), groups=("statics", "B-estimate"), shared=True))
-
-    def observers(level: str, group: str, replica: bool = False, distortion: bool = False,
-                  estimate: bool = False) -> None:
+    def observers(self, level: str, group: str, replica: bool = False, distortion: bool = False,
+                  estimate: bool = False) -> list[Stage]:
         """``estimate``: the estimate observers (with a replica for the rule's VoI constraint)."""
+        pre = self.pre
         betas = (pre.estimate_betas if estimate else pre.replica_betas if replica else pre.distortion_betas if distortion
                  else pre.betas)
         imitate_steps = (pre.estimate_imitate_steps if estimate else pre.replica_imitate_steps if replica
@@ -354,122 +392,130 @@ def stage_table(preset_name: str, out_dir: Path, seed: int = 0, threads: int = 2
         replica = replica or estimate
         scheme = ("dynamic-B-estimate" if estimate else
                   f"dynamic-{level}{'-replica' if replica else ''}{'-distortion' if distortion else ''}")
+        stages = []
         for beta in betas.get(level, []):
-            path = model(models_registry.observer_name(level, beta, "robust", replica, distortion, estimate))
+            path = self.model(models_registry.observer_name(level, beta, "robust", replica, distortion, estimate))
             cfg = observer.ObserverConfig(
                 level=level, beta=beta, replica=replica, distortion=distortion, estimate=estimate,
                 imitate_steps=imitate_steps, imitate_lambda=beta * DISTORTION_LAMBDA_SCALE[level] if distortion else 0.0,
                 **({"imitate_threshold": ESTIMATE_THRESHOLD} if estimate else {}),
-                gamma=pre.replica_gamma if replica and not estimate else 0.0, seed=seed,
-                total_steps=pre.observer_steps, vqvae=vq, robot_path=str(rb_robust), estimator=est,
-                reference_estimator=str(reference), out=str(path), select_episodes=pre.select_episodes,
-                threads=threads, ppo=ppo())
-            eval_cfg = EvalConfig(observer=str(path), robot=str(rb_robust), **common)
+                gamma=pre.replica_gamma if replica and not estimate else 0.0, seed=self.seed,
+                total_steps=pre.observer_steps, vqvae=self.vq, robot_path=str(self.rb_robust), estimator=self.est,
+                reference_estimator=str(self.reference), out=str(path), select_episodes=pre.select_episodes,
+                threads=self.threads, ppo=self.ppo())
+            eval_cfg = EvalConfig(observer=str(path), robot=str(self.rb_robust), **self.common)
             ev = Evaluation(path.name, eval_cfg, dict(scheme=scheme, level=level, beta=beta, robot="robust"),
                             metrics_of=str(path))
-            stages.append(Stage(path.name, (*core, *([reference.name] if estimate else [])), _weights(path),
+            stages.append(Stage(path.name, (*self.core, *([self.reference.name] if estimate else [])), _weights(path),
                                 partial(observer.train, cfg), (ev,), (group,)))
             if level == "B" and not replica and not distortion:
-                stages.append(adapted(path.name, eval_cfg, (group,)))
+                stages.append(self.adapted(path.name, eval_cfg, (group,)))
+        return stages
 
-    def statics(variant: str, group: str, adapt: bool) -> None:
-        rb = model(models_registry.robot_name(variant))
+    def statics(self, variant: str, group: str, adapt: bool) -> list[Stage]:
+        """Each codebook every step with ``robot_<variant>``; with ``adapt``, also with the
+        receiver adapted to it (the robust robot's: the one the estimator reads the messages of)."""
+        rb = self.model(models_registry.robot_name(variant))
+        stages = []
         for bits in range(MAX_BITS, 0, -1):  # the paper's 6-bit baseline first
             name = f"static{bits}_{variant}"
-            cfg = EvalConfig(static_bits=bits, robot=str(rb), **common)
+            cfg = EvalConfig(static_bits=bits, robot=str(rb), **self.common)
             labels = dict(scheme="static", level=None, beta=None, robot=variant, bits=bits)
             stages.append(Stage(name, (models_registry.VQVAE, rb.name, models_registry.ESTIMATOR),
                                 evaluations=(Evaluation(name, cfg, labels),), groups=(group,)))
-            if adapt:  # the robot the estimator reads the messages of
-                stages.append(adapted(name, cfg, (group,), train=bits != MAX_BITS))
+            if adapt:
+                stages.append(self.adapted(name, cfg, (group,), train=bits != MAX_BITS))
+        return stages
 
-    observers("C", "C")
-    statics("robust", "statics", adapt=True)
-    for th in pre.voi_thresholds:
-        name = f"voi{th:g}_robust"
-        stages.append(Stage(name, core, evaluations=(Evaluation(
-            name, EvalConfig(voi_threshold=th, robot=str(rb_robust), **common),
-            dict(scheme="voi", level=None, beta=None, robot="robust", threshold=th)),), groups=("voi",)))
-    observers("B", "B")
-    observers("C", "C-replica", replica=True)
-    observers("A", "A-distortion", distortion=True)  # a decode per message, as A
-    observers("B", "B-distortion", distortion=True)
-    observers("B", "B-estimate", estimate=True)
+    def voi(self, group: str) -> list[Stage]:
+        """The value-of-information baseline at each threshold."""
+        stages = []
+        for th in self.pre.voi_thresholds:
+            name = f"voi{th:g}_robust"
+            cfg = EvalConfig(voi_threshold=th, robot=str(self.rb_robust), **self.common)
+            labels = dict(scheme="voi", level=None, beta=None, robot="robust", threshold=th)
+            stages.append(Stage(name, self.core, evaluations=(Evaluation(name, cfg, labels),), groups=(group,)))
+        return stages
 
-    # The digital-compression baseline: a robot on decoded JPEG frames, each setting of the grid.
-    rb_jpeg = model(models_registry.robot_name("jpeg"))
-    stages.append(replace(robot_stage("jpeg", ("jpeg",)), evaluations=tuple(
-        Evaluation(st.name, ImageEvalConfig(st.scale, st.quality, st.gray_levels, episodes=pre.jpeg_episodes,
-                                            robot=str(rb_jpeg), vqvae=vq, threads=threads),
-                   dict(scheme="jpeg", level=None, beta=None, robot="jpeg")) for st in pre.jpeg_grid)))
-    observers("A", "A")  # the slowest: a decode per message for the robot-side image
-    # The paper robot: only the static baselines use it (and the retrained one at 6 bits).
-    stages.append(robot_stage("paper", ("paper",) + (("paper-retrained",) if MAX_BITS in pre.retrained_bits else ())))
-    statics("paper", "paper", adapt=False)
+    def jpeg(self, group: str) -> list[Stage]:
+        """A robot on decoded JPEG frames, evaluated at each setting of the grid."""
+        pre, rb = self.pre, self.model(models_registry.robot_name("jpeg"))
+        evals = tuple(Evaluation(st.name, ImageEvalConfig(st.scale, st.quality, st.gray_levels, episodes=pre.jpeg_episodes,
+                                                          robot=str(rb), vqvae=self.vq, threads=self.threads),
+                                 dict(scheme="jpeg", level=None, beta=None, robot="jpeg")) for st in pre.jpeg_grid)
+        return [replace(self.robot("jpeg", (group,)), evaluations=evals)]
 
-    # Neural-codec baseline: the codecs, robot_jpeg fine-tuned on their reconstructions,
-    # evaluated at every lambda; robot_jpeg as it is (what the fine-tuning buys) at the largest
-    # lambda only: a neural decode is ~20 ms a frame.
-    codecs = [(lm, model(models_registry.neural_codec_name(lm))) for lm in pre.neural_lambdas]
-    for lm, path in codecs:
-        cfg = neural_codec.NeuralCodecConfig(**{"lmbda": lm, "seed": seed, "out": str(path), "threads": threads,
-                                                **pre.neural_codec})
-        stages.append(Stage(path.name, (), _weights(path), partial(neural_codec.train, cfg), groups=("neural-codec",)))
-    rb_neural = model(models_registry.robot_name("neural"))
-    neural_cfg = robot.RobotConfig(variant="jpeg", seed=seed, total_steps=pre.robot_steps["neural"], vqvae=vq,
-                                   init=str(rb_jpeg), neural_codecs=",".join(str(p) for _, p in codecs),
-                                   out=str(rb_neural), threads=threads, ppo=ppo(lr=0.3 * pre.ppo.lr))
+    def neural_codec(self, group: str) -> list[Stage]:
+        """The neural codecs; robot_jpeg fine-tuned on their reconstructions, evaluated at every
+        lambda; robot_jpeg as it is (what the fine-tuning buys) at the largest lambda only: a
+        neural decode is ~20 ms a frame."""
+        pre, vq = self.pre, self.vq
+        rb_jpeg, rb_neural = self.model(models_registry.robot_name("jpeg")), self.model(models_registry.robot_name("neural"))
+        codecs = [(lm, self.model(models_registry.neural_codec_name(lm))) for lm in pre.neural_lambdas]
+        stages = [Stage(path.name, (), _weights(path), partial(neural_codec.train, neural_codec.NeuralCodecConfig(
+            **{"lmbda": lm, "seed": self.seed, "out": str(path), "threads": self.threads, **pre.neural_codec})),
+                        groups=(group,)) for lm, path in codecs]
 
-    def neural_eval(rb: Path, variant: str, lm: float, path: Path) -> Evaluation:
-        return Evaluation(f"neural_{path.name}_robot_{variant}",
-                          ImageEvalConfig(neural_codec=str(path), episodes=pre.neural_episodes, robot=str(rb), vqvae=vq,
-                                          threads=threads),
-                          dict(scheme="neural-codec", level=None, beta=None, robot=variant, lmbda=lm))
+        def evaluation(rb: Path, variant: str, lm: float, path: Path) -> Evaluation:
+            return Evaluation(f"neural_{path.name}_robot_{variant}",
+                              ImageEvalConfig(neural_codec=str(path), episodes=pre.neural_episodes, robot=str(rb), vqvae=vq,
+                                              threads=self.threads),
+                              dict(scheme="neural-codec", level=None, beta=None, robot=variant, lmbda=lm))
 
-    stages.append(Stage(rb_neural.name, (models_registry.VQVAE, rb_jpeg.name, *(p.name for _, p in codecs)),
-                        _weights(rb_neural), partial(robot.train, neural_cfg),
-                        tuple(neural_eval(rb_neural, "neural", lm, p) for lm, p in codecs), ("neural-codec",)))
-    for lm, path in codecs[-1:]:
-        ev = neural_eval(rb_jpeg, "jpeg", lm, path)
-        stages.append(Stage(ev.name, (models_registry.VQVAE, rb_jpeg.name, path.name), evaluations=(ev,),
-                            groups=("neural-codec",)))
+        cfg = robot.RobotConfig(variant="jpeg", seed=self.seed, total_steps=pre.robot_steps["neural"], vqvae=vq,
+                                init=str(rb_jpeg), neural_codecs=",".join(str(p) for _, p in codecs), out=str(rb_neural),
+                                threads=self.threads, ppo=self.ppo(lr=0.3 * pre.ppo.lr))
+        stages.append(Stage(rb_neural.name, (models_registry.VQVAE, rb_jpeg.name, *(p.name for _, p in codecs)),
+                            _weights(rb_neural), partial(robot.train, cfg),
+                            tuple(evaluation(rb_neural, "neural", lm, p) for lm, p in codecs), (group,)))
+        for lm, path in codecs[-1:]:
+            ev = evaluation(rb_jpeg, "jpeg", lm, path)
+            stages.append(Stage(ev.name, (models_registry.VQVAE, rb_jpeg.name, path.name), evaluations=(ev,),
+                                groups=(group,)))
+        return stages
 
-    # Dynamic JPEG (the paper's "any codec with a quality knob" claim): robot_jpeg fine-tuned on
-    # per-step settings and skips, the palette's static points with it, the observers over it.
-    rb_dyn = model(models_registry.robot_name("jpeg", image_schedule="step"))
-    image = dict(episodes=pre.jpeg_episodes, robot=str(rb_dyn), vqvae=vq, estimator="", threads=threads)
-    dyn_cfg = robot.RobotConfig(variant="jpeg", image_schedule="step", seed=seed, init=str(rb_jpeg),
-                                total_steps=pre.robot_steps["jpeg_dynamic"], vqvae=vq, out=str(rb_dyn), threads=threads,
-                                ppo=ppo(lr=0.3 * pre.ppo.lr))
-    stages.append(Stage(rb_dyn.name, (models_registry.VQVAE, rb_jpeg.name), _weights(rb_dyn), partial(robot.train, dyn_cfg),
-                        tuple(Evaluation(f"{st.name}_{rb_dyn.name}", EvalConfig(static_bits=level, **image),
-                                         dict(scheme="jpeg", level=None, beta=None, robot="jpeg_dynamic", setting=st.name))
-                              for level, st in enumerate(jpeg.DYNAMIC_PALETTE, start=1)), ("jpeg-dynamic",)))
-    for beta in pre.jpeg_dynamic_betas:
-        path = model(models_registry.observer_name("C", beta, "jpeg_dynamic"))
-        cfg = observer.ObserverConfig(level="C", beta=beta, robot="jpeg_dynamic", seed=seed,
-                                      total_steps=pre.jpeg_dynamic_observer_steps, gamma=JPEG_DYNAMIC_GAMMA, vqvae=vq,
-                                      robot_path=str(rb_dyn), out=str(path), select_episodes=pre.select_episodes,
-                                      threads=threads, ppo=ppo())
-        ev = Evaluation(path.name, EvalConfig(observer=str(path), **image),
-                        dict(scheme="dynamic-jpeg", level="C", beta=beta, robot="jpeg_dynamic"), metrics_of=str(path))
-        stages.append(Stage(path.name, (models_registry.VQVAE, rb_dyn.name), _weights(path), partial(observer.train, cfg),
-                            (ev,), ("jpeg-dynamic",)))
+    def jpeg_dynamic(self, group: str) -> list[Stage]:
+        """The observer RL over JPEG settings and silence (the paper's "any codec with a quality
+        knob" claim): robot_jpeg fine-tuned on per-step settings and skips, the palette's static
+        points with it, the observers over it."""
+        pre, vq = self.pre, self.vq
+        rb_jpeg, rb = self.model(models_registry.robot_name("jpeg")), self.model(
+            models_registry.robot_name("jpeg", image_schedule="step"))
+        image = dict(episodes=pre.jpeg_episodes, robot=str(rb), vqvae=vq, estimator="", threads=self.threads)
+        cfg = robot.RobotConfig(variant="jpeg", image_schedule="step", seed=self.seed, init=str(rb_jpeg),
+                                total_steps=pre.robot_steps["jpeg_dynamic"], vqvae=vq, out=str(rb), threads=self.threads,
+                                ppo=self.ppo(lr=0.3 * pre.ppo.lr))
+        palette = tuple(Evaluation(f"{st.name}_{rb.name}", EvalConfig(static_bits=level, **image),
+                                   dict(scheme="jpeg", level=None, beta=None, robot="jpeg_dynamic", setting=st.name))
+                        for level, st in enumerate(jpeg.DYNAMIC_PALETTE, start=1))
+        stages = [Stage(rb.name, (models_registry.VQVAE, rb_jpeg.name), _weights(rb), partial(robot.train, cfg), palette,
+                        (group,))]
+        for beta in pre.jpeg_dynamic_betas:
+            path = self.model(models_registry.observer_name("C", beta, "jpeg_dynamic"))
+            ocfg = observer.ObserverConfig(level="C", beta=beta, robot="jpeg_dynamic", seed=self.seed,
+                                           total_steps=pre.jpeg_dynamic_observer_steps, gamma=JPEG_DYNAMIC_GAMMA, vqvae=vq,
+                                           robot_path=str(rb), out=str(path), select_episodes=pre.select_episodes,
+                                           threads=self.threads, ppo=self.ppo())
+            ev = Evaluation(path.name, EvalConfig(observer=str(path), **image),
+                            dict(scheme="dynamic-jpeg", level="C", beta=beta, robot="jpeg_dynamic"), metrics_of=str(path))
+            stages.append(Stage(path.name, (models_registry.VQVAE, rb.name), _weights(path),
+                                partial(observer.train, ocfg), (ev,), (group,)))
+        return stages
 
-    # The paper's other static baseline: each codebook with a paper robot trained on it (five
-    # more robots: the last).
-    for bits in pre.retrained_bits:
-        path = model(models_registry.robot_name("paper", bits))
-        name = f"static{bits}_{path.name.removeprefix('robot_')}_retrained"
-        ev = Evaluation(name, EvalConfig(static_bits=bits, robot=str(path), **common),
-                        dict(scheme="static", level=None, beta=None, robot="paper-retrained", bits=bits))
-        if bits == MAX_BITS:  # robot_paper, the paper group's
-            stages.append(Stage(name, (models_registry.VQVAE, path.name, models_registry.ESTIMATOR), evaluations=(ev,),
-                                groups=("paper-retrained",)))
-        else:
-            stages.append(replace(robot_stage("paper", ("paper-retrained",), bits), evaluations=(ev,)))
-    _check_table(stages)
-    return stages
+    def paper_retrained(self, group: str) -> list[Stage]:
+        """The paper's other static baseline: each codebook with a paper robot trained on it."""
+        stages = []
+        for bits in self.pre.retrained_bits:
+            path = self.model(models_registry.robot_name("paper", bits))
+            name = f"static{bits}_{path.name.removeprefix('robot_')}_retrained"
+            ev = Evaluation(name, EvalConfig(static_bits=bits, robot=str(path), **self.common),
+                            dict(scheme="static", level=None, beta=None, robot="paper-retrained", bits=bits))
+            if bits == MAX_BITS:  # robot_paper, the paper group's
+                stages.append(Stage(name, (models_registry.VQVAE, path.name, models_registry.ESTIMATOR),
+                                    evaluations=(ev,), groups=(group,)))
+            else:
+                stages.append(replace(self.robot("paper", (group,), bits), evaluations=(ev,)))
+        return stages
 
 
 def _check_table(stages: Sequence[Stage]) -> None:
