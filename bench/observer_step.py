@@ -9,44 +9,92 @@ Blocks of ``--block`` steps alternate between the paths (each with its weights w
 as in a node); the reference path replays the node path's observations and feedback, and must
 choose the same codebooks and actions, which the script checks.
 
-``--against REV``: also the observer node path of git revision REV (its
-``nodes/observer_node.py``, with today's other modules), on the same states and feedback in the
-same alternating blocks, which must choose and pack the same: a before/after of a speed change
-that machine-speed drift cannot fake.
+``--against REV``: also the observer node path of git revision REV (REV's whole ``dfc_ros``, in a
+child process fed the same states and feedback in the same alternating blocks), which must
+choose and pack the same: a before/after of a speed change that machine-speed drift cannot fake.
+``--replica`` (or ``--observer-path``): time another shipped observer, e.g. the Level C one with
+a robot replica that ``dfc run --replica`` runs.
 
-    .venv/bin/python bench/observer_step.py [--steps 2000] [--against REV] [--json results/observer_step.json]
+    .venv/bin/python bench/observer_step.py [--steps 2000] [--replica] [--against REV] [--json results/observer_step.json]
 """
 
 from __future__ import annotations
 
 import argparse
-import importlib.util
 import json
+import os
+import pickle
 import platform
+import shutil
 import subprocess
+import sys
 import tempfile
 import time
 from pathlib import Path
-from types import ModuleType
 
 import numpy as np
 import torch
 
 
-def observer_node_at(rev: str) -> ModuleType:
-    """``dfc_ros/nodes/observer_node.py`` as it was at git revision ``rev``, as a module."""
-    root = Path(__file__).resolve().parents[1]
-    try:
-        source = subprocess.run(["git", "show", f"{rev}:dfc_ros/nodes/observer_node.py"], cwd=root, check=True,
-                                capture_output=True, text=True).stdout
-    except subprocess.CalledProcessError as e:
-        raise SystemExit(f"--against {rev}: {e.stderr.strip()}") from None
-    path = Path(tempfile.mkdtemp()) / f"observer_node_{rev.replace('/', '_')}.py"
-    path.write_text(source)
-    spec = importlib.util.spec_from_file_location(path.stem, path)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+AGAINST_SERVER = r"""
+import pickle, sys, time
+import torch
+torch.set_num_threads(1)
+try:
+    from dfc_ros.nodes.cores import ObserverCore, load_observer_models as load
+except ImportError:  # before the per-step cores had a module of their own
+    from dfc_ros.nodes.observer_node import ObserverCore, load_models as load
+level, beta, vqvae, observer = pickle.load(sys.stdin.buffer)
+vq, policy, _ = load(level, beta, "robust", vqvae, observer, -1)
+core = ObserverCore(vq, policy)
+sys.stdout.buffer.write(b"ready\n"); sys.stdout.buffer.flush()
+with torch.inference_mode():
+    while True:
+        try:
+            block = pickle.load(sys.stdin.buffer)
+        except EOFError:
+            break
+        out = []
+        for ep, t, x, theta, applied, robot_action in block:
+            a = time.perf_counter()
+            bits, payload = core.step(ep, t, x, theta, applied)
+            out.append((time.perf_counter() - a, bits, payload))
+            core.robot_acted(ep, t, robot_action)
+        pickle.dump(out, sys.stdout.buffer); sys.stdout.buffer.flush()
+"""
+
+
+class AgainstRevision:
+    """The observer node path of git revision REV, in a child process running REV's own
+    ``dfc_ros`` (``git archive`` into a temp dir): it takes blocks of states and feedback over a
+    pipe and returns each step's time and output, so the two paths still alternate block by
+    block (only one computes at a time) and each times its own steps."""
+
+    def __init__(self, rev: str, level: str, beta: float, vqvae: Path, observer: Path):
+        root = Path(__file__).resolve().parents[1]
+        self.dir = Path(tempfile.mkdtemp(prefix=f"dfc_at_{rev.replace('/', '_')}_"))
+        try:
+            archive = subprocess.run(["git", "archive", rev, "dfc_ros"], cwd=root, check=True, capture_output=True).stdout
+        except subprocess.CalledProcessError as e:
+            raise SystemExit(f"--against {rev}: {e.stderr.decode().strip()}") from None
+        subprocess.run(["tar", "-x", "-C", str(self.dir)], input=archive, check=True)
+        env = {**os.environ, "PYTHONPATH": str(self.dir)}
+        self.proc = subprocess.Popen([sys.executable, "-c", AGAINST_SERVER], stdin=subprocess.PIPE,
+                                     stdout=subprocess.PIPE, env=env, cwd=self.dir)
+        pickle.dump((level, beta, str(vqvae), str(observer)), self.proc.stdin)
+        self.proc.stdin.flush()
+        if self.proc.stdout.readline() != b"ready\n":
+            raise SystemExit(f"--against {rev}: its observer did not start")
+
+    def run(self, block: list[tuple[int, int, float, float, int, int]]) -> list[tuple[float, int, bytes]]:
+        pickle.dump(block, self.proc.stdin)
+        self.proc.stdin.flush()
+        return pickle.load(self.proc.stdout)
+
+    def close(self) -> None:
+        self.proc.stdin.close()
+        self.proc.wait(10)
+        shutil.rmtree(self.dir, ignore_errors=True)
 
 
 def main() -> None:
@@ -57,6 +105,8 @@ def main() -> None:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--block", type=int, default=100, help="steps per path before switching to the other")
     ap.add_argument("--against", default=None, help="also time the observer node path of this git revision")
+    ap.add_argument("--replica", action="store_true", help="the shipped observer of level/beta with a robot replica")
+    ap.add_argument("--observer-path", type=Path, default=None, help="observer checkpoint (default: the shipped one)")
     ap.add_argument("--json", type=Path, default=None, help="also write the numbers here")
     args = ap.parse_args()
     if args.steps < 10 or args.block < 1:
@@ -67,23 +117,21 @@ def main() -> None:
     from dfc_ros.agents.observer import Observer, ObserverRuntime
     from dfc_ros.agents.robot import Robot, RobotRuntime
     from dfc_ros.codec import wire
-    from dfc_ros.nodes.observer_node import ObserverCore
-    from dfc_ros.nodes.observer_node import load_models as load_observer
-    from dfc_ros.nodes.robot_node import RobotCore
+    from dfc_ros.envs.remote_pomdp import FeatureLink
+    from dfc_ros.nodes.cores import ObserverCore, RobotCore, load_observer_models
     from dfc_ros.sim import cartpole
 
-    vq, policy, info = load_observer(args.level, args.beta, "robust", None, None, -1)
+    ob_path = args.observer_path or models_registry.observer_path(args.level, args.beta, "robust", replica=args.replica)
+    vq, policy, info = load_observer_models(args.level, args.beta, "robust", None, ob_path, -1)
     node = ObserverCore(vq, policy)
-    ref_policy = ObserverRuntime(Observer.load(Path(info["observer"])), 1)
     robot = Robot.load(models_registry.robot_path("robust"))
+    ref_policy = ObserverRuntime.greedy_with(Observer.load(Path(info["observer"])), robot, FeatureLink(vq), 1)
     robot_node = RobotCore(vq, robot)
     ref_robot = RobotRuntime(robot, 1)
     rng = np.random.default_rng(args.seed)
     against = None
     if args.against:
-        old_node = observer_node_at(args.against)
-        old_vq, old_policy, _ = old_node.load_models(args.level, args.beta, "robust", None, None, -1)
-        against = old_node.ObserverCore(old_vq, old_policy)
+        against = AgainstRevision(args.against, args.level, args.beta, Path(info["vqvae"]), Path(info["observer"]))
     timings: dict[str, list[float]] = {k: [] for k in ("observer reference", "observer node", "robot reference",
                                                          "robot node")}
     mismatches = {"codebook": 0, "action": 0}
@@ -114,11 +162,10 @@ def main() -> None:
                     episode, t, action = episode + 1, 0, -1
                     state = cartpole.reset_states(rng, 1)[0]
             if against is not None:  # the same states and feedback through REV's node path
-                for step_t, _, bits, payload, node_action, ep, st, applied in record:
-                    d = time.perf_counter()
-                    old_bits, old_payload = against.step(ep, step_t, float(st[0]), float(st[2]), applied)
-                    timings[f"observer node @{args.against}"].append(time.perf_counter() - d)
-                    against.robot_acted(ep, step_t, node_action)
+                block = [(ep, step_t, float(st[0]), float(st[2]), applied, node_action)
+                         for step_t, _, _, _, node_action, ep, st, applied in record]
+                for (dt, old_bits, old_payload), (_, _, bits, payload, *_) in zip(against.run(block), record):
+                    timings[f"observer node @{args.against}"].append(dt)
                     mismatches[f"@{args.against}"] += (old_bits, old_payload) != (bits, payload)
             for i, (step_t, obs, bits, payload, node_action, *_) in enumerate(record):
                 d = time.perf_counter()
@@ -155,6 +202,8 @@ def main() -> None:
     for k, v in rows.items():
         print(f"{k:22s} " + (f"p50 {v['p50_ms']:.3f} ms  p90 {v['p90_ms']:.3f} ms" if isinstance(v, dict) else f"{v:.2f}x"))
     print(f"mismatches over {args.steps} steps: {mismatches}")
+    if against is not None:
+        against.close()
     if args.json:
         args.json.write_text(json.dumps(out, indent=2) + "\n")
     if any(mismatches.values()):

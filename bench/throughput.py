@@ -48,10 +48,9 @@ def in_process(episodes: int, seed: int, vq_p: Path, rb_p: Path, ob_p: Path | No
     """The nodes' per-step code in one loop (no ROS)."""
     from gymnasium.envs.classic_control.cartpole import CartPoleEnv
 
-    from dfc_ros.nodes.observer_node import ObserverCore
-    from dfc_ros.nodes.observer_node import load_models as load_observer
-    from dfc_ros.nodes.robot_node import RobotCore
-    from dfc_ros.nodes.robot_node import load_models as load_robot
+    from dfc_ros.nodes.cores import ObserverCore, RobotCore
+    from dfc_ros.nodes.cores import load_observer_models as load_observer
+    from dfc_ros.nodes.cores import load_robot_models as load_robot
     from dfc_ros.sim import cartpole
 
     torch.set_num_threads(1)

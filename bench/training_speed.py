@@ -2,7 +2,7 @@
 side by side in one run (alternating repeats, so machine-speed drift hits both alike):
 
 - the encoder: dense ``VQVAE.encode`` on the stacked float observation against
-  ``codec/background_encoder.py`` on the uint8 frames (frames of camera episodes under random
+  ``codec/fast_encoder.py`` on the uint8 frames (frames of camera episodes under random
   actions; both must give the same codeword indices at every level, which the script counts);
 - the batched remote POMDP's step (``envs/system.py``: observe + transmit with the robust
   robot, random codebooks), the loop every robot and observer is trained and evaluated in,

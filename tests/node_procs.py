@@ -123,7 +123,7 @@ class NodeProc:
     def warn_if_cut_short(self) -> None:
         """A node whose shutdown its ExitWatchdog had to cut short passes (its work was done),
         but the test run says so, with the stacks, so that a stuck teardown stays visible."""
-        from dfc_ros.nodes.launch import CUT_SHORT_MARK
+        from dfc_ros.nodes.process import CUT_SHORT_MARK
 
         text = self.text()
         at = text.find(CUT_SHORT_MARK)

@@ -119,7 +119,7 @@ def test_robot_node_survives_a_fuzzed_feature_topic(tmp_path: Path, ros_domain: 
     from dfc_msgs.msg import Action, Features
 
     robot = NodeProc("robot", ros_domain, tmp_path, robot_path=models["robot"],
-                     vqvae_path=models["vqvae"], action_subscribers=1, match_timeout_s=UP_S)
+                     vqvae_path=models["vqvae"], action_subscribers="test_peer", match_timeout_s=UP_S)
     peer = Peer(ros_domain)
     actions: list[Any] = []
     try:
@@ -206,7 +206,7 @@ def test_other_domain_and_foreign_type_are_ignored(tmp_path: Path, ros_domain: i
     from dfc_msgs.msg import Action, Features
 
     robot = NodeProc("robot", ros_domain, tmp_path, robot_path=models["robot"],
-                     vqvae_path=models["vqvae"], action_subscribers=1, match_timeout_s=UP_S)
+                     vqvae_path=models["vqvae"], action_subscribers="test_peer", match_timeout_s=UP_S)
     peer = Peer(ros_domain)
     stranger = Peer(next_domain_id(), "stranger")  # same topics, another domain
     foreign = Peer(ros_domain, "foreign")  # same domain and topic, another type
@@ -280,7 +280,7 @@ def test_cdr_precheck_never_refuses_what_deserializes(data: bytes) -> None:
     from rclpy.serialization import deserialize_message
 
     from dfc_msgs.msg import Features
-    from dfc_ros.nodes.robot_node import features_cdr_problem
+    from dfc_ros.nodes.cores import features_cdr_problem
 
     problem = features_cdr_problem(data)
     assert problem is None or isinstance(problem, str)
@@ -295,7 +295,7 @@ def test_cdr_precheck_never_refuses_what_deserializes(data: bytes) -> None:
 def test_cdr_precheck_passes_every_real_message(episode: int, step: int, bits: int, frame_id: str) -> None:
     from rclpy.serialization import serialize_message
 
-    from dfc_ros.nodes.robot_node import features_cdr_problem
+    from dfc_ros.nodes.cores import features_cdr_problem
 
     assert features_cdr_problem(serialize_message(_features(episode, step, bits, bytes(bits), frame_id))) is None
 
@@ -330,7 +330,7 @@ def _message(draw: st.DrawFn) -> tuple[int, int, int, bytes]:
 def test_robot_core_only_ever_rejects(loaded: tuple[Any, Any], messages: list[tuple[int, int, int, bytes]]) -> None:
     """Whatever arrives, RobotCore either rejects it with a documented reason and keeps its
     state, or acts on it: a valid action, and its episode/step bookkeeping moves as documented."""
-    from dfc_ros.nodes.robot_node import RobotCore
+    from dfc_ros.nodes.cores import RobotCore
 
     vq, robot = loaded
     core = RobotCore(vq, robot)

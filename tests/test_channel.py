@@ -18,7 +18,7 @@ from dfc_ros.agents.observer import StaticObserver
 from dfc_ros.agents.robot import Robot, RobotSpec
 from dfc_ros.codec.vqvae import VQVAE
 from dfc_ros.envs.system import RemoteSystem
-from dfc_ros.nodes.channel_node import ChannelCore, check_channel
+from dfc_ros.nodes.cores import ChannelCore, check_channel
 from dfc_ros.nodes.qos import TOPIC_FEATURES, TOPIC_FEATURES_RX
 
 

@@ -6,6 +6,7 @@ import torch
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from dfc_ros import checkpoint
 from dfc_ros.codec import wire
 from dfc_ros.codec.vqvae import VQVAE, blocks_fit, conv_transpose_by_blocks, fit_codebook, perplexity, psnr
 from dfc_ros.envs.remote_pomdp import FeatureLink
@@ -145,7 +146,7 @@ def test_background_encoder_matches_the_encoder_on_a_batch() -> None:
     pixels changed at the frame's corners (the padded path) and frames of noise; and it
     refuses frames of the wrong size."""
     from dfc_ros import checkpoint, models_registry
-    from dfc_ros.codec.background_encoder import BackgroundEncoder
+    from dfc_ros.codec.fast_encoder import BackgroundEncoder
     from dfc_ros.envs.remote_pomdp import CameraCartPole
     from dfc_ros.sim.render import DEFAULT_CAMERA
 
@@ -224,3 +225,66 @@ def test_decoded_frames_cache_and_measured_episodes_keep_the_psnr() -> None:
         assert (cached.action == ref.action).all()
     assert systems[1].decoded.hits > 0 and systems[0].decoded.hits == 0
     assert systems[2].decoded.hits + systems[2].decoded.misses < systems[1].decoded.hits + systems[1].decoded.misses
+
+
+# -- the batch-1 encoder (codec/fast_encoder.py: StepEncoder, GridLayers) ---------------------
+
+def test_step_encoder_matches_the_encoder() -> None:
+    from dfc_ros.codec.fast_encoder import StepEncoder
+
+    torch.manual_seed(0)
+    vq = VQVAE()
+    obs = torch.rand(1, 2, 160, 360)
+    with torch.inference_mode():
+        assert torch.allclose(StepEncoder(vq.encoder)(obs), vq.eval().encode(obs), atol=1e-5)
+
+
+def test_grid_layers_match_the_modules() -> None:
+    """The encoder tail as matmuls on (positions, channels) equals the conv modules on grids
+    of any size, and refuses a layer it cannot run rather than computing something else."""
+    from dfc_ros.codec.fast_encoder import GridLayers
+
+    torch.manual_seed(0)
+    tail = VQVAE().encoder.net[4:].eval()
+    for h, w in ((2, 4), (3, 5), (1, 1)):
+        x = torch.randn(1, 128, h, w)
+        with torch.inference_mode():
+            want = tail(x).flatten(2)[0].t()  # (positions, D)
+            got = GridLayers(tail, h, w)(x.flatten(2)[0].t())
+        assert got.shape == want.shape and torch.allclose(got, want, atol=1e-5), (h, w)
+    with pytest.raises(ValueError, match="cannot run"):
+        GridLayers(torch.nn.Sequential(torch.nn.Conv2d(4, 4, 3, stride=2, padding=1)), 2, 4)
+
+
+def test_background_step_encoder_matches_the_encoder_on_camera_frames() -> None:
+    """The first conv (and the second) computed only where the frame differs from the background
+    gives the full encoder's features, and the same codewords at every level, on the shipped VQ-VAE: cart and
+    pole anywhere (the track's ends, the frame's edges), and the empty scene."""
+    from dfc_ros import models_registry
+    from dfc_ros.codec.fast_encoder import StepEncoder
+    from dfc_ros.sim.render import DEFAULT_CAMERA
+
+    vq = VQVAE()
+    checkpoint.load(vq, models_registry.vqvae_path())
+    vq.eval()
+    enc = StepEncoder(vq.encoder, DEFAULT_CAMERA.background())
+    rng = np.random.default_rng(0)
+    states = np.zeros((40, 4))
+    states[:, 0] = rng.uniform(-2.6, 2.6, 40)
+    states[:, 2] = rng.uniform(-0.5, 0.5, 40)
+    states[:4, 0] = [-2.6, 2.6, -2.4, 2.4]
+    frames = DEFAULT_CAMERA.render_batch(states)
+    pairs = [(frames[i], frames[i + 1]) for i in range(0, 40, 2)] + [(frames[0], frames[0])]
+    # consecutive steps (cart and pole move little: only part of the second conv is recomputed)
+    steps = states[4:24].copy()
+    steps[:, 0] += 0.02
+    steps[:, 2] += 0.01
+    moved = DEFAULT_CAMERA.render_batch(steps)
+    pairs += [(frames[4 + i], moved[i]) for i in range(20)]
+    with torch.inference_mode():
+        for prev, cur in pairs + [(DEFAULT_CAMERA.background(), DEFAULT_CAMERA.background())]:
+            obs = torch.from_numpy(np.stack([prev, cur])[None]).float() / 255
+            z_fast, z = enc(obs, (prev, cur)), vq.encode(obs)
+            assert torch.allclose(z_fast, z, atol=1e-4), (z_fast - z).abs().max()
+            for bits in range(1, 7):
+                assert torch.equal(vq.codebook(bits).indices(z_fast), vq.codebook(bits).indices(z))

@@ -42,13 +42,13 @@ def _dfc(*args: str, timeout: float = 60.0) -> subprocess.CompletedProcess[str]:
 
 
 def _node_args(models: dict[str, Path], record: bool) -> dict[str, dict[str, Any]]:
-    n_rec = int(record)
+    rec = ["dfc_recorder"] if record else []
     return {
         "robot": {"robot_path": models["robot"], "vqvae_path": models["vqvae"],
-                  "action_subscribers": 2 + n_rec, "match_timeout_s": UP_S},
+                  "action_subscribers": ",".join(["dfc_sim", "dfc_observer", *rec]), "match_timeout_s": UP_S},
         "observer": {"observer_path": models["observer"], "vqvae_path": models["vqvae"],
-                     "features_subscribers": 1 + n_rec, "match_timeout_s": UP_S},
-        "sim": {"state_subscribers": 1 + n_rec, "match_timeout_s": UP_S},
+                     "features_subscribers": ",".join(["dfc_robot", *rec]), "match_timeout_s": UP_S},
+        "sim": {"state_subscribers": ",".join(["dfc_observer", *rec]), "match_timeout_s": UP_S},
     }
 
 
@@ -148,8 +148,8 @@ def test_kill9_and_restart_resumes(tmp_path: Path, ros_domain: int, models: dict
     timeout_s = 1.5
     bag = tmp_path / "run.mcap"
     args = _node_args(models, record=True)
-    args["robot"]["action_subscribers"] = 4  # sim, observer, recorder, peer
-    args["sim"]["state_subscribers"] = 3  # observer, recorder, peer
+    args["robot"]["action_subscribers"] += ",test_peer"
+    args["sim"]["state_subscribers"] += ",test_peer"
     ready = {"robot": "action subscribers matched", "observer": "features subscribers matched"}
     peer = Peer(ros_domain)
     # (sim's publish stamp ns, episode, step, final): stamps, not receipt times, since the
@@ -278,8 +278,8 @@ def test_sim_kill9_and_restart_starts_a_new_run(tmp_path: Path, ros_domain: int,
     from dfc_msgs.msg import Action, SimState
 
     args = _node_args(models, record=False)
-    args["robot"]["action_subscribers"] = 3  # sim, observer, peer
-    args["sim"]["state_subscribers"] = 2  # observer, peer
+    args["robot"]["action_subscribers"] += ",test_peer"
+    args["sim"]["state_subscribers"] += ",test_peer"
     peer = Peer(ros_domain)
     states: list[tuple[int, int, int, bool]] = []  # (sim generation, episode, step, final)
     actions: list[tuple[int, int]] = []
@@ -337,10 +337,11 @@ def test_unmatched_nodes_exit_with_a_clear_message(tmp_path: Path, ros_domain: i
         stop_all(procs)
     assert time.monotonic() - t0 < UP_S
     assert codes == {"robot": 3, "observer": 3, "sim": 3}
-    needles = {"robot": "/dfc/action subscribers did not match within 2 s (0/3)",
-               "observer": "/dfc/features subscribers did not match within 2 s (0/2)",
-               "sim": "peers did not match within 2 s: /dfc/sim_state has 0/2 subscribers, "
-                      "/dfc/action 0/1 publishers"}
+    needles = {"robot": "peers did not match within 2 s: /dfc/action: subscribers dfc_sim, dfc_observer, "
+                        "dfc_recorder missing",
+               "observer": "peers did not match within 2 s: /dfc/features: subscribers dfc_robot, dfc_recorder missing",
+               "sim": "peers did not match within 2 s: /dfc/sim_state: subscribers dfc_observer, dfc_recorder "
+                      "missing; /dfc/action: publishers dfc_robot missing"}
     for p in procs:
         text = p.text()
         assert needles[p.name] in text, text
@@ -408,7 +409,8 @@ def test_episodes_in_flight_survive_an_interruption(tmp_path: Path, ros_domain: 
 
     peer.node.create_subscription(SimState, TOPIC_SIM_STATE, on_state, qos_profile())
     sim = NodeProc("sim", ros_domain, tmp_path, episodes=3, parallel_episodes=2, max_steps=4,
-                   action_timeout_s=1.0, state_subscribers=1, action_publishers=1, match_timeout_s=UP_S)
+                   action_timeout_s=1.0, state_subscribers="test_peer", action_publishers="test_peer",
+                   match_timeout_s=UP_S)
     try:
         wait_until(lambda: not sim.alive(), UP_S + 30, "the sim's end", [], peer.spin, show=[sim])
         assert sim.wait(5) == 0, sim.text()[-3000:]
@@ -432,7 +434,7 @@ def test_episodes_in_flight_survive_an_interruption(tmp_path: Path, ros_domain: 
 
 def _stuck_process(arm: str) -> subprocess.Popen[str]:
     code = ("import signal, sys, time\n"
-            "from dfc_ros.nodes.launch import ExitWatchdog\n"
+            "from dfc_ros.nodes.process import ExitWatchdog\n"
             "signal.signal(signal.SIGTERM, lambda *_: None)  # a handler that only flags a stop\n"
             "w = ExitWatchdog('dfc-test')\n"
             "w.exit_code = 3\n"
@@ -472,7 +474,7 @@ def test_exit_watchdog_backstop_ends_a_process_whose_exit_hangs() -> None:
     """The last resort armed for the DDS teardown: SIGALRM ends the process even where no
     Python code runs any more (here: a process that never exits)."""
     code = ("import time\n"
-            "from dfc_ros.nodes.launch import ExitWatchdog\n"
+            "from dfc_ros.nodes.process import ExitWatchdog\n"
             "ExitWatchdog.backstop(1.0)\n"
             "time.sleep(30)\n")
     t0 = time.monotonic()

@@ -200,7 +200,7 @@ def test_nodes_refuse_image_link_models(tmp_path: Path) -> None:
     """The ROS nodes carry VQ messages: a JPEG robot or a dynamic-JPEG observer is refused with
     a reason at load time, not run on the wrong link."""
     from dfc_ros.agents.observer import Observer, ObserverSpec
-    from dfc_ros.nodes import observer_node, robot_node
+    from dfc_ros.nodes import cores
 
     vq, robot = VQVAE(), Robot(RobotSpec("jpeg"))
     obs = Observer(ObserverSpec("C", 0.001, "jpeg_dynamic"))
@@ -208,6 +208,6 @@ def test_nodes_refuse_image_link_models(tmp_path: Path) -> None:
     checkpoint.save(robot, tmp_path / "robot_jpeg", robot.spec)
     checkpoint.save(obs, tmp_path / "observer", obs.spec)
     with pytest.raises(checkpoint.CheckpointError, match="'jpeg' robot"):
-        robot_node.load_models(tmp_path / "vqvae", tmp_path / "robot_jpeg")
+        cores.load_robot_models(tmp_path / "vqvae", tmp_path / "robot_jpeg")
     with pytest.raises(checkpoint.CheckpointError, match="'jpeg_dynamic' robot"):
-        observer_node.load_models("C", 0.001, "robust", tmp_path / "vqvae", tmp_path / "observer", -1)
+        cores.load_observer_models("C", 0.001, "robust", tmp_path / "vqvae", tmp_path / "observer", -1)

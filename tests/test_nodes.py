@@ -41,33 +41,6 @@ def tiny_models(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
 
 # -- plain per-step classes ------------------------------------------------------------------
 
-def test_step_encoder_matches_the_encoder(tiny_models: dict[str, Path]) -> None:
-    from dfc_ros.nodes.observer_node import StepEncoder
-
-    vq = VQVAE()
-    checkpoint.load(vq, tiny_models["vqvae"])
-    obs = torch.rand(1, 2, 160, 360)
-    with torch.inference_mode():
-        assert torch.allclose(StepEncoder(vq.encoder)(obs), vq.eval().encode(obs), atol=1e-5)
-
-
-def test_grid_layers_match_the_modules() -> None:
-    """The encoder tail as matmuls on (positions, channels) equals the conv modules on grids
-    of any size, and refuses a layer it cannot run rather than computing something else."""
-    from dfc_ros.nodes.observer_node import GridLayers
-
-    torch.manual_seed(0)
-    tail = VQVAE().encoder.net[4:].eval()
-    for h, w in ((2, 4), (3, 5), (1, 1)):
-        x = torch.randn(1, 128, h, w)
-        with torch.inference_mode():
-            want = tail(x).flatten(2)[0].t()  # (positions, D)
-            got = GridLayers(tail, h, w)(x.flatten(2)[0].t())
-        assert got.shape == want.shape and torch.allclose(got, want, atol=1e-5), (h, w)
-    with pytest.raises(ValueError, match="cannot run"):
-        GridLayers(torch.nn.Sequential(torch.nn.Conv2d(4, 4, 3, stride=2, padding=1)), 2, 4)
-
-
 def test_fused_step_matches_the_module_step() -> None:
     """The nodes' fused actor-critic step (input norm folded in, one gate matmul) gives the
     module's logits, value and LSTM state over a run of steps, at batch 1 and 5."""
@@ -89,42 +62,8 @@ def test_fused_step_matches_the_module_step() -> None:
                 assert all(torch.allclose(a, b, atol=1e-5) for a, b in zip(s_fused, s_ref))
 
 
-def test_background_step_encoder_matches_the_encoder_on_camera_frames() -> None:
-    """The first conv (and the second) computed only where the frame differs from the background
-    gives the full encoder's features, and the same codewords at every level, on the shipped VQ-VAE: cart and
-    pole anywhere (the track's ends, the frame's edges), and the empty scene."""
-    from dfc_ros import models_registry
-    from dfc_ros.nodes.observer_node import StepEncoder
-    from dfc_ros.sim.render import DEFAULT_CAMERA
-
-    vq = VQVAE()
-    checkpoint.load(vq, models_registry.vqvae_path())
-    vq.eval()
-    enc = StepEncoder(vq.encoder, DEFAULT_CAMERA.background())
-    rng = np.random.default_rng(0)
-    states = np.zeros((40, 4))
-    states[:, 0] = rng.uniform(-2.6, 2.6, 40)
-    states[:, 2] = rng.uniform(-0.5, 0.5, 40)
-    states[:4, 0] = [-2.6, 2.6, -2.4, 2.4]
-    frames = DEFAULT_CAMERA.render_batch(states)
-    pairs = [(frames[i], frames[i + 1]) for i in range(0, 40, 2)] + [(frames[0], frames[0])]
-    # consecutive steps (cart and pole move little: only part of the second conv is recomputed)
-    steps = states[4:24].copy()
-    steps[:, 0] += 0.02
-    steps[:, 2] += 0.01
-    moved = DEFAULT_CAMERA.render_batch(steps)
-    pairs += [(frames[4 + i], moved[i]) for i in range(20)]
-    with torch.inference_mode():
-        for prev, cur in pairs + [(DEFAULT_CAMERA.background(), DEFAULT_CAMERA.background())]:
-            obs = torch.from_numpy(np.stack([prev, cur])[None]).float() / 255
-            z_fast, z = enc(obs, (prev, cur)), vq.encode(obs)
-            assert torch.allclose(z_fast, z, atol=1e-4), (z_fast - z).abs().max()
-            for bits in range(1, 7):
-                assert torch.equal(vq.codebook(bits).indices(z_fast), vq.codebook(bits).indices(z))
-
-
 def test_observer_core_packs_what_it_chose(tiny_models: dict[str, Path]) -> None:
-    from dfc_ros.nodes.observer_node import ObserverCore
+    from dfc_ros.nodes.cores import ObserverCore
 
     vq = VQVAE()
     checkpoint.load(vq, tiny_models["vqvae"])
@@ -143,7 +82,7 @@ def test_observer_core_packs_what_it_chose(tiny_models: dict[str, Path]) -> None
 
 
 def test_robot_core_validation(tiny_models: dict[str, Path]) -> None:
-    from dfc_ros.nodes.robot_node import RobotCore
+    from dfc_ros.nodes.cores import RobotCore
 
     vq = VQVAE()
     checkpoint.load(vq, tiny_models["vqvae"])
@@ -166,7 +105,7 @@ def test_robot_core_recognises_a_restarted_sim(tiny_models: dict[str, Path]) -> 
     """Step 0 of an old episode id is a new run when its stamp is newer than the last accepted
     message's (however soon the sim came back) or after a silent gap; an old message (older
     stamp, no gap) stays stale."""
-    from dfc_ros.nodes.robot_node import RobotCore
+    from dfc_ros.nodes.cores import RobotCore
 
     vq = VQVAE()
     checkpoint.load(vq, tiny_models["vqvae"])
@@ -219,7 +158,7 @@ def test_robot_node_rejects_malformed_features_and_never_sees_the_state(
     proc = subprocess.Popen(
         [python_exe, "-m", "dfc_ros.nodes.robot_node", "--domain-id", str(ros_domain),
          "--vqvae-path", str(tiny_models["vqvae"]), "--robot-path", str(tiny_models["robot"]),
-         "--action-subscribers", "1", "--stats-json", str(stats_path)],
+         "--action-subscribers", "test_peer", "--stats-json", str(stats_path)],
         cwd=repo_root, env=child_env(ros_domain), stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
     )
     ctx = Context()

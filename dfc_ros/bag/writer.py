@@ -245,3 +245,14 @@ def _encoder_for(full_type: str) -> Any:
     if full_type not in encoders:
         raise KeyError(f"mcap_ros2 could not build an encoder for {full_type}")
     return encoders[full_type]
+
+
+def default_bag_path(directory: str | os.PathLike[str] = "bags") -> Path:
+    """``bags/run-YYYYmmdd-HHMMSS.mcap``, with a suffix if that name is taken."""
+    stamp = time.strftime("%Y%m%d-%H%M%S")
+    base = Path(directory) / f"run-{stamp}.mcap"
+    path, n = base, 1
+    while path.exists():
+        path = base.with_name(f"run-{stamp}-{n}.mcap")
+        n += 1
+    return path

@@ -17,7 +17,7 @@ Gymnasium) and renders each new state with the one camera (``sim/render.py``).
 channel is ideal), for users who want a standard environment.
 
 ``FeatureLink`` is the observer's codec on a batch: encode once (from the frames, with
-``codec/background_encoder.py``), quantize with a per-episode codebook choice, and the
+``codec/fast_encoder.py``), quantize with a per-episode codebook choice, and the
 robot-side lookup. Training and evaluation use it; the nodes use the same VQVAE calls one
 step at a time.
 """
@@ -28,7 +28,7 @@ import gymnasium as gym
 import numpy as np
 import torch
 
-from dfc_ros.codec.background_encoder import BackgroundEncoder
+from dfc_ros.codec.fast_encoder import BackgroundEncoder
 from dfc_ros.codec.vqvae import MAX_BITS, VQVAE
 from dfc_ros.sim import cartpole
 from dfc_ros.sim.render import DEFAULT_CAMERA, Camera
@@ -76,7 +76,7 @@ class FeatureLink:
     """Encoder + quantizer ensemble applied to a batch, with per-episode codebook choice."""
 
     def __init__(self, vqvae: VQVAE, camera: Camera = DEFAULT_CAMERA, background_encoder: bool = True):
-        """``background_encoder``: ``encode_frames`` with ``codec/background_encoder.py`` (where
+        """``background_encoder``: ``encode_frames`` with ``codec/fast_encoder.py`` (where
         it fits the encoder and camera); False: the dense encoder (the benchmark's baseline)."""
         self.vqvae = vqvae.eval()
         self.vqvae_camera = camera
@@ -91,7 +91,7 @@ class FeatureLink:
 
     def encode_frames(self, prev: np.ndarray, cur: np.ndarray) -> torch.Tensor:
         """``encode`` of the observation stacked from the uint8 frames ``(N, H, W)`` of this
-        link's camera, without making it: ``codec/background_encoder.py`` (the same features up
+        link's camera, without making it: ``codec/fast_encoder.py`` (the same features up
         to float rounding, 2.5-3x faster)."""
         if self._frames_encoder is None:
             return self.encode(torch.from_numpy(np.stack([prev, cur], 1)).float().mul_(1.0 / 255.0))

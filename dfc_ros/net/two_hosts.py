@@ -160,13 +160,13 @@ def run(hosts: Hosts, workdir: Path, episodes: int = 2, seed: int = 0, static_bi
     args = {
         "recorder": (hosts.ctl, {"domain_id": domain_id, "bag_path": workdir / "run.mcap",
                                  "received_features_topic": TOPIC_FEATURES_RX}),
-        "robot": (hosts.ctl, {**common, "robot_path": robot, "vqvae_path": vq, "action_subscribers": 3,
+        "robot": (hosts.ctl, {**common, "robot_path": robot, "vqvae_path": vq, "action_subscribers": "dfc_sim,dfc_observer,dfc_recorder",
                               "features_topic": TOPIC_FEATURES_RX}),
         "channel": (hosts.ctl, {**common, "delay_ms": delay_ms, "jitter_ms": jitter_ms, "seed": seed,
-                                "output_subscribers": 2}),
+                                "output_subscribers": "dfc_robot,dfc_recorder"}),
         "observer": (hosts.obs, {**common, "vqvae_path": vq, "static_bits": static_bits, "seed": seed,
-                                 "features_subscribers": 2}),
-        "sim": (hosts.ctl, {**common, "episodes": episodes, "seed": seed, "state_subscribers": 2}),
+                                 "features_subscribers": "dfc_channel,dfc_recorder"}),
+        "sim": (hosts.ctl, {**common, "episodes": episodes, "seed": seed, "state_subscribers": "dfc_observer,dfc_recorder"}),
     }
     if drop_percent > 0:
         hosts.drop(drop_percent)

@@ -9,6 +9,8 @@ from typing import Annotated, Optional
 import typer
 from rich.console import Console
 
+from dfc_ros.nodes.launch import DEFAULT_EXECUTOR, Level, Mode, RobotVariant
+
 console = Console()
 bag_app = typer.Typer(help="Inspect recorded MCAP bags.", no_args_is_help=True)
 
@@ -19,13 +21,21 @@ def _fail(message: str, code: int = 2) -> typer.Exit:
     return typer.Exit(code)
 
 
+# RunConfig field -> the `dfc run` option that sets it (its errors name the field).
+RUN_FLAGS: dict[str, str] = {
+    "episodes": "--episodes", "level": "--level", "beta": "--beta", "robot": "--robot", "mode": "--mode",
+    "static_bits": "--static", "domain_id": "--domain-id", "parallel_episodes": "--parallel",
+    "channel": "--channel-*", "executor": "--executor",
+}
+
+
 def run_cmd(
     episodes: Annotated[int, typer.Option(help="episodes to run")] = 1,
-    level: Annotated[str, typer.Option(help="observer level: A | B | C")] = "C",
+    level: Annotated[Level, typer.Option(help="observer level")] = Level.C,
     beta: Annotated[float, typer.Option(help="observer cost per bit (picks the shipped observer)")] = 0.1,
-    robot: Annotated[str, typer.Option(help="robot variant: paper | robust")] = "robust",
+    robot: Annotated[RobotVariant, typer.Option(help="robot variant")] = RobotVariant.robust,
     static: Annotated[Optional[int], typer.Option(help="static codebook 0..6 every step instead of the observer policy")] = None,
-    mode: Annotated[str, typer.Option(help="lockstep | realtime (50 Hz)")] = "lockstep",
+    mode: Annotated[Mode, typer.Option(help="lockstep, or realtime (50 Hz)")] = Mode.lockstep,
     bag: Annotated[Optional[Path], typer.Option(help="MCAP output (default bags/run-<timestamp>.mcap)")] = None,
     no_bag: Annotated[bool, typer.Option("--no-bag", help="do not record")] = False,
     json_path: Annotated[Optional[Path], typer.Option("--json", help="write the summary as JSON here")] = None,
@@ -42,45 +52,38 @@ def run_cmd(
     channel_loss: Annotated[float, typer.Option(help="channel relay: erasure probability per message, 0..1")] = 0.0,
     channel_delay_ms: Annotated[float, typer.Option(help="channel relay: one-way delay (ms)")] = 0.0,
     channel_jitter_ms: Annotated[float, typer.Option(help="channel relay: extra uniform delay 0..J ms")] = 0.0,
-    parallel: Annotated[int, typer.Option(help="lockstep: episodes in flight at once (same episodes, higher throughput)")] = 1,
+    parallel: Annotated[Optional[int], typer.Option(
+        help="lockstep: episodes in flight at once (same episodes, higher throughput; default 3, at most --episodes)")] = None,
+    executor: Annotated[str, typer.Option(help="rclpy executor of the sim, observer, robot: events | single")] = DEFAULT_EXECUTOR,
+    action_timeout: Annotated[Optional[float], typer.Option(
+        help="lockstep: an unanswered step ends its episode as interrupted after this many s (0 = wait forever)")] = None,
 ):
     """Start sim, observer, robot and recorder as separate processes, run N episodes, report.
 
     Any --channel-* option puts a channel relay process between observer and robot."""
     from dfc_ros.checkpoint import CheckpointError
-    from dfc_ros.nodes.launch import RunError, run_system
+    from dfc_ros.nodes.launch import RunConfig, RunError, run_system
 
-    if episodes < 1:
-        raise typer.BadParameter("must be >= 1", param_hint="--episodes")
-    if level not in ("A", "B", "C"):
-        raise typer.BadParameter("must be A, B or C", param_hint="--level")
-    if robot not in ("paper", "robust"):
-        raise typer.BadParameter("must be paper or robust", param_hint="--robot")
-    if mode not in ("lockstep", "realtime"):
-        raise typer.BadParameter("must be lockstep or realtime", param_hint="--mode")
-    if static is not None and not 0 <= static <= 6:
-        raise typer.BadParameter("must be in 0..6", param_hint="--static")
-    if beta < 0:
-        raise typer.BadParameter("must be >= 0", param_hint="--beta")
-    if domain_id is not None and not 0 <= domain_id <= 101:
-        raise typer.BadParameter("must be in 0..101", param_hint="--domain-id")
-    if parallel < 1:
-        raise typer.BadParameter("must be >= 1", param_hint="--parallel")
-    if parallel > 1 and mode != "lockstep":
-        raise typer.BadParameter("needs --mode lockstep", param_hint="--parallel")
     if replica or distortion:
         flag = "--replica" if replica else "--distortion"
         if observer_path is not None or static is not None:
             raise typer.BadParameter("picks the observer itself: not with --observer-path or --static", param_hint=flag)
         from dfc_ros import models_registry
 
-        observer_path = models_registry.observer_path(level, beta, robot, replica=replica, distortion=distortion)
+        observer_path = models_registry.observer_path(level.value, beta, robot.value, replica=replica,
+                                                      distortion=distortion)
     try:
-        run_system(episodes, level, beta, robot, mode, bag, json_path, seed,
-                   -1 if static is None else static, domain_id, vqvae_path, robot_path,
-                   observer_path, record=not no_bag, timeout_s=timeout, channel_loss=channel_loss,
-                   channel_delay_ms=channel_delay_ms, channel_jitter_ms=channel_jitter_ms,
-                   parallel_episodes=parallel)
+        config = RunConfig(
+            episodes=episodes, level=level, beta=beta, robot=robot, mode=mode, bag=bag, json_path=json_path,
+            seed=seed, static_bits=-1 if static is None else static, domain_id=domain_id, vqvae_path=vqvae_path,
+            robot_path=robot_path, observer_path=observer_path, record=not no_bag, timeout_s=timeout,
+            channel_loss=channel_loss, channel_delay_ms=channel_delay_ms, channel_jitter_ms=channel_jitter_ms,
+            parallel_episodes=parallel, executor=executor, action_timeout_s=action_timeout)
+    except ValueError as e:
+        field, _, reason = str(e).partition(": ")
+        raise typer.BadParameter(reason or str(e), param_hint=RUN_FLAGS.get(field)) from None
+    try:
+        run_system(config)
     except (CheckpointError, ValueError) as e:
         raise _fail(str(e), 2) from None
     except RunError as e:

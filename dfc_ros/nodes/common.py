@@ -31,7 +31,7 @@ _SPIN_POLL_S: float = 0.1
 # Python wait-set loop) or "events" (rclpy.experimental's EventsExecutor, its C++ event queue).
 # ``bench/throughput.py --executors`` compares them; set DFC_EXECUTOR to choose.
 EXECUTORS = ("single", "events")
-DEFAULT_EXECUTOR = "single"  # "events" measured +22 % steps/s (bench/throughput.py) but is not yet the default: see README
+DEFAULT_EXECUTOR = "single"
 
 
 def make_executor(context: Context, kind: str | None = None) -> Executor:
@@ -205,7 +205,7 @@ def spin_until_shutdown(
     return stop.signum
 
 
-def drain(
+def spin_until_idle(
     node: Node,
     progress: Callable[[], int],
     idle_s: float = 0.2,

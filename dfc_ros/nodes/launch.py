@@ -1,24 +1,21 @@
-"""The orchestrator: recorder, robot, observer and sim as four OS processes over DDS.
+"""The launcher: recorder, robot, observer, sim (and a channel relay) as OS processes over DDS.
 
-:func:`run_system` (what ``dfc run`` calls) starts the recorder, robot, observer and sim
-(``python -m dfc_ros.nodes.<x>_node``) on one ROS domain with localhost-only discovery,
-waits for the sim to finish its episodes (the nodes' start-up gates make sure everything is
-matched before step 0: see ``sim_node``), then SIGTERMs the robot and observer, then the
-recorder (which drains what DDS still holds and closes the bag), collects every node's stats
-JSON and returns (and prints) the run summary. Node logs go to ``<workdir>/<node>.log``; a
-node that fails makes the run fail and its log tail is shown.
-
-The first half of this module is the command-line / process contract every node follows
-(``--flag`` per ROS parameter, ``--domain-id``, ``--stats-json``, ``--ros-args`` passed to
-rclpy, clean exit on SIGINT/SIGTERM); it imports nothing heavy.
+:func:`run_system` (what ``dfc run`` calls) takes a :class:`RunConfig`, checked once when it
+is made, starts the nodes (``python -m dfc_ros.nodes.<x>_node``) on one ROS domain with
+localhost-only discovery, waits for the sim to finish its episodes (the nodes' start-up gates
+make sure everything is matched before step 0: see ``sim_node``), then SIGTERMs the robot and
+observer, then the recorder (which takes what DDS still holds and closes the bag), collects
+every node's stats JSON and returns (and prints) the run summary. Node logs go to
+``<workdir>/<node>.log``; a node that fails makes the run fail and its log tail is shown.
+SIGINT / SIGTERM / SIGHUP to the launcher stop every node the same way, write the summary as
+far as the run got and exit 128 + the signal number. Importing this module does not import
+rclpy.
 """
 
 from __future__ import annotations
 
-import argparse
-import faulthandler
+import dataclasses
 import json
-import math
 import os
 import signal
 import subprocess
@@ -26,337 +23,117 @@ import sys
 import tempfile
 import threading
 import time
-from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from enum import Enum
 from pathlib import Path
 from typing import Any
 
-# Network safety: the orchestrator's own environment (and so its children's) is localhost-only.
+from dfc_ros.nodes.process import CUT_SHORT_MARK, write_json_atomic
+
+# Network safety: the launcher's own environment (and so its children's) is localhost-only.
 os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
 
-# ---------------------------------------------------------------------------------------
-# Node process contract (shared by sim_node, observer_node, robot_node)
-# ---------------------------------------------------------------------------------------
+
+class Level(str, Enum):
+    """What the observer was trained for: A image PSNR, B state MSE, C control reward."""
+
+    A = "A"
+    B = "B"
+    C = "C"
 
 
-# How long a stopping node waits for its subscribers to acknowledge its last messages. FastDDS
-# readers acknowledge on the writer's periodic heartbeat (~3 s by default), and a sample lost
-# on first transmission can only be repaired after one, so the wait covers one period; it
-# returns as soon as everything is acknowledged.
-ACK_TIMEOUT_S: float = 3.5
-# Shared by the publishing nodes. A lossy link needs more than one heartbeat period: each repair
-# round (heartbeat, ACKNACK, retransmission) can itself lose a packet.
-ACK_TIMEOUT_PARAMETER: tuple[Any, str] = (
-    ACK_TIMEOUT_S, "on exit, wait up to this many seconds for subscribers to acknowledge the last messages")
-MODES: tuple[str, ...] = ("lockstep", "realtime")
+class RobotVariant(str, Enum):
+    """The robot: ``paper`` (trained on 6-bit features only) or ``robust`` (every codebook, silence)."""
+
+    paper = "paper"
+    robust = "robust"
 
 
-def _bool(text: str) -> bool:
-    t = str(text).strip().lower()
-    if t in ("1", "true", "yes", "on"):
-        return True
-    if t in ("0", "false", "no", "off"):
-        return False
-    raise argparse.ArgumentTypeError(f"expected true/false, got {text!r}")
+class Mode(str, Enum):
+    """How the sim steps: ``lockstep`` (waits for each action) or ``realtime`` (50 Hz clock)."""
+
+    lockstep = "lockstep"
+    realtime = "realtime"
 
 
-def parse_node_args(prog: str, doc: str | None, parameters: dict[str, tuple[Any, str]],
-                    argv: Sequence[str] | None) -> tuple[argparse.Namespace, list[str]]:
-    """One ``--flag`` per ROS parameter (same name, dashes) + ``--domain-id``; everything from
-    ``--ros-args`` on is left for rclpy."""
-    parser = argparse.ArgumentParser(prog=prog, description=doc,
-                                     formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--domain-id", type=int, default=None,
-                        help="ROS_DOMAIN_ID (default: environment, else 0)")
-    for name, (default, help_text) in parameters.items():
-        kind = _bool if isinstance(default, bool) else type(default)
-        parser.add_argument(f"--{name.replace('_', '-')}", dest=name, type=kind, default=None,
-                            help=f"{help_text} (default {default!r})")
-    raw = list(sys.argv[1:] if argv is None else argv)
-    if "--ros-args" in raw:
-        cut = raw.index("--ros-args")
-        raw, ros_args = raw[:cut], raw[cut:]
-    else:
-        ros_args = []
-    return parser.parse_args(raw), ros_args
+# Lockstep episodes in flight when the run has several: sim, observer and robot then work at the
+# same time instead of taking turns (bench/throughput.py measures the setups side by side).
+DEFAULT_PARALLEL_EPISODES: int = 3
+# The rclpy executor the sim, observer, robot and channel relay spin (nodes/common.py); the
+# recorder keeps the Python one (see recorder_node).
+DEFAULT_EXECUTOR: str = "events"
 
 
-def parameter_overrides(args: argparse.Namespace, parameters: dict[str, tuple[Any, str]]) -> list[Any]:
-    """rclpy ``Parameter`` overrides for the flags given on the command line."""
-    from rclpy.parameter import Parameter
+@dataclass(frozen=True)
+class RunConfig:
+    """One run of the system; every field is checked when it is made (ValueError, one line)."""
 
-    return [Parameter(n, value=getattr(args, n)) for n in parameters if getattr(args, n, None) is not None]
+    episodes: int = 1  # episodes to complete
+    level: Level = Level.C  # the observer's level (picks the shipped observer)
+    beta: float = 0.1  # the observer's cost per bit (picks the shipped observer)
+    robot: RobotVariant = RobotVariant.robust  # the robot variant
+    mode: Mode = Mode.lockstep  # lockstep or realtime
+    bag: str | os.PathLike[str] | None = None  # MCAP output (default bags/run-<timestamp>.mcap)
+    record: bool = True  # run the recorder
+    json_path: str | os.PathLike[str] | None = None  # write the summary as JSON here
+    seed: int = 0  # episode e is reset with seed + e
+    static_bits: int = -1  # 0..6: a static codebook every step instead of the observer policy
+    domain_id: int | None = None  # ROS_DOMAIN_ID 0..101 (default: environment, else 0)
+    vqvae_path: str | os.PathLike[str] | None = None  # default: the shipped one
+    robot_path: str | os.PathLike[str] | None = None  # default: the shipped one of ``robot``
+    observer_path: str | os.PathLike[str] | None = None  # default: the shipped one of level/beta/robot
+    workdir: str | os.PathLike[str] | None = None  # node logs and stats (default: a new temp dir)
+    match_timeout_s: float = 60.0  # a node whose peers have not matched by then exits 3
+    timeout_s: float | None = None  # fail if the run takes longer
+    python: str | None = None  # interpreter for the nodes (default: this one)
+    action_timeout_s: float | None = None  # lockstep: interrupt an unanswered step (None: the sim's default)
+    channel_loss: float = 0.0  # channel relay: erasure probability per message
+    channel_delay_ms: float = 0.0  # channel relay: one-way delay
+    channel_jitter_ms: float = 0.0  # channel relay: extra uniform delay 0..J ms
+    channel_seed: int = 0  # channel relay: seed of its draws
+    parallel_episodes: int | None = None  # lockstep episodes in flight (None: DEFAULT_PARALLEL_EPISODES, at most episodes)
+    executor: str = DEFAULT_EXECUTOR  # rclpy executor of the sim, observer, robot, channel: events | single
 
+    def __post_init__(self) -> None:
+        from dfc_ros.nodes.common import EXECUTORS
+        from dfc_ros.nodes.cores import check_channel
 
-def declare_parameters(node: Any, parameters: dict[str, tuple[Any, str]]) -> dict[str, Any]:
-    """Declare every parameter with its default; returns the values in force."""
-    for name, (default, _help) in parameters.items():
-        node.declare_parameter(name, default)
-    return {name: node.get_parameter(name).value for name in parameters}
+        def coerce(name: str, kind: type[Enum]) -> None:
+            try:
+                object.__setattr__(self, name, kind(getattr(self, name)))
+            except ValueError:
+                raise ValueError(f"{name}: must be one of {', '.join(m.value for m in kind)}, "
+                                 f"got {getattr(self, name)!r}") from None
 
-
-# Shared by sim, observer and robot (run_system passes one value to all three): lockstep with
-# K episodes in flight. The sim runs episode e in lane e % K, so the observer and the robot keep
-# one memory per lane and find it by ``episode % K``; K processes-deep pipelining lets the
-# three processes work at once instead of each waiting for the others' turn.
-PARALLEL_EPISODES_PARAMETER: tuple[Any, str] = (
-    1, "lockstep: episodes in flight (episode e runs in lane e % K; all three nodes must agree)")
-
-
-def declare_node_parameters(node: Any, parameters: dict[str, tuple[Any, str]]) -> dict[str, Any]:
-    """The start every dfc node shares: declare its ROS parameters and check its ``mode``
-    (and ``parallel_episodes``, ``ack_timeout_s`` where the node has them)."""
-    p = declare_parameters(node, parameters)
-    node.mode = str(p["mode"])
-    if node.mode not in MODES:
-        raise ValueError(f"mode must be one of {MODES}, got {node.mode!r}")
-    if "parallel_episodes" in p:
-        k = int(p["parallel_episodes"])
-        if k < 1:
-            raise ValueError(f"parallel_episodes must be >= 1, got {k}")
-        if k > 1 and node.mode != "lockstep":
-            raise ValueError(f"parallel_episodes {k} needs lockstep mode (real time runs one episode)")
-        node.parallel_episodes = k
-    if "ack_timeout_s" in p:
-        node.ack_timeout_s = float(p["ack_timeout_s"])
-        if node.ack_timeout_s < 0:
-            raise ValueError(f"ack_timeout_s must be >= 0, got {node.ack_timeout_s}")
-    return p
-
-
-def drain(publisher: Any, timeout_s: float) -> bool | None:
-    """Wait until every sample ``publisher`` sent is acknowledged by its (reliable) subscribers,
-    up to ``timeout_s``; returns whether they all were (None: ROS was already shut down)."""
-    from rclpy.duration import Duration
-
-    try:
-        return bool(publisher.wait_for_all_acked(Duration(seconds=float(timeout_s))))
-    except Exception:  # noqa: BLE001 - context already shut down
-        return None
-
-
-def wire_size(serialized: bytes) -> int:
-    """Bytes a serialized message occupies on DDS: rclpy's CDR (4-byte encapsulation header
-    included) padded to a multiple of 4, as the DDS writer sends it (and the recorder's raw
-    subscription receives it)."""
-    n = len(serialized)
-    return n + (-n % 4)
-
-
-def write_json_atomic(path: str | os.PathLike[str], data: Any) -> None:
-    """Write JSON via a temporary file + rename (a reader never sees half a file)."""
-    p = Path(path)
-    p.parent.mkdir(parents=True, exist_ok=True)
-    tmp = p.with_name(p.name + ".tmp")
-    tmp.write_text(json.dumps(data, indent=2, default=float) + "\n")
-    tmp.replace(p)
-
-
-def percentiles(samples: Sequence[float], qs: Sequence[float] = (50, 99)) -> dict[str, float]:
-    """``{"n", "p50", "p99", "mean", "max"}`` of ``samples`` (zeros when empty)."""
-    import numpy as np
-
-    if len(samples) == 0:
-        return {"n": 0, **{f"p{q:g}": 0.0 for q in qs}, "mean": 0.0, "max": 0.0}
-    a = np.asarray(samples, dtype=np.float64)
-    out: dict[str, float] = {"n": int(a.size)}
-    for q in qs:
-        out[f"p{q:g}"] = float(np.percentile(a, q))
-    out["mean"] = float(a.mean())
-    out["max"] = float(a.max())
-    return out
-
-
-class SampleWindow:
-    """The last ``capacity`` timing samples in a preallocated ring buffer.
-
-    A node that runs for days must not grow: plain lists of per-step timings did (32 bytes a
-    sample, per list). Percentiles in the stats are then over the most recent samples;
-    ``count`` is the number ever added.
-    """
-
-    def __init__(self, capacity: int = 100_000) -> None:
-        import numpy as np
-
-        self._buf = np.zeros(capacity, dtype=np.float64)
-        self.count = 0
-
-    def append(self, value: float) -> None:
-        self._buf[self.count % len(self._buf)] = value
-        self.count += 1
-
-    def values(self) -> Any:
-        """The retained samples (unordered once the buffer has wrapped)."""
-        return self._buf[: min(self.count, len(self._buf))]
-
-    def __len__(self) -> int:
-        return min(self.count, len(self._buf))
-
-
-# A stopping node's spin ends within its poll (0.1 s) of SIGTERM, and its wait for
-# acknowledgements (ack_timeout_s) and DDS teardown normally take well under a second. Once, on
-# CI, a robot was still running 20 s after SIGTERM with its work done; ExitWatchdog bounds each
-# phase by this much (beyond ack_timeout_s), under dfc run's STOP_GRACE_S before SIGKILL.
-TEARDOWN_LIMIT_S: float = 6.0
-# What ExitWatchdog prints when it fires (the run summary and the tests look for it in the logs).
-CUT_SHORT_MARK: str = " did not finish within "
-
-
-class ExitWatchdog:
-    """Ends the process if a phase of its shutdown outlives a deadline: prints which phase and
-    every thread's stack (where it was stuck) to stderr, then ``os._exit`` with the node's own
-    exit code (``exit_code``: 1 until the node has one; only the clean-up is cut short).
-
-    :meth:`watch_signals` arms it when SIGINT/SIGTERM arrives even while the main thread is
-    stuck in C code (where no Python signal handler can run): the signal's wakeup byte
-    (``signal.set_wakeup_fd``) is read by a thread of its own.
-    """
-
-    def __init__(self, prog: str) -> None:
-        self.prog = prog
-        self.exit_code = 1
-        self._timer: threading.Timer | None = None
-        self._lock = threading.Lock()
-
-    def arm(self, seconds: float, phase: str) -> None:
-        """(Re)start the countdown for ``phase``."""
-        with self._lock:
-            self._arm(seconds, phase)
-
-    def _arm(self, seconds: float, phase: str) -> None:
-        if self._timer is not None:
-            self._timer.cancel()
-        self._timer = threading.Timer(seconds, self._fire, args=(seconds, phase))
-        self._timer.daemon = True
-        self._timer.start()
-
-    def watch_signals(self, seconds: float = TEARDOWN_LIMIT_S,
-                      phase: str = "the spin's end after the stop signal") -> None:
-        """On the first SIGINT/SIGTERM, arm ``seconds`` for ``phase`` unless a later phase
-        was armed already (main thread only; the Python handlers stay as they are)."""
-        import socket
-
-        if threading.current_thread() is not threading.main_thread():
-            return  # signals reach the main thread only; its own handlers are not ours to watch
-        receive, send = socket.socketpair()
-        send.setblocking(False)
-        signal.set_wakeup_fd(send.fileno(), warn_on_full_buffer=False)
-        self._wakeup = (receive, send)  # kept alive with the watchdog
-
-        def wait_for_stop_signal() -> None:
-            while True:
-                data = receive.recv(64)
-                if not data:
-                    return
-                if any(b in (signal.SIGINT, signal.SIGTERM) for b in data):
-                    with self._lock:
-                        if self._timer is None:
-                            self._arm(seconds, phase)
-                    return
-
-        threading.Thread(target=wait_for_stop_signal, name="exit-watchdog", daemon=True).start()
-
-    def teardown(self, exit_code: int) -> None:
-        """The node's work is done (stats written, exit code known): bound what is left, the
-        DDS teardown (TEARDOWN_LIMIT_S) and the process exit (:meth:`backstop`, 2 s later)."""
-        self.exit_code = int(exit_code)
-        self.arm(TEARDOWN_LIMIT_S, "the DDS teardown")
-        self.backstop(TEARDOWN_LIMIT_S + 2.0)
-
-    @staticmethod
-    def backstop(seconds: float) -> None:
-        """The kernel ends the process (SIGALRM's default action, exit status -14) if it still
-        runs ``seconds`` from now: this also covers the exit itself, after Python's finalization
-        stopped the watchdog's thread (Fast DDS's static destructors have hung processes at
-        exit, e.g. eProsima/Fast-DDS#1921). Main thread only."""
-        signal.signal(signal.SIGALRM, signal.SIG_DFL)
-        signal.alarm(max(1, math.ceil(seconds)))
-
-    def _fire(self, seconds: float, phase: str) -> None:
-        print(f"{self.prog}: {phase}{CUT_SHORT_MARK}{seconds:g} s; exiting "
-              f"(code {self.exit_code}). Where each thread was:", file=sys.stderr, flush=True)
-        faulthandler.dump_traceback(sys.stderr, all_threads=True)
-        sys.stderr.flush()
-        os._exit(self.exit_code)
-
-
-def enable_stack_dumps() -> None:
-    """SIGUSR1 prints every thread's Python stack to stderr: a node that does not stop can be
-    asked where it is (the tests' NodeProc does so before giving up on one)."""
-    faulthandler.register(signal.SIGUSR1, all_threads=True)
-
-
-def run_node_main(prog: str, doc: str | None, parameters: dict[str, tuple[Any, str]],
-                  argv: Sequence[str] | None, make_node: Callable[[list[Any], Any], Any]) -> int:
-    """The ``main`` of a node process.
-
-    The node object provides ``finished() -> bool``, ``finalize() -> bool | None`` (wait for
-    acks; whether all came goes into the stats as ``all_acked``), ``stats() -> dict``,
-    ``exit_code`` and ``exit_reason``; it gets the process's stop flag.
-    SIGINT/SIGTERM at any time (model loading included) end the process cleanly: stats JSON
-    written, exit code 0 unless the node itself failed. Bad parameters / missing models:
-    one line on stderr, exit 2. Once the node is built, :class:`ExitWatchdog` bounds each
-    phase of the stop: the spin's end after a signal (TEARDOWN_LIMIT_S), the stats and the wait
-    for acknowledgements (``ack_timeout_s`` + TEARDOWN_LIMIT_S), the teardown (TEARDOWN_LIMIT_S).
-    """
-    args, ros_args = parse_node_args(prog, doc, parameters, argv)
-    from rclpy.exceptions import ParameterException
-
-    from dfc_ros import checkpoint
-    from dfc_ros.nodes.common import (
-        ShutdownRequest,
-        init_ros,
-        install_signal_handlers,
-        restore_signal_handlers,
-        shutdown_ros,
-        spin_until_shutdown,
-    )
-
-    enable_stack_dumps()
-    stop = ShutdownRequest()
-    previous = install_signal_handlers(stop)
-    node = None
-    try:
+        coerce("level", Level)
+        coerce("robot", RobotVariant)
+        coerce("mode", Mode)
+        if self.episodes < 1:
+            raise ValueError("episodes: must be >= 1")
+        if not -1 <= self.static_bits <= 6:
+            raise ValueError(f"static_bits: a static codebook must be 0..6 bits, got {self.static_bits}")
+        if self.beta < 0:
+            raise ValueError(f"beta: must be >= 0, got {self.beta:g}")
+        if self.parallel_episodes is None:
+            lanes = min(self.episodes, DEFAULT_PARALLEL_EPISODES) if self.mode is Mode.lockstep else 1
+            object.__setattr__(self, "parallel_episodes", lanes)
+        if self.parallel_episodes < 1:
+            raise ValueError(f"parallel_episodes: must be >= 1, got {self.parallel_episodes}")
+        if self.parallel_episodes > 1 and self.mode is not Mode.lockstep:
+            raise ValueError("parallel_episodes: more than 1 needs lockstep mode (real time runs one episode at a time)")
         try:
-            init_ros(args.domain_id, [prog, *ros_args])
-            node = make_node(parameter_overrides(args, parameters), stop)
-        except (checkpoint.CheckpointError, ParameterException, ValueError, FileNotFoundError) as e:
-            print(f"{prog}: error: {e}", file=sys.stderr)
-            return 2
-        watchdog = ExitWatchdog(prog)
-        watchdog.watch_signals()
-        if not stop.is_set():
-            spin_until_shutdown(node, stop, until=node.finished)
-        watchdog.exit_code = int(node.exit_code)
-        watchdog.arm(getattr(node, "ack_timeout_s", 0.0) + TEARDOWN_LIMIT_S,
-                     "the stats and the wait for acknowledgements")
-        # Stats first: the orchestrator takes the file's appearance as "this node is done"
-        # and stops the peers while this process still waits for its last acknowledgements.
-        stats = node.stats()
-        stats["exit_code"] = int(node.exit_code)
-        stats["stop_signal"] = stop.signum
-        stats["cpu_s"] = time.process_time()  # this process's CPU (all threads), start-up included
-        stats_path = getattr(args, "stats_json", None) or node.get_parameter("stats_json").value
-        if stats_path:
-            write_json_atomic(stats_path, stats)
-        acked = node.finalize()
-        if stats_path:  # again, now knowing whether the last messages got through
-            write_json_atomic(stats_path, {**stats, "all_acked": acked})
-        if node.exit_reason:
-            print(f"{prog}: {node.exit_reason}", file=sys.stderr)
-        watchdog.teardown(node.exit_code)
-        return int(node.exit_code)
-    finally:
-        for sig in (signal.SIGINT, signal.SIGTERM):
-            signal.signal(sig, signal.SIG_IGN)  # a second Ctrl-C while closing: no traceback
-        shutdown_ros(node)
-        restore_signal_handlers(previous)
-        if threading.current_thread() is threading.main_thread():
-            signal.set_wakeup_fd(-1)
+            check_channel(self.channel_loss, self.channel_delay_ms, self.channel_jitter_ms)
+        except ValueError as e:
+            raise ValueError(f"channel: {e}") from None
+        if self.domain_id is not None and not 0 <= int(self.domain_id) <= 101:
+            raise ValueError(f"domain_id: a ROS domain id must be in 0..101, got {self.domain_id}")
+        if self.executor not in EXECUTORS:
+            raise ValueError(f"executor: must be one of {', '.join(EXECUTORS)}, got {self.executor!r}")
 
+    @property
+    def uses_channel(self) -> bool:
+        return self.channel_loss > 0 or self.channel_delay_ms > 0 or self.channel_jitter_ms > 0
 
-# ---------------------------------------------------------------------------------------
-# The orchestrator
-# ---------------------------------------------------------------------------------------
 
 NODES = ("recorder", "robot", "channel", "observer", "sim")
 
@@ -461,121 +238,83 @@ def _stop_all(procs: dict[str, subprocess.Popen[bytes]], timeout: float) -> dict
     return {name: int(proc.returncode) for name, proc in procs.items()}
 
 
-def run_system(
-    episodes: int = 1,
-    level: str = "C",
-    beta: float = 0.1,
-    robot: str = "robust",
-    mode: str = "lockstep",
-    bag: str | os.PathLike[str] | None = None,
-    json_path: str | os.PathLike[str] | None = None,
-    seed: int = 0,
-    static_bits: int = -1,
-    domain_id: int | None = None,
-    vqvae_path: str | os.PathLike[str] | None = None,
-    robot_path: str | os.PathLike[str] | None = None,
-    observer_path: str | os.PathLike[str] | None = None,
-    record: bool = True,
-    workdir: str | os.PathLike[str] | None = None,
-    match_timeout_s: float = 60.0,
-    timeout_s: float | None = None,
-    print_summary: bool = True,
-    python: str | None = None,
-    action_timeout_s: float = 0.0,
-    channel_loss: float = 0.0,
-    channel_delay_ms: float = 0.0,
-    channel_jitter_ms: float = 0.0,
-    channel_seed: int = 0,
-    parallel_episodes: int = 1,
-) -> dict[str, Any]:
-    """Run the four-process system for ``episodes`` episodes; returns the summary dict.
+def run_system(config: RunConfig | None = None, print_summary: bool = True, **fields: Any) -> dict[str, Any]:
+    """Run the system for ``config.episodes`` episodes; returns the summary dict. ``fields``:
+    :class:`RunConfig` fields to set (on ``config`` or on the defaults).
 
     ``parallel_episodes`` K > 1 (lockstep): K episodes in flight (see ``sim_node``); the
-    episodes and their lengths are the same as with K = 1.
+    episodes and their lengths are the same as with K = 1. With any ``channel_*`` setting
+    non-zero a fifth process, the channel relay (``channel_node``), sits between observer and
+    robot: the robot then acts on ``/dfc/features_rx`` and the bag records both sides.
 
-    With any ``channel_*`` setting non-zero a fifth process, the channel relay
-    (``channel_node``), sits between observer and robot: the robot then acts on
-    ``/dfc/features_rx`` and the bag records both sides of the link.
-
-    Raises :class:`RunError` (after stopping every process) when a node fails; the summary
-    then is in ``err.summary`` if one could be built.
+    Raises :class:`RunError` (after stopping every process) when a node fails or a signal
+    stopped the run; the summary then is in ``err.summary``.
     """
-    from dfc_ros import models_registry
+    cfg = dataclasses.replace(config, **fields) if config is not None else RunConfig(**fields)
+    return _run(cfg, print_summary)
+
+
+def _run(cfg: RunConfig, print_summary: bool) -> dict[str, Any]:
+    from dfc_ros import checkpoint, models_registry
     from dfc_ros.nodes.common import child_env
-
-    if episodes < 1:
-        raise ValueError("episodes must be >= 1")
-    if mode not in MODES:
-        raise ValueError(f"mode must be one of {MODES}, got {mode!r}")
-    if level not in models_registry.LEVELS:
-        raise ValueError(f"level must be one of {models_registry.LEVELS}, got {level!r}")
-    if robot not in models_registry.ROBOT_VARIANTS:
-        raise ValueError(f"robot must be one of {models_registry.ROBOT_VARIANTS}, got {robot!r}")
-    if not -1 <= static_bits <= 6:
-        raise ValueError(f"static codebook bits must be in 0..6, got {static_bits}")
-    if parallel_episodes < 1:
-        raise ValueError(f"parallel episodes must be >= 1, got {parallel_episodes}")
-    if parallel_episodes > 1 and mode != "lockstep":
-        raise ValueError("parallel episodes need lockstep mode (real time runs one episode at a time)")
-    from dfc_ros.nodes.channel_node import check_channel
     from dfc_ros.nodes.qos import TOPIC_FEATURES_RX
+    from dfc_ros.nodes.runtime import CHANNEL, OBSERVER, RECORDER, ROBOT, SIM
 
-    check_channel(channel_loss, channel_delay_ms, channel_jitter_ms)
-    use_channel = channel_loss > 0 or channel_delay_ms > 0 or channel_jitter_ms > 0
-    domain = _default_domain() if domain_id is None else int(domain_id)
+    level, robot, mode, beta = cfg.level.value, cfg.robot.value, cfg.mode.value, cfg.beta
+    record, use_channel, parallel_episodes = cfg.record, cfg.uses_channel, cfg.parallel_episodes
+    domain = _default_domain() if cfg.domain_id is None else int(cfg.domain_id)
     if not 0 <= domain <= 101:
         raise ValueError(f"ROS domain id must be in 0..101, got {domain}")
 
     # Resolve and check every model before starting anything.
-    vq_p = models_registry.require(vqvae_path or models_registry.vqvae_path(), "VQ-VAE")
-    rb_p = models_registry.require(robot_path or models_registry.robot_path(robot), f"robot ({robot})")
+    vq_p = models_registry.require(cfg.vqvae_path or models_registry.vqvae_path(), "VQ-VAE")
+    rb_p = models_registry.require(cfg.robot_path or models_registry.robot_path(robot), f"robot ({robot})")
     ob_p: Path | None = None
-    if static_bits < 0:
-        ob_p = models_registry.require(observer_path or models_registry.observer_path(level, beta, robot),
+    if cfg.static_bits < 0:
+        ob_p = models_registry.require(cfg.observer_path or models_registry.observer_path(level, beta, robot),
                                        f"observer (level {level}, beta {beta:g}, robot {robot})")
-    from dfc_ros import checkpoint
-
     for model_path in (vq_p, rb_p, ob_p):  # a corrupt file fails here, in one line
         if model_path is not None:
             checkpoint.verify(model_path)
 
-    work = Path(workdir) if workdir is not None else Path(tempfile.mkdtemp(prefix="dfc_run_"))
+    work = Path(cfg.workdir) if cfg.workdir is not None else Path(tempfile.mkdtemp(prefix="dfc_run_"))
     work.mkdir(parents=True, exist_ok=True)
     bag_path: Path | None = None
     if record:
-        from dfc_ros.nodes.recorder_node import default_bag_path
+        from dfc_ros.bag.writer import default_bag_path
 
-        bag_path = Path(bag) if bag is not None else default_bag_path()
+        bag_path = Path(cfg.bag) if cfg.bag is not None else default_bag_path()
         bag_path.parent.mkdir(parents=True, exist_ok=True)
 
     nodes = [n for n in NODES if (n != "recorder" or record) and (n != "channel" or use_channel)]
     stats_paths = {n: work / f"{n}.json" for n in nodes}
     for p in stats_paths.values():
         p.unlink(missing_ok=True)
-    n_rec = 1 if record else 0
-    common = {"domain_id": domain, "match_timeout_s": match_timeout_s}
+    rec = [RECORDER] if record else []
+    common = {"domain_id": domain, "match_timeout_s": cfg.match_timeout_s}
     lanes = {"parallel_episodes": parallel_episodes}
     node_args: dict[str, dict[str, Any]] = {
         "robot": {**common, **lanes, "mode": mode, "robot": robot, "robot_path": rb_p, "vqvae_path": vq_p,
-                  "action_subscribers": 2 + n_rec, "stats_json": stats_paths["robot"],
+                  "action_subscribers": ",".join([SIM, OBSERVER, *rec]), "stats_json": stats_paths["robot"],
                   "features_topic": TOPIC_FEATURES_RX if use_channel else None},
         "observer": {**common, **lanes, "mode": mode, "level": level, "beta": beta, "robot": robot,
-                     "vqvae_path": vq_p, "observer_path": ob_p, "static_bits": static_bits,
+                     "vqvae_path": vq_p, "observer_path": ob_p, "static_bits": cfg.static_bits,
                      "robot_path": rb_p,  # a replica-trained observer predicts this robot
-                     "seed": seed, "features_subscribers": 1 + n_rec,
+                     "seed": cfg.seed, "features_subscribers": ",".join([CHANNEL if use_channel else ROBOT, *rec]),
                      "stats_json": stats_paths["observer"]},
-        "sim": {**common, **lanes, "mode": mode, "episodes": episodes, "seed": seed,
-                "state_subscribers": 1 + n_rec, "stats_json": stats_paths["sim"],
-                "action_timeout_s": action_timeout_s or None},
+        "sim": {**common, **lanes, "mode": mode, "episodes": cfg.episodes, "seed": cfg.seed,
+                "state_subscribers": ",".join([OBSERVER, *rec]), "stats_json": stats_paths["sim"],
+                "action_timeout_s": cfg.action_timeout_s},
     }
     if use_channel:
-        node_args["channel"] = {**common, "mode": mode, "loss": channel_loss, "delay_ms": channel_delay_ms,
-                                "jitter_ms": channel_jitter_ms, "seed": channel_seed,
-                                "output_subscribers": 1 + n_rec, "stats_json": stats_paths["channel"]}
+        node_args["channel"] = {**common, "mode": mode, "loss": cfg.channel_loss, "delay_ms": cfg.channel_delay_ms,
+                                "jitter_ms": cfg.channel_jitter_ms, "seed": cfg.channel_seed,
+                                "output_subscribers": ",".join([ROBOT, *rec]), "stats_json": stats_paths["channel"]}
     if record:
         node_args["recorder"] = {"domain_id": domain, "bag_path": bag_path, "stats_json": stats_paths["recorder"],
                                  "received_features_topic": TOPIC_FEATURES_RX if use_channel else None}
-    env = child_env(domain)
+    env = {**child_env(domain), "DFC_EXECUTOR": cfg.executor}
+    timeout_s, json_path, python = cfg.timeout_s, cfg.json_path, cfg.python
     procs: dict[str, subprocess.Popen[bytes]] = {}
     logs: dict[str, Path] = {}
     t0 = time.monotonic()
@@ -642,10 +381,10 @@ def run_system(
         ch = stats.get("channel") or {}
         summary["channel"] = {**(ch.get("channel") or {}), "erased": ch.get("erased", 0),
                               "passed": ch.get("passed", 0), "held_ms": ch.get("held_ms", {})}
-    summary.update({"mode": mode, "parallel_episodes": parallel_episodes, "level": level, "beta": beta, "robot": robot, "seed": seed,
-                    "static_bits": static_bits, "domain_id": domain, "workdir": str(work),
+    summary.update({"mode": mode, "parallel_episodes": parallel_episodes, "level": level, "beta": beta,
+                    "robot": robot, "seed": cfg.seed, "static_bits": cfg.static_bits, "executor": cfg.executor, "domain_id": domain, "workdir": str(work),
                     "models": {"vqvae": str(vq_p), "robot": str(rb_p),
-                               "observer": str(ob_p) if ob_p else f"static {static_bits} bits"},
+                               "observer": str(ob_p) if ob_p else f"static {cfg.static_bits} bits"},
                     "ok": failure is None, "error": failure,
                     "stop_signal": signal.Signals(stop_signal).name if stop_signal is not None else None})
     if json_path is not None:
@@ -760,41 +499,3 @@ def print_run_summary(summary: dict[str, Any], console: Any | None = None) -> No
                       f"where it hung: {summary['logs'][name]}[/yellow]")
     if summary.get("error"):
         console.print(f"[red]run failed: {summary['error']}[/red]")
-
-
-def main(argv: Sequence[str] | None = None) -> int:
-    """``python -m dfc_ros.nodes.launch`` (the same as ``dfc run``)."""
-    parser = argparse.ArgumentParser(prog="dfc-launch", description=__doc__,
-                                     formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--episodes", type=int, default=1)
-    parser.add_argument("--level", default="C", choices=("A", "B", "C"))
-    parser.add_argument("--beta", type=float, default=0.1)
-    parser.add_argument("--robot", default="robust", choices=("paper", "robust"))
-    parser.add_argument("--static", type=int, default=-1, dest="static_bits")
-    parser.add_argument("--mode", default="lockstep", choices=MODES)
-    parser.add_argument("--bag", default=None)
-    parser.add_argument("--no-bag", action="store_true")
-    parser.add_argument("--json", default=None, dest="json_path")
-    parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--domain-id", type=int, default=None)
-    parser.add_argument("--vqvae-path", default=None)
-    parser.add_argument("--robot-path", default=None)
-    parser.add_argument("--observer-path", default=None)
-    a = parser.parse_args(argv)
-    from dfc_ros.checkpoint import CheckpointError
-
-    try:
-        run_system(a.episodes, a.level, a.beta, a.robot, a.mode, a.bag, a.json_path, a.seed,
-                   a.static_bits, a.domain_id, a.vqvae_path, a.robot_path, a.observer_path,
-                   record=not a.no_bag)
-    except (ValueError, CheckpointError) as e:
-        print(f"dfc-launch: error: {e}", file=sys.stderr)
-        return 2
-    except RunError as e:
-        print(f"dfc-launch: {e}", file=sys.stderr)
-        return 1
-    return 0
-
-
-if __name__ == "__main__":
-    raise SystemExit(main())

@@ -123,12 +123,12 @@ def replay_robot(
     import torch
 
     from dfc_ros.bag.reader import read_messages
-    from dfc_ros.nodes.robot_node import RobotCore, load_models
+    from dfc_ros.nodes.cores import RobotCore, load_robot_models
 
     path = Path(bag)
     if not path.is_file():
         raise FileNotFoundError(f"bag not found: {path}")
-    vq, robot, models = load_models(vqvae_path, robot_path, variant)
+    vq, robot, models = load_robot_models(vqvae_path, robot_path, variant)
     features: dict[tuple[int, int], list[Any]] = {}
     actions: list[tuple[int, int, Any]] = []
     n_features = 0

@@ -1,0 +1,376 @@
+"""The per-step cores of the observer, robot and channel nodes, without ROS.
+
+Plain classes the nodes call once per message, and that the benchmarks, ``dfc replay-robot``
+and the tests call too, so the deployed system and the measured one are the same code.
+Importing this module does not import rclpy.
+
+- :class:`ObserverCore`: render, encode, feedback, choose, quantize, pack (``observer_node``);
+- :class:`RobotCore`: validate, unpack, look up, act, and the real-time provisional silence
+  actions and their revision (``robot_node``); :func:`features_cdr_problem` checks raw CDR;
+- :class:`ChannelCore`: the relay's erasure and delay draws (``channel_node``).
+"""
+
+from __future__ import annotations
+
+import struct
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from dfc_ros.agents.observer import (
+    EstimateCopy,
+    HeldCopy,
+    Observer,
+    ObserverRuntime,
+    RobotReplica,
+    StaticObserver,
+)
+from dfc_ros.agents.robot import FEATURE_DIM, Robot, RobotRuntime
+from dfc_ros.codec import wire
+from dfc_ros.codec.fast_encoder import StepEncoder
+from dfc_ros.codec.vqvae import MAX_BITS, VQVAE
+from dfc_ros.sim.cartpole import MAX_STEPS
+from dfc_ros.sim.render import DEFAULT_CAMERA, Camera
+
+# -- observer ---------------------------------------------------------------------------------
+
+
+class ObserverCore:
+    """Observer-side per-step logic (render, encode, feedback, choose, quantize, pack)."""
+
+    def __init__(self, vqvae: VQVAE, policy: ObserverRuntime | StaticObserver,
+                 camera: Camera = DEFAULT_CAMERA, fast_encoder: bool = True,
+                 encoder: StepEncoder | None = None):
+        """``encoder``: a ``StepEncoder`` to share (another lane's); default: a new one."""
+        self.vqvae = vqvae.eval()
+        self.policy = policy
+        self.camera = camera
+        if encoder is None and fast_encoder:
+            encoder = StepEncoder(vqvae.encoder, camera.background())
+        self.encoder = encoder
+        self.obs = torch.zeros(1, 2, camera.height, camera.width)
+        self._obs_np = self.obs.numpy()
+        self.prev = np.zeros((camera.height, camera.width), np.uint8)
+        self.cur = np.zeros_like(self.prev)
+        self._state = np.zeros(4)
+        self._scale = np.float32(1.0 / 255.0)
+        self._action = np.zeros(1, dtype=np.int64)
+        self.episode: int | None = None
+        self.feedback: dict[tuple[int, int], int] = {}
+        self.feedback_from_topic = 0
+        self.feedback_from_state = 0
+        self.bits_hist = np.zeros(MAX_BITS + 1, dtype=np.int64)
+
+    def robot_acted(self, episode: int, step: int, action: int) -> None:
+        """An Action message from the robot (feedback for the next step's choice)."""
+        self.feedback[(episode, step)] = action
+
+    @torch.inference_mode()
+    def step(self, episode: int, step: int, x: float, theta: float, applied_action: int) -> tuple[int, bytes]:
+        """One non-final state -> (codebook bits v, payload of v bytes)."""
+        self._state[0], self._state[2] = x, theta
+        if step == 0 or episode != self.episode:
+            self.policy.reset()
+            self.episode = episode
+            self.camera.render(self._state, self.cur)
+            np.copyto(self.prev, self.cur)
+            self.feedback.clear()
+        else:
+            a = self.feedback.pop((episode, step - 1), None)
+            if a is None:
+                a = applied_action
+                self.feedback_from_state += 1
+            else:
+                self.feedback_from_topic += 1
+            self._action[0] = a
+            self.policy.robot_acted(self._action)
+            if len(self.feedback) > 4:  # drop feedback for steps already past
+                for key in [k for k in self.feedback if k < (episode, step)]:
+                    del self.feedback[key]
+            self.prev, self.cur = self.cur, self.prev
+            self.camera.render(self._state, self.cur)
+        np.multiply(self.prev, self._scale, out=self._obs_np[0, 0])
+        np.multiply(self.cur, self._scale, out=self._obs_np[0, 1])
+        z = self.encoder(self.obs, (self.prev, self.cur)) if self.encoder is not None else self.vqvae.encode(self.obs)
+        bits = int(self.policy.choose(z)[0])
+        payload = b""
+        if bits:
+            idx = self.vqvae.codebook(bits).indices(z)[0].numpy()
+            payload = wire.pack(idx, bits)
+        self.bits_hist[bits] += 1
+        return bits, payload
+
+
+def load_observer_models(level: str, beta: float, robot: str, vqvae_path: str | Path | None,
+                observer_path: str | Path | None, static_bits: int, greedy: bool = True,
+                seed: int = 0, robot_path: str | Path | None = None
+                ) -> tuple[VQVAE, ObserverRuntime | StaticObserver, dict[str, Any]]:
+    """The VQ-VAE and the codebook policy; empty paths mean the shipped defaults. An observer
+    trained with a robot replica also loads the robot it predicts; one trained with distortion
+    inputs keeps a copy of the features the robot holds; one with estimate inputs loads the
+    estimators it was trained with (``EstimateCopy.for_observer``)."""
+    from dfc_ros import checkpoint, models_registry
+
+    vq_p = models_registry.require(vqvae_path or models_registry.vqvae_path(), "VQ-VAE")
+    vq = VQVAE()
+    checkpoint.load(vq, vq_p)
+    info: dict[str, Any] = {"vqvae": str(vq_p)}
+    if static_bits >= 0:
+        policy: ObserverRuntime | StaticObserver = StaticObserver(int(static_bits))
+        info["observer"] = f"static {int(static_bits)} bits"
+    else:
+        ob_p = models_registry.require(
+            observer_path or models_registry.observer_path(level, beta, robot),
+            f"observer (level {level}, beta {beta:g}, robot {robot})")
+        observer = Observer.load(ob_p)
+        if observer.spec.robot not in models_registry.ROBOT_VARIANTS:
+            raise checkpoint.CheckpointError(f"{ob_p} chooses for a {observer.spec.robot!r} robot (not the VQ link's "
+                                  f"{' / '.join(models_registry.ROBOT_VARIANTS)}): evaluate it with `dfc eval`")
+        from dfc_ros.envs.remote_pomdp import FeatureLink
+
+        link = FeatureLink(vq) if observer.spec.replica or observer.spec.estimate else None  # what their copies quantize with
+        replica = None
+        if observer.spec.replica:
+            from dfc_ros.agents.robot import Robot
+
+            rb_p = models_registry.require(robot_path or models_registry.robot_path(observer.spec.robot),
+                                           f"robot {observer.spec.robot} (the observer's replica)")
+            replica = RobotReplica(Robot.load(rb_p), link, 1)
+            info["replica_robot"] = str(rb_p)
+        held = HeldCopy(vq, 1) if observer.spec.distortion else None
+        estimate = EstimateCopy.for_observer(ob_p, link, 1) if observer.spec.estimate else None
+        policy = ObserverRuntime(observer, 1, greedy=greedy, seed=seed, replica=replica, fused=True, held=held,
+                                 estimate=estimate)
+        info["observer"] = str(ob_p)
+    return vq.eval(), policy, info
+
+
+# -- robot ------------------------------------------------------------------------------------
+
+
+def features_cdr_problem(data: bytes) -> str | None:
+    """Why serialized Features bytes cannot be a Features message, or None (not a full
+    check: the deserializer still decides). Catches a message too short for its header, or a
+    frame_id / payload length pointing past its end, before the C deserializer sees it:
+    that one prints an unthrottled line to stderr per such message, bypassing the logger.
+
+    Layout (plain CDR, 4-byte encapsulation header, alignment from after it): stamp (8),
+    frame_id (uint32 length L + L bytes), pad to 4, episode, step (uint32), codebook_bits
+    (uint8), pad to 4, payload (uint32 length N + N bytes).
+    """
+    n = len(data)
+    if n < 16:
+        return f"{n} bytes: shorter than a Features header"
+    if data[1] not in (0, 1):  # not plain CDR big/little endian: the deserializer decides
+        return None
+    order = "<" if data[1] == 1 else ">"
+    body = n - 4
+    (strlen,) = struct.unpack_from(order + "I", data, 12)
+    pos = 12 + strlen
+    if pos > body:
+        return f"frame_id length {strlen} exceeds the {n}-byte message"
+    pos += -pos % 4
+    q = pos + 9
+    q += -q % 4
+    if q + 4 > body:
+        return f"{n} bytes: too short for episode, step, bits and payload length"
+    (plen,) = struct.unpack_from(order + "I", data, 4 + q)
+    if q + 4 + plen > body:
+        return f"payload length {plen} exceeds the {n}-byte message"
+    return None
+
+
+@dataclass(frozen=True)
+class RobotStep:
+    """One action of the robot."""
+
+    episode: int
+    step: int
+    action: int
+    prob_right: float
+    value: float
+    codebook_bits: int
+
+
+class RobotCore:
+    """Robot-side per-step logic: validate, unpack, look up, act. No ROS, no allocation-heavy
+    work per step (codebooks are copied once; bit widths are preallocated tensors)."""
+
+    def __init__(self, vqvae: VQVAE, robot: Robot, greedy: bool = True, seed: int = 0,
+                 max_steps: int = MAX_STEPS, restart_gap_s: float = 2.0):
+        self.restart_gap_s = restart_gap_s
+        self.last_valid_t: float | None = None  # time.monotonic() of the last accepted message
+        self.last_valid_stamp_ns = 0  # header stamp of the last accepted message
+        self.restarts = 0  # sim restarts recognised (see reason())
+        self.runtime = RobotRuntime(robot.eval(), 1, greedy=greedy, seed=seed, fused=True)
+        # (2**v, D) codeword tables, index 0 unused (no transmission).
+        self.tables: list[torch.Tensor | None] = [None] + [
+            vqvae.codebook(v).embedding.detach().clone() for v in range(1, MAX_BITS + 1)
+        ]
+        self.bits_t = [torch.tensor([v], dtype=torch.long) for v in range(MAX_BITS + 1)]
+        self.zero = torch.zeros(1, FEATURE_DIM)
+        self.max_steps = max_steps
+        self.episode: int | None = None
+        self.last_step = -1  # the last step acted for (on a message or on silence)
+        self.last_message_step = -1  # the last step acted for on a message
+        # Memory after the last message (LSTM state, held features, bits, AoI): where a
+        # message for a step already acted on in silence takes the robot back to.
+        self._after_message: tuple[Any, ...] | None = None
+        self.bridged_steps = 0  # "no transmission" steps inserted for gaps
+        self.revised_steps = 0  # messages for steps already acted on in silence (real time)
+        self.episodes_seen = 0
+
+    def check_restart(self, episode: int, step: int, stamp_ns: int, now: float) -> bool:
+        """A restarted sim numbers its episodes from 0 again. A message that would be stale or
+        out of order is taken as the start of a new run (memory reset, counted in
+        ``restarts``) when it is step 0 and either its stamp (the sim's wall clock) is later
+        than that of the last accepted message -- a delayed or duplicated old message carries
+        an older stamp -- or nothing was accepted for ``restart_gap_s`` (a sim whose clock is
+        behind, e.g. a replayed bag)."""
+        if (self.episode is None or step != 0 or self.last_valid_t is None
+                or (episode, step) > (self.episode, self.last_message_step)):
+            return False
+        if stamp_ns <= self.last_valid_stamp_ns and now - self.last_valid_t < self.restart_gap_s:
+            return False
+        self.restarts += 1
+        self.episode = None  # the next receive() begins the new run's episode
+        self.last_step = self.last_message_step = -1
+        return True
+
+    def reason(self, episode: int, step: int, bits: int, payload_len: int) -> tuple[str, str] | None:
+        """``(kind, message)`` if the message must be rejected, else None."""
+        if not 0 <= bits <= MAX_BITS:
+            return "bits_out_of_range", f"codebook_bits {bits} outside 0..{MAX_BITS}"
+        if payload_len != bits:
+            return "payload_length", f"payload has {payload_len} bytes, a {bits}-bit codebook needs {bits}"
+        if step >= self.max_steps:
+            return "step_out_of_range", f"step {step} beyond the {self.max_steps}-step cap"
+        if self.episode is not None:
+            if episode < self.episode:
+                return "stale_episode", f"episode {episode} older than the current episode {self.episode}"
+            if episode == self.episode and step <= self.last_message_step:
+                return "out_of_order", (
+                    f"step {step} of episode {episode} not after the last handled step {self.last_message_step}"
+                )
+        return None
+
+    def _begin(self, episode: int, step: int, revising: bool = False) -> None:
+        """New episode (reset memory) and/or bridge a step gap with no-transmission steps
+        (``revising``: steps it had acted on in silence, not counted as bridged)."""
+        if episode != self.episode:
+            self.runtime.reset()
+            self.episode = episode
+            self.last_step = self.last_message_step = -1
+            self._after_message = None
+            self.episodes_seen += 1
+        while self.last_step + 1 < step:
+            self._act(self.zero, 0)
+            self.last_step += 1
+            self.bridged_steps += not revising
+
+    def _save(self) -> None:
+        rt = self.runtime
+        self._after_message = (rt.state, rt.receiver.held, rt.receiver.bits, rt.receiver.aoi)
+
+    def _restore(self) -> None:
+        """Back to the memory after the last message (or the episode's start)."""
+        rt = self.runtime
+        if self._after_message is None:
+            rt.reset()
+        else:  # the tensors are never modified in place, so the saved ones are as they were
+            rt.state, rt.receiver.held, rt.receiver.bits, rt.receiver.aoi = self._after_message
+        self.last_step = self.last_message_step
+
+    def _act(self, zq: torch.Tensor, bits: int) -> tuple[int, float, float]:
+        action, prob, value = self.runtime.act(zq, self.bits_t[bits])
+        return int(action[0]), float(prob[0]), float(value[0])
+
+    @torch.inference_mode()
+    def receive(self, episode: int, step: int, bits: int, payload: bytes) -> RobotStep:
+        """Act on one validated message (call :meth:`reason` first). A message for a step
+        the robot already acted on in silence (real time) revises it: see :meth:`catch_up`."""
+        if bits:
+            idx = torch.from_numpy(wire.unpack(payload, bits))
+            zq = self.tables[bits][idx].reshape(1, FEATURE_DIM)
+        else:
+            zq = self.zero
+        revising = episode == self.episode and step <= self.last_step
+        if revising:
+            self._restore()
+            self.revised_steps += 1
+        self._begin(episode, step, revising)
+        a, p, v = self._act(zq, bits)
+        self.last_step = self.last_message_step = step
+        self._save()
+        return RobotStep(episode, step, a, p, v, bits)
+
+    @torch.inference_mode()
+    def catch_up(self, step: int) -> RobotStep | None:
+        """After a revising :meth:`receive`, act in silence again up to ``step`` (the last
+        step acted for before it); the action for ``step``, or None if nothing was replayed."""
+        if self.episode is None or step <= self.last_step:
+            return None
+        r = None
+        while self.last_step < step:
+            r = self.silence(self.episode, self.last_step + 1)
+        return r
+
+    @torch.inference_mode()
+    def silence(self, episode: int, step: int) -> RobotStep:
+        """Act for ``(episode, step)`` with no message ("no transmission")."""
+        self._begin(episode, step)
+        a, p, v = self._act(self.zero, 0)
+        self.last_step = step
+        return RobotStep(episode, step, a, p, v, 0)
+
+
+def load_robot_models(vqvae_path: str | Path | None, robot_path: str | Path | None,
+                variant: str = "robust") -> tuple[VQVAE, Robot, dict[str, str]]:
+    """Load the VQ-VAE (codebooks) and the robot; empty paths mean the shipped defaults."""
+    from dfc_ros import checkpoint, models_registry
+
+    vq_p = models_registry.require(vqvae_path or models_registry.vqvae_path(), "VQ-VAE")
+    rb_p = models_registry.require(robot_path or models_registry.robot_path(variant), f"robot ({variant})")
+    vq = VQVAE()
+    checkpoint.load(vq, vq_p)
+    robot = Robot.load(rb_p)
+    if robot.spec.variant not in models_registry.ROBOT_VARIANTS:
+        raise checkpoint.CheckpointError(f"{rb_p} is a {robot.spec.variant!r} robot (it acts on decoded images); "
+                                         f"the robot node runs {' / '.join(models_registry.ROBOT_VARIANTS)} ones")
+    return vq.eval(), robot, {"vqvae": str(vq_p), "robot": str(rb_p)}
+
+
+# -- channel relay --------------------------------------------------------------------------
+
+
+def check_channel(loss: float, delay_ms: float, jitter_ms: float) -> None:
+    """Raise ``ValueError`` with a one-line reason for impossible channel settings."""
+    if not 0.0 <= loss <= 1.0:
+        raise ValueError(f"channel loss must be in [0, 1], got {loss:g}")
+    if delay_ms < 0 or jitter_ms < 0:
+        raise ValueError(f"channel delay and jitter must be >= 0 ms, got {delay_ms:g} / {jitter_ms:g}")
+
+
+class ChannelCore:
+    """The relay's decisions, without ROS: erase or not, and when to deliver."""
+
+    def __init__(self, loss: float, delay_ms: float, jitter_ms: float, seed: int, lockstep: bool):
+        check_channel(loss, delay_ms, jitter_ms)
+        self.loss, self.delay_s, self.jitter_s = loss, delay_ms / 1e3, jitter_ms / 1e3
+        self.lockstep = lockstep
+        self.rng = np.random.default_rng(seed)
+        self.erased = 0
+        self.passed = 0
+
+    def erase(self, codebook_bits: int) -> bool:
+        if codebook_bits > 0 and self.loss > 0 and self.rng.random() < self.loss:
+            self.erased += 1
+            return True
+        self.passed += 1
+        return False
+
+    def delay(self) -> float:
+        return self.delay_s + (self.rng.uniform(0.0, self.jitter_s) if self.jitter_s > 0 else 0.0)
