@@ -206,8 +206,12 @@ def main() -> None:
         against.close()
     if args.json:
         args.json.write_text(json.dumps(out, indent=2) + "\n")
-    if any(mismatches.values()):
-        raise SystemExit("the node path chose differently from the reference")
+    # Against REV the node path must choose exactly the same (a speed change must not change
+    # choices); against the training path (nn.LSTM, dense encoder) float rounding can flip a
+    # near-tie: allowed at a rate of 1 in 500 steps, reported either way.
+    if any(v for k, v in mismatches.items() if k.startswith("@")) or mismatches["action"] or \
+            mismatches["codebook"] > args.steps // 500:
+        raise SystemExit("the node path chose differently")
 
 
 if __name__ == "__main__":

@@ -288,3 +288,19 @@ def test_background_step_encoder_matches_the_encoder_on_camera_frames() -> None:
             assert torch.allclose(z_fast, z, atol=1e-4), (z_fast - z).abs().max()
             for bits in range(1, 7):
                 assert torch.equal(vq.codebook(bits).indices(z_fast), vq.codebook(bits).indices(z))
+
+
+def test_quantize_all_small_batch_path_gives_the_same_codewords() -> None:
+    """The one-op path for a few rows (the observer node's what-ifs) and the per-codebook path
+    pick the same indices and codewords at every level."""
+    from dfc_ros.codec.vqvae import SMALL_BATCH
+
+    torch.manual_seed(3)
+    vq = VQVAE().eval()
+    for n in (1, 3, SMALL_BATCH):
+        z = torch.randn(n, 8, 8) * 0.3
+        with torch.no_grad():
+            idx, zq = vq._quantize_all_small(z)
+            want_idx = torch.stack([cb.indices(z) for cb in vq.codebooks], 1)
+            want_zq = torch.stack([cb.lookup(want_idx[:, i]) for i, cb in enumerate(vq.codebooks)], 1)
+        assert torch.equal(idx, want_idx) and torch.equal(zq, want_zq)

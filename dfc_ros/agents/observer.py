@@ -163,15 +163,17 @@ class RobotReplica:
     the copy can drift from the real robot, as any open-loop estimate would.
     """
 
-    def __init__(self, robot: Robot, link: FeatureLink, n: int):
-        self.runtime = RobotRuntime(robot, n, greedy=True)
+    def __init__(self, robot: Robot, link: FeatureLink, n: int, fused: bool = False):
+        """``fused``: step the copy with ``FusedStep`` (inference only: the observer node's case)."""
+        self.runtime = RobotRuntime(robot, n, greedy=True, fused=fused)
         self.link = link
         self.n = n
+        self.fused = fused
         self._pending: tuple[Receiver, LSTMState] | None = None
 
     def spawn(self) -> RobotReplica:
         """A new replica of the same robot, with its own memory."""
-        return RobotReplica(self.runtime.robot, self.link, self.n)
+        return RobotReplica(self.runtime.robot, self.link, self.n, self.fused)
 
     def reset(self, mask: torch.Tensor | None = None) -> None:
         self.runtime.reset(mask)
@@ -182,7 +184,7 @@ class RobotReplica:
         n, rt = len(z), self.runtime
         what_if = what_if_receiver(rt.receiver, self.link, z, torch.arange(N_LEVELS))
         state = (rt.state[0].repeat(1, N_LEVELS, 1), rt.state[1].repeat(1, N_LEVELS, 1))
-        logits, _, new_state = rt.robot.net.step(what_if.features(rt.robot.spec.with_level), state)
+        logits, _, new_state = rt.step(what_if.features(rt.robot.spec.with_level), state)
         self._pending = (what_if, new_state)
         return torch.softmax(logits, -1)[:, 1].view(N_LEVELS, n)
 

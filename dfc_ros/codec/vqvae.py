@@ -170,6 +170,10 @@ class Codebook(nn.Module):
         return n_dead
 
 
+# quantize_all's one-op path up to this many rows (measured: faster at batch 1, slower at 64).
+SMALL_BATCH: int = 8
+
+
 class VQVAE(nn.Module):
     """Shared encoder/decoder and one codebook per level (1..6 bits per feature)."""
 
@@ -195,9 +199,22 @@ class VQVAE(nn.Module):
 
     def quantize_all(self, z: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """All levels at once: indices ``(N, 6, F)`` and quantized ``(N, 6, F, D)``."""
+        if len(z) <= SMALL_BATCH:
+            return self._quantize_all_small(z)
         idx = torch.stack([cb.indices(z) for cb in self.codebooks], 1)
         zq = torch.stack([cb.lookup(idx[:, i]) for i, cb in enumerate(self.codebooks)], 1)
         return idx, zq
+
+    def _quantize_all_small(self, z: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """``quantize_all`` for a few rows (the observer node's what-ifs): the distances to every
+        level's codewords in one op over the 126 concatenated ones (the same sums, so the same
+        indices), one lookup. At batch 1 it is 1.5x faster; at training batches, slower."""
+        table = torch.cat([cb.embedding for cb in self.codebooks])  # (126, D)
+        d = (z.unsqueeze(-2) - table).pow(2).sum(-1)  # (N, F, 126)
+        sizes = [cb.size for cb in self.codebooks]
+        idx = torch.stack([part.argmin(-1) for part in d.split(sizes, -1)], 1)  # (N, 6, F)
+        first = torch.tensor([0, *sizes[:-1]]).cumsum(0).view(1, -1, 1)
+        return idx, table[idx + first]
 
     def decode(self, zq: torch.Tensor) -> torch.Tensor:
         """Quantized features -> reconstructed observation in [0, 1] (for evaluation and rewards:

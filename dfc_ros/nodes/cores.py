@@ -138,7 +138,7 @@ def load_observer_models(level: str, beta: float, robot: str, vqvae_path: str | 
 
             rb_p = models_registry.require(robot_path or models_registry.robot_path(observer.spec.robot),
                                            f"robot {observer.spec.robot} (the observer's replica)")
-            replica = RobotReplica(Robot.load(rb_p), link, 1)
+            replica = RobotReplica(Robot.load(rb_p), link, 1, fused=True)
             info["replica_robot"] = str(rb_p)
         held = HeldCopy(vq, 1) if observer.spec.distortion else None
         estimate = EstimateCopy.for_observer(ob_p, link, 1) if observer.spec.estimate else None
