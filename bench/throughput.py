@@ -7,6 +7,8 @@ Rows:
   (``nodes/common.py: make_executor``: the Python SingleThreadedExecutor, the C++ EventsExecutor)
   and per number of episodes in flight of ``--parallel`` (``dfc run --parallel K``: the sim
   runs K episodes at once, so the three processes work at the same time; the same episodes);
+- ``dfc run defaults (+ recorder)``: ``run_system`` with ``RunConfig``'s defaults (its executor and
+  episodes in flight) and the recorder, as ``dfc run --episodes N`` runs;
 - ``in-process``: one loop calling the very same per-step code the nodes call
   (Gymnasium CartPole + ``ObserverCore.step`` + ``RobotCore.receive``), no DDS;
 - ``RemoteSystem n=1``: the batched training/evaluation pipeline at batch 1, for reference.
@@ -23,6 +25,7 @@ Both paths are deterministic (greedy policies, seeds ``seed + episode``), so the
 lengths of the process run and the in-process loop must agree.
 
     .venv/bin/python bench/throughput.py --episodes 20 [--executors single,events] [--parallel 1,2,3]
+        (a row "dfc run defaults (+ recorder)": ``dfc run`` as a user starts it, recording a bag)
         [--repeat 3] [--json out.json]
     .venv/bin/python bench/throughput.py --vqvae-path P --robot-path P --observer-path P
 """
@@ -125,13 +128,15 @@ def remote_system(episodes: int, seed: int, vq_p: Path, rb_p: Path, ob_p: Path |
 
 def processes(episodes: int, seed: int, vq_p: Path, rb_p: Path, ob_p: Path | None, level: str,
               beta: float, robot: str, static_bits: int, record: bool, domain_id: int | None,
-              bag: Path | None, parallel: int = 1) -> dict[str, Any]:
-    from dfc_ros.nodes.launch import run_system
+              bag: Path | None, parallel: int | None = 1, executor: str | None = None) -> dict[str, Any]:
+    """One lockstep ``run_system``; ``parallel`` / ``executor`` None: ``dfc run``'s defaults."""
+    from dfc_ros.nodes.launch import RunConfig, run_system
 
-    s = run_system(episodes=episodes, level=level, beta=beta, robot=robot, mode="lockstep",
-                   seed=seed, static_bits=static_bits, domain_id=domain_id, vqvae_path=vq_p,
-                   robot_path=rb_p, observer_path=ob_p, record=record, bag=bag, print_summary=False,
-                   parallel_episodes=parallel)
+    fields = {"executor": executor} if executor is not None else {}
+    s = run_system(RunConfig(episodes=episodes, level=level, beta=beta, robot=robot, mode="lockstep",
+                             seed=seed, static_bits=static_bits, domain_id=domain_id, vqvae_path=vq_p,
+                             robot_path=rb_p, observer_path=ob_p, record=record, bag=bag,
+                             parallel_episodes=parallel, **fields), print_summary=False)
     return {"steps": s["steps"], "wall_s": s["steps"] / s["steps_per_second"] if s["steps_per_second"] else 0.0,
             "steps_per_second": s["steps_per_second"], "lengths": s["episode_lengths"], "cpu_s": s["cpu_s"],
             "observer_ms_p50": s["observer_compute_ms"].get("p50", 0.0),
@@ -204,16 +209,19 @@ def main(argv: list[str] | None = None) -> int:
     runs: dict[tuple[str, int], list[dict[str, Any]]] = {(ex, k): [] for ex in executors for k in lanes}
     shorts: dict[tuple[str, int], dict[str, Any]] = {}
     in_process_runs: list[dict[str, Any]] = []
+    default_runs: list[dict[str, Any]] = []
     for _ in range(a.repeat):
         for ex, k in runs:
-            os.environ["DFC_EXECUTOR"] = ex  # the node processes inherit it
             if (ex, k) not in shorts:
                 # A 1-episode run first: subtracting its CPU from the long runs' leaves the CPU the
                 # processes spend per step (start-up, imports, model loading and discovery cancel out).
                 shorts[ex, k] = processes(1, *common[1:], a.level, a.beta, a.robot, a.static_bits, False,
-                                          a.domain_id, None, k)
+                                          a.domain_id, None, k, ex)
             runs[ex, k].append(processes(*common, a.level, a.beta, a.robot, a.static_bits, False,
-                                         a.domain_id, None, k))
+                                         a.domain_id, None, k, ex))
+        # `dfc run` as a user starts it: its default executor and episodes in flight, recording.
+        default_runs.append(processes(*common, a.level, a.beta, a.robot, a.static_bits, True, a.domain_id,
+                                      a.bag, None, None))
         in_process_runs.append(in_process(*common, a.level, a.beta, a.robot, a.static_bits))
     for (ex, k), done in runs.items():
         short = shorts[ex, k]
@@ -228,10 +236,11 @@ def main(argv: list[str] | None = None) -> int:
         in_flight = "" if k == 1 else f", {k} episodes in flight"
         proc_rows[f"{ex}, {k}"] = rows[f"processes (sim+observer+robot), {ex} executor{in_flight}"] = row
     for ex in executors:
-        os.environ["DFC_EXECUTOR"] = ex
         if a.with_recorder:
             rows[f"processes + recorder, {ex} executor"] = processes(*common, a.level, a.beta, a.robot,
-                                                                     a.static_bits, True, a.domain_id, a.bag)
+                                                                     a.static_bits, True, a.domain_id, a.bag,
+                                                                     1, ex)
+    default_row = rows["dfc run defaults (+ recorder)"] = median_run(default_runs)
     inp = rows["in-process (same per-step code)"] = median_run(in_process_runs)
     rows["RemoteSystem n=1"] = remote_system(*common, a.static_bits)
 
@@ -249,7 +258,8 @@ def main(argv: list[str] | None = None) -> int:
         "best_processes_steps_per_second": proc["steps_per_second"],
         "ratio_processes_to_in_process": proc["steps_per_second"] / inp["steps_per_second"],
         "ratio_by_setup": {key: r["steps_per_second"] / inp["steps_per_second"] for key, r in proc_rows.items()},
-        "same_episode_lengths": all(r["lengths"] == inp["lengths"] for r in proc_rows.values()),
+        "ratio_dfc_run_defaults_to_in_process": default_row["steps_per_second"] / inp["steps_per_second"],
+        "same_episode_lengths": all(r["lengths"] == inp["lengths"] for r in [*proc_rows.values(), default_row]),
         "observer_ms_p50": inp["observer_ms_p50"],
         "robot_ms_p50": inp["robot_ms_p50"],
     }
@@ -282,6 +292,7 @@ def main(argv: list[str] | None = None) -> int:
           f"in-process = {result['ratio_processes_to_in_process']:.2f}; "
           f"same episode lengths: {result['same_episode_lengths']}; "
           f"state->action latency p50 {proc['latency_ms_p50']:.2f} ms")
+    print(f"dfc run defaults (recording) / in-process = {result['ratio_dfc_run_defaults_to_in_process']:.2f}")
     if a.json_path:
         a.json_path.parent.mkdir(parents=True, exist_ok=True)
         a.json_path.write_text(json.dumps(result, indent=2, default=float) + "\n")

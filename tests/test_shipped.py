@@ -53,3 +53,26 @@ def test_shipped_level_c_observer_balances(observer, at_least):
     assert dynamic["mean_episode_length"] > silent["mean_episode_length"]
     assert dynamic["avg_bits_per_feature"] > 0
     assert dynamic["mean_episode_length"] >= at_least, dynamic["mean_episode_length"]
+
+
+@pytest.mark.slow
+def test_real_time_keeps_the_lockstep_episodes(tmp_path):
+    """Command 1's observer (Level C with a robot replica) at 50 Hz: the robot hears every episode
+    (an episode's first message is always sent), every episode is as long as in lockstep on the
+    same seeds unless the sim counted a timing fault in it (a deadline miss, or an action after
+    its tick), and deadline misses are rare. Not a timing assertion: on a loaded machine faults
+    may happen; what must not happen is an episode cut short with no fault to explain it."""
+    from dfc_ros.nodes.launch import run_system
+
+    common = dict(episodes=3, level="C", beta=0.1, observer_path=REPLICA_OBSERVER, seed=0, record=False,
+                  timeout_s=300, print_summary=False)
+    rt = run_system(mode="realtime", domain_id=next_domain_id(), workdir=tmp_path / "rt", **common)
+    ls = run_system(mode="lockstep", domain_id=next_domain_id(), workdir=tmp_path / "ls", **common)
+    assert rt["ok"] and ls["ok"], (rt["error"], ls["error"])
+    sim = json.loads((tmp_path / "rt" / "sim.json").read_text())
+    robot = json.loads((tmp_path / "rt" / "robot.json").read_text())
+    faults = sim["timing_faults_by_episode"]
+    assert robot["episodes_seen"] == 3, robot
+    for e, (real_time, lockstep) in enumerate(zip(rt["episode_lengths"], ls["episode_lengths"], strict=True)):
+        assert real_time == lockstep or str(e) in faults, (e, rt["episode_lengths"], ls["episode_lengths"], faults)
+    assert rt["deadline_misses"] <= 0.01 * rt["steps"], (rt["deadline_misses"], faults)

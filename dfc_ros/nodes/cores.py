@@ -64,6 +64,15 @@ class ObserverCore:
         self.feedback_from_state = 0
         self.bits_hist = np.zeros(MAX_BITS + 1, dtype=np.int64)
 
+    @torch.inference_mode()  # as step(): its tensors are inference tensors, reset() updates them
+    def warm_up(self) -> None:
+        """One step on an empty scene, then forget it: the first real step (real time: within
+        its 20 ms) does not pay for first-call allocations and cold caches."""
+        self.step(-1, 0, 0.0, 0.0, -1)
+        self.policy.reset()
+        self.episode = None
+        self.bits_hist[:] = 0
+
     def robot_acted(self, episode: int, step: int, action: int) -> None:
         """An Action message from the robot (feedback for the next step's choice)."""
         self.feedback[(episode, step)] = action
@@ -221,6 +230,14 @@ class RobotCore:
         self._after_message: tuple[Any, ...] | None = None
         self.bridged_steps = 0  # "no transmission" steps inserted for gaps
         self.revised_steps = 0  # messages for steps already acted on in silence (real time)
+        self.episodes_seen = 0
+
+    @torch.inference_mode()
+    def warm_up(self) -> None:
+        """One silent step, then forget it (see ``ObserverCore.warm_up``)."""
+        self.receive(-1, 0, 0, b"")
+        self.runtime.reset()
+        self.episode, self.last_step, self.last_message_step, self._after_message = None, -1, -1, None
         self.episodes_seen = 0
 
     def check_restart(self, episode: int, step: int, stamp_ns: int, now: float) -> bool:

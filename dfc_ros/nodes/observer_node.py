@@ -107,6 +107,8 @@ class ObserverNode(DfcNode):
         self.cores = [first] + [ObserverCore(vq, policy.spawn(int(p["seed"]) + j), encoder=first.encoder,
                                              fast_encoder=bool(p["fast_encoder"]))
                                 for j in range(1, self.parallel_episodes)]
+        for core in self.cores:
+            core.warm_up()
         self.traffic = TrafficCounter()
         self.received = TrafficCounter()
         self.core_s = SampleWindow()  # render + encode + policy + quantize + pack

@@ -112,6 +112,8 @@ class RobotNode(DfcNode):
         vq, robot, self.model_paths = load_robot_models(p["vqvae_path"], p["robot_path"], str(p["robot"]))
         self.cores = [RobotCore(vq, robot, greedy=bool(p["greedy"]), seed=int(p["seed"]) + j)
                       for j in range(self.parallel_episodes)]
+        for core in self.cores:
+            core.warm_up()
         self.period_ns = int(1e9 / float(p["rate_hz"]))
         self.grace_ns = int(float(p["silence_grace"]) * self.period_ns)
         self.features_topic = str(p["features_topic"])
