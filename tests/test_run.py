@@ -255,17 +255,16 @@ def test_what_if_observer_runs_as_a_node(tmp_path: Path, tiny_models: dict[str, 
 
 
 def test_the_other_executor_runs_the_same_episodes(tmp_path: Path, tiny_models: dict[str, Path],
-                                                   run: dict[str, Any], monkeypatch: pytest.MonkeyPatch) -> None:
-    """The node processes can spin either rclpy executor (DFC_EXECUTOR; nodes/common.py): the one
-    that is not the default runs the same seeded episodes in lockstep, recorded in full, and
-    keeps the 50 Hz clock in real time."""
-    from dfc_ros.nodes.common import DEFAULT_EXECUTOR, EXECUTORS
-    from dfc_ros.nodes.launch import run_system
+                                                   run: dict[str, Any]) -> None:
+    """The node processes can spin either rclpy executor (``dfc run --executor``; nodes/common.py):
+    the one that is not ``dfc run``'s default runs the same seeded episodes in lockstep,
+    recorded in full, and keeps the 50 Hz clock in real time."""
+    from dfc_ros.nodes.common import EXECUTORS
+    from dfc_ros.nodes.launch import DEFAULT_EXECUTOR, run_system
 
     other = next(x for x in EXECUTORS if x != DEFAULT_EXECUTOR)
-    monkeypatch.setenv("DFC_EXECUTOR", other)
     common = dict(episodes=4, seed=3, vqvae_path=tiny_models["vqvae"], robot_path=tiny_models["robot"],
-                  observer_path=tiny_models["observer"], timeout_s=120, print_summary=False)
+                  observer_path=tiny_models["observer"], timeout_s=120, print_summary=False, executor=other)
     s = run_system(mode="lockstep", bag=tmp_path / "other.mcap", domain_id=next_domain_id(),
                    workdir=tmp_path / "lockstep", **common)
     assert s["ok"], s["exit_codes"]

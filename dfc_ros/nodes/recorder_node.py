@@ -49,8 +49,10 @@ class RecorderNode(DfcNode):
     PROG = "dfc-recorder"
     SUMMARY = ("dfc recorder: every message on the dfc topics, as the CDR bytes DDS delivered, into an\n"
                "MCAP bag; SIGINT/SIGTERM close the bag (summary + index).")
-    # With raw subscriptions whose callbacks take the message info, rclpy's EventsExecutor
-    # failed in spin_once ("SystemError: null argument to internal routine"): the Python one.
+    # rclpy's EventsExecutor (rclpy.experimental, Jazzy) fails in spin_once ("SystemError: null
+    # argument to internal routine") on any subscription whose callback takes the message info,
+    # raw or not (reproduced with a plain one); the recorder needs that info (source stamp,
+    # publication sequence number), so it spins the Python executor.
     EXECUTOR = "single"
     PARAMETERS: dict[str, tuple[Any, str]] = {
         "sim_state_topic": (TOPIC_SIM_STATE, "SimState topic to record"),
