@@ -21,7 +21,7 @@ from torch import nn
 from dfc_ros import checkpoint
 from dfc_ros.codec.vqvae import LEVELS, VQVAE
 from dfc_ros.models_registry import vqvae_path
-from dfc_ros.train.collect import collect_random
+from dfc_ros.sim.episodes import collect_random
 from dfc_ros.train.vqvae import latents
 
 STATE_NAMES = ("x", "x_dot", "theta", "theta_dot")

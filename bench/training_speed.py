@@ -48,8 +48,8 @@ def vqvae_train_step(batch: int, repeat: int, seed: int) -> dict:
     import copy
 
     from dfc_ros.codec.vqvae import VQVAE
+    from dfc_ros.sim.episodes import collect_random
     from dfc_ros.train import vqvae as vqvae_train
-    from dfc_ros.train.collect import collect_random
 
     torch.manual_seed(seed)
     data = collect_random(4 * batch, seed)

@@ -10,7 +10,7 @@ from dfc_ros import checkpoint
 from dfc_ros.codec import wire
 from dfc_ros.codec.vqvae import VQVAE, blocks_fit, conv_transpose_by_blocks, fit_codebook, perplexity, psnr
 from dfc_ros.envs.remote_pomdp import FeatureLink
-from dfc_ros.train.collect import collect_random
+from dfc_ros.sim.episodes import collect_random
 from dfc_ros.train.vqvae import VQVAEConfig, observations, train
 
 
@@ -160,7 +160,7 @@ def test_background_encoder_matches_the_encoder_on_a_batch() -> None:
     env.state[:4, 0] = [-2.6, 2.6, -2.4, 2.4]
     env.state[4:8, 2] = [-0.5, 0.5, -0.3, 0.3]
     batches = []
-    for t in range(12):
+    for _ in range(12):
         batches.append((env.prev_frame.copy(), env.frame.copy()))
         env.step(rng.integers(0, 2, env.n))
     empty = np.repeat(background[None], 3, 0)
@@ -206,7 +206,7 @@ def test_decoded_frames_cache_and_measured_episodes_keep_the_psnr() -> None:
     systems[0].decoded = DecodedFrames(vq, size=0)  # decodes every message
     measured = np.array([True, False, True, True, False, True])
     rng = np.random.default_rng(0)
-    for step in range(15):
+    for _ in range(15):
         bits = rng.choice([0, 1, 1, 1, 2, 6], n)
         results = []
         for k, system in enumerate(systems):

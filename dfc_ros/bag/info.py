@@ -18,7 +18,7 @@ from typing import Any
 
 from dfc_ros.bag.reader import is_complete, iter_raw
 from dfc_ros.bag.traffic import N_FEATURES
-from dfc_ros.nodes.qos import TYPE_FEATURES, TYPE_SIM_STATE
+from dfc_ros.topics import TYPE_FEATURES, TYPE_SIM_STATE
 
 
 def _new_episode(episode: int) -> dict[str, Any]:

@@ -14,7 +14,7 @@ import threading
 from collections.abc import Iterable
 from dataclasses import dataclass
 
-from dfc_ros.nodes.qos import TOPIC_FEATURES, TOPIC_FEATURES_RX
+from dfc_ros.topics import TOPIC_FEATURES, TOPIC_FEATURES_RX
 
 N_FEATURES: int = 8  # features per message (the VQ-VAE's 2x4 grid); payload bits = 8 * v
 

@@ -31,6 +31,7 @@ import torch
 from dfc_ros.codec.fast_encoder import BackgroundEncoder
 from dfc_ros.codec.vqvae import MAX_BITS, VQVAE
 from dfc_ros.sim import cartpole
+from dfc_ros.sim.episodes import collect_random
 from dfc_ros.sim.render import DEFAULT_CAMERA, Camera
 
 
@@ -103,8 +104,6 @@ class FeatureLink:
         random-state frame pairs: the fixed input standardisation of every network fed
         features (the latents are ~0.2 in scale, too small for the LSTM gates). ``min_std``
         keeps near-constant dimensions from being blown up."""
-        from dfc_ros.train.collect import collect_random
-
         data = collect_random(n, seed)
         cam = self.vqvae_camera
         prev, cur = cam.render_batch(data.prev_state), cam.render_batch(data.state)

@@ -1,8 +1,7 @@
-"""Topic names, message type names and the QoS profile every dfc node uses.
+"""The QoS profiles every dfc node uses, and (re-exported from ``dfc_ros.topics``) the topic
+and type names.
 
-One place for them so that publishers, subscribers, the recorder and the bag tools agree.
-Importing this module does not import rclpy (bag tools must work without ROS); the QoS
-profile is built on first use.
+Importing this module does not import rclpy; the QoS profiles are built on first use.
 """
 
 from __future__ import annotations
@@ -10,26 +9,19 @@ from __future__ import annotations
 from functools import lru_cache
 from typing import TYPE_CHECKING
 
+from dfc_ros.topics import (  # noqa: F401  (re-exported: `from dfc_ros.nodes.qos import TOPIC_X`)
+    TOPIC_ACTION,
+    TOPIC_FEATURES,
+    TOPIC_FEATURES_RX,
+    TOPIC_SIM_STATE,
+    TOPIC_TYPES,
+    TYPE_ACTION,
+    TYPE_FEATURES,
+    TYPE_SIM_STATE,
+)
+
 if TYPE_CHECKING:  # pragma: no cover - typing only
     from rclpy.qos import QoSProfile
-
-TOPIC_SIM_STATE: str = "/dfc/sim_state"
-TOPIC_FEATURES: str = "/dfc/features"
-TOPIC_ACTION: str = "/dfc/action"
-# What the robot receives when a channel relay (nodes/channel_node.py) sits on the link.
-TOPIC_FEATURES_RX: str = "/dfc/features_rx"
-
-# ROS 2 type names (as written in MCAP schemas and by rclpy's get_topic_names_and_types).
-TYPE_SIM_STATE: str = "dfc_msgs/msg/SimState"
-TYPE_FEATURES: str = "dfc_msgs/msg/Features"
-TYPE_ACTION: str = "dfc_msgs/msg/Action"
-
-TOPIC_TYPES: dict[str, str] = {
-    TOPIC_SIM_STATE: TYPE_SIM_STATE,
-    TOPIC_FEATURES: TYPE_FEATURES,
-    TOPIC_ACTION: TYPE_ACTION,
-    TOPIC_FEATURES_RX: TYPE_FEATURES,
-}
 
 # Depth 1000: lockstep runs as fast as the slowest node, so a deep queue never fills in
 # practice, and a burst (recorder busy flushing a chunk) must not drop messages.

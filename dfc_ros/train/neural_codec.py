@@ -1,6 +1,6 @@
 """Train the neural image codec (``codec/neural.py``) for one rate-distortion trade-off.
 
-Data: camera frames rendered from the states of random-policy episodes (``train/collect.py``,
+Data: camera frames rendered from the states of random-policy episodes (``sim/episodes.py``,
 the VQ-VAE's data, read from its MCAP bag when one is given). The codec is fully
 convolutional, so it trains on crops (``crop_height x crop_width``, placed around the cart and pole with
 probability ``object_crops``, elsewhere otherwise) and codes whole frames: full 160x360
@@ -23,8 +23,8 @@ from tqdm import tqdm
 from dfc_ros import checkpoint, models_registry
 from dfc_ros.codec.neural import NeuralCodec, NeuralCodecSpec
 from dfc_ros.codec.vqvae import psnr
+from dfc_ros.sim.episodes import Transitions, collect_random
 from dfc_ros.sim.render import DEFAULT_CAMERA
-from dfc_ros.train.collect import Transitions, collect_random
 
 
 @dataclass

@@ -1,7 +1,7 @@
 """Train the VQ-VAE ensemble: encoder + decoder + 6-bit codebook jointly, then the 5-, 4-, 3-,
 2- and 1-bit codebooks on the frozen encoder (k-means on its latents).
 
-Data: frame pairs rendered from the states of random-policy episodes (``train/collect.py``),
+Data: frame pairs rendered from the states of random-policy episodes (``sim/episodes.py``),
 read from an MCAP bag written by ``dfc collect`` or generated from the same seed in memory.
 """
 
@@ -19,8 +19,8 @@ from tqdm import tqdm
 
 from dfc_ros import checkpoint, models_registry
 from dfc_ros.codec.vqvae import LEVELS, MAX_BITS, VQVAE, fit_codebook, perplexity, psnr
+from dfc_ros.sim.episodes import Transitions, collect_random
 from dfc_ros.sim.render import DEFAULT_CAMERA, stack_observation
-from dfc_ros.train.collect import Transitions, collect_random
 
 
 @dataclass
