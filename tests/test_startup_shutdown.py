@@ -88,7 +88,7 @@ def test_the_gate_waits_for_named_peers_not_a_count() -> None:
 def test_a_run_with_a_bystander_on_every_topic_completes(tmp_path: Path, tiny_models: dict[str, Path]) -> None:
     """An unrelated process already subscribed to every dfc topic (a monitor, a bridge, a second
     recorder), with a compatible and an incompatible QoS: the run completes its episodes, none
-    interrupted, and the recorder and the bystander saw every message."""
+    interrupted, and the recorder has every message."""
     from rclpy.qos import DurabilityPolicy
 
     from dfc_ros.nodes.launch import run_system
@@ -109,7 +109,9 @@ def test_a_run_with_a_bystander_on_every_topic_completes(tmp_path: Path, tiny_mo
     assert s["ok"] and s["episodes"] == 3 and s["interrupted_episodes"] == 0, s
     sent = {t: v["messages"] for t, v in s["topics"].items()}
     assert {t: v["messages"] for t, v in s["recorded"].items()} == sent
-    assert got == sent
+    # Nobody waits for a bystander: it gets what was sent after it matched (discovery between
+    # an old participant and new ones can take longer than this short run), never more.
+    assert all(got.get(t, 0) <= n for t, n in sent.items()), (got, sent)
 
 
 def test_sigterm_to_dfc_run_stops_every_process(tmp_path: Path, tiny_models: dict[str, Path]) -> None:

@@ -7,12 +7,14 @@ Importing this module does not import rclpy.
 - :class:`ObserverCore`: render, encode, feedback, choose, quantize, pack (``observer_node``);
 - :class:`RobotCore`: validate, unpack, look up, act, and the real-time provisional silence
   actions and their revision (``robot_node``); :func:`features_cdr_problem` checks raw CDR;
+- :class:`SimCore`: the episodes, lanes and action rules of the sim (``sim_node``);
 - :class:`ChannelCore`: the relay's erasure and delay draws (``channel_node``).
 """
 
 from __future__ import annotations
 
 import struct
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -32,6 +34,8 @@ from dfc_ros.agents.robot import FEATURE_DIM, Robot, RobotRuntime
 from dfc_ros.codec import wire
 from dfc_ros.codec.fast_encoder import StepEncoder
 from dfc_ros.codec.vqvae import MAX_BITS, VQVAE
+from dfc_ros.nodes.process import SampleWindow, percentiles
+from dfc_ros.sim import cartpole
 from dfc_ros.sim.cartpole import MAX_STEPS
 from dfc_ros.sim.render import DEFAULT_CAMERA, Camera
 
@@ -358,6 +362,202 @@ def load_robot_models(vqvae_path: str | Path | None, robot_path: str | Path | No
         raise checkpoint.CheckpointError(f"{rb_p} is a {robot.spec.variant!r} robot (it acts on decoded images); "
                                          f"the robot node runs {' / '.join(models_registry.ROBOT_VARIANTS)} ones")
     return vq.eval(), robot, {"vqvae": str(vq_p), "robot": str(rb_p)}
+
+
+# -- sim ----------------------------------------------------------------------------------------
+
+
+@dataclass
+class Lane:
+    """One CartPole and the episode it is running (``sim_node``: "Episodes in flight")."""
+
+    env: Any  # gymnasium CartPoleEnv (unwrapped)
+    next_episode: int  # the id it runs next (lane j: j, j + K, ...)
+    episode: int = -1
+    step_idx: int = 0
+    ep_return: float = 0.0
+    pending_action: int | None = None  # the action applied (lockstep) / to apply (realtime) this step
+    early_action: int | None = None  # realtime: an action for the next step, received before its state
+    publish_t: float = 0.0  # perf_counter when its current state was published
+    last_action: int = 0  # realtime fallback: the episode's last applied action (0 before its first)
+
+
+# publish(lane, applied action, reward, terminated, truncated, deadline missed, interrupted)
+PublishState = Callable[["Lane", int, float, bool, bool, bool, bool], None]
+
+
+class SimCore:
+    """The sim's episodes without ROS (``sim_node``'s module doc has the rules): lanes of CartPole,
+    the episodes they run, lockstep and real-time action handling, interruptions. It calls
+    ``publish`` for every state and ``finished`` once the run's episodes are complete."""
+
+    def __init__(self, episodes: int, seed: int, max_steps: int, parallel_episodes: int, realtime: bool,
+                 publish: PublishState, finished: Callable[[], None]) -> None:
+        from gymnasium.envs.classic_control.cartpole import CartPoleEnv
+
+        self.episodes_wanted, self.seed, self.max_steps = episodes, seed, max_steps
+        self.parallel_episodes, self.realtime = parallel_episodes, realtime
+        self._publish, self._finished = publish, finished
+        self.lanes = [Lane(CartPoleEnv(), j) for j in range(parallel_episodes)]
+        self._lane_of: dict[int, Lane] = {}  # episode id -> its lane while it runs (a retired lane has none)
+        self.interrupted: list[dict[str, int]] = []  # {"episode", "step"} of each interrupted one
+        self.lengths_by_episode: dict[int, int] = {}
+        self.returns_by_episode: dict[int, float] = {}
+        self.total_steps = 0
+        self.deadline_misses = 0
+        self.late_actions = 0
+        self.revised_actions = 0  # realtime: a later action for the same step replaced the first
+        self.early_actions = 0  # realtime: an action for the next step before its state
+        self.ignored_actions = 0
+        self.faults_by_episode: dict[int, dict[str, int]] = {}  # realtime: misses and late actions per episode
+        self.latencies_s = SampleWindow()
+        self.started = False
+        self.done = False
+
+    @property
+    def lengths(self) -> list[int]:
+        """Completed episodes' lengths, by episode id."""
+        return [self.lengths_by_episode[e] for e in sorted(self.lengths_by_episode)]
+
+    @property
+    def returns(self) -> list[float]:
+        return [self.returns_by_episode[e] for e in sorted(self.returns_by_episode)]
+
+    def start(self) -> None:
+        """Every lane's first episode (its state 0)."""
+        self.started = True
+        for lane in self.lanes:
+            self._begin_episode(lane)
+
+    def interrupt_unanswered(self, now: float, timeout_s: float) -> list[tuple[int, int]]:
+        """Lockstep: end every episode whose current state has waited ``timeout_s`` for its action
+        as interrupted (a marker state), start the next; returns their (episode, step)."""
+        out = []
+        for lane in self.lanes:
+            if self.done or lane.episode not in self._lane_of or now - lane.publish_t < timeout_s:
+                continue
+            out.append((lane.episode, lane.step_idx))
+            self.interrupted.append({"episode": lane.episode, "step": lane.step_idx})
+            self._publish(lane, -1, 0.0, False, False, False, True)
+            self._next_episode(lane)
+        return out
+
+    def _begin_episode(self, lane: Lane) -> None:
+        """Reset ``lane`` for its next episode and publish its state 0, or retire the lane
+        if the run needs no episode of that id: the run uses ids below ``episodes`` plus
+        one more per interrupted episode (so that ``episodes`` complete, as with K = 1)."""
+        self._lane_of.pop(lane.episode, None)
+        episode = lane.next_episode
+        if self.episodes_wanted and episode >= self.episodes_wanted + len(self.interrupted):
+            return
+        lane.episode, lane.next_episode = episode, episode + self.parallel_episodes
+        lane.step_idx, lane.ep_return, lane.pending_action, lane.last_action = 0, 0.0, None, 0
+        lane.early_action = None
+        lane.env.reset(seed=self.seed + episode)
+        self._lane_of[episode] = lane
+        self._publish(lane, -1, 0.0, False, False, False, False)
+
+    def _next_episode(self, lane: Lane) -> None:
+        """The lane's episode is over: its next one (an interruption may also give a retired
+        lane one more), or finish when every lane is done."""
+        self._begin_episode(lane)
+        for other in self.lanes:
+            if other.episode not in self._lane_of:
+                self._begin_episode(other)
+        if not self._lane_of:
+            self.done = True
+            self._finished()
+
+    def _advance(self, lane: Lane, action: int, missed: bool = False) -> None:
+        """Apply ``action`` to the lane's current step, publish the new state; next episode if done."""
+        lane.env.step(int(action))
+        lane.step_idx += 1
+        self.total_steps += 1
+        lane.last_action = int(action)
+        state = np.asarray(lane.env.state, dtype=np.float64)
+        terminated = bool(cartpole.terminated(state[None])[0])
+        truncated = not terminated and lane.step_idx >= self.max_steps
+        reward = 0.0 if terminated else float(cartpole.control_reward(state[None])[0])
+        lane.ep_return += reward
+        self._publish(lane, action, reward, terminated, truncated, missed, False)
+        if not (terminated or truncated):
+            lane.pending_action, lane.early_action = lane.early_action, None
+            return
+        self.lengths_by_episode[lane.episode] = lane.step_idx
+        self.returns_by_episode[lane.episode] = lane.ep_return
+        self._next_episode(lane)
+
+    def action(self, episode: int, step: int, action: int, t_recv: float) -> None:
+        """An Action message. Lockstep: the current step's (first) one steps its lane at once;
+        real time: see :meth:`_realtime_action`."""
+        if self.done or not self.started:
+            self.ignored_actions += 1
+            return
+        if self.realtime:
+            self._realtime_action(episode, step, action, t_recv)
+            return
+        lane = self._lane_of.get(episode)
+        if lane is None or step != lane.step_idx or lane.pending_action is not None:
+            self.ignored_actions += 1  # another step's, or a duplicate for this one
+            return
+        self.latencies_s.append(t_recv - lane.publish_t)
+        lane.pending_action = action
+        self._advance(lane, action)
+
+    def _realtime_action(self, episode: int, step: int, action: int, t_recv: float) -> None:
+        """The last action for the current step before the tick wins (see the module doc)."""
+        lane = self.lanes[0]  # real time runs one lane
+        key, current = (episode, step), (lane.episode, lane.step_idx)
+        if key < current:
+            self.late_actions += 1
+            self._fault(episode, "late_actions")
+        elif key == current:
+            if lane.pending_action is None:
+                self.latencies_s.append(t_recv - lane.publish_t)
+            else:
+                self.revised_actions += 1
+            lane.pending_action = action
+        elif key == (lane.episode, lane.step_idx + 1):
+            lane.early_action = action
+            self.early_actions += 1
+        else:
+            self.ignored_actions += 1
+
+    def _fault(self, episode: int, kind: str) -> None:
+        """Count a real-time timing fault against its episode (the stats list them per episode)."""
+        counts = self.faults_by_episode.setdefault(episode, {"deadline_misses": 0, "late_actions": 0})
+        counts[kind] += 1
+
+    def tick(self) -> None:
+        """Real time: the clock's tick applies the step's action, or the fallback (a miss)."""
+        lane = self.lanes[0]  # real time runs one lane
+        if self.done:
+            return
+        if lane.pending_action is None:
+            self.deadline_misses += 1
+            self._fault(lane.episode, "deadline_misses")
+            self._advance(lane, lane.last_action, missed=True)
+        else:
+            self._advance(lane, lane.pending_action)
+
+    def stats(self) -> dict[str, Any]:
+        return {
+            "parallel_episodes": self.parallel_episodes,
+            "episodes": len(self.lengths),
+            "lengths": self.lengths,
+            "returns": self.returns,
+            "mean_episode_length": float(np.mean(self.lengths)) if self.lengths else 0.0,
+            "steps": self.total_steps,
+            "deadline_misses": self.deadline_misses,
+            "late_actions": self.late_actions,
+            "revised_actions": self.revised_actions,
+            "early_actions": self.early_actions,
+            "ignored_actions": self.ignored_actions,
+            "timing_faults_by_episode": {str(e): c for e, c in sorted(self.faults_by_episode.items())},
+            "interrupted_episodes": len(self.interrupted),
+            "interrupted": self.interrupted,
+            "latency_ms": percentiles(1e3 * self.latencies_s.values()),
+        }
 
 
 # -- channel relay --------------------------------------------------------------------------
