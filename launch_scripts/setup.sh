@@ -102,6 +102,8 @@ REQUIREMENTS=(
     pytest-timeout
     hypothesis
     psutil
+    ruff  # lint and type checks that .ci/run runs before the tests
+    mypy
 )
 DEPS_HASH="$( { cat "$CONSTRAINTS"; printf '%s\n' "${REQUIREMENTS[@]}"; } | sha)"
 DEPS_STAMP="$VENV/.dfc_setup/deps.sha256"
