@@ -15,7 +15,8 @@ choose and pack the same: a before/after of a speed change that machine-speed dr
 ``--replica`` (or ``--observer-path``): time another shipped observer, e.g. the Level C one with
 a robot replica that ``dfc run --replica`` runs.
 
-    .venv/bin/python bench/observer_step.py [--steps 2000] [--replica] [--against REV] [--json results/observer_step.json]
+    .venv/bin/python bench/observer_step.py [--steps 2000] [--replica] [--against REV] \
+        [--json results/observer_step.json]
 """
 
 from __future__ import annotations
@@ -34,7 +35,6 @@ from pathlib import Path
 
 import numpy as np
 import torch
-
 
 AGAINST_SERVER = r"""
 import pickle, sys, time
@@ -74,7 +74,8 @@ class AgainstRevision:
         root = Path(__file__).resolve().parents[1]
         self.dir = Path(tempfile.mkdtemp(prefix=f"dfc_at_{rev.replace('/', '_')}_"))
         try:
-            archive = subprocess.run(["git", "archive", rev, "dfc_ros"], cwd=root, check=True, capture_output=True).stdout
+            archive = subprocess.run(["git", "archive", rev, "dfc_ros"], cwd=root, check=True,
+                                     capture_output=True).stdout
         except subprocess.CalledProcessError as e:
             raise SystemExit(f"--against {rev}: {e.stderr.decode().strip()}") from None
         subprocess.run(["tar", "-x", "-C", str(self.dir)], input=archive, check=True)
@@ -167,7 +168,7 @@ def main() -> None:
                 for (dt, old_bits, old_payload), (_, _, bits, payload, *_) in zip(against.run(block), record):
                     timings[f"observer node @{args.against}"].append(dt)
                     mismatches[f"@{args.against}"] += (old_bits, old_payload) != (bits, payload)
-            for i, (step_t, obs, bits, payload, node_action, *_) in enumerate(record):
+            for i, (step_t, obs, bits, _payload, _node_action, *_) in enumerate(record):
                 d = time.perf_counter()
                 if step_t == 0:
                     ref_policy.reset()
@@ -177,7 +178,7 @@ def main() -> None:
                 e = time.perf_counter()
                 timings["observer reference"].append(e - d)
                 mismatches["codebook"] += ref_bits != bits
-            for step_t, obs, bits, payload, node_action, *_ in record:
+            for step_t, _obs, bits, payload, node_action, *_ in record:
                 zq = (robot_node.tables[bits][torch.from_numpy(wire.unpack(payload, bits))].reshape(1, -1) if bits
                       else robot_node.zero)
                 f = time.perf_counter()
@@ -200,7 +201,8 @@ def main() -> None:
            "torch_threads": 1, "command": "bench/observer_step.py " + " ".join(
                f"--{k.replace('_', '-')} {v}" for k, v in vars(args).items() if k != "json" and v is not None)}
     for k, v in rows.items():
-        print(f"{k:22s} " + (f"p50 {v['p50_ms']:.3f} ms  p90 {v['p90_ms']:.3f} ms" if isinstance(v, dict) else f"{v:.2f}x"))
+        shown = f"p50 {v['p50_ms']:.3f} ms  p90 {v['p90_ms']:.3f} ms" if isinstance(v, dict) else f"{v:.2f}x"
+        print(f"{k:22s} {shown}")
     print(f"mismatches over {args.steps} steps: {mismatches}")
     if against is not None:
         against.close()

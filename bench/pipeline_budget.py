@@ -9,7 +9,8 @@ another, then the groups. Process start-up and data collection are not in the st
 the result is a lower bound for a run at that run's machine speed.
 
     .venv/bin/python bench/pipeline_budget.py results/pipeline_core_shipped.json
-    .venv/bin/python bench/pipeline_budget.py results/pipeline_core_shipped.json --only C,statics,voi,B,C-replica,A,paper,A-distortion,B-distortion,B-estimate
+    .venv/bin/python bench/pipeline_budget.py results/pipeline_core_shipped.json \
+        --only C,statics,voi,B,C-replica,A,paper,A-distortion,B-distortion,B-estimate
 """
 
 from __future__ import annotations
@@ -98,7 +99,8 @@ def main(argv: list[str] | None = None) -> int:
     for g in sorted(groups, key=lambda g: -minutes.get(g, 0.0)):
         print(f"{g:16s} {minutes.get(g, 0.0):6.1f} min")
     span = makespan(minutes, groups, args.workers)
-    print(f"groups: {sum(minutes.get(g, 0.0) for g in groups):.1f} min in all; {args.workers} worker(s): {span:.1f} min")
+    total = sum(minutes.get(g, 0.0) for g in groups)
+    print(f"groups: {total:.1f} min in all; {args.workers} worker(s): {span:.1f} min")
     print(f"shared stages: {shared:.1f} min; total at least {shared + span:.1f} min ({(shared + span) / 60:.2f} h)")
     return 0
 

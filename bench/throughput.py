@@ -249,7 +249,8 @@ def main(argv: list[str] | None = None) -> int:
     result = {
         "episodes": a.episodes,
         "repeat": a.repeat,
-        "models": {"vqvae": str(vq_p), "robot": str(rb_p), "observer": str(ob_p) if ob_p else f"static {a.static_bits}"},
+        "models": {"vqvae": str(vq_p), "robot": str(rb_p),
+                   "observer": str(ob_p) if ob_p else f"static {a.static_bits}"},
         "cpu_count": os.cpu_count(),
         "load_average": os.getloadavg(),
         "rows": rows,

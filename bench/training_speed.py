@@ -85,13 +85,15 @@ def main() -> None:
     ap.add_argument("--repeat", type=int, default=15, help="timed calls per encoder and batch size")
     ap.add_argument("--system-envs", type=int, default=64, help="episodes in the remote POMDP step (training's 64)")
     ap.add_argument("--system-steps", type=int, default=150, help="timed steps of the remote POMDP per encoder")
-    ap.add_argument("--decode-batch", type=int, default=100, help="messages per decoder call (evaluation's 100 episodes)")
+    ap.add_argument("--decode-batch", type=int, default=100,
+                    help="messages per decoder call (evaluation's 100 episodes)")
     ap.add_argument("--vqvae-batch", type=int, default=64, help="frame pairs per VQ-VAE training step (training's 64)")
     ap.add_argument("--threads", type=int, default=2, help="torch threads (training uses 2)")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--json", type=Path, default=None, help="also write the numbers here")
     args = ap.parse_args()
-    if args.repeat < 3 or args.system_steps < 10 or args.system_envs < 1 or args.decode_batch < 1 or args.vqvae_batch < 1:
+    if (args.repeat < 3 or args.system_steps < 10 or args.system_envs < 1 or args.decode_batch < 1
+            or args.vqvae_batch < 1):
         ap.error("--repeat must be >= 3, --system-steps >= 10, --system-envs >= 1, --decode-batch >= 1, "
                  "--vqvae-batch >= 1")
 
@@ -192,10 +194,12 @@ def main() -> None:
 
     result["sequence_ms"] = {}
     for episode_len in (30, 300):  # early training (short episodes) and later
-        starts = (torch.rand(t_len, envs, generator=torch.Generator().manual_seed(episode_len)) < 1 / episode_len).float()
+        gen = torch.Generator().manual_seed(episode_len)
+        starts = (torch.rand(t_len, envs, generator=gen) < 1 / episode_len).float()
         seq_times: dict[str, list[float]] = {"per step": [], "spans": []}
         for rep in range(args.repeat + 1):
-            for name, f in ((("per step", stepwise), ("spans", spans)) if rep % 2 else (("spans", spans), ("per step", stepwise))):
+            pair = (("per step", stepwise), ("spans", spans))
+            for name, f in pair if rep % 2 else pair[::-1]:
                 t0 = time.perf_counter()
                 f()
                 if rep:

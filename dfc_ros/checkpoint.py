@@ -56,7 +56,8 @@ def save(model: nn.Module, path: Path, config: Any, metrics: dict | None = None,
     save_file(state, str(tmp))
     tmp.replace(path)
     meta = {
-        "config": dataclasses.asdict(config) if dataclasses.is_dataclass(config) else config,
+        "config": (dataclasses.asdict(config) if dataclasses.is_dataclass(config) and not isinstance(config, type)
+                   else config),
         "command": _command_line(),
         "metrics": metrics or {},
         **extra,

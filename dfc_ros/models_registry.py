@@ -115,7 +115,8 @@ def observer_path(level: str, beta: float, robot: str = "robust", models_dir: Pa
 def plain_observers(level: str, robot: str, models_dir: Path = MODELS_DIR) -> list[Path]:
     """The observers of ``level`` for ``robot`` in ``models_dir`` without side inputs (named
     ``observer_name(level, <beta>, robot)``), by name; paths without suffix."""
-    return [Path(models_dir) / _stem(p) for p in sorted(Path(models_dir).glob(f"observer_{level}_beta*_{robot}.safetensors"))]
+    found = sorted(Path(models_dir).glob(f"observer_{level}_beta*_{robot}.safetensors"))
+    return [Path(models_dir) / _stem(p) for p in found]
 
 
 def require(path: str | Path, what: str) -> Path:

@@ -53,8 +53,15 @@ def test_replica_observer_sees_what_its_messages_would_do(tmp_path) -> None:
     prediction, the replica follows the real robot, it needs a replica to run, and it
     round-trips through a checkpoint (and trains) with it."""
     from dfc_ros import checkpoint
-    from dfc_ros.agents.observer import (INPUT_DIM, Observer, ObserverRuntime, ObserverSpec, RobotReplica,
-                                         input_dim, what_if_features)
+    from dfc_ros.agents.observer import (
+        INPUT_DIM,
+        Observer,
+        ObserverRuntime,
+        ObserverSpec,
+        RobotReplica,
+        input_dim,
+        what_if_features,
+    )
 
     torch.manual_seed(0)
     n = 4
@@ -108,8 +115,16 @@ def test_distortion_observer_knows_what_the_robot_holds(tmp_path) -> None:
     on them spans silence to 6 bits with its one knob, and the observer needs the copy to run
     and round-trips through a checkpoint with it."""
     from dfc_ros import checkpoint
-    from dfc_ros.agents.observer import (INPUT_DIM, HeldCopy, Observer, ObserverRuntime, ObserverSpec,
-                                         distortion_choice, distortion_features, input_dim)
+    from dfc_ros.agents.observer import (
+        INPUT_DIM,
+        HeldCopy,
+        Observer,
+        ObserverRuntime,
+        ObserverSpec,
+        distortion_choice,
+        distortion_features,
+        input_dim,
+    )
 
     torch.manual_seed(0)
     n = 4
@@ -177,13 +192,23 @@ def test_estimate_observer_knows_the_robot_sides_estimate(tmp_path) -> None:
     constraint, and the observer needs the copy and finds its estimators through its checkpoint."""
     from dfc_ros import checkpoint
     from dfc_ros.agents.estimator import Estimator, EstimatorSpec
-    from dfc_ros.agents.observer import (INPUT_DIM, EstimateCopy, EstimatorCopy, Observer, ObserverRuntime, ObserverSpec,
-                                         estimate_choice, estimate_features, input_dim)
+    from dfc_ros.agents.observer import (
+        INPUT_DIM,
+        EstimateCopy,
+        EstimatorCopy,
+        Observer,
+        ObserverRuntime,
+        ObserverSpec,
+        estimate_choice,
+        estimate_features,
+        input_dim,
+    )
 
     torch.manual_seed(0)
     n = 4
     vq = VQVAE()
-    receiver_est, reference_est = Estimator(EstimatorSpec(actions=True)).eval(), Estimator(EstimatorSpec(actions=True)).eval()
+    receiver_est = Estimator(EstimatorSpec(actions=True)).eval()
+    reference_est = Estimator(EstimatorSpec(actions=True)).eval()
     system = RemoteSystem(n, seed=2, vqvae=vq, robot=Robot(RobotSpec("robust")), estimator=receiver_est)
     observer = Observer(ObserverSpec("B", 1e-4, estimate=True))
     assert observer.net.trunk.in_dim == input_dim(False, False, True) == INPUT_DIM + 14

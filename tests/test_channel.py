@@ -4,7 +4,6 @@ a fifth real process between observer and robot (lockstep and real time), read b
 from __future__ import annotations
 
 import json
-
 from pathlib import Path
 
 import numpy as np

@@ -14,7 +14,8 @@ from dfc_ros.sim.episodes import collect_random
 from dfc_ros.train.vqvae import VQVAEConfig, observations, train
 
 
-@given(st.integers(0, 6).flatmap(lambda b: st.tuples(st.just(b), st.lists(st.integers(0, max(0, 2**b - 1)), min_size=8, max_size=8))))
+@given(st.integers(0, 6).flatmap(
+    lambda b: st.tuples(st.just(b), st.lists(st.integers(0, max(0, 2**b - 1)), min_size=8, max_size=8))))
 @settings(max_examples=300, deadline=None)
 def test_pack_round_trip(case):
     bits, idx = case
@@ -78,7 +79,8 @@ def test_decoder_by_blocks_matches_the_transposed_conv() -> None:
     assert blocks.shape == plain.shape == (7, 2, 160, 360)
     assert (blocks - plain).abs().max() < 1e-5
     torch.manual_seed(1)
-    for kernel, stride, padding in [((10, 11), (8, 9), 1), (4, 3, 0), (3, 2, 1), (6, 3, 2), ((5, 2), (3, 1), (0, 1)), (2, 1, 1)]:
+    for kernel, stride, padding in [((10, 11), (8, 9), 1), (4, 3, 0), (3, 2, 1), (6, 3, 2), ((5, 2), (3, 1), (0, 1)),
+                                    (2, 1, 1)]:
         for bias in (True, False):
             layer = torch.nn.ConvTranspose2d(3, 4, kernel, stride=stride, padding=padding, bias=bias)
             x = torch.randn(2, 3, 5, 6)

@@ -183,7 +183,8 @@ def test_jpeg_robot_trains_and_evaluates(tmp_path: Path) -> None:
     # A VQ robot cannot drive the JPEG link.
     checkpoint.save(Robot(RobotSpec("robust")), tmp_path / "robot_robust", RobotSpec("robust"))
     with pytest.raises(ValueError, match="'jpeg' one"):
-        evaluate_image_codec(ImageEvalConfig(episodes=1, robot=str(tmp_path / "robot_robust"), vqvae=str(tmp_path / "vqvae")))
+        evaluate_image_codec(ImageEvalConfig(episodes=1, robot=str(tmp_path / "robot_robust"),
+                                             vqvae=str(tmp_path / "vqvae")))
 
 
 @pytest.mark.parametrize("spec, needle", [("0.25,30", "SCALE,QUALITY,GRAY_LEVELS"),

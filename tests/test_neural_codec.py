@@ -7,7 +7,7 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from dfc_ros.codec.neural import SUPPORT_RADIUS, GDN, NeuralCodec, NeuralCodecSpec
+from dfc_ros.codec.neural import GDN, SUPPORT_RADIUS, NeuralCodec, NeuralCodecSpec
 from dfc_ros.envs.remote_pomdp import CameraCartPole
 
 

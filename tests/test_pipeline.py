@@ -21,7 +21,7 @@ DFC = [sys.executable, "-m", "dfc_ros.cli"]
 @pytest.mark.slow
 def test_quick_pipeline_end_to_end(tmp_path):
     results = tmp_path / "eval.json"
-    summary = pipeline.run("quick", tmp_path, results)
+    pipeline.run("quick", tmp_path, results)
     for name in ("vqvae", "robot_paper", "robot_robust", "robot_jpeg", "estimator", "observer_A_beta1_robust",
                  "observer_A_beta1_robust_distortion", "observer_B_beta0.005_robust",
                  "observer_B_beta0.001_robust_distortion", "observer_B_beta0.0001_robust_replica_estimate",
@@ -102,7 +102,8 @@ def test_quick_pipeline_end_to_end(tmp_path):
     subprocess.run(DFC + ["eval", "--models", str(tmp_path), "--level", "C", "--beta", "0.05", "--episodes", "4",
                           "--json", str(out)], check=True, capture_output=True, timeout=300)
     cli = json.loads(out.read_text())
-    assert cli["config"]["vqvae"] == str(tmp_path / "vqvae") and cli["config"]["robot"] == str(tmp_path / "robot_robust")
+    assert cli["config"]["vqvae"] == str(tmp_path / "vqvae")
+    assert cli["config"]["robot"] == str(tmp_path / "robot_robust")
     for key in ("mean_episode_length", "avg_bits_per_feature", "psnr_db", "state_mse"):
         assert cli[key] == pytest.approx(row[key]), key
     # A run of some stage groups only (two such runs can share the machine)
@@ -153,11 +154,12 @@ def test_pipeline_budget_replays_the_scheduler():
     assert set(budget.group_minutes(run)) == {*pipeline.STAGE_GROUPS, "shared"}
     with pytest.raises(ValueError):
         budget.stage_group("something_else")
-    # a lower bound: the 3abf350 run took its wall_seconds with every stage of it in the file
+    # a lower bound: the run recorded there took its wall_seconds with every stage of it in the file
     old = json.loads((Path(__file__).parents[1] / "results" / "pipeline_core.json").read_text())
     minutes = budget.group_minutes(old)
     groups = [g for g in pipeline.STAGE_GROUPS if g in minutes]
-    assert 0.9 * old["wall_seconds"] / 60 < minutes["shared"] + budget.makespan(minutes, groups, 2) <= old["wall_seconds"] / 60
+    wall_minutes = old["wall_seconds"] / 60
+    assert 0.9 * wall_minutes < minutes["shared"] + budget.makespan(minutes, groups, 2) <= wall_minutes
 
 
 @pytest.mark.slow
@@ -299,7 +301,8 @@ def test_model_names_in_one_place():
 
     assert mr.FULL_BITS == MAX_BITS
     assert mr.robot_name("paper") == "robot_paper" and mr.robot_name("paper", 2) == "robot_paper2bit"
-    assert mr.robot_name("jpeg", image_schedule="step") == "robot_jpeg_dynamic" == robot.default_path("jpeg", 6, "step").name
+    assert (mr.robot_name("jpeg", image_schedule="step") == "robot_jpeg_dynamic"
+            == robot.default_path("jpeg", 6, "step").name)
     assert mr.observer_name("B", 1e-4, "robust", True, estimate=True) == "observer_B_beta0.0001_robust_replica_estimate"
     assert default_path("C", 0.1, "robust").name == mr.observer_name("C", 0.1) == mr.observer_path("C", 0.1).name
     assert mr.adapted_estimator_name("x/observer_B_beta0.001_robust") == "estimator_for_observer_B_beta0.001_robust"

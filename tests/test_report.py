@@ -15,8 +15,16 @@ from typer.testing import CliRunner
 from dfc_ros import checkpoint
 from dfc_ros.eval import aoi_entropy, pareto, policy_maps, reference
 from dfc_ros.eval.commands import register
-from dfc_ros.eval.report import (MARK_END, MARK_START, ResultsError, headline_rows, headline_table, load_results,
-                                  make_report, replace_section)
+from dfc_ros.eval.report import (
+    MARK_END,
+    MARK_START,
+    ResultsError,
+    headline_rows,
+    headline_table,
+    load_results,
+    make_report,
+    replace_section,
+)
 
 torch.set_num_threads(1)
 
@@ -132,7 +140,8 @@ def test_make_report_writes_every_figure_the_report_and_the_readme_headline(tmp_
     # the levels table: A and C of the synthetic rows at their budgets (3 and 1.5 bits/feature)
     assert ("| A: PSNR (higher is better) | <= 3 b | 29.50 dB at 2.00 b (150.0 steps, dynamic-A beta 1) | – "
             "| 32.00 dB at 6.00 b (480.0 steps) | 30.76 dB at 2.53 b | 32.65 dB at 6.00 b |") in section
-    assert "| C: episode length (higher is better) | <= 1.5 b | 250.0 steps at 0.80 b (dynamic-C beta 0.15) |" in section
+    assert ("| C: episode length (higher is better) | <= 1.5 b | 250.0 steps at 0.80 b (dynamic-C beta 0.15) |"
+            in section)
     assert len(section) < 3000
     # the authors' points are in the data behind the performance figure, labelled as theirs
     perf = (out / "performance.csv").read_text()
@@ -175,7 +184,8 @@ def test_headline_picks_the_best_point_within_each_levels_budget():
     assert h["B"]["static6"]["value"] == 0.0016 and h["B"]["their_static6"]["value"] == 0.0121
     assert h["A"]["paper_observer"] is None and h["A"]["our_observer"]["value"] == 24.0
     table = headline_table(list(h.values()))
-    assert "| A: PSNR (higher is better) | <= 3 b | – | 24.00 dB at 1.20 b (428.0 steps, dynamic-A-distortion beta 1) |" in table
+    assert ("| A: PSNR (higher is better) | <= 3 b | – | "
+            "24.00 dB at 1.20 b (428.0 steps, dynamic-A-distortion beta 1) |") in table
     assert "| B: state MSE (lower is better) | <= 3 b | 0.002 at 3.00 b (dynamic-B beta 0.001) |" in table
     assert len(table.splitlines()) == 2 + 3
 

@@ -70,8 +70,8 @@ def test_level_b_reward_pays_for_each_step_the_episode_goes_on() -> None:
     assert observer_train.survival_reward(observer_train.ObserverConfig(level="A")) == 0.0
     assert observer_train.survival_reward(observer_train.ObserverConfig(level="C")) == 0.0
     z = np.zeros(2)
-    res = StepResult(bits=np.array([2, 0]), delivered_bits=np.array([2, 0]), state=np.zeros((2, 4)), action=z, prob_right=z,
-                     reward=z, terminated=z.astype(bool), truncated=z.astype(bool), psnr_db=None,
+    res = StepResult(bits=np.array([2, 0]), delivered_bits=np.array([2, 0]), state=np.zeros((2, 4)), action=z,
+                     prob_right=z, reward=z, terminated=z.astype(bool), truncated=z.astype(bool), psnr_db=None,
                      state_mse=np.array([0.02, 0.05]), payload_bytes=np.array([2.0, 0.0]))
     r = observer_train.level_reward("B", res, 0.01, observer_train.survival_reward(cfg))
     np.testing.assert_allclose(r, [0.1 - 0.02 - 0.02, 0.1 - 0.05])
@@ -107,7 +107,8 @@ def test_warm_started_observer_validates_from_the_end_of_imitation(tmp_path: Pat
     seen = _scripted(monkeypatch, observer_train, lambda o: o.net, [5.0, 1.0, 2.0], "score")
     metrics = observer_train.train(cfg)
     log = checkpoint.load_meta(tmp_path / "observer")["log"]
-    assert [entry["update"] for entry in log if "validation" in entry] == [1, 3, 4]  # imitation's last, every 2nd, the last
+    # imitation's last, every 2nd, the last
+    assert [entry["update"] for entry in log if "validation" in entry] == [1, 3, 4]
     assert metrics["selected_update"] == 1
     assert _same(Observer.load(tmp_path / "observer").net.state_dict(), seen[0])
 

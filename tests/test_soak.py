@@ -12,8 +12,8 @@ from conftest import next_domain_id
 from node_procs import make_tiny_models
 
 from dfc_ros.nodes.launch import run_system
-from dfc_ros.nodes.process import SampleWindow
 from dfc_ros.nodes.monitor import RssSampler, growth
+from dfc_ros.nodes.process import SampleWindow
 
 
 def test_sample_window_is_bounded():

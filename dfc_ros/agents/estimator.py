@@ -49,7 +49,7 @@ class Estimator(nn.Module):
         return out * STATE_SCALE, state
 
     @classmethod
-    def load(cls, path: Path) -> "Estimator":
+    def load(cls, path: Path) -> Estimator:
         cfg = checkpoint.load_meta(path).get("config", {})
         est = cls(EstimatorSpec(hidden=cfg.get("hidden", 64), actions=bool(cfg.get("actions", False))))
         checkpoint.load(est, path)

@@ -92,7 +92,7 @@ class Observer(nn.Module):
         self.path: Path | None = None  # the checkpoint it was loaded from
 
     @classmethod
-    def load(cls, path: Path) -> "Observer":
+    def load(cls, path: Path) -> Observer:
         cfg = checkpoint.load_meta(path).get("config", {})
         spec = ObserverSpec(
             level=cfg.get("level", "C"), beta=cfg.get("beta", 0.0), robot=cfg.get("robot", "robust"),
@@ -307,7 +307,8 @@ class EstimatorCopy:
         assert self._pending is not None, "predict() first"
         what_if, new_state = self._pending
         rows = choice.long() * self.n + torch.arange(self.n)
-        self.receiver.held, self.receiver.aoi, self.receiver.bits = what_if.held[rows], what_if.aoi[rows], what_if.bits[rows]
+        receiver = self.receiver
+        receiver.held, receiver.aoi, receiver.bits = what_if.held[rows], what_if.aoi[rows], what_if.bits[rows]
         self.state = (new_state[0][:, rows], new_state[1][:, rows])
         self._pending = None
 
@@ -477,7 +478,9 @@ class SideInputs:
             p.acted(action)
 
     def spawn(self) -> SideInputs:
-        return SideInputs(*(None if p is None else p.spawn() for p in (self.replica, self.held, self.estimate)),
+        return SideInputs(None if self.replica is None else self.replica.spawn(),
+                          None if self.held is None else self.held.spawn(),
+                          None if self.estimate is None else self.estimate.spawn(),
                           self.rule_lambda, self.rule_threshold)
 
 

@@ -6,6 +6,8 @@ LSTM(in -> 64) + ReLU -> Linear(64 -> 128) + ReLU -> heads. The actor-critic has
 
 from __future__ import annotations
 
+from typing import cast
+
 import torch
 from torch import nn
 
@@ -19,6 +21,9 @@ def _init(layer: nn.Linear, gain: float) -> nn.Linear:
 
 
 class RecurrentTrunk(nn.Module):
+    in_mean: torch.Tensor  # (in_dim,) buffers, registered in __init__
+    in_std: torch.Tensor
+
     def __init__(self, in_dim: int, hidden: int = 64, head: int = 128):
         super().__init__()
         self.in_dim = in_dim
@@ -91,13 +96,14 @@ class FusedStep:
     faster at batch 1, where ``nn.LSTM``'s per-call overhead dominates (the nodes' case)."""
 
     def __init__(self, net: RecurrentActorCritic):
-        trunk, lstm = net.trunk, net.trunk.lstm
+        trunk = net.trunk
+        lstm = dict(trunk.lstm.named_parameters())
         with torch.no_grad():
-            w_ih = lstm.weight_ih_l0 / trunk.in_std  # (x - m) / s @ W^T = x @ (W / s)^T - (m / s) @ W^T
-            b = lstm.bias_ih_l0 + lstm.bias_hh_l0 - (trunk.in_mean / trunk.in_std) @ lstm.weight_ih_l0.t()
-            self.w_gates = torch.cat([w_ih, lstm.weight_hh_l0], 1).t().contiguous()  # (in + H, 4H)
+            w_ih = lstm["weight_ih_l0"] / trunk.in_std  # (x - m) / s @ W^T = x @ (W / s)^T - (m / s) @ W^T
+            b = lstm["bias_ih_l0"] + lstm["bias_hh_l0"] - (trunk.in_mean / trunk.in_std) @ lstm["weight_ih_l0"].t()
+            self.w_gates = torch.cat([w_ih, lstm["weight_hh_l0"]], 1).t().contiguous()  # (in + H, 4H)
             self.b_gates = b.reshape(1, -1).contiguous()
-            fc = trunk.fc[0]
+            fc = cast(nn.Linear, trunk.fc[0])
             self.w_fc, self.b_fc = fc.weight.t().contiguous(), fc.bias.reshape(1, -1).clone()
             self.w_heads = torch.cat([net.policy.weight, net.value.weight]).t().contiguous()  # (head, A + 1)
             self.b_heads = torch.cat([net.policy.bias, net.value.bias]).reshape(1, -1).contiguous()

@@ -89,7 +89,7 @@ class Robot(nn.Module):
         self.net = RecurrentActorCritic(input_dim(spec.variant), 2, spec.hidden)
 
     @classmethod
-    def load(cls, path: Path) -> "Robot":
+    def load(cls, path: Path) -> Robot:
         meta = checkpoint.load_meta(path)
         cfg = meta.get("config", {})
         robot = cls(RobotSpec(variant=cfg.get("variant", "robust"), hidden=cfg.get("hidden", 64)))

@@ -226,7 +226,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             print_bag_info(info)
         sys.stdout.flush()
     except BrokenPipeError:  # `... | head`: the reader left, not an error of ours
-        sys.stdout = None  # type: ignore[assignment]  # no second error at interpreter exit
+        sys.stdout = None  # no second error at interpreter exit
     return 0
 
 

@@ -23,12 +23,30 @@ The weights are read when the object is made: build a new one after the encoder 
 
 from __future__ import annotations
 
+from typing import cast
+
 import numpy as np
 import torch
 import torch.nn.functional as F
 from torch import nn
 
 from dfc_ros.codec.vqvae import Encoder, Residual
+
+
+def _conv(layer: nn.Module) -> nn.Conv2d:
+    """An encoder layer that is a conv (``fits`` checks what these classes rely on)."""
+    return cast(nn.Conv2d, layer)
+
+
+def _padding(conv: nn.Conv2d) -> tuple[int, int]:
+    """A conv's padding as (rows, columns): the encoder's convs pad by numbers, not "same"."""
+    return cast("tuple[int, int]", conv.padding)
+
+
+def _bias(conv: nn.Conv2d) -> torch.Tensor:
+    if conv.bias is None:
+        raise ValueError(f"{conv} has no bias (the encoder's convs all have one)")
+    return conv.bias.detach()
 
 
 def cells_seeing(first: int, last: int, kernel: int, stride: int, padding: int, cells: int) -> tuple[int, int]:
@@ -43,7 +61,7 @@ class BackgroundEncoder:
 
     def __init__(self, encoder: Encoder, background: np.ndarray):
         net = encoder.net
-        conv1, conv2 = net[0], net[2]
+        conv1, conv2 = _conv(net[0]), _conv(net[2])
         if not self.fits(encoder, background):
             raise ValueError(f"BackgroundEncoder needs a first conv with kernel = stride + 2, padding 1, over a "
                              f"frame that its stride tiles, width a multiple of 8, and a second conv with kernel "
@@ -55,9 +73,9 @@ class BackgroundEncoder:
         self.grid = (self.height // self.sh, self.width // self.sw)  # first conv's output cells
         w1 = conv1.weight.detach()
         self.w1t = (w1.reshape(w1.shape[0], -1).t() / 255.0).contiguous()  # takes the uint8 pixels as they are
-        self.b1 = conv1.bias.detach().clone()
+        self.b1 = _bias(conv1).clone()
         c1, c2 = conv2.in_channels, conv2.out_channels
-        (k2h, k2w), (s2h, s2w), (p2h, p2w) = conv2.kernel_size, conv2.stride, conv2.padding
+        (k2h, k2w), (s2h, s2w), (p2h, p2w) = conv2.kernel_size, conv2.stride, _padding(conv2)
         self.w2 = conv2.weight.detach().permute(2, 3, 1, 0).reshape(k2h * k2w, c1, c2).contiguous()  # per offset
         self.rest: nn.Module = net[4:]
         with torch.inference_mode():
@@ -84,15 +102,16 @@ class BackgroundEncoder:
 
     @staticmethod
     def fits(encoder: Encoder, background: np.ndarray) -> bool:
-        conv1 = encoder.net[0]
-        (kh, kw), (sh, sw), (ph, pw) = conv1.kernel_size, conv1.stride, conv1.padding
+        conv1, conv2 = _conv(encoder.net[0]), encoder.net[2]
+        if not isinstance(conv2, nn.Conv2d):
+            return False
+        (kh, kw), (sh, sw), (ph, pw) = conv1.kernel_size, conv1.stride, _padding(conv1)
         h, w = background.shape
-        conv2 = encoder.net[2]
         # each first-layer cell feeds at most 2 x 2 second-layer outputs (the pair table's 4 slots)
         feeds_few = all(k <= 2 * s for k, s in zip(conv2.kernel_size, conv2.stride))
         return (ph, pw) == (1, 1) and (kh, kw) == (sh + 2, sw + 2) and h % sh == 0 and w % sw == 0 and w % 8 == 0 \
             and conv1.in_channels == 2 and conv1.groups == 1 and conv1.dilation == (1, 1) \
-            and isinstance(conv2, nn.Conv2d) and conv2.groups == 1 and conv2.dilation == (1, 1) and feeds_few
+            and conv2.groups == 1 and conv2.dilation == (1, 1) and feeds_few
 
     def changed_cells(self, prev: np.ndarray, cur: np.ndarray) -> np.ndarray:
         """``(N, OH, OW)`` bool: the first-layer cells whose receptive field (its stride block and
@@ -119,7 +138,8 @@ class BackgroundEncoder:
             origin = (self.sh - 1) * frames.stride(1) + (self.sw - 1) * frames.stride(2)
             i, j, oh, ow = i - 1, j - 1, oh - 2, ow - 2
         s = frames.stride()
-        view = frames.as_strided((len(frames), oh, ow, self.kh, self.kw), (s[0], s[1] * self.sh, s[2] * self.sw, s[1], s[2]),
+        view = frames.as_strided((len(frames), oh, ow, self.kh, self.kw),
+                                 (s[0], s[1] * self.sh, s[2] * self.sw, s[1], s[2]),
                                  frames.storage_offset() + origin)
         return view[n, i, j].reshape(len(n), self.kh * self.kw)
 
@@ -184,7 +204,7 @@ class GridLayers:
             block = self._compile(m.block)
             return [lambda x: x + self._run(block, x)]
         if isinstance(m, torch.nn.Conv2d) and m.stride == (1, 1) and m.groups == 1 and m.dilation == (1, 1):
-            b = m.bias.detach().reshape(1, -1).contiguous()
+            b = _bias(m).reshape(1, -1).contiguous()
             # (C_out, C, kh, kw) -> (kh * kw * C, C_out): row k * C + c = neighbour k's channel c
             w = m.weight.detach().permute(2, 3, 1, 0).reshape(-1, m.out_channels).contiguous()
             if m.kernel_size == (1, 1) and m.padding == (0, 0):
@@ -238,14 +258,15 @@ class StepEncoder:
 
     def __init__(self, encoder: Encoder, background: np.ndarray | None = None):
         net = encoder.net
-        self.conv1: torch.nn.Conv2d = net[0]
-        conv2: torch.nn.Conv2d = net[2]
+        self.conv1 = _conv(net[0])
+        conv2 = _conv(net[2])
         self.w1t = self.conv1.weight.detach().reshape(self.conv1.out_channels, -1).t().contiguous()
-        self.b1 = self.conv1.bias.detach().reshape(1, -1).contiguous()
+        self.b1 = _bias(self.conv1).reshape(1, -1).contiguous()
         # (kh * kw * C, out) in the channels-last patch order (row, column, channel)
         self.w2t = conv2.weight.detach().permute(2, 3, 1, 0).reshape(-1, conv2.out_channels).contiguous()
-        self.b2 = conv2.bias.detach().reshape(1, -1).contiguous()
-        self.k2, self.s2, self.p2 = conv2.kernel_size, conv2.stride, conv2.padding
+        self.b2 = _bias(conv2).reshape(1, -1).contiguous()
+        self.p1 = _padding(self.conv1)
+        self.k2, self.s2, self.p2 = conv2.kernel_size, conv2.stride, _padding(conv2)
         self.rest_layers = net[4:]
         self.rest: dict[tuple[int, int], GridLayers] = {}  # per grid size (set by the camera)
         self.background = background
@@ -272,7 +293,7 @@ class StepEncoder:
         rows, cols = np.flatnonzero(changed.any(1)), np.flatnonzero(changed.any(0))
         if len(rows) == 0:
             return self.h_background, (0, -1, 0, -1)
-        (kh, kw), (sh, sw), (ph, pw) = self.conv1.kernel_size, self.conv1.stride, self.conv1.padding
+        (kh, kw), (sh, sw), (ph, pw) = self.conv1.kernel_size, self.conv1.stride, self.p1
         oh, ow = self.h_background.shape[0] - 2 * self.p2[0], self.h_background.shape[1] - 2 * self.p2[1]
         h_in, w_in = obs.shape[-2:]
         # output cell i sees input rows [s i - p, s i - p + k - 1]
@@ -280,7 +301,7 @@ class StepEncoder:
         j0, j1 = cells_seeing(int(cols[0]), int(cols[-1]), kw, sw, pw, ow)
         r0, r1 = sh * i0 - ph, sh * i1 - ph + kh  # input rows (exclusive end), may overhang the frame
         c0, c1 = sw * j0 - pw, sw * j1 - pw + kw
-        if r0 >= 0 and c0 >= 0 and r1 <= h_in and c1 <= w_in:  # the patches as one strided view: 2.6x faster than unfold
+        if r0 >= 0 and c0 >= 0 and r1 <= h_in and c1 <= w_in:  # patches as one strided view: 2.6x faster than unfold
             st = obs.stride()
             cells = obs.as_strided((i1 - i0 + 1, j1 - j0 + 1, obs.shape[1], kh, kw),
                                    (st[2] * sh, st[3] * sw, st[1], st[2], st[3]),

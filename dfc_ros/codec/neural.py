@@ -1,6 +1,6 @@
 """Neural image codec baseline: a learned general-purpose image compressor with a real bitstream.
 
-CompressAI does not install beside this stack (it pins ``numpy<2``; see README), so this is
+CompressAI does not install beside this stack (it pins ``numpy<2``; docs/pipeline.md), so this is
 its simplest model, Ballé et al. 2018's factorized-prior autoencoder (CompressAI's
 ``bmshj2018_factorized``), written out: four stride-2 5x5 convolutions with GDN, a
 quantized latent ``y_hat = round(y)`` coded with a learnt non-parametric per-channel density
@@ -112,9 +112,9 @@ def _deconv(cin: int, cout: int) -> nn.ConvTranspose2d:
 
 
 class NeuralCodec(nn.Module):
-    def __init__(self, spec: NeuralCodecSpec = NeuralCodecSpec()):
+    def __init__(self, spec: NeuralCodecSpec | None = None):
         super().__init__()
-        self.spec = spec
+        self.spec = spec = spec if spec is not None else NeuralCodecSpec()
         n, m = spec.channels, spec.latent
         self.g_a = nn.Sequential(_conv(1, n), GDN(n), _conv(n, n), GDN(n), _conv(n, n), GDN(n), _conv(n, m))
         self.g_s = nn.Sequential(_deconv(m, n), GDN(n, inverse=True), _deconv(n, n), GDN(n, inverse=True),
@@ -134,7 +134,7 @@ class NeuralCodec(nn.Module):
         bits = -torch.log2(self.prior.likelihood(y_tilde)).sum()
         return self.decode_latent(y_tilde), bits / (x.shape[0] * x.shape[2] * x.shape[3])
 
-    def train(self, mode: bool = True) -> "NeuralCodec":
+    def train(self, mode: bool = True) -> NeuralCodec:
         self._tables = None  # the density may change: rebuild the coding tables when needed
         return super().train(mode)
 
@@ -195,7 +195,7 @@ class NeuralCodec(nn.Module):
         return self.reconstruct(y_hat), sizes
 
     @classmethod
-    def load(cls, path: Path) -> "NeuralCodec":
+    def load(cls, path: Path) -> NeuralCodec:
         from dfc_ros import checkpoint
 
         cfg = checkpoint.load_meta(path).get("config", {})
@@ -218,7 +218,7 @@ class NeuralSetting:
     codec: NeuralCodec = field(compare=False, hash=False, repr=False, default=None)  # type: ignore[assignment]
 
     @classmethod
-    def load(cls, path: str | Path) -> "NeuralSetting":
+    def load(cls, path: str | Path) -> NeuralSetting:
         return cls(str(path), NeuralCodec.load(Path(path)))
 
     @property

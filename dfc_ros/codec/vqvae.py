@@ -10,6 +10,9 @@ frozen encoder's latents (``fit_codebook``), as the paper does.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
+from typing import TypeGuard, cast
+
 import torch
 import torch.nn.functional as F
 from torch import nn
@@ -86,7 +89,7 @@ class Decoder(nn.Module):
         return conv_transpose_by_blocks(x, last)
 
 
-def blocks_fit(layer: nn.Module) -> bool:
+def blocks_fit(layer: nn.Module) -> TypeGuard[nn.ConvTranspose2d]:
     """Whether ``conv_transpose_by_blocks`` computes this layer: a plain 2-D transposed conv
     whose kernel is longer than its stride but at most twice it."""
     return (isinstance(layer, nn.ConvTranspose2d) and layer.groups == 1 and layer.dilation == (1, 1)
@@ -104,7 +107,8 @@ def conv_transpose_by_blocks(x: torch.Tensor, layer: nn.ConvTranspose2d) -> torc
     the three overhangs added onto the blocks they reach. oneDNN's transposed conv does the same
     sums but is slower at the decoder's last layer (64 -> 2 channels, 10x11 kernel)."""
     n, c, h, w = x.shape
-    (sh, sw), (kh, kw), (ph, pw) = layer.stride, layer.kernel_size, layer.padding
+    (sh, sw), (kh, kw) = layer.stride, layer.kernel_size
+    ph, pw = cast("tuple[int, int]", layer.padding)  # a pair: blocks_fit's layers have no "same"/"valid"
     co = layer.out_channels
     patches = x.permute(0, 2, 3, 1).reshape(n * h * w, c) @ layer.weight.reshape(c, co * kh * kw)
     patches = patches.view(n, h, w, co, kh, kw).permute(0, 3, 1, 4, 2, 5)  # (n, co, i, ki, j, kj)
@@ -123,6 +127,10 @@ def conv_transpose_by_blocks(x: torch.Tensor, layer: nn.ConvTranspose2d) -> torc
 
 class Codebook(nn.Module):
     """One quantizer: ``K`` codewords of dimension D, EMA-updated while training jointly."""
+
+    embedding: torch.Tensor  # (K, D) buffers, registered in __init__
+    cluster_size: torch.Tensor  # (K,)
+    embed_sum: torch.Tensor  # (K, D)
 
     def __init__(self, bits: int, decay: float = 0.99, eps: float = 1e-5):
         super().__init__()
@@ -183,10 +191,15 @@ class VQVAE(nn.Module):
         self.decoder = Decoder()
         self.codebooks = nn.ModuleList([Codebook(b) for b in LEVELS])
 
+    @property
+    def levels(self) -> Sequence[Codebook]:
+        """The codebooks, 1 to 6 bits (``codebooks`` as the type checker sees it)."""
+        return cast("Sequence[Codebook]", self.codebooks)
+
     def codebook(self, bits: int) -> Codebook:
         if not 1 <= bits <= MAX_BITS:
             raise ValueError(f"codebook bits must be in 1..{MAX_BITS}, got {bits}")
-        return self.codebooks[bits - 1]
+        return self.levels[bits - 1]
 
     def encode(self, obs: torch.Tensor) -> torch.Tensor:
         return self.encoder(obs)
@@ -201,17 +214,17 @@ class VQVAE(nn.Module):
         """All levels at once: indices ``(N, 6, F)`` and quantized ``(N, 6, F, D)``."""
         if len(z) <= SMALL_BATCH:
             return self._quantize_all_small(z)
-        idx = torch.stack([cb.indices(z) for cb in self.codebooks], 1)
-        zq = torch.stack([cb.lookup(idx[:, i]) for i, cb in enumerate(self.codebooks)], 1)
+        idx = torch.stack([cb.indices(z) for cb in self.levels], 1)
+        zq = torch.stack([cb.lookup(idx[:, i]) for i, cb in enumerate(self.levels)], 1)
         return idx, zq
 
     def _quantize_all_small(self, z: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """``quantize_all`` for a few rows (the observer node's what-ifs): the distances to every
         level's codewords in one op over the 126 concatenated ones (the same sums, so the same
         indices), one lookup. At batch 1 it is 1.5x faster; at training batches, slower."""
-        table = torch.cat([cb.embedding for cb in self.codebooks])  # (126, D)
+        table = torch.cat([cb.embedding for cb in self.levels])  # (126, D)
         d = (z.unsqueeze(-2) - table).pow(2).sum(-1)  # (N, F, 126)
-        sizes = [cb.size for cb in self.codebooks]
+        sizes = [cb.size for cb in self.levels]
         idx = torch.stack([part.argmin(-1) for part in d.split(sizes, -1)], 1)  # (N, 6, F)
         first = torch.tensor([0, *sizes[:-1]]).cumsum(0).view(1, -1, 1)
         return idx, table[idx + first]

@@ -18,7 +18,8 @@ features are zeros.
 
 from __future__ import annotations
 
-from typing import Protocol, Sequence
+from collections.abc import Sequence
+from typing import Protocol
 
 import numpy as np
 import torch
@@ -72,7 +73,8 @@ class ImageLink:
         sizes = np.zeros(self.n, np.int64)
         if sent.any():
             i = np.flatnonzero(sent)
-            decoded[i], sizes[i] = roundtrip_batch(frames[i], [settings[k] for k in i])
+            picked = [settings[k] for k in i.tolist()]
+            decoded[i], sizes[i] = roundtrip_batch(frames[i], [s for s in picked if s is not None])
             prev = np.where(fresh[i, None, None], decoded[i], self.last[i])
             obs = torch.from_numpy(np.stack([prev, decoded[i]], 1)).float().mul_(1.0 / 255.0)
             held[torch.from_numpy(i)] = self.vqvae.encode(obs).reshape(len(i), -1)

@@ -37,8 +37,8 @@ import torch
 
 from dfc_ros.agents.estimator import Estimator, EstimatorRuntime
 from dfc_ros.agents.robot import Robot, RobotRuntime, pick_actions
-from dfc_ros.codec.vqvae import EMBED_DIM, MAX_BITS, N_FEATURES, VQVAE, psnr
 from dfc_ros.codec import jpeg
+from dfc_ros.codec.vqvae import EMBED_DIM, MAX_BITS, N_FEATURES, VQVAE, psnr
 from dfc_ros.envs.image_link import ImageLink, ImageSetting
 from dfc_ros.envs.remote_pomdp import CameraCartPole, FeatureLink
 
@@ -134,7 +134,7 @@ class RemoteSystem(_ObservedEpisodes):
         """PSNR of the robot side's images against the camera's observations, for the
         ``wanted`` episodes. The observations go into a buffer kept across steps, which then
         takes the differences: at 100 episodes the fresh 46 MB tensors of each step cost more
-        than the arithmetic (README, "Training speed")."""
+        than the arithmetic (docs/performance.md, "Training and evaluation speed")."""
         k = int(wanted.sum())
         if self._camera_images is None:
             self._camera_images = torch.empty(self.n, 2, *self.env.frame.shape[1:])
@@ -143,6 +143,7 @@ class RemoteSystem(_ObservedEpisodes):
         for channel, frames in enumerate((self.env.prev_frame, self.env.frame)):
             target[:, channel].copy_(torch.from_numpy(frames if everyone else frames[wanted]))
         target.mul_(1.0 / 255.0)
+        assert self.recon is not None, "transmit() makes the robot side's images first"
         recon = self.recon if everyone else self.recon[torch.from_numpy(wanted)]
         return psnr(recon, target, overwrite_target=True).numpy()
 
@@ -169,6 +170,7 @@ class RemoteSystem(_ObservedEpisodes):
             wanted_t = torch.from_numpy(wanted)
             got = (bits_t > 0) & wanted_t
             if got.any():
+                assert self.decoded is not None  # made with reconstruct=True
                 self.recon[got] = self.decoded.decode(bits_t[got], idx[got], zq[got])
             psnr_db = np.full(self.n, np.nan)
             psnr_db[wanted] = self._psnr(wanted)

@@ -1,8 +1,9 @@
 """Control over a lossy channel: mean episode length and bits vs erasure probability.
 
-Every scheme (static codebooks, the value-of-information baseline and the shipped dynamic observers) is evaluated with the same
-robot, episodes and seeds at each loss probability (``envs/system.py``: i.i.d. erasures the
-observer is not told about; the robot treats an erasure as "no transmission"). Writes
+Every scheme (static codebooks, the value-of-information baseline and the shipped dynamic
+observers) is evaluated with the same robot, episodes and seeds at each loss probability
+(``envs/system.py``: i.i.d. erasures the observer is not told about; the robot treats an
+erasure as "no transmission"). Writes
 ``channel_sweep.json`` (with the eval config of every point) and ``channel_loss.png``.
 """
 

@@ -1,12 +1,12 @@
-"""``dfc eval`` (one model or baseline), ``dfc report`` (figures, table, Pareto statements and
-the README results section), ``dfc channel-sweep``. Each option's range is checked where it is
+"""``dfc eval`` (one model or baseline), ``dfc report`` (figures, table, Pareto statements,
+results/REPORT.md and the README's headline section), ``dfc channel-sweep``. Each option's range is checked where it is
 declared (``min`` / ``max``, choices); what depends on files is checked before anything loads."""
 
 from __future__ import annotations
 
 import json
 from pathlib import Path
-from typing import TYPE_CHECKING, Annotated, Any, Literal, Optional
+from typing import TYPE_CHECKING, Annotated, Any, Literal
 
 import typer
 from rich.console import Console
@@ -21,7 +21,7 @@ if TYPE_CHECKING:  # pragma: no cover - typing only
 console = Console()
 
 
-def _jpeg_setting(value: Optional[str]) -> Any:
+def _jpeg_setting(value: str | None) -> Any:
     """``--jpeg SCALE,QUALITY,GRAY_LEVELS`` as a ``JpegSetting`` (its own checks say what is
     wrong; typer reads this signature, so no forward reference in it)."""
     if value is None:
@@ -37,26 +37,28 @@ def _jpeg_setting(value: Optional[str]) -> Any:
 
 
 def eval_cmd(
-    level: Annotated[Optional[Literal["A", "B", "C"]], typer.Option(help="observer level")] = None,
-    beta: Annotated[Optional[float], typer.Option(help="observer beta")] = None,
-    static: Annotated[Optional[int], typer.Option(min=0, max=6, help="fixed codebook bits instead of an observer")] = None,
-    voi: Annotated[Optional[float], typer.Option(
+    level: Annotated[Literal["A", "B", "C"] | None, typer.Option(help="observer level")] = None,
+    beta: Annotated[float | None, typer.Option(help="observer beta")] = None,
+    static: Annotated[int | None, typer.Option(min=0, max=6, help="fixed codebook bits instead of an observer")] = None,
+    voi: Annotated[float | None, typer.Option(
         min=0.0, max=1.0, help="value-of-information baseline with this threshold")] = None,
-    distortion_rule: Annotated[Optional[float], typer.Option(
+    distortion_rule: Annotated[float | None, typer.Option(
         min=0.0, help="distortion-rule baseline (no learning): latent PSNR - LAMBDA x bits")] = None,
-    estimate_rule: Annotated[Optional[float], typer.Option(
+    estimate_rule: Annotated[float | None, typer.Option(
         min=0.0, help="Level B estimate-rule baseline (no learning): distance of the robot side's estimate to the "
                       "observer's 6-bit one (estimator_for_static6) + LAMBDA x bits")] = None,
     estimate_threshold: Annotated[float, typer.Option(
         min=0.0, max=1.0, help="the estimate rule's VoI threshold on the robot replica's P(right)")] = 0.3,
-    jpeg: Annotated[Optional[str], typer.Option(
-        callback=_jpeg_setting, help="JPEG baseline SCALE,QUALITY,GRAY_LEVELS (e.g. 0.25,30,256) with robot_jpeg")] = None,
-    neural_codec: Annotated[Optional[Path], typer.Option(
+    jpeg: Annotated[str | None, typer.Option(
+        callback=_jpeg_setting,
+        help="JPEG baseline SCALE,QUALITY,GRAY_LEVELS (e.g. 0.25,30,256) with robot_jpeg")] = None,
+    neural_codec: Annotated[Path | None, typer.Option(
         help="neural-codec baseline: this codec checkpoint, with robot_neural")] = None,
     robot: Annotated[str, typer.Option(
-        help="robot models/robot_ROBOT: paper | robust | jpeg_dynamic (the JPEG link: level v = the v-th DYNAMIC_PALETTE setting)")
+        help="robot models/robot_ROBOT: paper | robust | jpeg_dynamic "
+             "(the JPEG link: level v = the v-th DYNAMIC_PALETTE setting)")
     ] = "robust",
-    observer: Annotated[Optional[Path], typer.Option(help="observer checkpoint (overrides level/beta)")] = None,
+    observer: Annotated[Path | None, typer.Option(help="observer checkpoint (overrides level/beta)")] = None,
     episodes: Annotated[int, typer.Option(min=1, help="test episodes")] = 100,
     seed: Annotated[int, typer.Option(help="test seed (training seeds are < 1000)")] = 10_000,
     psnr: Annotated[bool, typer.Option(help="measure robot-side reconstruction PSNR")] = True,
@@ -65,8 +67,8 @@ def eval_cmd(
         help="Level B estimator for state_mse: general (models/estimator) | adapted (the one fine-tuned on "
              "this observer's or codebook's traffic, `dfc train estimator --adapt-to`) | a checkpoint path")
     ] = "general",
-    json_path: Annotated[Optional[Path], typer.Option("--json", help="write the metrics here")] = None,
-    models: Annotated[Optional[Path], typer.Option(
+    json_path: Annotated[Path | None, typer.Option("--json", help="write the metrics here")] = None,
+    models: Annotated[Path | None, typer.Option(
         exists=True, file_okay=False, help="folder of the VQ-VAE, robots, estimators and observers (default: the "
                                             "shipped models), e.g. a `dfc pipeline --out` folder")] = None,
 ):
@@ -79,7 +81,8 @@ def eval_cmd(
         return
     cfg = EvalConfig(episodes=episodes, seed=seed, psnr=psnr, loss=loss,
                      robot=str(models_registry.model_path(models_registry.robot_name(robot), models)),
-                     vqvae=str(models_registry.vqvae_path(models)), estimator=str(models_registry.estimator_path(models)))
+                     vqvae=str(models_registry.vqvae_path(models)),
+                     estimator=str(models_registry.estimator_path(models)))
     if voi is not None:
         cfg.voi_threshold = voi
     elif distortion_rule is not None:
@@ -89,7 +92,8 @@ def eval_cmd(
         if not checkpoint.exists(reference):
             raise typer.BadParameter(f"no reference estimator at {reference} (`dfc train estimator --adapt-static 6`)",
                                      param_hint="--estimate-rule")
-        cfg.estimate_lambda, cfg.estimate_threshold, cfg.reference_estimator = estimate_rule, estimate_threshold, str(reference)
+        cfg.estimate_lambda, cfg.estimate_threshold = estimate_rule, estimate_threshold
+        cfg.reference_estimator = str(reference)
     elif static is not None:
         cfg.static_bits = static
     else:
@@ -153,11 +157,12 @@ def _eval_image_codec(setting: JpegSetting | None, neural_codec: Path | None, ep
                                      param_hint="--neural-codec")
         cfg = ImageEvalConfig(neural_codec=str(neural_codec), episodes=episodes, seed=seed, vqvae=vqvae,
                               robot=str(models_registry.model_path(models_registry.robot_name("neural"), models)))
-        hint, how = "--neural-codec", "`dfc train robot --variant jpeg --set neural_codecs=...` (README)"
+        hint, how = "--neural-codec", "`dfc train robot --variant jpeg --set neural_codecs=...` (docs/pipeline.md)"
     else:
         assert setting is not None
         cfg = ImageEvalConfig(setting.scale, setting.quality, setting.gray_levels, episodes=episodes, seed=seed,
-                              vqvae=vqvae, robot=str(models_registry.model_path(models_registry.robot_name("jpeg"), models)))
+                              vqvae=vqvae,
+                              robot=str(models_registry.model_path(models_registry.robot_name("jpeg"), models)))
         hint, how = "--jpeg", "`dfc train robot --variant jpeg`"
     if not checkpoint.exists(cfg.robot):
         raise typer.BadParameter(f"no image-link robot at {cfg.robot} ({how})", param_hint=hint)
@@ -171,8 +176,10 @@ def report_cmd(
     results: Annotated[Path, typer.Option(help="results JSON written by `dfc pipeline`")] = Path("results/eval.json"),
     out: Annotated[Path, typer.Option(help="folder for the figures and the data behind them")] = Path("results"),
     readme: Annotated[Path, typer.Option(help="README whose results section is regenerated")] = Path("README.md"),
-    quick: Annotated[bool, typer.Option("--quick", help="CI-sized run: small policy maps, 3 episodes per observer for the AoI figure")] = False,
-    no_maps: Annotated[bool, typer.Option("--no-maps", help="skip the figures that run models (policy maps, AoI / entropy)")] = False,
+    quick: Annotated[bool, typer.Option(
+        "--quick", help="CI-sized run: small policy maps, 3 episodes per observer for the AoI figure")] = False,
+    no_maps: Annotated[bool, typer.Option(
+        "--no-maps", help="skip the figures that run models (policy maps, AoI / entropy)")] = False,
 ):
     """Regenerate the paper's figures, the results table and the Pareto statements from a results file."""
     import torch
@@ -208,7 +215,8 @@ def channel_sweep_cmd(
     episodes: Annotated[int, typer.Option(min=1, help="episodes per point")] = 50,
     seed: Annotated[int, typer.Option(help="episode seed")] = 20_000,
     robot: Annotated[Literal["paper", "robust"], typer.Option(help="robot variant")] = "robust",
-    out: Annotated[Path, typer.Option(help="folder for channel_sweep.json / .md and channel_loss.png")] = Path("results"),
+    out: Annotated[Path, typer.Option(
+        help="folder for channel_sweep.json / .md and channel_loss.png")] = Path("results"),
 ):
     """Mean episode length and bits vs channel erasure probability, static and dynamic schemes."""
     from dfc_ros.checkpoint import CheckpointError

@@ -27,12 +27,18 @@ import torch
 
 from dfc_ros import checkpoint, models_registry
 from dfc_ros.agents.estimator import Estimator
-from dfc_ros.agents.observer import (DistortionRule, EstimateCopy, EstimateRule, Observer, ObserverRuntime, StaticObserver,
-                                     VoIObserver)
+from dfc_ros.agents.observer import (
+    DistortionRule,
+    EstimateCopy,
+    EstimateRule,
+    Observer,
+    ObserverRuntime,
+    StaticObserver,
+    VoIObserver,
+)
 from dfc_ros.agents.robot import Robot
 from dfc_ros.codec.vqvae import MAX_BITS, VQVAE
-from dfc_ros.envs.system import RemoteSystem, StepResult, make_system
-
+from dfc_ros.envs.system import ImageRemoteSystem, RemoteSystem, StepResult, make_system
 
 # Checkpoint selection in training (train/observer.py, train/robot.py) plays its validation
 # episodes from the seed stream VALIDATION_SEED + the config's seed: apart from training's
@@ -50,7 +56,8 @@ class EvalConfig:
     distortion_lambda: float = -1.0  # >= 0: the distortion-rule baseline (agents/observer.py: DistortionRule)
     estimate_lambda: float = -1.0  # >= 0: the Level B estimate-rule baseline (agents/observer.py: EstimateRule)
     estimate_threshold: float = 0.3  # the estimate rule's VoI threshold on the robot replica's P(right)
-    reference_estimator: str = str(models_registry.model_path(models_registry.adapted_estimator_name(static_bits=6)))  # the estimate rule's reference
+    # the estimate rule's reference
+    reference_estimator: str = str(models_registry.model_path(models_registry.adapted_estimator_name(static_bits=6)))
     robot: str = str(models_registry.robot_path("robust"))  # robot checkpoint
     vqvae: str = str(models_registry.vqvae_path())  # VQ-VAE checkpoint
     estimator: str = str(models_registry.estimator_path())  # Level B estimator ("" = skip MSE)
@@ -82,6 +89,7 @@ def evaluate(cfg: EvalConfig, probe: StepProbe | None = None) -> dict:
     est = (Estimator.load(Path(cfg.estimator))
            if cfg.estimator and checkpoint.exists(cfg.estimator) and not image_link else None)
     system = make_system(n, cfg.seed, vq, robot, est, reconstruct=cfg.psnr, loss=cfg.loss)
+    chooser: Chooser
     if cfg.voi_threshold >= 0:
         chooser = VoIObserver(robot, system.link, n, cfg.voi_threshold)
     elif cfg.distortion_lambda >= 0:
@@ -96,6 +104,8 @@ def evaluate(cfg: EvalConfig, probe: StepProbe | None = None) -> dict:
     else:
         chooser = ObserverRuntime.greedy_with(Observer.load(Path(cfg.observer)), robot, system.link, n)
     if probe is not None:
+        if not isinstance(system, RemoteSystem):
+            raise ValueError("step probes read the VQ-VAE link: not over the JPEG link")
         probe.attach(system)
     t0 = time.perf_counter()
     run = run_episodes(system, chooser, n, probe)
@@ -135,7 +145,8 @@ class EpisodeSums:
 Chooser = ObserverRuntime | StaticObserver | VoIObserver | DistortionRule | EstimateRule
 
 
-def run_episodes(system: RemoteSystem, chooser: Chooser, n: int, probe: StepProbe | None = None) -> EpisodeSums:
+def run_episodes(system: RemoteSystem | ImageRemoteSystem, chooser: Chooser, n: int,
+                 probe: StepProbe | None = None) -> EpisodeSums:
     """One episode in each of the ``n`` slots of a fresh ``system`` (a slot idles once its
     episode ends), ``chooser`` picking the codebook each step; the sums of what evaluation reports.
     Also the observers' and robots' validation during training (train/observer.py, train/robot.py)."""
@@ -163,7 +174,7 @@ def run_episodes(system: RemoteSystem, chooser: Chooser, n: int, probe: StepProb
         sums["x2"] += float((res.state[a, 0] ** 2).sum())
         sums["th2"] += float((res.state[a, 2] ** 2).sum())
         with_psnr = res.psnr_db is not None
-        if with_psnr:
+        if res.psnr_db is not None:
             sums["psnr"] += float(res.psnr_db[a].sum())
         if res.state_mse is not None:
             sums["mse"] += float(res.state_mse[a].sum())

@@ -22,8 +22,8 @@ import torch
 from dfc_ros import checkpoint, models_registry
 from dfc_ros.agents.robot import Robot
 from dfc_ros.codec import jpeg
-from dfc_ros.codec.vqvae import VQVAE, psnr
 from dfc_ros.codec.neural import NeuralSetting
+from dfc_ros.codec.vqvae import VQVAE, psnr
 from dfc_ros.envs.image_link import ImageLink, ImageSetting
 from dfc_ros.envs.remote_pomdp import CameraCartPole
 
@@ -36,7 +36,8 @@ class ImageEvalConfig:
     neural_codec: str = ""  # neural codec checkpoint: evaluate it instead of the JPEG setting
     episodes: int = 100  # test episodes
     seed: int = 10_000  # episode seed (training uses seeds < 1000)
-    robot: str = str(models_registry.model_path(models_registry.robot_name("jpeg")))  # robot trained on decoded JPEG frames
+    # robot trained on decoded JPEG frames
+    robot: str = str(models_registry.model_path(models_registry.robot_name("jpeg")))
     vqvae: str = str(models_registry.vqvae_path())  # its (frozen) perception encoder
     threads: int = 2  # torch threads
 

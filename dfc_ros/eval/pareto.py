@@ -13,9 +13,10 @@ episodes is a statement about those numbers, not a significance test.
 
 from __future__ import annotations
 
+from collections.abc import Mapping, Sequence
 from dataclasses import asdict, dataclass
 from itertools import permutations
-from typing import Literal, Mapping, Sequence
+from typing import Literal
 
 Sense = Literal["min", "max"]
 Point = Sequence[float]

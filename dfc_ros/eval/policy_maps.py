@@ -101,7 +101,7 @@ def encode_trajectories(vq: VQVAE, traj: np.ndarray, chunk: int) -> torch.Tensor
     frames = DEFAULT_CAMERA.render_batch(traj.reshape(-1, 4)).reshape(w1, n, DEFAULT_CAMERA.height,
                                                                        DEFAULT_CAMERA.width)
     pairs = [(k, i) for k in range(w1 - 1) for i in range(n)]
-    z = torch.empty(w1 - 1, n, N_FEATURES, vq.codebooks[0].embedding.shape[1])
+    z = torch.empty(w1 - 1, n, N_FEATURES, vq.levels[0].embedding.shape[1])
     for start in range(0, len(pairs), chunk):
         part = pairs[start:start + chunk]
         obs = np.stack([np.stack([frames[k, i], frames[k + 1, i]]) for k, i in part])
@@ -189,7 +189,7 @@ def plot(maps: dict, path: Path, title: str) -> Path:
             ("bits_per_step_C", "Level C observer: bits/step", "magma", (0, 8 * MAX_BITS))]
     projs = maps["projections"]
     fig, axs = plt.subplots(len(projs), len(cols), figsize=(4.2 * len(cols), 3.6 * len(projs)), squeeze=False)
-    for r, (name, p) in enumerate(projs.items()):
+    for r, p in enumerate(projs.values()):
         th, y = np.asarray(p["theta"]), np.asarray(p["y"])
         for c, (key, label, cmap, (lo, hi)) in enumerate(cols):
             ax = axs[r, c]

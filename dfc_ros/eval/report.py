@@ -35,8 +35,9 @@ import math
 import os
 import time
 from collections import defaultdict
+from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
-from typing import Any, Callable, Mapping, Sequence
+from typing import Any
 
 from dfc_ros.eval import pareto, reference
 
@@ -49,8 +50,8 @@ REPORT_NAME = "REPORT.md"
 # (Level A and B at <= 3 bits, Level C at <= 1.5 bits).
 HEADLINE_BUDGET = {"A": 3.0, "B": 3.0, "C": 1.5}
 
-SCHEME_ORDER = ("dynamic-A", "dynamic-A-distortion", "dynamic-B", "dynamic-B-distortion", "dynamic-B-estimate", "dynamic-C",
-                "dynamic-C-replica", "static", "jpeg", "neural-codec", "voi", "dynamic-jpeg")
+SCHEME_ORDER = ("dynamic-A", "dynamic-A-distortion", "dynamic-B", "dynamic-B-distortion", "dynamic-B-estimate",
+                "dynamic-C", "dynamic-C-replica", "static", "jpeg", "neural-codec", "voi", "dynamic-jpeg")
 ROBOT_ORDER = ("robust", "paper")
 # (colour, marker) per series label; unknown labels take the next free colour.
 STYLE = {
@@ -428,7 +429,7 @@ def markdown_table(rows: Sequence[Mapping]) -> str:
     return "\n".join(lines)
 
 
-def _rel(path: Path, readme: Path) -> str:
+def _rel(path: str | Path, readme: Path) -> str:
     return Path(os.path.relpath(Path(path).resolve(), Path(readme).resolve().parent)).as_posix()
 
 
@@ -537,38 +538,39 @@ def headline_rows(rows: Sequence[Mapping], budgets: Mapping[str, float] = HEADLI
     (the robust robot every observer drives), and the authors' dynamic and static 6-bit points
     (``eval/reference.py``). Each point is a dict (bits, value, and for ours the row's scheme,
     beta and episode length), or None where there is none."""
-    out = []
-    for level, budget in budgets.items():
-        key, sense, name, _ = pareto.LEVEL_OBJECTIVES[level]
+    return [_headline_row(rows, level, budget) for level, budget in budgets.items()]
 
-        def ours(pred: Callable[[Mapping], bool], limit: float = budget) -> dict | None:
-            cands = [r for r in rows if pred(r) and r.get(key) is not None and r.get("robot") in (None, "robust")]
-            best = _best([(float(r["avg_bits_per_feature"]), float(r[key])) for r in cands], limit, sense)
-            if best is None:
-                return None
-            r = next(r for r in cands if (float(r["avg_bits_per_feature"]), float(r[key])) == best)
-            return {"bits": best[0], "value": best[1], "scheme": r["scheme"], "beta": r.get("beta"),
-                    "episode_length": float(r["mean_episode_length"])}
 
-        def theirs(scheme: str, at_bits: float | None) -> dict | None:
-            pts = [p for s in reference.series_for(key) if s.scheme == scheme for p in s.points]
-            if at_bits is not None:
-                pts = [p for p in pts if p[0] == at_bits]
-                best = pts[0] if pts else None
-            else:
-                best = _best(pts, budget, sense)
-            return None if best is None else {"bits": float(best[0]), "value": float(best[1])}
+def _headline_row(rows: Sequence[Mapping], level: str, budget: float) -> dict:
+    key, sense, name, _ = pareto.LEVEL_OBJECTIVES[level]
 
-        scheme = f"dynamic-{level}"
-        out.append({
-            "level": level, "metric": key, "metric_name": name, "sense": sense, "budget": budget,
-            "paper_observer": ours(lambda r: r["scheme"] == scheme),
-            "our_observer": ours(lambda r: r["scheme"].startswith(scheme + "-")),
-            "static6": ours(lambda r: r["scheme"] == "static" and r.get("bits") == 6, math.inf),
-            "their_dynamic": theirs(scheme, None),
-            "their_static6": theirs("static", 6.0),
-        })
-    return out
+    def ours(pred: Callable[[Mapping], bool], limit: float = budget) -> dict | None:
+        cands = [r for r in rows if pred(r) and r.get(key) is not None and r.get("robot") in (None, "robust")]
+        best = _best([(float(r["avg_bits_per_feature"]), float(r[key])) for r in cands], limit, sense)
+        if best is None:
+            return None
+        r = next(r for r in cands if (float(r["avg_bits_per_feature"]), float(r[key])) == best)
+        return {"bits": best[0], "value": best[1], "scheme": r["scheme"], "beta": r.get("beta"),
+                "episode_length": float(r["mean_episode_length"])}
+
+    def theirs(scheme: str, at_bits: float | None) -> dict | None:
+        pts = [p for s in reference.series_for(key) if s.scheme == scheme for p in s.points]
+        if at_bits is not None:
+            pts = [p for p in pts if p[0] == at_bits]
+            best = pts[0] if pts else None
+        else:
+            best = _best(pts, budget, sense)
+        return None if best is None else {"bits": float(best[0]), "value": float(best[1])}
+
+    scheme = f"dynamic-{level}"
+    return {
+        "level": level, "metric": key, "metric_name": name, "sense": sense, "budget": budget,
+        "paper_observer": ours(lambda r: r["scheme"] == scheme),
+        "our_observer": ours(lambda r: r["scheme"].startswith(scheme + "-")),
+        "static6": ours(lambda r: r["scheme"] == "static" and r.get("bits") == 6, math.inf),
+        "their_dynamic": theirs(scheme, None),
+        "their_static6": theirs("static", 6.0),
+    }
 
 
 def _point(p: Mapping | None, metric: str, named: bool) -> str:
@@ -664,7 +666,7 @@ def _resolve(p: str | None) -> str | None:
     return str(shipped) if models_registry.exists(shipped) else p
 
 
-def _vqvae_and_robot(cfg: Mapping) -> tuple[str | None, str | None, str]:
+def _vqvae_and_robot(cfg: Mapping) -> tuple[str, str, str]:
     """The VQ-VAE and robot checkpoints of an evaluation's config: (vqvae, robot, "") or, where
     one is missing, (.., .., the reason)."""
     from dfc_ros import models_registry
@@ -672,8 +674,8 @@ def _vqvae_and_robot(cfg: Mapping) -> tuple[str | None, str | None, str]:
     vq, robot = _resolve(cfg.get("vqvae")), _resolve(cfg.get("robot"))
     for what, p in (("VQ-VAE", vq), ("robot", robot)):
         if not p or not models_registry.exists(p):
-            return vq, robot, f"{what} checkpoint not found: {p}"
-    return vq, robot, ""
+            return vq or "", robot or "", f"{what} checkpoint not found: {p}"
+    return vq or "", robot or "", ""
 
 
 def policy_map_config(data: Mapping, quick: bool, beta_a: float = 1.0, beta_c: float = 0.1):
@@ -773,14 +775,14 @@ def make_report(results_json: str | Path = RESULTS_FILE, out_dir: str | Path = "
                      "json": str(_write_json(out_dir / "rmsd.json", {"title": "RMSD vs bits", **prov,
                                                                      "points": rmsd_rows}))}
     # 3. codebook levels
-    png = levels_figure(rows, out_dir / "levels.png", f"Chosen codebook levels — {cap}")
+    levels_png = levels_figure(rows, out_dir / "levels.png", f"Chosen codebook levels — {cap}")
     lvl_rows = [{"series": series_label(r), "scheme": r["scheme"], "level": r.get("level"), "beta": r.get("beta"),
                  "robot": r.get("robot"), "episodes": r["episodes"], "seed": r.get("seed"),
                  "bits_per_feature": r["avg_bits_per_feature"],
                  **{f"frac_level_{k}": v for k, v in enumerate(r["level_histogram"])}}
                 for lbl, rs in group_series([r for r in rows if r["scheme"] != "static"
                                              and isinstance(r.get("level_histogram"), list)]).items() for r in rs]
-    files["levels"] = {"png": str(png), "csv": str(_write_csv(out_dir / "levels.csv", lvl_rows)),
+    files["levels"] = {"png": str(levels_png), "csv": str(_write_csv(out_dir / "levels.csv", lvl_rows)),
                        "json": str(_write_json(out_dir / "levels.json", {"title": "Chosen codebook levels", **prov,
                                                                          "cells": lvl_rows}))}
     # 4. policy maps

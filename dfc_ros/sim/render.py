@@ -84,14 +84,16 @@ class Camera:
             ]
         )
         cv2.fillConvexPoly(out, np.round(pole * _ONE).astype(np.int32), self.pole_value, cv2.LINE_8, _SHIFT)
-        cv2.circle(out, (int(round(ax * _ONE)), int(round(ay * _ONE))), int(pw * _ONE), self.axle_value, -1, cv2.LINE_8, _SHIFT)
+        cv2.circle(out, (int(round(ax * _ONE)), int(round(ay * _ONE))), int(pw * _ONE), self.axle_value, -1,
+                   cv2.LINE_8, _SHIFT)
         return out
 
     def render_batch(self, states: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
         """Render ``(N, 4)`` states into ``uint8 (N, H, W)`` frames (into ``out`` if given)."""
         frames = np.empty((len(states), self.height, self.width), np.uint8) if out is None else out
         if frames.shape != (len(states), self.height, self.width) or frames.dtype != np.uint8:
-            raise ValueError(f"out must be uint8 {(len(states), self.height, self.width)}, got {frames.dtype} {frames.shape}")
+            want = (len(states), self.height, self.width)
+            raise ValueError(f"out must be uint8 {want}, got {frames.dtype} {frames.shape}")
         for i, st in enumerate(states):
             self.render(st, frames[i])
         return frames

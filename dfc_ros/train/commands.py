@@ -8,7 +8,7 @@ from __future__ import annotations
 import importlib
 import json
 from pathlib import Path
-from typing import Annotated, Any, Literal, Optional
+from typing import Annotated, Any, Literal
 
 import typer
 from rich.console import Console
@@ -23,7 +23,7 @@ console = Console()
 train_app = typer.Typer(help="Train one model (typed config; override any field with --set key=value).",
                         no_args_is_help=True)
 
-SetOpt = Annotated[Optional[list[str]], typer.Option("--set", help="config override key=value (repeatable)")]
+SetOpt = Annotated[list[str] | None, typer.Option("--set", help="config override key=value (repeatable)")]
 
 
 def _config_help(config: str) -> type[TyperCommand]:
@@ -32,7 +32,7 @@ def _config_help(config: str) -> type[TyperCommand]:
 
     class ConfigHelp(TyperCommand):
         @property
-        def epilog(self) -> str:  # type: ignore[override]
+        def epilog(self) -> str:
             module, name = config.split(":")
             rows = describe(getattr(importlib.import_module(module), name)())
             lines = [f"  [bold]{escape(k)}[/bold]={escape(str(v))}: {escape(h)}" for k, v, h in rows]
@@ -58,8 +58,9 @@ def _print_metrics(metrics: dict) -> None:
 
 @train_app.command("vqvae", cls=_config_help("dfc_ros.train.vqvae:VQVAEConfig"))
 def train_vqvae(
-    bag: Annotated[Optional[Path], typer.Option(help="training bag from `dfc collect` (default: collect in memory)")] = None,
-    test_bag: Annotated[Optional[Path], typer.Option(help="held-out bag")] = None,
+    bag: Annotated[Path | None, typer.Option(
+        help="training bag from `dfc collect` (default: collect in memory)")] = None,
+    test_bag: Annotated[Path | None, typer.Option(help="held-out bag")] = None,
     set_: SetOpt = None,
 ):
     """VQ-VAE: encoder/decoder + 6-bit codebook jointly, then 1..5-bit codebooks on the frozen encoder."""
@@ -97,9 +98,10 @@ def train_neural_codec(
 
 @train_app.command("estimator", cls=_config_help("dfc_ros.train.estimator:AdaptConfig"))
 def train_estimator(
-    adapt_to: Annotated[Optional[Path], typer.Option(
-        help="fine-tune the general estimator on this observer's traffic (writes models/estimator_for_<observer>)")] = None,
-    adapt_static: Annotated[Optional[int], typer.Option(
+    adapt_to: Annotated[Path | None, typer.Option(
+        help="fine-tune the general estimator on this observer's traffic "
+             "(writes models/estimator_for_<observer>)")] = None,
+    adapt_static: Annotated[int | None, typer.Option(
         min=1, max=6, help="fine-tune the general estimator on a static codebook's traffic (estimator_for_static<v>)")
     ] = None,
     set_: SetOpt = None,
@@ -157,7 +159,8 @@ def models_cmd(json_out: Annotated[bool, typer.Option("--json", help="print JSON
             "name": name, "kind": kind, "level": cfg.get("level"), "beta": cfg.get("beta"),
             "robot": cfg.get("robot") or cfg.get("variant"), "size_bytes": path.stat().st_size,
             "mean_episode_length": m.get("mean_episode_length"), "avg_bits_per_feature": m.get("avg_bits_per_feature"),
-            "psnr_db": m.get("psnr_db") or m.get("psnr_db_6bit"), "state_mse": m.get("state_mse") or m.get("test_state_mse"),
+            "psnr_db": m.get("psnr_db") or m.get("psnr_db_6bit"),
+            "state_mse": m.get("state_mse") or m.get("test_state_mse"),
             "command": meta.get("command"),
         })
     if json_out:
@@ -172,7 +175,7 @@ def models_cmd(json_out: Annotated[bool, typer.Option("--json", help="print JSON
     console.print(table)
 
 
-def _stage_groups(value: Optional[str]) -> list[str] | None:
+def _stage_groups(value: str | None) -> list[str] | None:
     """``--only`` as a list of stage groups (``pipeline.stage_groups`` checks them)."""
     if not value:
         return None
@@ -186,22 +189,28 @@ def _stage_groups(value: Optional[str]) -> list[str] | None:
 
 def pipeline_cmd(
     quick: Annotated[bool, typer.Option(help="tiny sizes, same code path (CI smoke test)")] = False,
-    out: Annotated[Optional[Path], typer.Option(help="model folder (default: the shipped models, or a temp dir with --quick)")] = None,
-    results: Annotated[Optional[Path], typer.Option(help="results JSON")] = None,
+    out: Annotated[Path | None, typer.Option(
+        help="model folder (default: the shipped models, or a temp dir with --quick)")] = None,
+    results: Annotated[Path | None, typer.Option(help="results JSON")] = None,
     seed: Annotated[int, typer.Option(help="base seed")] = 0,
     resume: Annotated[bool, typer.Option(help="skip stages whose checkpoint already exists")] = False,
-    assemble_only: Annotated[bool, typer.Option(help="train/evaluate nothing; write the results file from finished evaluations")] = False,
-    no_train: Annotated[bool, typer.Option(help="train nothing; evaluate the trained models and baselines not yet evaluated")] = False,
-    only: Annotated[Optional[str], typer.Option(
+    assemble_only: Annotated[bool, typer.Option(
+        help="train/evaluate nothing; write the results file from finished evaluations")] = False,
+    no_train: Annotated[bool, typer.Option(
+        help="train nothing; evaluate the trained models and baselines not yet evaluated")] = False,
+    only: Annotated[str | None, typer.Option(
         callback=_stage_groups,
         help="comma-separated stage groups after the estimator (see `dfc_ros/train/pipeline.py: STAGE_GROUPS`): "
              "C, statics, voi, B, C-replica, A-distortion, B-distortion, B-estimate, jpeg, A, paper, neural-codec, "
              "jpeg-dynamic, paper-retrained")] = None,
     workers: Annotated[int, typer.Option(
-        min=1, help="run the stage groups after the estimator in this many processes at once (threads split between them)")
+        min=1,
+        help="run the stage groups after the estimator in this many processes at once (threads split between them)")
     ] = 1,
-    threads: Annotated[int, typer.Option(min=1, help="torch threads (with --workers N: split over the N processes)")] = 2,
-    lane: Annotated[bool, typer.Option(hidden=True, help="internal: a --workers lane (earlier stages are done)")] = False,
+    threads: Annotated[int, typer.Option(
+        min=1, help="torch threads (with --workers N: split over the N processes)")] = 2,
+    lane: Annotated[bool, typer.Option(
+        hidden=True, help="internal: a --workers lane (the stages before the groups are done)")] = False,
 ):
     """collect -> VQ-VAE -> robots -> estimator -> observers -> eval, printing per-stage times."""
     import tempfile

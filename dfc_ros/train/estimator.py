@@ -17,9 +17,9 @@ Loss: MSE in raw state units.
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
 from dataclasses import asdict, dataclass
 from pathlib import Path
-from typing import Callable
 
 import numpy as np
 import torch
@@ -79,8 +79,9 @@ def adapted_path(observer: str | Path = "", static_bits: int = -1, models_dir: P
 
 
 @torch.no_grad()
-def rollouts(system: RemoteSystem, chunks: int, chunk_steps: int, choose: Callable[[torch.Tensor, np.ndarray], np.ndarray],
-             after: Callable[[StepResult], None], desc: str, actions: bool) -> Data:
+def rollouts(system: RemoteSystem, chunks: int, chunk_steps: int,
+             choose: Callable[[torch.Tensor, np.ndarray], np.ndarray], after: Callable[[StepResult], None], desc: str,
+             actions: bool) -> Data:
     """``chunks`` sequences of ``chunk_steps`` steps of ``system``'s episodes, each sequence
     starting from a zero memory; ``choose(z, first)`` gives the step's codebook bits,
     ``after(result)`` sees every step; ``actions``: the inputs include the previous action."""
@@ -127,7 +128,8 @@ def collect_traffic(cfg: AdaptConfig, vq: VQVAE, robot: Robot, chunks: int, seed
         if res.done.any():
             sender.reset(torch.as_tensor(res.done))
 
-    return rollouts(system, chunks, cfg.chunk_steps, lambda z, first: sender.choose(z), after, "sender traffic", actions)
+    return rollouts(system, chunks, cfg.chunk_steps, lambda z, first: sender.choose(z), after, "sender traffic",
+                    actions)
 
 
 def mse_on(est: Estimator, x, y, s) -> float:

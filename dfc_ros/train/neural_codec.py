@@ -77,8 +77,8 @@ def crops(data: Transitions, idx: np.ndarray, size: tuple[int, int], object_frac
 def evaluate_codec(codec: NeuralCodec, test: np.ndarray) -> dict:
     codec.eval()
     decoded, sizes = codec.roundtrip_batch(test)
-    unit = [torch.from_numpy(f).float().mul_(1.0 / 255.0) for f in (decoded, test)]
-    return {"bytes_per_frame": float(sizes.mean()), "psnr_db": float(psnr(*unit).mean())}
+    recon, target = (torch.from_numpy(f).float().mul_(1.0 / 255.0) for f in (decoded, test))
+    return {"bytes_per_frame": float(sizes.mean()), "psnr_db": float(psnr(recon, target).mean())}
 
 
 def train(cfg: NeuralCodecConfig, data: Transitions | None = None, test: Transitions | None = None) -> dict:

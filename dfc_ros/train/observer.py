@@ -11,9 +11,9 @@ robot (``robot="jpeg_dynamic"``) the same observer picks skip or a JPEG setting 
 ``envs/system.py: ImageRemoteSystem`` (levels A and C; the bytes are the real JPEG sizes).
 Level B's ``survival`` (``DEFAULT_SURVIVAL``, 0.1 per step) plays the part of the control
 reward's survival offset: without it every Level B reward is negative, so ending the episode
-early pays, and a pipeline run's observers learnt to send nothing until the pole fell (beta
-0.003 and 0.01: 11-step episodes at 0.2-0.3 bits, with a state MSE of those first, easy steps
-below static 6-bit's). 0.1 is above a step's MSE + beta x bits of the observers that keep the
+early pays: the beta 0.003 and 0.01 observers learn to send nothing until the pole falls (11-step
+episodes at 0.2-0.3 bits, their few easy steps' state MSE below static 6-bit's;
+``results/level_b_survival.json``). 0.1 is above a step's MSE + beta x bits of the observers that keep the
 pole up (<= 0.06), so every step the episode goes on adds to the return.
 The optimiser sees the reward divided by a running std of the return (``ppo.RewardNormalizer``),
 which brings the three levels' units to one scale without changing the optimal policy.
@@ -72,10 +72,14 @@ class ObserverConfig:
     hidden: int = 64  # LSTM size
     replica: bool = False  # observer input includes a robot replica's what-if predictions (ours)
     distortion: bool = False  # observer input includes the what-if latent distortion of each message (ours)
-    estimate: bool = False  # observer input includes the what-if Level B estimate distance of each message and the rule's pick (ours)
-    imitate_steps: int = 0  # first env steps imitate a rule: VoI (replica), distortion_ or estimate_choice (0 = PPO from scratch)
-    imitate_threshold: float = 0.2  # the VoI rule's threshold on |P(right | v) - P(right | 6 bits)| (estimate_choice's too)
-    imitate_lambda: float = 0.0  # distortion_ / estimate_choice's cost per bit, latent dB / squared state units (0 = beta)
+    # observer input includes the what-if Level B estimate distance of each message and the rule's pick (ours)
+    estimate: bool = False
+    # first env steps imitate a rule: VoI (replica), distortion_ or estimate_choice (0 = PPO from scratch)
+    imitate_steps: int = 0
+    # the VoI rule's threshold on |P(right | v) - P(right | 6 bits)| (estimate_choice's too)
+    imitate_threshold: float = 0.2
+    # distortion_ / estimate_choice's cost per bit, latent dB / squared state units (0 = beta)
+    imitate_lambda: float = 0.0
     seed: int = 0  # env / torch seed
     total_steps: int = 300_000  # environment steps in all
     gamma: float = 0.0  # 0 = the level's default (DEFAULT_GAMMA)
@@ -84,7 +88,8 @@ class ObserverConfig:
     vqvae: str = str(models_registry.vqvae_path())  # VQ-VAE checkpoint
     robot_path: str = ""  # robot checkpoint; default models/robot_<robot>
     estimator: str = str(models_registry.estimator_path())  # Level B estimator checkpoint
-    reference_estimator: str = str(models_registry.model_path(models_registry.adapted_estimator_name(static_bits=6)))  # estimate inputs: the observer's own
+    # estimate inputs: the observer's own reference estimator
+    reference_estimator: str = str(models_registry.model_path(models_registry.adapted_estimator_name(static_bits=6)))
     out: str = ""  # checkpoint path; default models/observer_<level>_beta<beta>_<robot>
     select_every: int = 8  # validate the greedy policy every this many updates, keep the best (0 = keep the last)
     select_episodes: int = 32  # validation episodes per validation
@@ -104,9 +109,11 @@ def level_reward(level: str, res: StepResult, beta: float, survival: float = 0.0
     if level == "A":
         quality = res.psnr_db
     elif level == "B":
-        quality = -res.state_mse
+        quality = None if res.state_mse is None else -res.state_mse
     else:
         quality = res.reward
+    if quality is None:  # a system made without reconstruct (PSNR) or without an estimator (MSE)
+        raise ValueError(f"the Level {level} reward needs a system that measures its quality")
     return quality + survival - beta * res.payload_bytes
 
 
@@ -137,8 +144,8 @@ def validate(cfg: ObserverConfig, observer: Observer, robot: Robot, vq: VQVAE, e
     system = make_system(n, VALIDATION_SEED + cfg.seed, vq, robot, est, reconstruct=cfg.level == "A")
     chooser = ObserverRuntime.greedy_with(observer, robot, system.link, n, estimate_copy(cfg, est, system.link, n))
     run = run_episodes(system, chooser, n)
-    return {"score": validation_score(cfg.level, cfg.beta, run, survival_reward(cfg)), "mean_len": float(run.length.mean()),
-            "avg_bits": run.sums["bytes"] / run.steps}
+    return {"score": validation_score(cfg.level, cfg.beta, run, survival_reward(cfg)),
+            "mean_len": float(run.length.mean()), "avg_bits": run.sums["bytes"] / run.steps}
 
 
 def train(cfg: ObserverConfig) -> dict:
@@ -232,7 +239,8 @@ def train(cfg: ObserverConfig) -> dict:
             log[-1]["validation"] = v = validate(cfg, observer, robot, vq, est)
             best.offer(update, net, v, v["score"])
         bar.set_postfix(len=f"{mean_len:.0f}", bits=f"{log[-1]['avg_bits']:.2f}", r=f"{log[-1]['mean_reward']:.3f}")
-    metrics = {"train_seconds": time.perf_counter() - t0, **{k: log[-1][k] for k in ("mean_len", "avg_bits", "mean_reward")}}
+    metrics = {"train_seconds": time.perf_counter() - t0,
+               **{k: log[-1][k] for k in ("mean_len", "avg_bits", "mean_reward")}}
     metrics.update(best.restore(net))
     cfg_dict = {**asdict(cfg), "out": str(out), "gamma": p.gamma, "survival": survival}
     checkpoint.save(observer, out, cfg_dict, metrics, log=log)

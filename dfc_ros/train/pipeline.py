@@ -14,10 +14,11 @@ import json
 import subprocess
 import sys
 import time
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field, replace
 from functools import partial
 from pathlib import Path
-from typing import IO, Any, Callable, Sequence
+from typing import IO, Any
 
 from rich.console import Console
 
@@ -32,34 +33,23 @@ from dfc_ros.train.ppo import PPOConfig
 REPO_ROOT = Path(__file__).resolve().parents[2]
 RESULTS_FILE = REPO_ROOT / "results" / "eval.json"
 
-# The paper's five betas per level where our reward scales match theirs; see README.
-# B 0.0003 (session 6), 0.0006 (session 7): tries at the Level B target (MSE at <= 3 bits no
-# worse than static 6-bit).
-# Level B's with the estimator that knows the robot's actions (agents/estimator.py), whose
-# errors are ~7x smaller: beta 0.001 and 0.0006 both sent 3 bits every step, 0.0003 4.3 bits,
-# 0.0001 5.3 bits (session 12, shipped VQ-VAE and robot).
+# The observers' betas per level. Level B's reach down to 0.0001 because the estimator that knows
+# the robot's actions (agents/estimator.py) errs ~7x less, so a bit buys less MSE (docs/pipeline.md).
 BETAS = {"C": [0.15, 0.1, 0.05, 0.01], "A": [2.0, 1.0, 0.3], "B": [0.01, 0.003, 0.001, 0.0003, 0.0001]}
 # Observers that also run a robot replica (agents/observer.py, ours): Level C only.
 REPLICA_BETAS = {"C": [0.1, 0.05]}
 # Observers with distortion inputs, warm-started on distortion_choice (agents/observer.py, ours),
 # whose cost per bit in latent dB is beta x the level's scale: Level A's reward is in dB already;
-# Level B's MSE differences between messages are ~1/600 of the latent dB ones. With the shipped
-# robot, Level B's PPO phase made its policy worse by its own objective in both tries, so
-# checkpoint selection kept the warm start and lambda set the rate, steeply (lambda 0.6 -> 2.49
-# bits, 0.5 -> 3.25): hence two betas near the 3-bit target. With another robot the same lambdas
-# gave ~1.6 bits: the rule's own rate was the same (2.79 bits at lambda 0.6), that robot's PPO
-# phase moved to fewer bits (results/distortion_and_actions.json). Their receiver is the
-# general estimator only (no adapted one; adapting would lower its MSE too: with the second
-# robot 0.00246 -> 0.00178, static 6-bit's 0.00163 -> 0.00060).
+# Level B's MSE differences between messages are ~1/600 of the latent dB ones. Level B's betas sit
+# close together because lambda sets its rate steeply (docs/pipeline.md, "Observer with distortion
+# inputs"). Their receiver is the general estimator only (no adapted one).
 DISTORTION_BETAS = {"A": [2.0, 1.0, 0.3], "B": [0.003, 0.001, 0.0009]}
 DISTORTION_LAMBDA_SCALE = {"A": 1.0, "B": 600.0}
 # Level B observers with estimate inputs (agents/observer.py: EstimateCopy, ours), warm-started
 # on estimate_choice with lambda = beta under the robot replica's VoI constraint (threshold
-# below); their reference estimate is the general estimator adapted to 6-bit messages, made
-# right after the estimator. The rule alone on a clean run's models (100 episodes, threshold
-# 0.3; results/level_b_estimate.json): lambda 1e-3 -> 1.05 bits/feature, 3e-4 -> 1.49, 1e-4 ->
-# 2.20 (state MSE 0.00075 against static 6-bit's 0.00161), 3e-5 -> 3.15, all 500 steps; with no
-# constraint it let the pole fall (219 steps at 1e-4, 20 episodes).
+# below; without it the rule lets the pole fall); their reference estimate is the general
+# estimator adapted to 6-bit messages, made right after the estimator. The betas span the rule's
+# rates from ~1 to ~3 bits/feature (docs/pipeline.md, "Observer with estimate inputs").
 ESTIMATE_BETAS = {"B": [0.001, 0.0003, 0.0001, 0.00003]}
 ESTIMATE_THRESHOLD = 0.3
 # Neural-codec baseline: rate-distortion weights of the codecs, and the fine-tuning steps of
@@ -67,16 +57,14 @@ ESTIMATE_THRESHOLD = 0.3
 NEURAL_LAMBDAS = (0.00025, 0.001, 0.004)  # ascending: the last is the zero-shot check's
 NEURAL_ROBOT_STEPS = 40_000
 # What ``run(only=...)`` can select, in run order (the stages after the estimator).
-STAGE_GROUPS = ("C", "statics", "voi", "B", "C-replica", "A-distortion", "B-distortion", "B-estimate", "jpeg", "A", "paper",
-                "neural-codec", "jpeg-dynamic", "paper-retrained")
+STAGE_GROUPS = ("C", "statics", "voi", "B", "C-replica", "A-distortion", "B-distortion", "B-estimate", "jpeg", "A",
+                "paper", "neural-codec", "jpeg-dynamic", "paper-retrained")
 # The value-of-information baseline's one knob (agents/observer.py: VoIObserver), largest first.
 VOI_THRESHOLDS = [0.5, 0.3, 0.2, 0.1, 0.03]
 # Dynamic JPEG (beyond the paper): robot_jpeg fine-tuned on per-step palette settings and skips,
 # then one observer per cost per byte. A frame is ~400-900 bytes, so these betas charge a
-# message ~0.4-2.8 reward, about what the VQ observers' betas charge a 1..6-byte message.
-# A first run (200k robot steps, observers with discount 0.98, betas 0.003 / 0.001 / 0.0003)
-# gave a robot that lasted 278 steps under heavy skipping, and observers that either sent the
-# 418-byte setting every step or skipped 84 % and fell (121 steps): see README.
+# message ~0.4-2.8 reward, about what the VQ observers' betas charge a 1..6-byte message. Why
+# 1M robot steps and the discount: docs/pipeline.md, "Dynamic JPEG".
 JPEG_DYNAMIC_ROBOT_STEPS = 1_000_000
 JPEG_DYNAMIC_BETAS = (0.003, 0.002, 0.001)
 JPEG_DYNAMIC_GAMMA = 0.995  # as the replica observers: with 0.98 a fall 50+ steps ahead is barely seen
@@ -118,8 +106,9 @@ class Preset:
 PRESETS = {
     "full": Preset(),
     "quick": Preset(
-        vqvae_transitions=600, vqvae_steps=8, robot_steps={"robust": 2 * 8 * 32, "paper": 2 * 8 * 32, "jpeg": 8 * 32, "neural": 8 * 32,
-                                               "jpeg_dynamic": 8 * 32},
+        vqvae_transitions=600, vqvae_steps=8,
+        robot_steps={"robust": 2 * 8 * 32, "paper": 2 * 8 * 32, "jpeg": 8 * 32, "neural": 8 * 32,
+                     "jpeg_dynamic": 8 * 32},
         estimator_chunks=2, estimator_epochs=2, observer_steps=2 * 8 * 32, eval_episodes=4, select_episodes=2,
         adapt={"num_envs": 4, "chunk_steps": 16, "chunks": 2, "test_chunks": 1, "epochs": 2},
         betas={"A": [1.0], "B": [0.005], "C": [0.05]}, replica_betas={"C": [0.05]}, replica_imitate_steps=8 * 32,
@@ -135,9 +124,8 @@ PRESETS = {
 
 
 # Rough minutes of each stage group in the full preset here, in a 1-thread process beside
-# another (the groups made whole in the shipped set's run, results/pipeline_core_shipped.json,
-# from its lanes, the others from the 3abf350 run's, results/pipeline_core.json; A-distortion
-# estimated): only to order ``group_order``.
+# another (from the lanes of results/pipeline_core_shipped.json where that run made the group
+# whole, else from results/pipeline_core.json; A-distortion estimated): only to order ``group_order``.
 GROUP_MINUTES = {"C": 16.5, "statics": 18, "voi": 5, "B": 32, "C-replica": 10, "A-distortion": 40, "B-distortion": 15,
                  "B-estimate": 30, "jpeg": 73, "A": 38, "paper": 16.5,
                  "neural-codec": 103, "jpeg-dynamic": 61, "paper-retrained": 109}
@@ -181,7 +169,8 @@ def _run_groups(preset_name: str, out_dir: Path, seed: int, groups: Sequence[str
     time: a worker that finishes takes the next group of ``group_order`` whose ``GROUP_NEEDS``
     are done (``next_group``), so the split follows the groups' real durations, not estimates.
     Wall seconds per group and per worker (its groups back to back). A failed group fails the
-    run once the running ones are done (its log says why); no new group starts after a failure. ``resume``: the groups skip what is made too."""
+    run once the running ones are done (its log says why); no new group starts after a failure.
+    ``resume``: the groups skip what is made too."""
     log_dir = out_dir / "lanes"
     log_dir.mkdir(parents=True, exist_ok=True)
     queue = group_order(groups)
@@ -246,7 +235,8 @@ class Evaluation:
         return {**self.labels, **(evaluate_image_codec(cfg) if isinstance(cfg, ImageEvalConfig) else evaluate(cfg))}
 
 
-ADAPTED_METRICS = ("state_mse", "avg_bits_per_feature", "episodes", "seed")  # an adapted estimator's, from its evaluation
+# an adapted estimator's metrics, from its evaluation
+ADAPTED_METRICS = ("state_mse", "avg_bits_per_feature", "episodes", "seed")
 
 
 @dataclass(frozen=True)
@@ -332,7 +322,8 @@ class _Table:
         # which is also static 6-bit's adapted receiver.
         self.reference = estimator.adapted_path(static_bits=MAX_BITS, models_dir=out_dir)
         self.core = (models_registry.VQVAE, self.rb_robust.name, models_registry.ESTIMATOR)  # what VQ evaluations read
-        self.common = dict(episodes=pre.eval_episodes, vqvae=self.vq, estimator=self.est, threads=threads)
+        self.common: dict[str, Any] = dict(episodes=pre.eval_episodes, vqvae=self.vq, estimator=self.est,
+                                           threads=threads)
 
     def model(self, name: str) -> Path:
         return models_registry.model_path(name, self.out_dir)
@@ -345,14 +336,16 @@ class _Table:
         cfg = robot.RobotConfig(variant=variant, seed=self.seed, total_steps=self.pre.robot_steps[variant],
                                 paper_bits=paper_bits, vqvae=self.vq, out=str(path),
                                 select_episodes=self.pre.select_episodes, threads=self.threads, ppo=self.ppo())
-        return Stage(path.name, (models_registry.VQVAE,), _weights(path), partial(robot.train, cfg), groups=groups, **kw)
+        return Stage(path.name, (models_registry.VQVAE,), _weights(path), partial(robot.train, cfg), groups=groups,
+                     **kw)
 
     def shared(self) -> list[Stage]:
         """The models every group reads."""
         bags = (self.out_dir / "bags" / "vqvae_train.mcap", self.out_dir / "bags" / "vqvae_test.mcap")
         vq_cfg, pre = self.vq_cfg, self.pre
-        adapt = estimator.AdaptConfig(static_bits=MAX_BITS, init=self.est, vqvae=self.vq, robot_path=str(self.rb_robust),
-                                      seed=self.seed + 2000, out=str(self.reference), threads=self.threads, **pre.adapt)
+        adapt = estimator.AdaptConfig(static_bits=MAX_BITS, init=self.est, vqvae=self.vq,
+                                      robot_path=str(self.rb_robust), seed=self.seed + 2000, out=str(self.reference),
+                                      threads=self.threads, **pre.adapt)
         return [
             Stage("collect", (), bags, partial(_collect, pre.vqvae_transitions, vq_cfg.test_transitions,
                                                vq_cfg.data_seed, *bags), shared=True, scratch=True),
@@ -385,8 +378,8 @@ class _Table:
                   estimate: bool = False) -> list[Stage]:
         """``estimate``: the estimate observers (with a replica for the rule's VoI constraint)."""
         pre = self.pre
-        betas = (pre.estimate_betas if estimate else pre.replica_betas if replica else pre.distortion_betas if distortion
-                 else pre.betas)
+        betas = (pre.estimate_betas if estimate else pre.replica_betas if replica
+                 else pre.distortion_betas if distortion else pre.betas)
         imitate_steps = (pre.estimate_imitate_steps if estimate else pre.replica_imitate_steps if replica
                          else pre.distortion_imitate_steps if distortion else 0)
         replica = replica or estimate
@@ -397,8 +390,9 @@ class _Table:
             path = self.model(models_registry.observer_name(level, beta, "robust", replica, distortion, estimate))
             cfg = observer.ObserverConfig(
                 level=level, beta=beta, replica=replica, distortion=distortion, estimate=estimate,
-                imitate_steps=imitate_steps, imitate_lambda=beta * DISTORTION_LAMBDA_SCALE[level] if distortion else 0.0,
-                **({"imitate_threshold": ESTIMATE_THRESHOLD} if estimate else {}),
+                imitate_steps=imitate_steps,
+                imitate_lambda=beta * DISTORTION_LAMBDA_SCALE[level] if distortion else 0.0,
+                imitate_threshold=ESTIMATE_THRESHOLD if estimate else observer.ObserverConfig.imitate_threshold,
                 gamma=pre.replica_gamma if replica and not estimate else 0.0, seed=self.seed,
                 total_steps=pre.observer_steps, vqvae=self.vq, robot_path=str(self.rb_robust), estimator=self.est,
                 reference_estimator=str(self.reference), out=str(path), select_episodes=pre.select_episodes,
@@ -440,8 +434,9 @@ class _Table:
     def jpeg(self, group: str) -> list[Stage]:
         """A robot on decoded JPEG frames, evaluated at each setting of the grid."""
         pre, rb = self.pre, self.model(models_registry.robot_name("jpeg"))
-        evals = tuple(Evaluation(st.name, ImageEvalConfig(st.scale, st.quality, st.gray_levels, episodes=pre.jpeg_episodes,
-                                                          robot=str(rb), vqvae=self.vq, threads=self.threads),
+        evals = tuple(Evaluation(st.name, ImageEvalConfig(st.scale, st.quality, st.gray_levels,
+                                                          episodes=pre.jpeg_episodes, robot=str(rb), vqvae=self.vq,
+                                                          threads=self.threads),
                                  dict(scheme="jpeg", level=None, beta=None, robot="jpeg")) for st in pre.jpeg_grid)
         return [replace(self.robot("jpeg", (group,)), evaluations=evals)]
 
@@ -450,7 +445,8 @@ class _Table:
         lambda; robot_jpeg as it is (what the fine-tuning buys) at the largest lambda only: a
         neural decode is ~20 ms a frame."""
         pre, vq = self.pre, self.vq
-        rb_jpeg, rb_neural = self.model(models_registry.robot_name("jpeg")), self.model(models_registry.robot_name("neural"))
+        rb_jpeg = self.model(models_registry.robot_name("jpeg"))
+        rb_neural = self.model(models_registry.robot_name("neural"))
         codecs = [(lm, self.model(models_registry.neural_codec_name(lm))) for lm in pre.neural_lambdas]
         stages = [Stage(path.name, (), _weights(path), partial(neural_codec.train, neural_codec.NeuralCodecConfig(
             **{"lmbda": lm, "seed": self.seed, "out": str(path), "threads": self.threads, **pre.neural_codec})),
@@ -458,13 +454,13 @@ class _Table:
 
         def evaluation(rb: Path, variant: str, lm: float, path: Path) -> Evaluation:
             return Evaluation(f"neural_{path.name}_robot_{variant}",
-                              ImageEvalConfig(neural_codec=str(path), episodes=pre.neural_episodes, robot=str(rb), vqvae=vq,
-                                              threads=self.threads),
+                              ImageEvalConfig(neural_codec=str(path), episodes=pre.neural_episodes, robot=str(rb),
+                                              vqvae=vq, threads=self.threads),
                               dict(scheme="neural-codec", level=None, beta=None, robot=variant, lmbda=lm))
 
         cfg = robot.RobotConfig(variant="jpeg", seed=self.seed, total_steps=pre.robot_steps["neural"], vqvae=vq,
-                                init=str(rb_jpeg), neural_codecs=",".join(str(p) for _, p in codecs), out=str(rb_neural),
-                                threads=self.threads, ppo=self.ppo(lr=0.3 * pre.ppo.lr))
+                                init=str(rb_jpeg), neural_codecs=",".join(str(p) for _, p in codecs),
+                                out=str(rb_neural), threads=self.threads, ppo=self.ppo(lr=0.3 * pre.ppo.lr))
         stages.append(Stage(rb_neural.name, (models_registry.VQVAE, rb_jpeg.name, *(p.name for _, p in codecs)),
                             _weights(rb_neural), partial(robot.train, cfg),
                             tuple(evaluation(rb_neural, "neural", lm, p) for lm, p in codecs), (group,)))
@@ -481,23 +477,26 @@ class _Table:
         pre, vq = self.pre, self.vq
         rb_jpeg, rb = self.model(models_registry.robot_name("jpeg")), self.model(
             models_registry.robot_name("jpeg", image_schedule="step"))
-        image = dict(episodes=pre.jpeg_episodes, robot=str(rb), vqvae=vq, estimator="", threads=self.threads)
+        image: dict[str, Any] = dict(episodes=pre.jpeg_episodes, robot=str(rb), vqvae=vq, estimator="",
+                                     threads=self.threads)
         cfg = robot.RobotConfig(variant="jpeg", image_schedule="step", seed=self.seed, init=str(rb_jpeg),
-                                total_steps=pre.robot_steps["jpeg_dynamic"], vqvae=vq, out=str(rb), threads=self.threads,
-                                ppo=self.ppo(lr=0.3 * pre.ppo.lr))
+                                total_steps=pre.robot_steps["jpeg_dynamic"], vqvae=vq, out=str(rb),
+                                threads=self.threads, ppo=self.ppo(lr=0.3 * pre.ppo.lr))
         palette = tuple(Evaluation(f"{st.name}_{rb.name}", EvalConfig(static_bits=level, **image),
                                    dict(scheme="jpeg", level=None, beta=None, robot="jpeg_dynamic", setting=st.name))
                         for level, st in enumerate(jpeg.DYNAMIC_PALETTE, start=1))
-        stages = [Stage(rb.name, (models_registry.VQVAE, rb_jpeg.name), _weights(rb), partial(robot.train, cfg), palette,
-                        (group,))]
+        stages = [Stage(rb.name, (models_registry.VQVAE, rb_jpeg.name), _weights(rb), partial(robot.train, cfg),
+                        palette, (group,))]
         for beta in pre.jpeg_dynamic_betas:
             path = self.model(models_registry.observer_name("C", beta, "jpeg_dynamic"))
             ocfg = observer.ObserverConfig(level="C", beta=beta, robot="jpeg_dynamic", seed=self.seed,
-                                           total_steps=pre.jpeg_dynamic_observer_steps, gamma=JPEG_DYNAMIC_GAMMA, vqvae=vq,
-                                           robot_path=str(rb), out=str(path), select_episodes=pre.select_episodes,
+                                           total_steps=pre.jpeg_dynamic_observer_steps, gamma=JPEG_DYNAMIC_GAMMA,
+                                           vqvae=vq, robot_path=str(rb), out=str(path),
+                                           select_episodes=pre.select_episodes,
                                            threads=self.threads, ppo=self.ppo())
             ev = Evaluation(path.name, EvalConfig(observer=str(path), **image),
-                            dict(scheme="dynamic-jpeg", level="C", beta=beta, robot="jpeg_dynamic"), metrics_of=str(path))
+                            dict(scheme="dynamic-jpeg", level="C", beta=beta, robot="jpeg_dynamic"),
+                            metrics_of=str(path))
             stages.append(Stage(path.name, (models_registry.VQVAE, rb.name), _weights(path),
                                 partial(observer.train, ocfg), (ev,), (group,)))
         return stages
@@ -663,7 +662,8 @@ class Runner:
     def write_results(self) -> dict:
         out_dir = self.out_dir
         # Per-model training time from the checkpoints, so a resumed run still reports every stage.
-        trained = {str(p.name).removesuffix(".safetensors"): checkpoint.load_meta(p).get("metrics", {}).get("train_seconds")
+        trained = {str(p.name).removesuffix(".safetensors"):
+                   checkpoint.load_meta(p).get("metrics", {}).get("train_seconds")
                    for p in sorted(out_dir.glob("*.safetensors"))}
         evals = {p.stem: json.loads(p.read_text()).get("eval_seconds") for p in sorted(self.eval_dir.glob("*.json"))}
         done = [v for v in (*trained.values(), *evals.values()) if v is not None]
@@ -675,7 +675,8 @@ class Runner:
                    # every stage's own time, whichever run made it (a resumed run's stage_seconds has only its own)
                    "trained_and_evaluated_seconds": sum(done),
                    "vqvae": checkpoint.load_meta(vq).get("metrics", {}) if checkpoint.exists(vq) else {},
-                   "results": [self._row(ev) for ev in self.evaluations.values() if ev.name in self.got and not ev.adapts]}
+                   "results": [self._row(ev) for ev in self.evaluations.values()
+                               if ev.name in self.got and not ev.adapts]}
         self.results_file.parent.mkdir(parents=True, exist_ok=True)
         self.results_file.write_text(json.dumps(summary, indent=2, default=float) + "\n")
         return summary
@@ -694,8 +695,8 @@ def run(preset_name: str, out_dir: Path, results_file: Path, seed: int = 0, cons
         resume: bool = False, assemble_only: bool = False, no_train: bool = False,
         only: Sequence[str] | None = None, threads: int = 2, workers: int = 1, lane: bool = False) -> dict:
     """Run the stage table (``stage_table``) with a ``Runner``: ``resume`` skips a stage whose
-    checkpoint already exists and re-uses cached evaluations (long runs survive an interrupted
-    session); ``no_train`` trains nothing and evaluates what is trained and not yet evaluated
+    checkpoint already exists and re-uses cached evaluations (a long run survives an
+    interruption); ``no_train`` trains nothing and evaluates what is trained and not yet evaluated
     (the baselines included); ``assemble_only`` trains and evaluates nothing: it writes the
     results file from the evaluations already made. ``only``: just these of ``STAGE_GROUPS``
     (the stages after the estimator); runs on disjoint groups can be separate processes, and

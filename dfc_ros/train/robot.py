@@ -31,9 +31,9 @@ at ~340 steps on the training channel, lasted 430 and 252 steps on 1-bit message
 from __future__ import annotations
 
 import time
+from collections.abc import Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Sequence
 
 import numpy as np
 import torch
@@ -43,8 +43,8 @@ from dfc_ros import checkpoint, models_registry
 from dfc_ros.agents.observer import StaticObserver
 from dfc_ros.agents.robot import JPEG_SETTING_DIM, Receiver, Robot, RobotSpec
 from dfc_ros.codec import jpeg
-from dfc_ros.codec.vqvae import MAX_BITS, VQVAE
 from dfc_ros.codec.neural import NeuralSetting
+from dfc_ros.codec.vqvae import MAX_BITS, VQVAE
 from dfc_ros.envs.image_link import ImageLink, ImageSetting
 from dfc_ros.envs.remote_pomdp import CameraCartPole, FeatureLink
 from dfc_ros.envs.system import RemoteSystem
@@ -64,10 +64,12 @@ class RobotConfig:
     threads: int = 2  # torch intra-op threads
     vqvae: str = str(models_registry.vqvae_path())  # VQ-VAE checkpoint
     neural_codecs: str = ""  # jpeg variant: comma-separated neural codec checkpoints instead of the JPEG grid
-    image_schedule: str = "episode"  # jpeg variant: "episode" (one GRID setting each) or "step" (palette or skip each step)
+    # jpeg variant: "episode" (one GRID setting each) or "step" (palette or skip each step)
+    image_schedule: str = "episode"
     init: str = ""  # start from this robot checkpoint (same variant) instead of random weights
     out: str = ""  # checkpoint path; default models/robot_<variant>
-    select_every: int = 10  # VQ variants: after the curriculum, validate every this many updates, keep the best (0 = the last)
+    # VQ variants: after the curriculum, validate every this many updates, keep the best (0 = the last)
+    select_every: int = 10
     select_episodes: int = 32  # validation episodes per validation
     select_bits: int = 0  # codebook of the validation messages; 0 = 1 for robust, paper_bits for paper
     ppo: ppo.PPOConfig = field(default_factory=ppo.PPOConfig)
@@ -192,6 +194,7 @@ def train(cfg: RobotConfig) -> dict:
     net = robot.net
     mean, std = link.feature_stats(seed=cfg.seed)
     env = CameraCartPole(p.num_envs, cfg.seed)
+    messages: ImageMessages | VQMessages
     if cfg.variant == "jpeg":
         # The setting descriptor is already in [0, 1]: no standardisation for it.
         mean = torch.cat([mean, torch.zeros(JPEG_SETTING_DIM)])

@@ -42,13 +42,15 @@ class VQVAEConfig:
     kmeans_samples: int = 20_000  # frame pairs whose latents fit the 1..5-bit codebooks
     kmeans_iters: int = 60  # Lloyd iterations per codebook
     threads: int = 2  # torch intra-op threads
-    channels_last: bool = True  # train the convs channels-last (oneDNN's faster layout here; false: as before 2026-12-17)
+    # Train the convs channels-last: oneDNN's faster layout here, another float rounding (docs/pipeline.md).
+    channels_last: bool = True
     out: str = str(models_registry.vqvae_path())  # checkpoint path (without suffix)
 
 
 def observations(data: Transitions, idx: np.ndarray) -> torch.Tensor:
     cam = DEFAULT_CAMERA
-    return torch.from_numpy(stack_observation(cam.render_batch(data.prev_state[idx]), cam.render_batch(data.state[idx])))
+    prev, cur = cam.render_batch(data.prev_state[idx]), cam.render_batch(data.state[idx])
+    return torch.from_numpy(stack_observation(prev, cur))
 
 
 @torch.no_grad()
@@ -65,7 +67,7 @@ def evaluate(model: VQVAE, data: Transitions, batch: int = 256) -> dict:
     """PSNR (dB) and perplexity of every codebook on ``data``."""
     metrics: dict = {}
     sums = {b: 0.0 for b in LEVELS}
-    idx_all = {b: [] for b in LEVELS}
+    idx_all: dict[int, list[torch.Tensor]] = {b: [] for b in LEVELS}
     for start in range(0, len(data), batch):
         idx = np.arange(start, min(start + batch, len(data)))
         obs = observations(data, idx)
@@ -120,13 +122,15 @@ def set_layout(model: VQVAE, channels_last: bool) -> torch.memory_format:
     """Puts the encoder's and decoder's convs in the training layout (``VQVAEConfig.channels_last``)
     and returns it, for the batches too."""
     layout = torch.channels_last if channels_last else torch.contiguous_format
-    model.encoder.to(memory_format=layout)  # the same function, another float rounding
-    model.decoder.to(memory_format=layout)
+    # The same function, another float rounding. (Module.to takes memory_format; its typed overloads do not.)
+    model.encoder.to(memory_format=layout)  # type: ignore[call-overload]
+    model.decoder.to(memory_format=layout)  # type: ignore[call-overload]
     return layout
 
 
-def step_loss(model: VQVAE, state_head: torch.nn.Module, obs: torch.Tensor, state_target: torch.Tensor, cfg: VQVAEConfig,
-              warmup: bool) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor | None]:
+def step_loss(model: VQVAE, state_head: torch.nn.Module, obs: torch.Tensor, state_target: torch.Tensor,
+              cfg: VQVAEConfig, warmup: bool
+              ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor | None]:
     """One batch's loss (warm-up: a plain autoencoder; then through the 6-bit codebook with the
     straight-through estimator and commitment): (loss, logits, indices, latents, state loss)."""
     if warmup:
@@ -188,11 +192,11 @@ def train(cfg: VQVAEConfig, data: Transitions | None = None, test: Transitions |
                 recon_loss = F.mse_loss(torch.sigmoid(logits), obs)
             p = float(-10 * torch.log10(recon_loss))
             sl = float(state_loss.detach()) if state_loss is not None else None
-            log.append({"step": step, "loss": float(loss.detach()), "psnr_db": p, "perplexity": perplexity(idx, cb.size),
-                        "state_loss": sl})
+            log.append({"step": step, "loss": float(loss.detach()), "psnr_db": p,
+                        "perplexity": perplexity(idx, cb.size), "state_loss": sl})
             bar.set_postfix(psnr=f"{p:.2f}", perp=f"{log[-1]['perplexity']:.1f}", state=f"{sl or 0:.3f}")
     joint_s = time.perf_counter() - t0
-    model.to(memory_format=torch.contiguous_format)  # what every user of the checkpoint expects
+    model.to(memory_format=torch.contiguous_format)  # type: ignore[call-overload]  # what the checkpoint's users expect
     model.eval()
     z = latents(model, data, cfg.kmeans_samples).reshape(-1, 8)
     for b in LEVELS[:-1]:
