@@ -43,8 +43,8 @@ def test_main_job_with_shipped_models(tmp_path):
 
 @pytest.mark.slow
 @pytest.mark.parametrize("observer, at_least", [
-    (REPLICA_OBSERVER, 450),  # the target; ours with a robot replica (README: 493.0 over 100 episodes)
-    (OBSERVER, 300),  # the plain one (README: 481.9 over 100 episodes): guards against the pre-fix ~30 steps
+    (REPLICA_OBSERVER, 450),  # the Level C target; ours with a robot replica (results/eval.json: 493.0 over 100)
+    (OBSERVER, 300),  # the plain one (results/eval.json: 481.9 over 100): guards against a ~30-step policy
 ])
 def test_shipped_level_c_observer_balances(observer, at_least):
     common = dict(episodes=20, seed=777, robot=str(ROBOT), psnr=False, estimator="")

@@ -46,7 +46,7 @@ class JpegSetting:
 
 SETTING_DIM = 3
 
-# The evaluation grid (README "Baselines"): resize x quality x gray levels.
+# The evaluation grid (docs/pipeline.md, "JPEG baseline"): resize x quality x gray levels.
 GRID_SCALES = (0.5, 0.25, 0.125)
 GRID_QUALITIES = (10, 30, 70)
 GRID_GRAY_LEVELS = (4, 256)
