@@ -1,6 +1,7 @@
 """``dfc eval`` (one model or baseline), ``dfc report`` (figures, table, Pareto statements,
-results/REPORT.md and the README's headline section), ``dfc channel-sweep``. Each option's range is checked where it is
-declared (``min`` / ``max``, choices); what depends on files is checked before anything loads."""
+results/REPORT.md and the README's headline section), ``dfc channel-sweep``. Each option's
+range is checked where it is declared (``min`` / ``max``, choices); what depends on files is
+checked before anything loads."""
 
 from __future__ import annotations
 
