@@ -43,28 +43,39 @@ def apply_overrides(cfg: Any, sets: list[str] | None) -> Any:
 
 def field_help(cls: type) -> dict[str, str]:
     """The help of each field of the dataclass ``cls``: its ``metadata["help"]``, else the
-    comment after it in the class source (``x: int = 3  # what x is``, tyro's convention)."""
+    comment after it in the class source (``x: int = 3  # what x is``), else the comment lines
+    right above it (tyro's conventions)."""
     import inspect
     import io
     import tokenize
 
-    helps: dict[str, str] = {}
+    after: dict[str, str] = {}
+    above: dict[str, str] = {}
     try:
         source = inspect.getsource(cls)
     except (OSError, TypeError):
         source = ""
     current: str | None = None  # the field whose logical line this is
+    pending: list[str] = []  # the comment lines since the last statement or blank line
     tokens = list(tokenize.generate_tokens(io.StringIO(source).readline)) if source else []
     for i, tok in enumerate(tokens):
         if tok.type == tokenize.NEWLINE:
-            current = None
+            current, pending = None, []
         elif (tok.type == tokenize.NAME and i + 1 < len(tokens) and tokens[i + 1].string == ":"
               and tokens[i - 1].type in (tokenize.NEWLINE, tokenize.INDENT, tokenize.NL, tokenize.DEDENT)):
             current = tok.string
-        elif tok.type == tokenize.COMMENT and current is not None and current not in helps:
-            helps[current] = tok.string.lstrip("#").strip()
+            if pending:
+                above[current] = " ".join(pending)
+        elif tok.type == tokenize.COMMENT:
+            text = tok.string.lstrip("#").strip()
+            if current is None:
+                pending.append(text)
+            elif current not in after:
+                after[current] = text
+        elif tok.type == tokenize.NL and tokens[i - 1].type != tokenize.COMMENT and current is None:
+            pending = []  # a blank line ends a comment block
     fields = dataclasses.fields(cls)
-    return {f.name: f.metadata.get("help") or helps.get(f.name, "") for f in fields}
+    return {f.name: f.metadata.get("help") or after.get(f.name) or above.get(f.name, "") for f in fields}
 
 
 def describe(cfg: Any, prefix: str = "") -> list[tuple[str, Any, str]]:

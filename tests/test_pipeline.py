@@ -293,6 +293,28 @@ def test_train_help_lists_the_config_keys():
     assert "imitate_threshold=0.2: the VoI rule's threshold" in text and "ppo.lr=" in text
 
 
+def test_field_help_reads_metadata_then_the_comment_after_then_the_comments_above():
+    from dataclasses import dataclass, field
+
+    from dfc_ros.config import field_help
+
+    @dataclass
+    class Cfg:
+        a: int = 1  # after a
+        # above b,
+        # two lines
+        b: int = 2
+        # a comment block ended by a blank line
+
+        c: int = 3
+        d: int = field(default=4, metadata={"help": "from metadata"})  # not this
+        # above e
+        e: int = 5  # after e wins
+
+    assert field_help(Cfg) == {"a": "after a", "b": "above b, two lines", "c": "", "d": "from metadata",
+                               "e": "after e wins"}
+
+
 def test_model_names_in_one_place():
     from dfc_ros import models_registry as mr
     from dfc_ros.codec.vqvae import MAX_BITS

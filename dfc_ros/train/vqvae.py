@@ -42,7 +42,7 @@ class VQVAEConfig:
     kmeans_samples: int = 20_000  # frame pairs whose latents fit the 1..5-bit codebooks
     kmeans_iters: int = 60  # Lloyd iterations per codebook
     threads: int = 2  # torch intra-op threads
-    # Train the convs channels-last: oneDNN's faster layout here, another float rounding (docs/pipeline.md).
+    # train the convs channels-last: oneDNN's faster layout here, another float rounding (docs/pipeline.md).
     channels_last: bool = True
     out: str = str(models_registry.vqvae_path())  # checkpoint path (without suffix)
 
