@@ -268,3 +268,32 @@ def test_estimate_observer_knows_the_robot_sides_estimate(tmp_path) -> None:
     checkpoint.save(observer, tmp_path / "lost", {"level": "B", "estimate": True, "estimator": "/elsewhere/x"})
     with pytest.raises(checkpoint.CheckpointError, match="missing"):
         EstimateCopy.for_observer(tmp_path / "lost", system.link, n)
+
+
+def test_replica_one_episode_path_gives_the_general_what_ifs() -> None:
+    """The observer node's replica (one episode) predicts with a handful of ops: the same
+    P(right) and the same memory after each commit as the batched what-if path, bit for bit."""
+    from dfc_ros.agents.observer import N_LEVELS, RobotReplica, what_if_receiver
+    from dfc_ros.envs.remote_pomdp import FeatureLink
+
+    torch.manual_seed(2)
+    link = FeatureLink(VQVAE().eval())
+    for variant in ("robust", "paper"):
+        robot = Robot(RobotSpec(variant)).eval()
+        fast, general = RobotReplica(robot, link, 1, fused=True), RobotReplica(robot, link, 1, fused=True)
+        with torch.no_grad():
+            for t in range(40):
+                z = torch.randn(1, 8, 8) * 0.3
+                p_fast = fast.predict(z)
+                rt = general.runtime
+                what_if = what_if_receiver(rt.receiver, link, z, torch.arange(N_LEVELS))
+                state = (rt.state[0].repeat(1, N_LEVELS, 1), rt.state[1].repeat(1, N_LEVELS, 1))
+                logits, _, new_state = rt.step(what_if.features(robot.spec.with_level), state)
+                general._pending = (what_if, new_state)
+                assert torch.equal(p_fast, torch.softmax(logits, -1)[:, 1].view(N_LEVELS, 1)), (variant, t)
+                bits = torch.tensor([t % N_LEVELS])
+                fast.commit(bits)
+                general.commit(bits)
+                if t == 20:
+                    fast.reset()
+                    general.reset()

@@ -154,6 +154,13 @@ def what_if_receiver(receiver: Receiver, link: FeatureLink, z: torch.Tensor, lev
     return what_if
 
 
+# The what-if rows of one episode (RobotReplica._what_if_one): levels 0..6, their one-hot codes,
+# and the AoI of levels 1..6 (a message was received).
+_LEVELS = torch.arange(N_LEVELS)
+_LEVELS_ONE_HOT = F.one_hot(_LEVELS, N_LEVELS).float()
+_ZEROS_6 = torch.zeros(N_LEVELS - 1)
+
+
 class RobotReplica:
     """The observer's copy of the robot (greedy, the same weights), fed what was sent.
 
@@ -182,11 +189,30 @@ class RobotReplica:
     @torch.no_grad()
     def predict(self, z: torch.Tensor) -> torch.Tensor:
         n, rt = len(z), self.runtime
-        what_if = what_if_receiver(rt.receiver, self.link, z, torch.arange(N_LEVELS))
+        if n == 1:  # the observer node: the same values with a handful of ops
+            what_if, x = self._what_if_one(z)
+        else:
+            what_if = what_if_receiver(rt.receiver, self.link, z, torch.arange(N_LEVELS))
+            x = what_if.features(rt.robot.spec.with_level)
         state = (rt.state[0].repeat(1, N_LEVELS, 1), rt.state[1].repeat(1, N_LEVELS, 1))
-        logits, _, new_state = rt.step(what_if.features(rt.robot.spec.with_level), state)
+        logits, _, new_state = rt.step(x, state)
         self._pending = (what_if, new_state)
         return torch.softmax(logits, -1)[:, 1].view(N_LEVELS, n)
+
+    def _what_if_one(self, z: torch.Tensor) -> tuple[Receiver, torch.Tensor]:
+        """``what_if_receiver`` for one episode and every level, and its robot input: row ``l``
+        holds what the robot would hold after level ``l`` (row 0, nothing received, keeps what
+        it held)."""
+        rt = self.runtime
+        _, zq_all = self.link.vqvae.quantize_all(z)
+        what_if = Receiver(0)
+        what_if.held = torch.cat([rt.receiver.held, zq_all.reshape(N_LEVELS - 1, FEATURE_DIM)])
+        what_if.aoi = torch.cat([rt.receiver.aoi + 1, _ZEROS_6])
+        what_if.bits = _LEVELS
+        if not rt.robot.spec.with_level:
+            return what_if, what_if.held
+        aoi = (what_if.aoi / AOI_SCALE).clamp(max=1.0).unsqueeze(1)
+        return what_if, torch.cat([what_if.held, _LEVELS_ONE_HOT, aoi], 1)
 
     def commit(self, bits: torch.Tensor) -> None:
         assert self._pending is not None, "predict() first"
