@@ -4,7 +4,8 @@ Nodes count what they publish or receive, the recorder counts what crossed DDS; 
 class so the numbers printed at the end of a run mean the same everywhere. "bytes" is the
 serialized message size as DDS carries it (CDR incl. its 4-byte encapsulation header; no
 RTPS/UDP overhead). "payload_bits" is the paper's cost: 8 features x v bits per Features
-message (0 for "no transmission").
+message (0 for "no transmission"). The authentication tag every message ends with
+(``nodes/auth.py``, 8 bytes) is link overhead: in "bytes", never in "payload_bits".
 """
 
 from __future__ import annotations
@@ -38,7 +39,7 @@ def features_codebook_bits(cdr: bytes) -> int:
     """``codebook_bits`` of a serialized dfc_msgs/Features, read without deserializing.
 
     Layout after the encapsulation header: Header{stamp{int32 sec, uint32 nanosec}, string
-    frame_id}, uint32 episode, uint32 step, uint8 codebook_bits, uint8[] payload.
+    frame_id}, uint32 episode, uint32 step, uint8 codebook_bits, uint8[] payload, uint8[8] tag.
     """
     if len(cdr) < 4 + 12 + 9:
         raise ValueError(f"Features CDR too short ({len(cdr)} bytes)")

@@ -14,6 +14,13 @@ What an erasure looks like to the robot:
   (as a link layer that detects a corrupted frame would). The robot then acts exactly as on a
   skipped step.
 
+Authentication (``key_file``, see ``nodes/auth.py``): the relay holds the run key because a
+lockstep erasure is a new message (bits 0, no payload) that must carry the run's tag. It
+checks each message's tag first; only a message of this run can be erased (and only those
+take an erasure draw, so a spoofer on the input topic changes nothing of the erasure
+pattern); one without a valid tag is forwarded unchanged and untouched (counted in
+``unauthenticated``), for the robot to reject: the relay never tags what it did not check.
+
 Messages that do not deserialize are forwarded unchanged (the robot rejects and counts them:
 the relay is the network, not a filter). Jitter can reorder messages in real time; the
 robot rejects the stale ones. Start-up gate as every dfc node: the input subscription is
@@ -27,6 +34,7 @@ from dfc_ros.nodes.common import ShutdownRequest  # isort: skip
 
 import heapq
 import time
+from collections import Counter
 from collections.abc import Sequence
 from typing import Any
 
@@ -34,12 +42,14 @@ from rclpy.serialization import deserialize_message, serialize_message
 
 from dfc_msgs.msg import Features
 from dfc_ros.bag.traffic import TrafficCounter
+from dfc_ros.nodes.auth import Kind
 from dfc_ros.nodes.cores import ChannelCore
 from dfc_ros.nodes.process import SampleWindow, percentiles
 from dfc_ros.nodes.qos import TOPIC_FEATURES, TOPIC_FEATURES_RX, qos_profile
 from dfc_ros.nodes.runtime import (
     ACK_TIMEOUT_PARAMETER,
     CHANNEL,
+    KEY_FILE_PARAMETER,
     MATCH_TIMEOUT_PARAMETER,
     RECORDER,
     ROBOT,
@@ -68,6 +78,7 @@ class ChannelNode(DfcNode):
         "output_topic": (TOPIC_FEATURES_RX, "Features topic the robot subscribes"),
         "output_subscribers": (f"{ROBOT},{RECORDER}", "node names whose output-topic subscriptions to wait for"),
         "match_timeout_s": MATCH_TIMEOUT_PARAMETER,
+        "key_file": KEY_FILE_PARAMETER,
         "ack_timeout_s": ACK_TIMEOUT_PARAMETER,
         "stats_json": ("", "write statistics as JSON here on exit"),
     }
@@ -82,6 +93,7 @@ class ChannelNode(DfcNode):
         self.received = TrafficCounter(feature_topics=(self.input_topic,))
         self.sent = TrafficCounter(feature_topics=(self.output_topic,))
         self.unparsed = 0
+        self.unauthenticated: Counter[str] = Counter()  # forwarded unchanged, by reason
         self.held_s = SampleWindow()  # receipt -> republish, measured
         self._queue: list[tuple[float, int, bytes, float]] = []  # (due, seq, cdr, received_at)
         self._seq = 0
@@ -104,17 +116,21 @@ class ChannelNode(DfcNode):
     def _on_features(self, data: bytes) -> None:
         now = time.monotonic()
         self.received.add_cdr(self.input_topic, data)
-        try:
-            msg = deserialize_message(data, Features)
-        except Exception:  # noqa: BLE001 - malformed CDR: the network delivers it anyway
-            self.unparsed += 1
-            msg = None
+        why = self.auth.check(Kind.FEATURES, data)
+        msg = None
+        if why is not None:
+            self.unauthenticated[why[0]] += 1  # not ours to erase or tag: forwarded as it is
+        else:
+            try:
+                msg = deserialize_message(data, Features)
+            except Exception:  # noqa: BLE001 - malformed CDR: the network delivers it anyway
+                self.unparsed += 1
         if msg is not None and self.core.erase(int(msg.codebook_bits)):
             if not self.core.lockstep:
                 return  # silence
             msg.codebook_bits = 0
             msg.payload = []
-            data = serialize_message(msg)
+            data = self.auth.sign(Kind.FEATURES, serialize_message(msg))
         hold = self.core.delay()
         if hold <= 0:
             self._send(data, now)
@@ -144,6 +160,8 @@ class ChannelNode(DfcNode):
             "erased": self.core.erased,
             "passed": self.core.passed,
             "unparsed": self.unparsed,
+            "auth": self.rejection_stats()["auth"],
+            "unauthenticated": dict(self.unauthenticated),
             "still_queued": len(self._queue),
             "held_ms": percentiles(1e3 * self.held_s.values()),
             "sent": self.sent.as_dict(),

@@ -25,7 +25,7 @@ def _fail(message: str, code: int = 2) -> typer.Exit:
 RUN_FLAGS: dict[str, str] = {
     "episodes": "--episodes", "level": "--level", "beta": "--beta", "robot": "--robot", "mode": "--mode",
     "static_bits": "--static", "domain_id": "--domain-id", "parallel_episodes": "--parallel",
-    "channel": "--channel-*", "executor": "--executor",
+    "channel": "--channel-*", "executor": "--executor", "key_file": "--key-file",
 }
 
 
@@ -57,10 +57,15 @@ def run_cmd(
     executor: Annotated[str, typer.Option(help="rclpy executor of the sim, observer, robot: events | single")] = DEFAULT_EXECUTOR,
     action_timeout: Annotated[Optional[float], typer.Option(
         help="lockstep: an unanswered step ends its episode as interrupted after this many s (0 = wait forever)")] = None,
+    key_file: Annotated[Optional[Path], typer.Option(
+        help="run key to share (e.g. across hosts; created, mode 0600, if missing); default: a fresh one per run")] = None,
+    no_auth: Annotated[bool, typer.Option(
+        "--no-auth", help="send messages without tags and accept any (comparison runs; see docs/reliability.md)")] = False,
 ):
     """Start sim, observer, robot and recorder as separate processes, run N episodes, report.
 
-    Any --channel-* option puts a channel relay process between observer and robot."""
+    Any --channel-* option puts a channel relay process between observer and robot. Every
+    message carries an HMAC tag of a per-run key; messages without it are rejected."""
     from dfc_ros.checkpoint import CheckpointError
     from dfc_ros.nodes.launch import RunConfig, RunError, run_system
 
@@ -78,7 +83,8 @@ def run_cmd(
             seed=seed, static_bits=-1 if static is None else static, domain_id=domain_id, vqvae_path=vqvae_path,
             robot_path=robot_path, observer_path=observer_path, record=not no_bag, timeout_s=timeout,
             channel_loss=channel_loss, channel_delay_ms=channel_delay_ms, channel_jitter_ms=channel_jitter_ms,
-            parallel_episodes=parallel, executor=executor, action_timeout_s=action_timeout)
+            parallel_episodes=parallel, executor=executor, action_timeout_s=action_timeout,
+            auth=not no_auth, key_file=key_file)
     except ValueError as e:
         field, _, reason = str(e).partition(": ")
         raise typer.BadParameter(reason or str(e), param_hint=RUN_FLAGS.get(field)) from None

@@ -34,6 +34,7 @@ from dfc_ros.agents.robot import FEATURE_DIM, Robot, RobotRuntime
 from dfc_ros.codec import wire
 from dfc_ros.codec.fast_encoder import StepEncoder
 from dfc_ros.codec.vqvae import MAX_BITS, VQVAE
+from dfc_ros.nodes.auth import TAG_BYTES
 from dfc_ros.nodes.process import SampleWindow, percentiles
 from dfc_ros.sim import cartpole
 from dfc_ros.sim.cartpole import MAX_STEPS
@@ -63,10 +64,15 @@ class ObserverCore:
         self._scale = np.float32(1.0 / 255.0)
         self._action = np.zeros(1, dtype=np.int64)
         self.episode: int | None = None
-        self.feedback: dict[tuple[int, int], int] = {}
+        self.feedback: dict[tuple[int, int], tuple[int, int]] = {}  # (episode, step) -> (stamp ns, action)
         self.feedback_from_topic = 0
         self.feedback_from_state = 0
         self.bits_hist = np.zeros(MAX_BITS + 1, dtype=np.int64)
+        # admit_state(): the last state stepped on, its stamp, when; sim restarts recognised.
+        self.last_state: tuple[int, int] | None = None
+        self.last_state_stamp_ns = 0
+        self.last_state_t = 0.0
+        self.restarts = 0
 
     @torch.inference_mode()  # as step(): its tensors are inference tensors, reset() updates them
     def warm_up(self) -> None:
@@ -77,9 +83,32 @@ class ObserverCore:
         self.episode = None
         self.bits_hist[:] = 0
 
-    def robot_acted(self, episode: int, step: int, action: int) -> None:
-        """An Action message from the robot (feedback for the next step's choice)."""
-        self.feedback[(episode, step)] = action
+    def robot_acted(self, episode: int, step: int, action: int, stamp_ns: int = 0) -> None:
+        """An Action message from the robot (feedback for the next step's choice). Of several
+        for one step (real time: a provisional action and its revision) the latest by the
+        robot's stamp counts, so a late copy of an older one (a replay) changes nothing."""
+        old = self.feedback.get((episode, step))
+        if old is None or stamp_ns >= old[0]:
+            self.feedback[(episode, step)] = (stamp_ns, action)
+
+    def admit_state(self, episode: int, step: int, stamp_ns: int, now: float,
+                    restart_gap_s: float | None = None) -> tuple[str, str] | None:
+        """Whether a non-final state may be stepped on: ``(kind, message)`` if not, else None
+        (and it counts as handled). Per lane the states come in (episode, step) order; a state
+        not after the last one handled is a duplicate or a replay (``out_of_order``, or
+        ``stale_episode`` for an older episode) unless it is the step 0 of a restarted sim: a
+        stamp (the sim's clock) later than the last handled state's, or, with
+        ``restart_gap_s``, nothing handled for that long (counted in ``restarts``)."""
+        last = self.last_state
+        if last is not None and (episode, step) <= last:
+            gap_over = restart_gap_s is not None and now - self.last_state_t >= restart_gap_s
+            if step != 0 or not (stamp_ns > self.last_state_stamp_ns or gap_over):
+                if episode < last[0]:
+                    return "stale_episode", f"episode {episode} older than the current episode {last[0]}"
+                return "out_of_order", f"step {step} of episode {episode} not after the last handled step {last[1]}"
+            self.restarts += 1
+        self.last_state, self.last_state_stamp_ns, self.last_state_t = (episode, step), stamp_ns, now
+        return None
 
     @torch.inference_mode()
     def step(self, episode: int, step: int, x: float, theta: float, applied_action: int) -> tuple[int, bytes]:
@@ -92,11 +121,12 @@ class ObserverCore:
             np.copyto(self.prev, self.cur)
             self.feedback.clear()
         else:
-            a = self.feedback.pop((episode, step - 1), None)
-            if a is None:
+            fed = self.feedback.pop((episode, step - 1), None)
+            if fed is None:
                 a = applied_action
                 self.feedback_from_state += 1
             else:
+                a = fed[1]
                 self.feedback_from_topic += 1
             self._action[0] = a
             self.policy.robot_acted(self._action)
@@ -172,7 +202,8 @@ def features_cdr_problem(data: bytes) -> str | None:
 
     Layout (plain CDR, 4-byte encapsulation header, alignment from after it): stamp (8),
     frame_id (uint32 length L + L bytes), pad to 4, episode, step (uint32), codebook_bits
-    (uint8), pad to 4, payload (uint32 length N + N bytes).
+    (uint8), pad to 4, payload (uint32 length N + N bytes), tag (8 bytes, no padding before it;
+    ``nodes/auth.py`` walks the same layout to find it).
     """
     n = len(data)
     if n < 16:
@@ -193,6 +224,8 @@ def features_cdr_problem(data: bytes) -> str | None:
     (plen,) = struct.unpack_from(order + "I", data, 4 + q)
     if q + 4 + plen > body:
         return f"payload length {plen} exceeds the {n}-byte message"
+    if q + 4 + plen + TAG_BYTES > body:
+        return f"{n} bytes: too short for the {TAG_BYTES}-byte tag after the payload"
     return None
 
 
@@ -213,7 +246,7 @@ class RobotCore:
     work per step (codebooks are copied once; bit widths are preallocated tensors)."""
 
     def __init__(self, vqvae: VQVAE, robot: Robot, greedy: bool = True, seed: int = 0,
-                 max_steps: int = MAX_STEPS, restart_gap_s: float = 2.0):
+                 max_steps: int = MAX_STEPS, restart_gap_s: float | None = 2.0):
         self.restart_gap_s = restart_gap_s
         self.last_valid_t: float | None = None  # time.monotonic() of the last accepted message
         self.last_valid_stamp_ns = 0  # header stamp of the last accepted message
@@ -250,11 +283,13 @@ class RobotCore:
         ``restarts``) when it is step 0 and either its stamp (the sim's wall clock) is later
         than that of the last accepted message -- a delayed or duplicated old message carries
         an older stamp -- or nothing was accepted for ``restart_gap_s`` (a sim whose clock is
-        behind, e.g. a replayed bag)."""
+        behind, e.g. a replayed bag; None: never on a gap alone, as with authentication on,
+        where the stamp is tagged but a replayed step 0 could come after any gap)."""
         if (self.episode is None or step != 0 or self.last_valid_t is None
                 or (episode, step) > (self.episode, self.last_message_step)):
             return False
-        if stamp_ns <= self.last_valid_stamp_ns and now - self.last_valid_t < self.restart_gap_s:
+        gap_over = self.restart_gap_s is not None and now - self.last_valid_t >= self.restart_gap_s
+        if stamp_ns <= self.last_valid_stamp_ns and not gap_over:
             return False
         self.restarts += 1
         self.episode = None  # the next receive() begins the new run's episode
@@ -378,6 +413,8 @@ class Lane:
     ep_return: float = 0.0
     pending_action: int | None = None  # the action applied (lockstep) / to apply (realtime) this step
     early_action: int | None = None  # realtime: an action for the next step, received before its state
+    pending_stamp: int | None = None  # realtime: robot stamps (ns) of pending_action / early_action
+    early_stamp: int | None = None
     publish_t: float = 0.0  # perf_counter when its current state was published
     last_action: int = 0  # realtime fallback: the episode's last applied action (0 before its first)
 
@@ -452,7 +489,7 @@ class SimCore:
             return
         lane.episode, lane.next_episode = episode, episode + self.parallel_episodes
         lane.step_idx, lane.ep_return, lane.pending_action, lane.last_action = 0, 0.0, None, 0
-        lane.early_action = None
+        lane.early_action = lane.pending_stamp = lane.early_stamp = None
         lane.env.reset(seed=self.seed + episode)
         self._lane_of[episode] = lane
         self._publish(lane, -1, 0.0, False, False, False, False)
@@ -482,19 +519,20 @@ class SimCore:
         self._publish(lane, action, reward, terminated, truncated, missed, False)
         if not (terminated or truncated):
             lane.pending_action, lane.early_action = lane.early_action, None
+            lane.pending_stamp, lane.early_stamp = lane.early_stamp, None
             return
         self.lengths_by_episode[lane.episode] = lane.step_idx
         self.returns_by_episode[lane.episode] = lane.ep_return
         self._next_episode(lane)
 
-    def action(self, episode: int, step: int, action: int, t_recv: float) -> None:
-        """An Action message. Lockstep: the current step's (first) one steps its lane at once;
-        real time: see :meth:`_realtime_action`."""
+    def action(self, episode: int, step: int, action: int, t_recv: float, stamp_ns: int | None = None) -> None:
+        """An Action message (``stamp_ns``: its header stamp, the robot's clock). Lockstep: the
+        current step's (first) one steps its lane at once; real time: see :meth:`_realtime_action`."""
         if self.done or not self.started:
             self.ignored_actions += 1
             return
         if self.realtime:
-            self._realtime_action(episode, step, action, t_recv)
+            self._realtime_action(episode, step, action, t_recv, stamp_ns)
             return
         lane = self._lane_of.get(episode)
         if lane is None or step != lane.step_idx or lane.pending_action is not None:
@@ -504,8 +542,12 @@ class SimCore:
         lane.pending_action = action
         self._advance(lane, action)
 
-    def _realtime_action(self, episode: int, step: int, action: int, t_recv: float) -> None:
-        """The last action for the current step before the tick wins (see the module doc)."""
+    def _realtime_action(self, episode: int, step: int, action: int, t_recv: float,
+                         stamp_ns: int | None = None) -> None:
+        """The last action for the current step before the tick wins (see the module doc):
+        the last by the robot's stamp when there is one (the robot stamps its actions in
+        increasing order), so a copy of an older action that arrives later -- a replay of a
+        provisional action after its revision -- changes nothing (ignored)."""
         lane = self.lanes[0]  # real time runs one lane
         key, current = (episode, step), (lane.episode, lane.step_idx)
         if key < current:
@@ -514,11 +556,17 @@ class SimCore:
         elif key == current:
             if lane.pending_action is None:
                 self.latencies_s.append(t_recv - lane.publish_t)
+            elif stamp_ns is not None and lane.pending_stamp is not None and stamp_ns <= lane.pending_stamp:
+                self.ignored_actions += 1
+                return
             else:
                 self.revised_actions += 1
-            lane.pending_action = action
+            lane.pending_action, lane.pending_stamp = action, stamp_ns
         elif key == (lane.episode, lane.step_idx + 1):
-            lane.early_action = action
+            if stamp_ns is not None and lane.early_stamp is not None and stamp_ns <= lane.early_stamp:
+                self.ignored_actions += 1
+                return
+            lane.early_action, lane.early_stamp = action, stamp_ns
             self.early_actions += 1
         else:
             self.ignored_actions += 1

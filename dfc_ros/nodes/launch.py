@@ -10,6 +10,12 @@ every node's stats JSON and returns (and prints) the run summary. Node logs go t
 SIGINT / SIGTERM / SIGHUP to the launcher stop every node the same way, write the summary as
 far as the run got and exit 128 + the signal number. Importing this module does not import
 rclpy.
+
+Authentication (``nodes/auth.py``): by default each run gets a fresh key and nonce in
+``<workdir>/run.key`` (mode 0600), handed to the sim, observer, robot and channel relay as
+their ``key_file``; ``key_file`` names a shared one instead (created if missing), ``auth=False``
+runs without tags (comparison runs). The summary says which (``auth``) and counts every
+node's rejections (``rejected_by_node``).
 """
 
 from __future__ import annotations
@@ -28,6 +34,7 @@ from enum import Enum
 from pathlib import Path
 from typing import Any
 
+from dfc_ros.nodes.auth import SCHEME, TAG_BYTES
 from dfc_ros.nodes.process import CUT_SHORT_MARK, write_json_atomic
 
 # Network safety: the launcher's own environment (and so its children's) is localhost-only.
@@ -93,6 +100,11 @@ class RunConfig:
     channel_seed: int = 0  # channel relay: seed of its draws
     parallel_episodes: int | None = None  # lockstep episodes in flight (None: DEFAULT_PARALLEL_EPISODES, at most episodes)
     executor: str = DEFAULT_EXECUTOR  # rclpy executor of the sim, observer, robot, channel: events | single
+    auth: bool = True  # tag every message with the run key and reject what fails (nodes/auth.py)
+    key_file: str | os.PathLike[str] | None = None  # the run key (created if missing); None: a fresh one in workdir
+    # Node names (a monitor, a bridge, a test's peer) whose subscriptions on every dfc topic the
+    # start-up gates wait for too, so that they hear the run from its step 0.
+    extra_subscribers: tuple[str, ...] = ()
 
     def __post_init__(self) -> None:
         from dfc_ros.nodes.common import EXECUTORS
@@ -129,6 +141,11 @@ class RunConfig:
             raise ValueError(f"domain_id: a ROS domain id must be in 0..101, got {self.domain_id}")
         if self.executor not in EXECUTORS:
             raise ValueError(f"executor: must be one of {', '.join(EXECUTORS)}, got {self.executor!r}")
+        object.__setattr__(self, "extra_subscribers", tuple(self.extra_subscribers))
+        if not all(isinstance(n, str) and n and "," not in n for n in self.extra_subscribers):
+            raise ValueError(f"extra_subscribers: node names, got {self.extra_subscribers!r}")
+        if self.key_file is not None and not self.auth:
+            raise ValueError("key_file: a key file with authentication off (--no-auth) would not be used")
 
     @property
     def uses_channel(self) -> bool:
@@ -279,6 +296,7 @@ def _run(cfg: RunConfig, print_summary: bool) -> dict[str, Any]:
 
     work = Path(cfg.workdir) if cfg.workdir is not None else Path(tempfile.mkdtemp(prefix="dfc_run_"))
     work.mkdir(parents=True, exist_ok=True)
+    key_path, run_key = _run_key(cfg, work)
     bag_path: Path | None = None
     if record:
         from dfc_ros.bag.writer import default_bag_path
@@ -291,7 +309,8 @@ def _run(cfg: RunConfig, print_summary: bool) -> dict[str, Any]:
     for p in stats_paths.values():
         p.unlink(missing_ok=True)
     rec = [RECORDER] if record else []
-    common = {"domain_id": domain, "match_timeout_s": cfg.match_timeout_s}
+    rec += list(cfg.extra_subscribers)  # they wait for these like for the recorder
+    common = {"domain_id": domain, "match_timeout_s": cfg.match_timeout_s, "key_file": key_path}
     lanes = {"parallel_episodes": parallel_episodes}
     node_args: dict[str, dict[str, Any]] = {
         "robot": {**common, **lanes, "mode": mode, "robot": robot, "robot_path": rb_p, "vqvae_path": vq_p,
@@ -383,6 +402,8 @@ def _run(cfg: RunConfig, print_summary: bool) -> dict[str, Any]:
                               "passed": ch.get("passed", 0), "held_ms": ch.get("held_ms", {})}
     summary.update({"mode": mode, "parallel_episodes": parallel_episodes, "level": level, "beta": beta,
                     "robot": robot, "seed": cfg.seed, "static_bits": cfg.static_bits, "executor": cfg.executor, "domain_id": domain, "workdir": str(work),
+                    "auth": {"scheme": SCHEME, "tag_bytes": TAG_BYTES, "key_file": str(key_path),
+                             "nonce": run_key.nonce.hex()} if run_key is not None else {"scheme": "off"},
                     "models": {"vqvae": str(vq_p), "robot": str(rb_p),
                                "observer": str(ob_p) if ob_p else f"static {cfg.static_bits} bits"},
                     "ok": failure is None, "error": failure,
@@ -401,6 +422,25 @@ def _run(cfg: RunConfig, print_summary: bool) -> dict[str, Any]:
         err.summary = summary  # type: ignore[attr-defined]
         raise err
     return summary
+
+
+def _run_key(cfg: RunConfig, work: Path) -> tuple[Path | None, Any]:
+    """The key file the nodes get and its key: ``cfg.key_file`` (created if missing), else a
+    fresh one in ``work`` (mode 0600, replacing an earlier run's); (None, None) without auth.
+    A bad key file is a ValueError (one line, before any node starts)."""
+    from dfc_ros.nodes.auth import ensure_key_file, write_key_file
+
+    if not cfg.auth:
+        return None, None
+    if cfg.key_file is not None:
+        path = Path(cfg.key_file).absolute()
+        try:
+            return path, ensure_key_file(path)
+        except ValueError as e:
+            raise ValueError(f"key_file: {e}") from None
+    path = work.absolute() / "run.key"
+    path.unlink(missing_ok=True)
+    return path, write_key_file(path)
 
 
 def summarize(stats: dict[str, dict[str, Any] | None], bag: Path | None, wall_s: float,
@@ -426,6 +466,10 @@ def summarize(stats: dict[str, dict[str, Any] | None], bag: Path | None, wall_s:
         "steps": int(sim.get("steps", 0)),
         "steps_per_second": float(sim.get("steps_per_second", 0.0)),
         "rejected_messages": int(rob.get("rejected_messages", 0)),
+        # Every receiver's rejections (tags, decoding, order) by reason; the relay forwards
+        # untagged messages unchanged for the robot to reject (its "unauthenticated").
+        "rejected_by_node": {n: dict((stats.get(n) or {}).get("rejected_by_reason") or {})
+                             for n in ("sim", "observer", "robot") if stats.get(n)},
         "deadline_misses": int(sim.get("deadline_misses", 0)),
         "interrupted_episodes": int(sim.get("interrupted_episodes", 0)),
         "latency_ms": sim.get("latency_ms", {}),
@@ -441,6 +485,12 @@ def summarize(stats: dict[str, dict[str, Any] | None], bag: Path | None, wall_s:
         "shutdowns_cut_short": sorted(n for n, p in logs.items() if _log_has(p, CUT_SHORT_MARK)),
         "logs": {n: str(p) for n, p in logs.items()},
     }
+
+
+def _auth_line(auth: dict[str, Any]) -> str:
+    if auth.get("scheme", "off") == "off":
+        return "off"
+    return f"{auth['scheme']} ({auth['tag_bytes']} B a message, link overhead)"
 
 
 def _log_has(path: Path, text: str) -> bool:
@@ -472,6 +522,10 @@ def print_run_summary(summary: dict[str, Any], console: Any | None = None) -> No
          f"{lat.get('p50', 0.0):.2f} / {lat.get('p99', 0.0):.2f}"),
         ("deadline misses", f"{summary['deadline_misses']}"),
         ("rejected feature messages", f"{summary['rejected_messages']}"),
+        ("rejected at sim / observer / robot",
+         " / ".join(str(sum((summary.get("rejected_by_node") or {}).get(n, {}).values()))
+                    for n in ("sim", "observer", "robot"))),
+        ("authentication", _auth_line(summary.get("auth") or {})),
         ("interrupted episodes", f"{summary.get('interrupted_episodes', 0)}"),
     ]
     ch = summary.get("channel")

@@ -25,6 +25,14 @@ benchmark uses too):
 Final states (terminated / truncated) and the sim's interruption markers get no features: the
 episode is over.
 
+Checks before a message touches any state: with a run key (``key_file``, ``nodes/auth.py``)
+every SimState and every Action must carry this run's tag (``undecodable``, ``no_tag``,
+``bad_tag``), and Features go out tagged. Per lane, a non-final state must come after the last
+one stepped on (``out_of_order`` / ``stale_episode``: a duplicate, or a replay of this run's own
+states) unless it is a restarted sim's step 0 (a later stamp; without a key also a step 0 after
+2 s without states); of several actions for one step the latest by the robot's stamp is the
+feedback. Rejections are counted by topic and reason in the stats.
+
 Episodes in flight (``parallel_episodes`` K > 1, lockstep; see ``sim_node``): one
 ``ObserverCore`` per lane (its own frames, feedback and policy memory; the encoder's weights
 are shared), the state of episode e goes to lane ``e % K``.
@@ -50,11 +58,13 @@ from rclpy.serialization import deserialize_message, serialize_message
 
 from dfc_msgs.msg import Action, Features, SimState
 from dfc_ros.bag.traffic import TrafficCounter
+from dfc_ros.nodes.auth import Kind
 from dfc_ros.nodes.cores import ObserverCore, load_observer_models
 from dfc_ros.nodes.process import SampleWindow, percentiles, wire_size
 from dfc_ros.nodes.qos import TOPIC_ACTION, TOPIC_FEATURES, TOPIC_SIM_STATE, qos_profile
 from dfc_ros.nodes.runtime import (
     ACK_TIMEOUT_PARAMETER,
+    KEY_FILE_PARAMETER,
     MATCH_TIMEOUT_PARAMETER,
     OBSERVER,
     PARALLEL_EPISODES_PARAMETER,
@@ -92,6 +102,7 @@ class ObserverNode(DfcNode):
         "features_subscribers": (f"{ROBOT},{RECORDER}", "node names whose /dfc/features subscriptions to wait for"),
         "match_timeout_s": MATCH_TIMEOUT_PARAMETER,
         "parallel_episodes": PARALLEL_EPISODES_PARAMETER,
+        "key_file": KEY_FILE_PARAMETER,
         "ack_timeout_s": ACK_TIMEOUT_PARAMETER,
         "stats_json": ("", "write statistics as JSON here on exit"),
     }
@@ -109,6 +120,7 @@ class ObserverNode(DfcNode):
                                 for j in range(1, self.parallel_episodes)]
         for core in self.cores:
             core.warm_up()
+        self.restart_gap_s = None if self.auth.enabled else 2.0  # see admit_state / the module doc
         self.traffic = TrafficCounter()
         self.received = TrafficCounter()
         self.core_s = SampleWindow()  # render + encode + policy + quantize + pack
@@ -129,20 +141,43 @@ class ObserverNode(DfcNode):
     def _listen(self) -> None:
         self.state_sub = self.create_subscription(SimState, TOPIC_SIM_STATE, self._on_state, self._qos, raw=True)
 
+    def _decode(self, topic: str, kind: Kind, cls: type, data: bytes, what: str) -> Any:
+        """The message in ``data``, or None if it was rejected (no tag of this run, undecodable)."""
+        why = self.auth.check(kind, data)
+        if why is not None:
+            self.reject(topic, *why, what=what)
+            return None
+        try:
+            return deserialize_message(data, cls)
+        except Exception as e:  # noqa: BLE001 - any undecodable CDR is a rejected message
+            self.reject(topic, "undecodable", f"{type(e).__name__}: {e}", what=what)
+            return None
+
     def _on_action(self, data: bytes) -> None:
         self.received.add(TOPIC_ACTION, wire_size(data))
-        m = deserialize_message(data, Action)
-        self.cores[m.episode % self.parallel_episodes].robot_acted(int(m.episode), int(m.step), int(m.action))
+        m = self._decode(TOPIC_ACTION, Kind.ACTION, Action, data, "Action")
+        if m is None:
+            return
+        stamp_ns = m.header.stamp.sec * 1_000_000_000 + m.header.stamp.nanosec
+        self.cores[m.episode % self.parallel_episodes].robot_acted(int(m.episode), int(m.step), int(m.action),
+                                                                   stamp_ns)
 
     def _on_state(self, data: bytes) -> None:
         t0 = time.perf_counter()
         self.received.add(TOPIC_SIM_STATE, wire_size(data))
-        s = deserialize_message(data, SimState)
+        s = self._decode(TOPIC_SIM_STATE, Kind.SIM_STATE, SimState, data, "SimState")
+        if s is None:
+            return
         if s.terminated or s.truncated or s.interrupted:
             self.final_states += 1
             return
-        t1 = time.perf_counter()
         core = self.cores[s.episode % self.parallel_episodes]
+        stamp_ns = s.header.stamp.sec * 1_000_000_000 + s.header.stamp.nanosec
+        why = core.admit_state(int(s.episode), int(s.step), stamp_ns, time.monotonic(), self.restart_gap_s)
+        if why is not None:
+            self.reject(TOPIC_SIM_STATE, *why, what="SimState")
+            return
+        t1 = time.perf_counter()
         bits, payload = core.step(int(s.episode), int(s.step), s.x, s.theta, int(s.action))
         self.core_s.append(time.perf_counter() - t1)
         self.decisions += 1
@@ -152,7 +187,7 @@ class ObserverNode(DfcNode):
             m.header.stamp = s.header.stamp
             m.episode, m.step, m.codebook_bits = s.episode, s.step, bits
             m.payload = payload
-            out = serialize_message(m)
+            out = self.auth.sign(Kind.FEATURES, serialize_message(m))
             self.features_pub.publish(out)
             self.traffic.add_features(TOPIC_FEATURES, wire_size(out), bits)
         self.callback_s.append(time.perf_counter() - t0)
@@ -173,6 +208,8 @@ class ObserverNode(DfcNode):
             "final_states": self.final_states,
             "feedback_from_action_topic": sum(c.feedback_from_topic for c in self.cores),
             "feedback_from_sim_state": sum(c.feedback_from_state for c in self.cores),
+            "sim_restarts": max(c.restarts for c in self.cores),
+            **self.rejection_stats(),
             "compute_ms": percentiles(1e3 * self.core_s.values()),
             "callback_ms": percentiles(1e3 * self.callback_s.values()),
             "sent": self.traffic.as_dict(),

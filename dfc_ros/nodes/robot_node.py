@@ -17,6 +17,14 @@ A new episode id resets the robot's memory. A gap in the steps (a message for st
 the last one was t-k-1) is bridged with k "no transmission" steps first, so the memory ticks
 once per env step, as in training.
 
+Authentication (``key_file``, see ``nodes/auth.py``): before any of the checks above, the
+raw bytes must carry this run's tag (reasons ``undecodable``, ``no_tag``, ``bad_tag``), so a
+message from anyone without the run key never reaches the decoder or the robot's memory; a
+replay of this run's own messages fails the episode/step order. With a key, a step 0 is taken
+as a restarted sim only when its (tagged) stamp is later than the last accepted message's,
+never after a silent gap alone (that would let a replayed step 0 reset the memory). Actions
+are tagged, and stamped in strictly increasing order (the sim keeps the latest revision).
+
 Modes:
 - ``lockstep``: the observer sends a message for every step (``codebook_bits = 0`` on
   skipped ones); the robot acts once per message, immediately.
@@ -51,7 +59,6 @@ from __future__ import annotations
 from dfc_ros.nodes.common import ShutdownRequest  # isort: skip
 
 import time
-from collections import Counter
 from collections.abc import Sequence
 from typing import Any
 
@@ -61,11 +68,13 @@ from rclpy.serialization import deserialize_message, serialize_message
 from dfc_msgs.msg import Action, Features
 from dfc_ros.bag.traffic import TrafficCounter
 from dfc_ros.codec.vqvae import MAX_BITS
+from dfc_ros.nodes.auth import Kind
 from dfc_ros.nodes.cores import RobotCore, RobotStep, features_cdr_problem, load_robot_models
 from dfc_ros.nodes.process import SampleWindow, percentiles, wire_size
 from dfc_ros.nodes.qos import TOPIC_ACTION, TOPIC_FEATURES, qos_profile
 from dfc_ros.nodes.runtime import (
     ACK_TIMEOUT_PARAMETER,
+    KEY_FILE_PARAMETER,
     MATCH_TIMEOUT_PARAMETER,
     OBSERVER,
     PARALLEL_EPISODES_PARAMETER,
@@ -101,6 +110,7 @@ class RobotNode(DfcNode):
         "rate_hz": (1.0 / TAU, "realtime mode: the sim's step rate"),
         "silence_grace": (0.6, "realtime mode: act on silence this fraction of a step after the expected state time"),
         "parallel_episodes": PARALLEL_EPISODES_PARAMETER,
+        "key_file": KEY_FILE_PARAMETER,
         "ack_timeout_s": ACK_TIMEOUT_PARAMETER,
         "stats_json": ("", "write statistics as JSON here on exit"),
     }
@@ -110,7 +120,9 @@ class RobotNode(DfcNode):
         p = self.params
         torch.set_num_threads(1)
         vq, robot, self.model_paths = load_robot_models(p["vqvae_path"], p["robot_path"], str(p["robot"]))
-        self.cores = [RobotCore(vq, robot, greedy=bool(p["greedy"]), seed=int(p["seed"]) + j)
+        # With a key, only a later (tagged) stamp marks a restarted sim: see the module doc.
+        gap = None if self.auth.enabled else 2.0
+        self.cores = [RobotCore(vq, robot, greedy=bool(p["greedy"]), seed=int(p["seed"]) + j, restart_gap_s=gap)
                       for j in range(self.parallel_episodes)]
         for core in self.cores:
             core.warm_up()
@@ -119,8 +131,8 @@ class RobotNode(DfcNode):
         self.features_topic = str(p["features_topic"])
         self.traffic = TrafficCounter()
         self.received = TrafficCounter(feature_topics=())  # bytes only: payloads may be malformed
-        self.rejected: Counter[str] = Counter()
         self.silence_actions = 0
+        self._last_stamp_ns = 0  # actions are stamped in strictly increasing order
         self.core_s = SampleWindow()  # unpack + lookup + act
         self.callback_s = SampleWindow()  # the whole callback (deserialize .. publish)
         self._msg = Action()
@@ -142,24 +154,25 @@ class RobotNode(DfcNode):
             self._silence_timer = self.create_timer(self.period_ns / 8e9, self._check_silence)
 
     def _reject(self, kind: str, text: str) -> None:
-        self.rejected[kind] += 1
-        self.get_logger().warning(
-            f"rejected Features message ({kind}): {text} [{sum(self.rejected.values())} rejected so far]",
-            throttle_duration_sec=1.0,
-        )
+        self.reject(self.features_topic, kind, text, what="Features message")
 
     def _publish(self, r: RobotStep) -> None:
         m = self._msg
-        m.header.stamp.sec, m.header.stamp.nanosec = divmod(time.time_ns(), 1_000_000_000)
+        self._last_stamp_ns = max(time.time_ns(), self._last_stamp_ns + 1)
+        m.header.stamp.sec, m.header.stamp.nanosec = divmod(self._last_stamp_ns, 1_000_000_000)
         m.episode, m.step, m.action = r.episode, r.step, r.action
         m.prob_right, m.value, m.codebook_bits = r.prob_right, r.value, r.codebook_bits
-        data = serialize_message(m)
+        data = self.auth.sign(Kind.ACTION, serialize_message(m))
         self.action_pub.publish(data)
         self.traffic.add(TOPIC_ACTION, wire_size(data))
 
     def _on_features(self, data: bytes) -> None:
         t0 = time.perf_counter()
         self.received.add(self.features_topic, wire_size(data))
+        why = self.auth.check(Kind.FEATURES, data)
+        if why is not None:
+            self._reject(*why)
+            return
         problem = features_cdr_problem(data)
         if problem is not None:
             self._reject("undecodable", problem)
@@ -222,8 +235,7 @@ class RobotNode(DfcNode):
             "parallel_episodes": self.parallel_episodes,
             "episodes_seen": sum(c.episodes_seen for c in self.cores),
             "actions": self.traffic.get(TOPIC_ACTION).messages,
-            "rejected_messages": sum(self.rejected.values()),
-            "rejected_by_reason": dict(self.rejected),
+            **self.rejection_stats(),
             "revised_steps": sum(c.revised_steps for c in self.cores),
             "silence_actions": self.silence_actions,
             "bridged_steps": sum(c.bridged_steps for c in self.cores),

@@ -20,12 +20,14 @@ import signal
 import sys
 import threading
 import time
+from collections import Counter
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Any, ClassVar
 
 from rclpy.node import Node
 
+from dfc_ros.nodes.auth import SCHEME, LinkAuth
 from dfc_ros.nodes.process import (
     MODES,
     TEARDOWN_LIMIT_S,
@@ -50,6 +52,11 @@ ACK_TIMEOUT_PARAMETER: tuple[Any, str] = (
 PARALLEL_EPISODES_PARAMETER: tuple[Any, str] = (
     1, "lockstep: episodes in flight (episode e runs in lane e % K; all three nodes must agree)")
 MATCH_TIMEOUT_PARAMETER: tuple[Any, str] = (60.0, "give up (exit 3) if the peers have not matched by then")
+# Shared by the nodes that send or check sim states, features and actions (sim, observer, robot,
+# channel relay; nodes/auth.py). The recorder has no key: it records what crossed the wire.
+KEY_FILE_PARAMETER: tuple[Any, str] = (
+    "", "run key file (mode 0600; dfc run writes one per run): tag what this node sends, reject what it "
+        "receives without this run's tag; empty = authentication off")
 # A named peer is present but the endpoint's matched count stays below the number of
 # QoS-compatible endpoints on the topic (a bystander whose QoS only rclpy's check accepts):
 # start after this long anyway, once the named peers' count is matched.
@@ -139,6 +146,7 @@ class DfcNode(Node):
         self.exit_reason: str | None = None
         self.matched_after_s: float | None = None
         self._created = time.monotonic()
+        self.rejected_by_topic: dict[str, Counter[str]] = {}  # topic -> reason -> messages (see reject)
 
     def _declare_parameters(self) -> dict[str, Any]:
         """Declare every parameter with its default; check the shared ones; the values in force."""
@@ -156,7 +164,31 @@ class DfcNode(Node):
         self.ack_timeout_s = float(p.get("ack_timeout_s", 0.0))
         if self.ack_timeout_s < 0:
             raise ValueError(f"ack_timeout_s must be >= 0, got {self.ack_timeout_s}")
+        # A bad key file (missing, readable by others, malformed) is a KeyFileError (ValueError):
+        # one line, exit 2.
+        self.auth = LinkAuth.from_key_file(str(p.get("key_file") or "") or None)
+        if "key_file" in self.PARAMETERS:
+            self.get_logger().info(self.auth.describe())
         return p
+
+    # -- rejected input ---------------------------------------------------------------------
+    def reject(self, topic: str, kind: str, text: str, what: str = "message") -> None:
+        """Count a message dropped before it touched any state, by topic and reason, and log
+        it (rate-limited: one line a second)."""
+        counts = self.rejected_by_topic.setdefault(topic, Counter())
+        counts[kind] += 1
+        total = sum(sum(c.values()) for c in self.rejected_by_topic.values())
+        self.get_logger().warning(f"rejected {what} on {topic} ({kind}): {text} [{total} rejected so far]",
+                                  throttle_duration_sec=1.0)
+
+    def rejection_stats(self) -> dict[str, Any]:
+        """``rejected_messages``, ``rejected_by_reason`` (all topics) and ``rejected_by_topic``."""
+        by_reason: Counter[str] = Counter()
+        for counts in self.rejected_by_topic.values():
+            by_reason.update(counts)
+        return {"auth": SCHEME if self.auth.enabled else "off",
+                "rejected_messages": sum(by_reason.values()), "rejected_by_reason": dict(by_reason),
+                "rejected_by_topic": {t: dict(c) for t, c in sorted(self.rejected_by_topic.items())}}
 
     # -- start-up gate ------------------------------------------------------------------
     def wait_for_peers(self, needs: Sequence[PeerNeed], label: str, then: Callable[[], None]) -> None:

@@ -41,6 +41,13 @@ under ``interrupted`` in the stats JSON and the run summary; the next episode
 (next episode id, reset with ``seed + id``) starts at once, so a restarted robot picks up at
 its step 0. 0 = wait forever.
 
+Authentication (``key_file``, see ``nodes/auth.py``): every SimState carries the run's tag;
+an Action is checked on its raw bytes before it is decoded or reaches the episodes (reasons
+``undecodable``, ``no_tag``, ``bad_tag``: rejected, counted in ``rejected_by_reason``). A
+replay of this run's own actions is a duplicate the rules above ignore: lockstep applies the
+first action for the current step only; real time applies the last one for the step by its
+robot stamp (which the tag covers), so a replayed provisional action cannot undo a revision.
+
 ``episodes`` > 0: stop after that many completed episodes, wait until the subscribers acknowledged
 every state, write ``--stats-json`` and exit 0 (0 = run until SIGINT/SIGTERM).
 
@@ -67,11 +74,13 @@ from rclpy.serialization import deserialize_message, serialize_message
 
 from dfc_msgs.msg import Action, SimState
 from dfc_ros.bag.traffic import TrafficCounter
+from dfc_ros.nodes.auth import Kind
 from dfc_ros.nodes.cores import Lane, SimCore
 from dfc_ros.nodes.process import wire_size
 from dfc_ros.nodes.qos import TOPIC_ACTION, TOPIC_SIM_STATE, qos_profile
 from dfc_ros.nodes.runtime import (
     ACK_TIMEOUT_PARAMETER,
+    KEY_FILE_PARAMETER,
     MATCH_TIMEOUT_PARAMETER,
     OBSERVER,
     PARALLEL_EPISODES_PARAMETER,
@@ -109,6 +118,7 @@ class SimNode(DfcNode):
         "action_timeout_s": (ACTION_TIMEOUT_S, "lockstep: end the episode as interrupted when its action has not "
                                                "arrived after this many seconds (0 = wait forever)"),
         "parallel_episodes": PARALLEL_EPISODES_PARAMETER,
+        "key_file": KEY_FILE_PARAMETER,
         "ack_timeout_s": ACK_TIMEOUT_PARAMETER,
         "stats_json": ("", "write run statistics as JSON here on exit"),
     }
@@ -158,7 +168,7 @@ class SimNode(DfcNode):
         m.x, m.x_dot, m.theta, m.theta_dot = (float(v) for v in lane.env.state)
         m.action, m.reward = int(action), float(reward)
         m.terminated, m.truncated, m.deadline_missed, m.interrupted = terminated, truncated, missed, interrupted
-        data = serialize_message(m)
+        data = self.auth.sign(Kind.SIM_STATE, serialize_message(m))
         self.state_pub.publish(data)
         lane.publish_t = time.perf_counter()
         self.traffic.add(TOPIC_SIM_STATE, wire_size(data))
@@ -175,8 +185,17 @@ class SimNode(DfcNode):
     def _on_action(self, data: bytes) -> None:
         t_recv = time.perf_counter()
         self.received.add(TOPIC_ACTION, wire_size(data))
-        msg = deserialize_message(data, Action)
-        self.core.action(int(msg.episode), int(msg.step), int(msg.action), t_recv)
+        why = self.auth.check(Kind.ACTION, data)
+        if why is not None:
+            self.reject(TOPIC_ACTION, *why, what="Action")
+            return
+        try:
+            msg = deserialize_message(data, Action)
+        except Exception as e:  # noqa: BLE001 - any undecodable CDR is a rejected message
+            self.reject(TOPIC_ACTION, "undecodable", f"{type(e).__name__}: {e}", what="Action")
+            return
+        stamp_ns = msg.header.stamp.sec * 1_000_000_000 + msg.header.stamp.nanosec
+        self.core.action(int(msg.episode), int(msg.step), int(msg.action), t_recv, stamp_ns)
 
     # -- the node contract (runtime.run_node_main) ----------------------------------------
     def finished(self) -> bool:
@@ -194,6 +213,7 @@ class SimNode(DfcNode):
             **super().stats(),
             "seed": self.seed,
             **self.core.stats(),
+            **self.rejection_stats(),
             "wall_s": wall,
             "steps_per_second": steps / wall if wall > 0 else 0.0,
             "completed": self.core.done,

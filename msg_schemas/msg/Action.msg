@@ -8,3 +8,6 @@ uint8 action               # 0 = push left, 1 = push right
 float32 prob_right         # the policy's probability of action 1 (push right)
 float32 value              # the critic's value estimate of the robot's belief
 uint8 codebook_bits        # bits per feature of the message the action was computed from (0 = none received)
+uint8[8] tag               # authentication: HMAC-SHA256 of the run key over every CDR byte before it, truncated
+                           # to 8 bytes (dfc_ros/nodes/auth.py); all zero when the run has authentication off.
+                           # Link overhead: never counted in the payload bits

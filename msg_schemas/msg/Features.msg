@@ -14,3 +14,6 @@ uint32 episode             # episode id: 0 for the first episode of a run, +1 at
 uint32 step                # step index within the episode, 0 at reset
 uint8 codebook_bits        # bits per feature v of the codebook used: 0 = no transmission, 1..6
 uint8[] payload            # the 8 codeword indices, v bits each, MSB first, feature 0 first: exactly v bytes (empty when v = 0)
+uint8[8] tag               # authentication: HMAC-SHA256 of the run key over every CDR byte before it, truncated
+                           # to 8 bytes (dfc_ros/nodes/auth.py); all zero when the run has authentication off.
+                           # Link overhead: never counted in the payload bits

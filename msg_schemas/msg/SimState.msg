@@ -14,3 +14,6 @@ bool terminated            # the cart left the track or the pole fell past 12 de
 bool truncated             # the 500-step cap was reached: episode over
 bool deadline_missed       # real-time mode: the action for this step arrived late and the fallback (repeat the last action) was applied
 bool interrupted           # lockstep: no action came within the sim's action timeout (robot or observer died): the episode ends here, cut short; this marker repeats the last published state (action -1, reward 0) and gets no features
+uint8[8] tag               # authentication: HMAC-SHA256 of the run key over every CDR byte before it, truncated
+                           # to 8 bytes (dfc_ros/nodes/auth.py); all zero when the run has authentication off.
+                           # Link overhead: never counted in the payload bits
