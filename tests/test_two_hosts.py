@@ -2,7 +2,9 @@
 random packet drops both ways and a delaying relay; the observer on one side, sim + robot +
 relay + recorder on the other. DDS discovery stays inside the two namespaces (see
 ``dfc_ros/net/two_hosts.py``). The run must complete with every count intact, and the
-captured wire bytes per topic must match the system's own accounting."""
+captured wire bytes per topic must match the system's own accounting. Every node on both
+hosts shares one run key (authenticated links, ``nodes/auth.py``): nothing is rejected, and
+each message carries its 8-byte tag on the wire."""
 
 from __future__ import annotations
 
@@ -110,6 +112,17 @@ def test_two_hosts_lossy_link(tmp_path: Path, profile: Path | None):
     assert sent["messages"] == steps == nodes["channel"]["passed"]
     assert nodes["robot"]["received"][TOPIC_FEATURES_RX]["messages"] == steps
     assert nodes["robot"]["rejected_messages"] == 0
+    # One run key on both hosts: every node tags and checks, nothing fails its tag (the relay's
+    # lockstep erasures, if any, would be tagged by it), the key file is private.
+    from dfc_ros.nodes.auth import SCHEME, TAG_BYTES
+
+    assert {n: nodes[n]["auth"] for n in ("sim", "observer", "robot", "channel")} == dict.fromkeys(
+        ("sim", "observer", "robot", "channel"), SCHEME)
+    assert nodes["sim"]["rejected_messages"] == nodes["observer"]["rejected_messages"] == 0
+    assert nodes["channel"]["unauthenticated"] == {}
+    assert (tmp_path / "work" / "run.key").stat().st_mode & 0o777 == 0o600
+    # A 3-bit Features message: 36 B of header, ids and lengths + 3 B payload + the tag, padded to 4.
+    assert sent["bytes"] == steps * (36 + 3 + TAG_BYTES + 1)
     assert nodes["channel"]["held_ms"]["p50"] >= 3.0
     counts = _bag_counts(tmp_path / "work" / "run.mcap")
     assert counts[TOPIC_FEATURES] == counts[TOPIC_FEATURES_RX] == steps

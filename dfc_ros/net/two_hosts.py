@@ -6,6 +6,10 @@ both directions by an nftables ``numgen random`` rule in each namespace (this ke
 ``tc netem``), and the observer side's veth is captured (``net.capture``) to measure the real
 wire bytes per topic. Needs root, iproute2 and nftables (``apt-get install nftables``).
 
+Every message carries the run's tag (``nodes/auth.py``): one key file, made for the run in its
+workdir (mode 0600), is shared by the nodes on both hosts, as ``dfc run --key-file`` shares
+one; ``--no-auth`` runs without (for comparison: the tag's bytes on the wire).
+
 Network safety: each namespace has only its loopback and its end of the veth, so DDS discovery
 (``ROS_AUTOMATIC_DISCOVERY_RANGE=SUBNET`` inside the namespaces) reaches the other namespace
 and nothing else; FastDDS is limited to UDPv4 so that the two "hosts" cannot use shared memory
@@ -31,7 +35,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from dfc_ros.nodes.qos import TOPIC_FEATURES, TOPIC_FEATURES_RX  # no rclpy import
+from dfc_ros.nodes.qos import TOPIC_ACTION, TOPIC_FEATURES, TOPIC_FEATURES_RX, TOPIC_SIM_STATE  # no rclpy import
 
 LOSSY_LINK_PROFILE = Path(__file__).with_name("fastdds_lossy_link.xml")
 NAMESPACE_ENV = {"ROS_AUTOMATIC_DISCOVERY_RANGE": "SUBNET", "FASTDDS_BUILTIN_TRANSPORTS": "UDPv4"}
@@ -129,7 +133,7 @@ def _spawn(cmd: list[str], log: Path, env: dict[str, str]) -> subprocess.Popen[b
 def run(hosts: Hosts, workdir: Path, episodes: int = 2, seed: int = 0, static_bits: int = 3,
         drop_percent: float = 5.0, delay_ms: float = 3.0, jitter_ms: float = 2.0, domain_id: int = 42,
         models: dict[str, Path] | None = None, timeout_s: float = 240.0, ack_timeout_s: float = 30.0,
-        dds_profile: Path | None = None) -> dict[str, Any]:
+        dds_profile: Path | None = None, auth: bool = True) -> dict[str, Any]:
     """Run ``episodes`` lockstep episodes across the link; returns every node's stats, the
     recorder's counts, the capture's per-topic wire bytes and the drop counters.
 
@@ -141,8 +145,11 @@ def run(hosts: Hosts, workdir: Path, episodes: int = 2, seed: int = 0, static_bi
     recorder), each draining its writer before the next is stopped.
 
     ``dds_profile``: a Fast DDS XML profile for every process on both hosts (e.g.
-    :data:`LOSSY_LINK_PROFILE`, short heartbeats so losses are repaired in milliseconds)."""
+    :data:`LOSSY_LINK_PROFILE`, short heartbeats so losses are repaired in milliseconds).
+
+    ``auth``: one run key for the nodes of both hosts (``<workdir>/run.key``, mode 0600)."""
     from dfc_ros import models_registry
+    from dfc_ros.nodes.auth import SCHEME, write_key_file
     from dfc_ros.nodes.common import child_env
     from dfc_ros.nodes.launch import node_command
 
@@ -156,7 +163,13 @@ def run(hosts: Hosts, workdir: Path, episodes: int = 2, seed: int = 0, static_bi
     stats = {n: workdir / f"{n}.json" for n in ("recorder", "robot", "channel", "observer", "sim")}
     for p in stats.values():
         p.unlink(missing_ok=True)
-    common = {"domain_id": domain_id, "match_timeout_s": 90.0, "mode": "lockstep", "ack_timeout_s": ack_timeout_s}
+    key_file = None
+    if auth:
+        key_file = workdir.absolute() / "run.key"
+        key_file.unlink(missing_ok=True)
+        write_key_file(key_file)
+    common = {"domain_id": domain_id, "match_timeout_s": 90.0, "mode": "lockstep", "ack_timeout_s": ack_timeout_s,
+              "key_file": key_file}
     args = {
         "recorder": (hosts.ctl, {"domain_id": domain_id, "bag_path": workdir / "run.mcap",
                                  "received_features_topic": TOPIC_FEATURES_RX}),
@@ -210,6 +223,7 @@ def run(hosts: Hosts, workdir: Path, episodes: int = 2, seed: int = 0, static_bi
     dropped = hosts.dropped()
     out: dict[str, Any] = {"episodes": episodes, "wall_s": wall, "drop_percent": drop_percent, "delay_ms": delay_ms,
                            "jitter_ms": jitter_ms, "dds_profile": str(dds_profile) if dds_profile else None,
+                           "auth": SCHEME if auth else "off",
                            "dropped_packets": dropped,
                            "exit_codes": {n: p.returncode for n, p in procs.items()},
                            "nodes": {n: json.loads(p.read_text()) for n, p in stats.items() if p.exists()},
@@ -246,7 +260,19 @@ def sweep_row(result: dict[str, Any]) -> dict[str, Any]:
     recorded = nodes["recorder"]["topics"].get(TOPIC_FEATURES, {}).get("messages")
     reliability = sum(d["frame_bytes"] for d in by_topic.get("reliability", {}).values())
     features_wire = by_topic.get(f"rt{TOPIC_FEATURES}", {}).get("out", {})  # the DDS topic name
+
+    def per_sample(topic: str, direction: str) -> float | None:
+        """Frame bytes per copy of a sample on the observer's link (IP/UDP/RTPS included)."""
+        w = by_topic.get(f"rt{topic}", {}).get(direction, {})
+        return w["frame_bytes"] / w["data_submessages"] if w.get("data_submessages") else None
+
     return {"drop_percent": result["drop_percent"], "profile": "fast-repair" if result["dds_profile"] else "default",
+            "auth": result.get("auth", "none (no tag field)"),
+            "frame_bytes_per_copy": {TOPIC_FEATURES: per_sample(TOPIC_FEATURES, "out"),
+                                     TOPIC_ACTION: per_sample(TOPIC_ACTION, "in"),
+                                     TOPIC_SIM_STATE: per_sample(TOPIC_SIM_STATE, "in")},
+            "cdr_bytes_per_message": {t: v["bytes"] / v["messages"] for node in ("observer", "robot", "sim")
+                                      for t, v in nodes[node]["sent"].items() if v["messages"]},
             "steps": steps, "run_s": sim["wall_s"], "steps_per_s": sim["steps_per_second"],
             "step_latency_ms": sim["latency_ms"],
             "dropped_packets": sum(result["dropped_packets"].values()),
@@ -258,13 +284,14 @@ def sweep_row(result: dict[str, Any]) -> dict[str, Any]:
 
 
 def sweep_table(rows: list[dict[str, Any]]) -> str:
-    lines = ["| drop each way | Fast DDS profile | steps | steps/s | step latency p50 / p99 / max ms | packets dropped | "
+    lines = ["| drop each way | Fast DDS profile | auth | steps | steps/s | step latency p50 / p99 / max ms | packets dropped | "
              "features: CDR B/step | features: wire B/step | heartbeats + acks: wire B/step | "
              "features sent / relayed / received / recorded |",
-             "|---|---|---|---|---|---|---|---|---|---|"]
+             "|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
         lat = r["step_latency_ms"]
-        lines.append(f"| {r['drop_percent']:g} % | {r['profile']} | {r['steps']} | {r['steps_per_s']:.0f} | "
+        lines.append(f"| {r['drop_percent']:g} % | {r['profile']} | {r.get('auth', '-')} | {r['steps']} | "
+                     f"{r['steps_per_s']:.0f} | "
                      f"{lat['p50']:.1f} / {lat['p99']:.0f} / {lat['max']:.0f} | "
                      f"{r['dropped_packets']} | {r['features_cdr_bytes_per_step']:.0f} | "
                      f"{r['features_wire_bytes_per_step']:.0f} | {r['reliability_bytes_per_step']:.0f} | "
@@ -286,6 +313,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--jitter-ms", type=float, default=2.0)
     ap.add_argument("--domain-id", type=int, default=42)
     ap.add_argument("--timeout-s", type=float, default=240.0, help="give up a run whose sim has not finished by then")
+    ap.add_argument("--no-auth", action="store_true", help="no run key: messages go untagged (for comparison)")
     ap.add_argument("--json", type=Path, default=None, help="write every run's whole result here")
     ap.add_argument("--table-from", type=Path, default=None, metavar="JSON",
                     help="run nothing: print the sweep table of an earlier --json file")
@@ -315,7 +343,7 @@ def main(argv: list[str] | None = None) -> int:
                 with two_hosts() as hosts, tempfile.TemporaryDirectory(prefix="dfc_two_hosts_") as tmp:
                     result = run(hosts, Path(tmp), a.episodes, static_bits=a.static_bits, drop_percent=drop,
                                  delay_ms=a.delay_ms, jitter_ms=a.jitter_ms, domain_id=a.domain_id,
-                                 timeout_s=a.timeout_s,
+                                 timeout_s=a.timeout_s, auth=not a.no_auth,
                                  dds_profile=LOSSY_LINK_PROFILE if profile == "fast-repair" else None)
                 results.append(result)
                 print(f"drop {drop:g} % / {profile}: {result['nodes']['sim']['steps']} steps in "
