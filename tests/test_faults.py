@@ -273,11 +273,18 @@ def test_kill9_and_restart_resumes(tmp_path: Path, ros_domain: int, models: dict
 def test_sim_kill9_and_restart_starts_a_new_run(tmp_path: Path, ros_domain: int,
                                                 models: dict[str, Path]) -> None:
     """The restarted sim numbers its episodes from 0 again: the robot recognises the new run
-    (step 0 after a silent gap) instead of rejecting it as stale, the observer resets, and
-    every state of the new run gets its action."""
+    (its step 0 stamped later than anything before) instead of rejecting it as stale, the
+    observer resets, and every state of the new run gets its action. The nodes share a run key
+    (authenticated links, as under ``dfc run``): the new sim's tagged stamp, not a silent gap,
+    is what marks the new run."""
     from dfc_msgs.msg import Action, SimState
+    from dfc_ros.nodes.auth import write_key_file
 
     args = _node_args(models, record=False)
+    key = tmp_path / "run.key"
+    write_key_file(key)
+    for a in args.values():
+        a["key_file"] = key
     args["robot"]["action_subscribers"] += ",test_peer"
     args["sim"]["state_subscribers"] += ",test_peer"
     peer = Peer(ros_domain)
@@ -314,6 +321,8 @@ def test_sim_kill9_and_restart_starts_a_new_run(tmp_path: Path, ros_domain: int,
     s2, rs = sim2.stats(), robot.stats()
     assert s2["episodes"] == 3 and s2["interrupted_episodes"] == 0
     assert rs["sim_restarts"] == 1 and rs["rejected_messages"] == 0, rs
+    os_ = observer.stats()
+    assert os_["sim_restarts"] == 1 and os_["rejected_messages"] == 0, os_
     new_run = [(e, st) for g, e, st, final in states if g == 2 and not final]
     assert {e for e, _st in new_run} == {0, 1, 2}
     assert set(new_run) <= set(actions[n_before:])  # every state of the new run was answered
