@@ -98,6 +98,7 @@ REQUIREMENTS=(
     rich
     tqdm
     matplotlib
+    ray  # dfc pipeline's engine: a local instance by default (train/ray_engine.py)
     pytest
     pytest-timeout
     hypothesis
