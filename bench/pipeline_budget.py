@@ -1,9 +1,9 @@
-"""How long `dfc pipeline --workers N` takes for a scope, from a run's measured stage times.
+"""How long a scope takes with its stage groups on N workers, from a run's measured stage times.
 
 A resumed run's wall time says little (it skips what is made), but its results file keeps every
 model's own training time (``train_seconds_by_model``) and every evaluation's
-(``eval_seconds_by_name``). This sums them per stage group and replays the pipeline's own
-scheduler (``group_order`` / ``next_group`` over N workers, ``train/pipeline.py``) with those
+(``eval_seconds_by_name``). This sums them per stage group and replays a
+group-by-group scheduler (``group_order`` / ``next_group`` over N workers, as ``--workers`` did) with those
 durations: the shared stages (VQ-VAE, robust robot, estimator, its 6-bit reference) one after
 another, then the groups. Process start-up and data collection are not in the stage times, so
 the result is a lower bound for a run at that run's machine speed.
@@ -20,9 +20,43 @@ import heapq
 import json
 import re
 import sys
+from collections.abc import Sequence
 from pathlib import Path
 
-from dfc_ros.train.pipeline import STAGE_GROUPS, group_order, next_group
+from dfc_ros.train.pipeline import STAGE_GROUPS
+
+# Rough minutes of each stage group in the full preset here, in a 1-thread process beside
+# another (from the lanes of results/pipeline_core_shipped.json where that run made the group
+# whole, else from results/pipeline_core.json; A-distortion estimated): only to order ``group_order``
+# (the order the old ``--workers`` lanes took the groups in, which ``makespan`` replays).
+GROUP_MINUTES = {"C": 16.5, "statics": 18, "voi": 5, "B": 32, "C-replica": 10, "A-distortion": 40, "B-distortion": 15,
+                 "B-estimate": 30, "jpeg": 73, "A": 38, "paper": 16.5,
+                 "neural-codec": 103, "jpeg-dynamic": 61, "paper-retrained": 109}
+
+
+# A group that fine-tunes another group's robot starts once that group is done (the stage table's
+# needs say so: ``pipeline.group_needs``).
+GROUP_NEEDS = {"neural-codec": ("jpeg",), "jpeg-dynamic": ("jpeg",)}  # both start from robot_jpeg
+
+
+def _path_minutes(group: str) -> float:
+    """``GROUP_MINUTES`` of ``group`` and of the longest chain of groups that need it."""
+    after = [g for g, needs in GROUP_NEEDS.items() if group in needs]
+    return GROUP_MINUTES[group] + max(map(_path_minutes, after), default=0.0)
+
+
+def group_order(groups: Sequence[str]) -> list[str]:
+    """The order in which the workers take ``groups``: the longest first (``GROUP_MINUTES``,
+    counting the groups that wait for a group as its own), so that the last to start are short
+    and the workers finish close together; a group comes after the groups it needs."""
+    return sorted(groups, key=lambda g: (-_path_minutes(g), -GROUP_MINUTES[g], STAGE_GROUPS.index(g)))
+
+
+def next_group(queue: Sequence[str], running: Sequence[str]) -> str | None:
+    """The first group of ``queue`` that needs no group still queued or running (None: all wait)."""
+    unfinished = {*queue, *running}
+    return next((g for g in queue if not unfinished & set(GROUP_NEEDS.get(g, ()))), None)
+
 
 SHARED = ("vqvae", "robot_robust", "estimator", "estimator_for_static6")
 
@@ -66,7 +100,7 @@ def group_minutes(run: dict) -> dict[str, float]:
 
 def makespan(minutes: dict[str, float], groups: list[str], workers: int) -> float:
     """Minutes until the last group ends when ``workers`` processes take ``groups`` as
-    ``_run_groups`` does (the order of ``group_order``, a group only after those it needs)."""
+    the old ``--workers`` lanes did (the order of ``group_order``, a group only after those it needs)."""
     queue, running, now = group_order(groups), [], 0.0  # running: heap of (end, group)
     while queue or running:
         pick = next_group(queue, [g for _, g in running]) if len(running) < workers else None
@@ -82,7 +116,7 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("results", type=Path, help="a pipeline results file (train_seconds_by_model, eval_seconds_by_name)")
     ap.add_argument("--only", default="", help="comma-separated stage groups (default: every group the run made)")
-    ap.add_argument("--workers", type=int, default=2, help="processes taking the groups (dfc pipeline --workers)")
+    ap.add_argument("--workers", type=int, default=2, help="processes taking the groups")
     args = ap.parse_args(argv)
     try:
         run = json.loads(args.results.read_text())

@@ -111,30 +111,6 @@ def test_quick_pipeline_end_to_end(tmp_path):
     assert {r["scheme"] for r in part["results"]} == {"jpeg", "neural-codec"}
 
 
-def test_group_order_takes_every_group_once_longest_first():
-    order = pipeline.group_order(pipeline.STAGE_GROUPS)
-    assert sorted(order) == sorted(pipeline.STAGE_GROUPS)
-    free = [g for g in order if g not in pipeline.GROUP_NEEDS and g != "jpeg"]
-    minutes = [pipeline.GROUP_MINUTES[g] for g in free]
-    assert minutes == sorted(minutes, reverse=True)
-    assert pipeline.group_order(["C", "A", "B", "statics"]) == ["A", "B", "statics", "C"]
-    assert pipeline.group_order(["voi"]) == ["voi"]
-    # robot_jpeg's group (73 min) goes before the two groups that fine-tune its robot (103, 61 min)
-    assert pipeline.group_order(["A", "neural-codec", "jpeg", "jpeg-dynamic"]) == [
-        "jpeg", "neural-codec", "jpeg-dynamic", "A"]
-    for group, needs in pipeline.GROUP_NEEDS.items():
-        assert all(order.index(n) < order.index(group) for n in needs)
-
-
-def test_next_group_waits_for_the_groups_it_needs():
-    assert pipeline.next_group(["jpeg", "neural-codec", "A"], running=[]) == "jpeg"
-    # jpeg running: its dependents wait, a free group goes first
-    assert pipeline.next_group(["neural-codec", "jpeg-dynamic", "A"], running=["jpeg"]) == "A"
-    assert pipeline.next_group(["neural-codec", "jpeg-dynamic"], running=["jpeg", "C"]) is None
-    assert pipeline.next_group(["neural-codec", "jpeg-dynamic"], running=["C"]) == "neural-codec"
-    assert pipeline.next_group([], running=["C"]) is None
-
-
 def _pipeline_budget():
     import importlib.util
     path = Path(__file__).parents[1] / "bench" / "pipeline_budget.py"
@@ -142,6 +118,28 @@ def _pipeline_budget():
     module = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(module)
     return module
+
+
+def test_budget_group_order_takes_every_group_once_longest_first():
+    budget = _pipeline_budget()
+    order = budget.group_order(pipeline.STAGE_GROUPS)
+    assert sorted(order) == sorted(pipeline.STAGE_GROUPS)
+    free = [g for g in order if g not in budget.GROUP_NEEDS and g != "jpeg"]
+    minutes = [budget.GROUP_MINUTES[g] for g in free]
+    assert minutes == sorted(minutes, reverse=True)
+    assert budget.group_order(["C", "A", "B", "statics"]) == ["A", "B", "statics", "C"]
+    assert budget.group_order(["voi"]) == ["voi"]
+    # robot_jpeg's group (73 min) goes before the two groups that fine-tune its robot (103, 61 min)
+    assert budget.group_order(["A", "neural-codec", "jpeg", "jpeg-dynamic"]) == [
+        "jpeg", "neural-codec", "jpeg-dynamic", "A"]
+    for group, needs in budget.GROUP_NEEDS.items():
+        assert all(order.index(n) < order.index(group) for n in needs)
+    assert budget.next_group(["jpeg", "neural-codec", "A"], running=[]) == "jpeg"
+    # jpeg running: its dependents wait, a free group goes first
+    assert budget.next_group(["neural-codec", "jpeg-dynamic", "A"], running=["jpeg"]) == "A"
+    assert budget.next_group(["neural-codec", "jpeg-dynamic"], running=["jpeg", "C"]) is None
+    assert budget.next_group(["neural-codec", "jpeg-dynamic"], running=["C"]) == "neural-codec"
+    assert budget.next_group([], running=["C"]) is None
 
 
 def test_pipeline_budget_replays_the_scheduler():
@@ -162,34 +160,6 @@ def test_pipeline_budget_replays_the_scheduler():
     assert 0.9 * wall_minutes < minutes["shared"] + budget.makespan(minutes, groups, 2) <= wall_minutes
 
 
-@pytest.mark.slow
-def test_quick_pipeline_in_two_processes(tmp_path):
-    """``workers=2``: each group after the estimator runs as its own ``dfc pipeline --lane``
-    process, two at a time (the third starts when a worker is free), then one results file has
-    every group's evaluations."""
-    results = tmp_path / "eval.json"
-    summary = pipeline.run("quick", tmp_path, results, only=["C", "voi", "C-replica"], workers=2)
-    groups = summary["lane_seconds"]
-    assert set(groups) == {"C", "voi", "C-replica"}
-    workers = summary["worker_seconds"]
-    assert set(workers) == {"worker0", "worker1"}
-    assert sum(workers.values()) == pytest.approx(sum(groups.values()))
-    wall = summary["stage_seconds"]["lanes"]
-    assert max(workers.values()) <= wall < sum(groups.values())  # two at a time
-    assert sorted(r["scheme"] for r in summary["results"]) == ["dynamic-C", "dynamic-C-replica", "voi"]
-    assert json.loads(results.read_text())["results"] == summary["results"]
-    for group in groups:
-        part = json.loads((tmp_path / "lanes" / f"{group}.json").read_text())
-        assert "vqvae" not in part["stage_seconds"] and "estimator" not in part["stage_seconds"]  # the parent's
-    meta = json.loads((tmp_path / "observer_C_beta0.05_robust.json").read_text())
-    assert meta["config"]["threads"] == 1  # 2 threads split over 2 processes
-    # Resumed, the lanes skip what is made: no checkpoint is written again.
-    made = {p.name: p.stat().st_mtime_ns for p in tmp_path.glob("*.safetensors")}
-    again = pipeline.run("quick", tmp_path, results, only=["C", "voi", "C-replica"], workers=2, resume=True)
-    assert {p.name: p.stat().st_mtime_ns for p in tmp_path.glob("*.safetensors")} == made
-    assert again["results"] == summary["results"]
-
-
 def test_config_overrides():
     cfg = apply_overrides(ObserverConfig(), ["beta=0.2", "ppo.lr=1e-4", "level=A"])
     assert cfg.beta == 0.2 and cfg.ppo.lr == 1e-4 and cfg.level == "A"
@@ -201,7 +171,7 @@ def test_config_overrides():
 
 @pytest.mark.parametrize("args", [["eval", "--static", "9"], ["eval", "--episodes", "0", "--static", "1"],
                                   ["train", "observer", "--level", "D"], ["train", "robot", "--set", "bogus=1"],
-                                  ["pipeline", "--only", "C,nope"], ["pipeline", "--workers", "0"],
+                                  ["pipeline", "--only", "C,nope"], ["pipeline", "--cpus", "0"],
                                   ["train", "estimator", "--adapt-static", "9"],
                                   ["eval", "--static", "3", "--estimator", "/nonexistent"],
                                   ["eval", "--static", "1", "--models", "/nonexistent"],
@@ -213,13 +183,13 @@ def test_bad_cli_arguments_one_line_error(args):
 
 
 def test_stage_table_declares_its_dependencies():
-    """Every stage comes after what it needs; the groups' needs the ``--workers`` lanes wait
-    for are the ones the table's stages declare; every model has one stage."""
+    """Every stage comes after what it needs; the groups' needs bench/pipeline_budget.py
+    schedules by are the ones the table's stages declare; every model has one stage."""
     from dfc_ros import models_registry
 
     for preset in ("full", "quick"):
         stages = pipeline.stage_table(preset, Path("/nonexistent"))
-        assert pipeline.group_needs(stages) == {g: set(n) for g, n in pipeline.GROUP_NEEDS.items()}
+        assert pipeline.group_needs(stages) == {g: set(n) for g, n in _pipeline_budget().GROUP_NEEDS.items()}
         names = [s.name for s in stages]
         assert len(names) == len(set(names))
         assert [s.name for s in stages if s.shared and not s.scratch] == [
@@ -274,10 +244,6 @@ def test_runner_rules(tmp_path):
     runner = _runner(tmp_path, stages, only=["B"])  # not resumed: the shared stages and d again
     runner.run(runner.selected)
     assert made == ["scratch", "a", "d"]
-    made.clear()
-    runner = _runner(tmp_path, stages, only=["B"], lane=True)  # a lane: the shared stages are made
-    runner.run(runner.selected)
-    assert made == ["d"]
     made.clear()
     (tmp_path / "b").unlink()
     runner = _runner(tmp_path, stages, resume=True, only=["voi"])  # c needs b, which is missing: skipped

@@ -203,19 +203,20 @@ def pipeline_cmd(
         help="comma-separated stage groups after the estimator (see `dfc_ros/train/pipeline.py: STAGE_GROUPS`): "
              "C, statics, voi, B, C-replica, A-distortion, B-distortion, B-estimate, jpeg, A, paper, neural-codec, "
              "jpeg-dynamic, paper-retrained")] = None,
-    workers: Annotated[int, typer.Option(
-        min=1,
-        help="run the stage groups after the estimator in this many processes at once (threads split between them)")
-    ] = 1,
     threads: Annotated[int, typer.Option(
-        min=1, help="torch threads (with --workers N: split over the N processes)")] = 2,
-    lane: Annotated[bool, typer.Option(
-        hidden=True, help="internal: a --workers lane (the stages before the groups are done)")] = False,
+        min=1, help="torch threads (and Ray CPUs) of the VQ-VAE, estimator and neural-codec stages; the RL "
+                    "trainings and evaluations take 1 each")] = 2,
+    cpus: Annotated[int | None, typer.Option(
+        min=1, help="CPUs of the local Ray instance (default: all of this machine's)")] = None,
+    address: Annotated[str | None, typer.Option(
+        help="run on the Ray cluster at this address (default: $RAY_ADDRESS, else a local instance on 127.0.0.1)")
+    ] = None,
 ):
-    """collect -> VQ-VAE -> robots -> estimator -> observers -> eval, printing per-stage times."""
+    """collect -> VQ-VAE -> robots -> estimator -> observers -> eval, every stage a Ray task
+    (a local instance unless --address / RAY_ADDRESS), with a live table and OUT/logs/STAGE.log."""
     import tempfile
 
-    from dfc_ros.train import pipeline
+    from dfc_ros.train import pipeline, ray_engine
 
     if quick:
         out = out or Path(tempfile.mkdtemp(prefix="dfc-quick-"))
@@ -223,9 +224,18 @@ def pipeline_cmd(
     out = out or checkpoint.MODELS_DIR
     results = results or pipeline.RESULTS_FILE
     groups: list[str] | None = only  # type: ignore[assignment]  # as _stage_groups parsed it
-    pipeline.run("quick" if quick else "full", out, results, seed, console, resume=resume,
-                 assemble_only=assemble_only, no_train=no_train, only=groups, threads=threads, workers=workers,
-                 lane=lane)
+    try:
+        pipeline.run("quick" if quick else "full", out, results, seed, console, resume=resume,
+                     assemble_only=assemble_only, no_train=no_train, only=groups, threads=threads, cpus=cpus,
+                     address=address)
+    except ray_engine.RayStartError as e:  # one line, in seconds
+        console.print(f"[red]Error:[/red] {escape(str(e))}", highlight=False)
+        raise typer.Exit(2) from None
+    except ray_engine.StageFailed as e:
+        console.print(f"[red]{escape(str(e))}")
+        raise typer.Exit(1) from None
+    except KeyboardInterrupt:
+        raise typer.Exit(130) from None
     console.print(f"models in {out}, results in {results}")
 
 

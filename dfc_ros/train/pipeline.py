@@ -11,14 +11,13 @@ sizes (the CI smoke test), writing to its own folder.
 from __future__ import annotations
 
 import json
-import subprocess
-import sys
+import os
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field, replace
 from functools import partial
 from pathlib import Path
-from typing import IO, Any
+from typing import Any
 
 from rich.console import Console
 
@@ -123,96 +122,6 @@ PRESETS = {
 }
 
 
-# Rough minutes of each stage group in the full preset here, in a 1-thread process beside
-# another (from the lanes of results/pipeline_core_shipped.json where that run made the group
-# whole, else from results/pipeline_core.json; A-distortion estimated): only to order ``group_order``.
-GROUP_MINUTES = {"C": 16.5, "statics": 18, "voi": 5, "B": 32, "C-replica": 10, "A-distortion": 40, "B-distortion": 15,
-                 "B-estimate": 30, "jpeg": 73, "A": 38, "paper": 16.5,
-                 "neural-codec": 103, "jpeg-dynamic": 61, "paper-retrained": 109}
-
-
-# A group that fine-tunes another group's robot starts once that group is done (``_run_groups``).
-GROUP_NEEDS = {"neural-codec": ("jpeg",), "jpeg-dynamic": ("jpeg",)}  # both start from robot_jpeg
-
-
-def _path_minutes(group: str) -> float:
-    """``GROUP_MINUTES`` of ``group`` and of the longest chain of groups that need it."""
-    after = [g for g, needs in GROUP_NEEDS.items() if group in needs]
-    return GROUP_MINUTES[group] + max(map(_path_minutes, after), default=0.0)
-
-
-def group_order(groups: Sequence[str]) -> list[str]:
-    """The order in which the workers take ``groups``: the longest first (``GROUP_MINUTES``,
-    counting the groups that wait for a group as its own), so that the last to start are short
-    and the workers finish close together; a group comes after the groups it needs."""
-    return sorted(groups, key=lambda g: (-_path_minutes(g), -GROUP_MINUTES[g], STAGE_GROUPS.index(g)))
-
-
-def next_group(queue: Sequence[str], running: Sequence[str]) -> str | None:
-    """The first group of ``queue`` that needs no group still queued or running (None: all wait)."""
-    unfinished = {*queue, *running}
-    return next((g for g in queue if not unfinished & set(GROUP_NEEDS.get(g, ()))), None)
-
-
-@dataclass
-class _GroupProcess:
-    group: str
-    worker: int
-    proc: subprocess.Popen
-    log: IO[str]
-    started: float
-
-
-def _run_groups(preset_name: str, out_dir: Path, seed: int, groups: Sequence[str], workers: int, threads: int,
-                no_train: bool, console: Console, resume: bool = False) -> tuple[dict[str, float], dict[str, float]]:
-    """Run each group as its own ``dfc pipeline --lane --only GROUP`` process, ``workers`` at a
-    time: a worker that finishes takes the next group of ``group_order`` whose ``GROUP_NEEDS``
-    are done (``next_group``), so the split follows the groups' real durations, not estimates.
-    Wall seconds per group and per worker (its groups back to back). A failed group fails the
-    run once the running ones are done (its log says why); no new group starts after a failure.
-    ``resume``: the groups skip what is made too."""
-    log_dir = out_dir / "lanes"
-    log_dir.mkdir(parents=True, exist_ok=True)
-    queue = group_order(groups)
-    running: list[_GroupProcess] = []
-    seconds: dict[str, float] = {}
-    busy = {f"worker{k}": 0.0 for k in range(min(workers, len(queue)))}
-    failed: list[str] = []
-    try:
-        while queue or running:
-            free = sorted(set(range(len(busy))) - {r.worker for r in running})
-            while free and (group := next_group(queue, [r.group for r in running])):
-                queue.remove(group)
-                worker = free.pop(0)
-                cmd = [sys.executable, "-m", "dfc_ros.cli", "pipeline", "--lane", "--out", str(out_dir),
-                       "--results", str(log_dir / f"{group}.json"), "--seed", str(seed), "--threads", str(threads),
-                       "--only", group]
-                cmd += ["--quick"] * (preset_name == "quick") + ["--no-train"] * no_train + ["--resume"] * resume
-                log = (log_dir / f"{group}.log").open("w")
-                console.print(f"worker {worker}: {group} ({threads} thread(s); log lanes/{group}.log)")
-                running.append(_GroupProcess(group, worker, subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT),
-                                             log, time.perf_counter()))
-            time.sleep(0.5)
-            for r in [r for r in running if r.proc.poll() is not None]:
-                running.remove(r)
-                r.log.close()
-                seconds[r.group] = time.perf_counter() - r.started
-                busy[f"worker{r.worker}"] += seconds[r.group]
-                if r.proc.returncode:
-                    failed.append(f"{r.group} (exit {r.proc.returncode}; lanes/{r.group}.log)")
-                    queue.clear()  # start nothing more
-                else:
-                    console.print(f"worker {r.worker}: {r.group} done in {seconds[r.group] / 60:.1f} min")
-    finally:
-        for r in running:  # interrupted: take the groups' processes down with us
-            if r.proc.poll() is None:
-                r.proc.terminate()
-                r.proc.wait()
-    if failed:
-        raise RuntimeError(f"pipeline stage group(s) failed: {'; '.join(failed)}")
-    return seconds, busy
-
-
 # --- The stage table ------------------------------------------------------------------------
 
 
@@ -243,10 +152,11 @@ ADAPTED_METRICS = ("state_mse", "avg_bits_per_feature", "episodes", "seed")
 class Stage:
     """One row of the stage table: ``train`` (a picklable call with no arguments: a trainer
     and its config) writes the files ``outputs``; ``evaluations`` are then run on what it made.
-    ``needs``: the stages whose outputs it reads. ``groups``: the ``--only`` groups that select
-    it (none: every run's). ``shared``: made before the groups (with ``--workers``: by the parent
-    process, which the lanes rely on). ``scratch``: its outputs only feed the stages that need
-    it, so it runs only when one of them trains."""
+    ``needs``: the stages whose outputs it reads (all it reads: on Ray a stage runs in a folder of
+    its own with only those). ``groups``: the ``--only`` groups that select it (none: every
+    run's). ``shared``: what every group reads (the VQ-VAE, the robust robot, the estimator).
+    ``scratch``: its outputs only feed the stages that need it, so it runs only when one of them
+    trains. ``cpus``: the Ray CPUs of its task (its torch threads)."""
 
     name: str
     needs: tuple[str, ...] = ()
@@ -256,6 +166,7 @@ class Stage:
     groups: tuple[str, ...] = ()
     shared: bool = False
     scratch: bool = False
+    cpus: int = 1
 
     def made(self) -> bool:
         return all(p.is_file() for p in self.outputs)
@@ -278,24 +189,29 @@ def stage_table(preset_name: str, out_dir: Path, seed: int = 0, threads: int = 2
     """Every stage of the pipeline in run order (each after the stages it needs; the groups in
     ``STAGE_GROUPS`` order, most important first, so an interrupted run has the headline
     models), with the configs of ``preset_name`` writing into ``out_dir``."""
-    t = _Table(PRESETS[preset_name], preset_name == "quick", out_dir, seed, threads)
+    pre, quick = PRESETS[preset_name], preset_name == "quick"
+    # The shared stages run one after another with ``threads`` torch threads (and Ray CPUs) each;
+    # the groups' stages with 1 each, many at once: small-batch RL training gains much more from a
+    # second process than from a second thread (bench/parallel_processes.py). These are the
+    # thread counts the shipped set was made with (then by ``--workers 2``'s 1-thread lanes).
+    t, g = _Table(pre, quick, out_dir, seed, threads), _Table(pre, quick, out_dir, seed, 1)
     stages = [
         *t.shared(),
-        *t.observers("C", "C"),
-        *t.statics("robust", "statics", adapt=True),
-        *t.voi("voi"),
-        *t.observers("B", "B"),
-        *t.observers("C", "C-replica", replica=True),
-        *t.observers("A", "A-distortion", distortion=True),  # a decode per message, as A
-        *t.observers("B", "B-distortion", distortion=True),
-        *t.observers("B", "B-estimate", estimate=True),
-        *t.jpeg("jpeg"),  # the digital-compression baseline
-        *t.observers("A", "A"),  # the slowest: a decode per message for the robot-side image
-        t.robot("paper", ("paper",) + (("paper-retrained",) if MAX_BITS in t.pre.retrained_bits else ())),
-        *t.statics("paper", "paper", adapt=False),  # only the static baselines use the paper robot
-        *t.neural_codec("neural-codec"),
-        *t.jpeg_dynamic("jpeg-dynamic"),
-        *t.paper_retrained("paper-retrained"),  # five more robots: the last
+        *g.observers("C", "C"),
+        *g.statics("robust", "statics", adapt=True),
+        *g.voi("voi"),
+        *g.observers("B", "B"),
+        *g.observers("C", "C-replica", replica=True),
+        *g.observers("A", "A-distortion", distortion=True),  # a decode per message, as A
+        *g.observers("B", "B-distortion", distortion=True),
+        *g.observers("B", "B-estimate", estimate=True),
+        *g.jpeg("jpeg"),  # the digital-compression baseline
+        *g.observers("A", "A"),  # the slowest: a decode per message for the robot-side image
+        g.robot("paper", ("paper",) + (("paper-retrained",) if MAX_BITS in pre.retrained_bits else ())),
+        *g.statics("paper", "paper", adapt=False),  # only the static baselines use the paper robot
+        *g.neural_codec("neural-codec"),
+        *g.jpeg_dynamic("jpeg-dynamic"),
+        *g.paper_retrained("paper-retrained"),  # five more robots: the last
     ]
     _check_table(stages)
     return stages
@@ -350,12 +266,12 @@ class _Table:
             Stage("collect", (), bags, partial(_collect, pre.vqvae_transitions, vq_cfg.test_transitions,
                                                vq_cfg.data_seed, *bags), shared=True, scratch=True),
             Stage(models_registry.VQVAE, ("collect",), _weights(Path(self.vq)), partial(_train_vqvae, vq_cfg, *bags),
-                  shared=True),
-            self.robot("robust", (), shared=True),  # the estimator and every observer work with it
+                  shared=True, cpus=self.threads),
+            self.robot("robust", (), shared=True, cpus=self.threads),  # the estimator and every observer work with it
             Stage(models_registry.ESTIMATOR, (models_registry.VQVAE, self.rb_robust.name), _weights(Path(self.est)),
-                  partial(estimator.train, self.est_cfg), shared=True),
+                  partial(estimator.train, self.est_cfg), shared=True, cpus=self.threads),
             Stage(self.reference.name, self.core, _weights(self.reference), partial(estimator.adapt, adapt),
-                  groups=("statics", "B-estimate"), shared=True),
+                  groups=("statics", "B-estimate"), shared=True, cpus=self.threads),
         ]
 
     def adapted(self, sender: str, cfg: EvalConfig, groups: tuple[str, ...], train: bool = True) -> Stage:
@@ -366,13 +282,13 @@ class _Table:
         path = estimator.adapted_path(cfg.observer, cfg.static_bits, self.out_dir)
         ev = Evaluation(f"{sender}_adapted", replace(cfg, estimator=str(path), psnr=False), adapts=sender,
                         metrics_of=str(path), metrics_keys=ADAPTED_METRICS)
+        sender_needs = (*self.core, *([Path(cfg.observer).name] if cfg.observer else []))
         if not train:
-            return Stage(ev.name, (path.name,), evaluations=(ev,), groups=groups)
+            return Stage(ev.name, (*sender_needs, path.name), evaluations=(ev,), groups=groups)
         acfg = estimator.AdaptConfig(observer=cfg.observer, static_bits=cfg.static_bits, init=self.est, vqvae=self.vq,
                                      robot_path=cfg.robot, seed=self.seed + 2000, out=str(path), threads=self.threads,
                                      **self.pre.adapt)
-        return Stage(path.name, (*self.core, *([Path(cfg.observer).name] if cfg.observer else [])), _weights(path),
-                     partial(estimator.adapt, acfg), (ev,), groups)
+        return Stage(path.name, sender_needs, _weights(path), partial(estimator.adapt, acfg), (ev,), groups)
 
     def observers(self, level: str, group: str, replica: bool = False, distortion: bool = False,
                   estimate: bool = False) -> list[Stage]:
@@ -513,7 +429,8 @@ class _Table:
                 stages.append(Stage(name, (models_registry.VQVAE, path.name, models_registry.ESTIMATOR),
                                     evaluations=(ev,), groups=(group,)))
             else:
-                stages.append(replace(self.robot("paper", (group,), bits), evaluations=(ev,)))
+                stages.append(replace(self.robot("paper", (group,), bits), evaluations=(ev,),
+                                      needs=(models_registry.VQVAE, models_registry.ESTIMATOR)))  # the evaluation's
         return stages
 
 
@@ -530,8 +447,7 @@ def _check_table(stages: Sequence[Stage]) -> None:
 
 
 def group_needs(stages: Sequence[Stage]) -> dict[str, set[str]]:
-    """The groups each group's stages need a stage of (besides the shared ones and their own):
-    what ``GROUP_NEEDS`` states for the ``--workers`` lanes."""
+    """The groups each group's stages need a stage of (besides the shared ones and their own)."""
     by_name = {s.name: s for s in stages}
     out: dict[str, set[str]] = {}
     for s in stages:
@@ -547,19 +463,18 @@ def group_needs(stages: Sequence[Stage]) -> dict[str, set[str]]:
 
 
 class Runner:
-    """Runs stages of a table in this process, one at a time, in the table's order (the first
-    of ``ready``), with per-stage times and the results file written after each.
+    """The rules of a run over a stage table; ``ray_engine.execute`` runs the stages as Ray
+    tasks by them, ``run`` runs them in this process, one at a time in the table's order.
 
     A stage trains when it is selected (``only``: one of its groups; shared and group-less stages
     always), it has not been made yet or the run is not a ``resume``, the run trains
     (``no_train`` and ``assemble_only`` train nothing), and the outputs of the stages it needs
-    exist (else it is skipped). A ``lane`` (a ``--workers`` process) takes the shared stages as
-    made. Its evaluations run once its inputs and outputs exist, or come from the cache with
-    ``resume``; ``assemble_only`` runs none and only collects the cached ones."""
+    exist (else it is skipped). Its evaluations run once its inputs and outputs exist, or come
+    from the cache with ``resume``; ``assemble_only`` runs none and only collects the cached ones."""
 
     def __init__(self, stages: Sequence[Stage], out_dir: Path, results_file: Path, preset_name: str, seed: int,
                  console: Console, only: Sequence[str] | None = None, resume: bool = False, no_train: bool = False,
-                 assemble_only: bool = False, lane: bool = False):
+                 assemble_only: bool = False):
         self.stages = list(stages)
         self.by_name = {s.name: s for s in self.stages}
         self.selected = [s for s in self.stages if not only or not s.groups or set(s.groups) & set(only)]
@@ -568,11 +483,10 @@ class Runner:
         self.assemble_only = assemble_only
         self.no_train = no_train or assemble_only
         self.resume = resume or self.no_train
-        self.lane = lane
         self.eval_dir = out_dir / "eval"
         self.times: dict[str, float] = {}
-        self.lane_seconds: dict[str, float] = {}  # wall seconds of each stage group's process (``--workers``)
-        self.worker_seconds: dict[str, float] = {}  # and of each worker, its groups back to back
+        self.extra: dict[str, Any] = {}  # more keys of the results file (the Ray run's record)
+        self.skipped: dict[str, str] = {}  # stages not trained for want of inputs: what they need
         self.evaluations = {ev.name: ev for s in self.selected for ev in s.evaluations}  # in table order
         self.adapted = {ev.adapts: ev for ev in self.evaluations.values() if ev.adapts}  # by the sender's row
         self.got: dict[str, dict] = {}  # the evaluations made or re-used in this run, by name
@@ -589,8 +503,7 @@ class Runner:
         """Whether ``stage`` is to train (before its inputs are checked)."""
         if stage.train is None or self.no_train:
             return False
-        made_before = self.resume or (self.lane and stage.shared)
-        if made_before and stage.made():
+        if self.resume and stage.made():
             return False
         if stage.scratch:
             return any(self._trains(s) for s in self.selected if stage.name in s.needs)
@@ -599,7 +512,27 @@ class Runner:
     def _inputs_made(self, stage: Stage) -> bool:
         return all(self.by_name[n].made() for n in stage.needs)
 
-    # -- running
+    def plan(self, stage: Stage) -> tuple[bool, list[Evaluation]]:
+        """What ``stage`` does now that the stages it needs are done: whether it trains, and the
+        evaluations to run (the cached ones it re-uses are recorded here)."""
+        trains = self._trains(stage)
+        if trains and not self._inputs_made(stage):
+            missing = [n for n in stage.needs if not self.by_name[n].made()]
+            self.skipped[stage.name] = f"needs {', '.join(missing)}"
+            self.console.print(f"{stage.name}: not trained, it needs {', '.join(missing)}")
+            return False, []
+        if not stage.evaluations or not (trains or stage.made()) or not self._inputs_made(stage):
+            return trains, []
+        evaluations = []
+        for ev in stage.evaluations:
+            cache = self.eval_dir / f"{ev.name}.json"
+            if self.resume and cache.is_file():
+                self.record(ev, json.loads(cache.read_text()))
+            elif not self.assemble_only:
+                evaluations.append(ev)
+        return trains, evaluations
+
+    # -- running in this process
 
     def run(self, stages: Sequence[Stage]) -> None:
         finished: set[str] = set()
@@ -609,37 +542,30 @@ class Runner:
             finished.add(stage.name)
 
     def run_stage(self, stage: Stage) -> None:
-        if self._trains(stage):
-            if not self._inputs_made(stage):
-                missing = [n for n in stage.needs if not self.by_name[n].made()]
-                self.console.print(f"{stage.name}: not trained, it needs {', '.join(missing)}")
-                return
+        trains, evaluations = self.plan(stage)
+        if trains:
             t = self._rule(stage.name)
             assert stage.train is not None
             stage.train()
             self.times[stage.name] = time.perf_counter() - t
-        if stage.evaluations and stage.made() and self._inputs_made(stage):
-            for ev in stage.evaluations:
-                self._evaluate(ev)
+        for ev in evaluations:
+            t = self._rule(f"eval {ev.name}")
+            r = ev.run()
+            self.times[f"eval_{ev.name}"] = time.perf_counter() - t
+            self.record(ev, r, new=True)
+        if stage.evaluations and (trains or evaluations or stage.made()):
             self.write_results()
 
     def _rule(self, title: str) -> float:
         self.console.rule(f"[bold]{title}")
         return time.perf_counter()
 
-    def _evaluate(self, ev: Evaluation) -> None:
-        """Evaluate once (cached in eval/NAME.json, so a resumed run re-uses it)."""
-        cache = self.eval_dir / f"{ev.name}.json"
-        if self.resume and cache.is_file():
-            r = json.loads(cache.read_text())
-        elif self.assemble_only:
-            return
-        else:
-            t = self._rule(f"eval {ev.name}")
-            r = ev.run()
+    def record(self, ev: Evaluation, r: dict, new: bool = False) -> None:
+        """An evaluation's row: kept for the results file, cached in eval/NAME.json when ``new``
+        (a resumed run re-uses it), and its figures in the checkpoints that keep them."""
+        if new:
             self.eval_dir.mkdir(parents=True, exist_ok=True)
-            cache.write_text(json.dumps(r, indent=2, default=float) + "\n")
-            self.times[f"eval_{ev.name}"] = time.perf_counter() - t
+            (self.eval_dir / f"{ev.name}.json").write_text(json.dumps(r, indent=2, default=float) + "\n")
         self.got[ev.name] = r
         # The checkpoints that keep their evaluation: this one's, and the sender's whose row it joins.
         for e in (ev, self.evaluations.get(ev.adapts)):
@@ -670,7 +596,7 @@ class Runner:
         vq = models_registry.vqvae_path(out_dir)
         summary = {"preset": self.preset_name, "seed": self.seed,
                    "stage_seconds": {**self.times, "total": sum(self.times.values())},
-                   "lane_seconds": self.lane_seconds, "worker_seconds": self.worker_seconds,
+                   **self.extra,
                    "train_seconds_by_model": trained, "eval_seconds_by_name": evals,
                    # every stage's own time, whichever run made it (a resumed run's stage_seconds has only its own)
                    "trained_and_evaluated_seconds": sum(done),
@@ -691,38 +617,50 @@ def stage_groups(names: Sequence[str]) -> list[str]:
     return groups
 
 
+@dataclass(frozen=True)
+class TableSpec:
+    """``stage_table`` of a preset, seed and thread count, for any output folder: what a Ray
+    task builds again in its scratch folder to find its stage."""
+
+    preset_name: str
+    seed: int = 0
+    threads: int = 2
+
+    def __call__(self, out_dir: Path) -> list[Stage]:
+        return stage_table(self.preset_name, out_dir, self.seed, self.threads)
+
+
 def run(preset_name: str, out_dir: Path, results_file: Path, seed: int = 0, console: Console | None = None,
         resume: bool = False, assemble_only: bool = False, no_train: bool = False,
-        only: Sequence[str] | None = None, threads: int = 2, workers: int = 1, lane: bool = False) -> dict:
-    """Run the stage table (``stage_table``) with a ``Runner``: ``resume`` skips a stage whose
+        only: Sequence[str] | None = None, threads: int = 2, cpus: int | None = None,
+        address: str | None = None) -> dict:
+    """Run the stage table (``stage_table``) on Ray (``ray_engine``): a local instance of
+    ``cpus`` CPUs (default: all), or the cluster at ``address`` (or ``RAY_ADDRESS``). Every stage
+    is a task that starts once the stages it needs are done; ``resume`` skips a stage whose
     checkpoint already exists and re-uses cached evaluations (a long run survives an
-    interruption); ``no_train`` trains nothing and evaluates what is trained and not yet evaluated
-    (the baselines included); ``assemble_only`` trains and evaluates nothing: it writes the
-    results file from the evaluations already made. ``only``: just these of ``STAGE_GROUPS``
-    (the stages after the estimator); runs on disjoint groups can be separate processes, and
-    ``assemble_only`` then writes the results of all. ``threads``: torch threads of every stage.
-    ``workers`` > 1: after the shared stages, the groups run in that many processes at once
-    (``_run_groups``: one ``lane`` process per group, the longest first; ``threads // workers``
-    threads each, logs in ``OUT/lanes/``), then their results are assembled: small-batch RL
-    training gains much more from a second process than from a second thread
-    (``bench/parallel_processes.py``). ``lane``: this process is such a lane."""
+    interruption); ``no_train`` trains nothing and evaluates what is trained and not yet
+    evaluated (the baselines included); ``assemble_only`` trains and evaluates nothing: it writes
+    the results file from the evaluations already made (without starting Ray). ``only``: just
+    these of ``STAGE_GROUPS`` (the stages after the estimator). ``threads``: torch threads (and
+    Ray CPUs) of the VQ-VAE, the general estimator and the neural codecs; the other stages take 1."""
+    from dfc_ros.train import ray_engine
+
     only = stage_groups(only) if only else None
     console = console or Console()
     out_dir.mkdir(parents=True, exist_ok=True)
-    runner = Runner(stage_table(preset_name, out_dir, seed, threads), out_dir, results_file, preset_name, seed, console,
-                    only, resume, no_train, assemble_only, lane)
-    if workers > 1 and not assemble_only:
-        runner.run([s for s in runner.selected if s.shared])
-        t = runner._rule(f"stage groups in {workers} processes")
-        groups = [g for g in STAGE_GROUPS if not only or g in only]
-        runner.lane_seconds, runner.worker_seconds = _run_groups(preset_name, out_dir, seed, groups, workers,
-                                                                 max(1, threads // workers), no_train, console, resume)
-        runner.times["lanes"] = time.perf_counter() - t
-        # the lanes trained and evaluated them: now collect their evaluations
-        runner.resume = runner.no_train = runner.assemble_only = True
-        runner.run([s for s in runner.selected if not s.shared])
-    else:
+    spec = TableSpec(preset_name, seed, threads)
+    runner = Runner(spec(out_dir), out_dir, results_file, preset_name, seed, console, only, resume, no_train,
+                    assemble_only)
+    t = time.perf_counter()
+    if assemble_only:
         runner.run(runner.selected)
+    else:
+        address = ray_engine.connect(address, cpus or os.cpu_count())
+        try:
+            nodes = ray_engine.execute(runner, spec, console)
+        finally:
+            ray_engine.shutdown()
+        runner.extra = {"wall_seconds": time.perf_counter() - t, "ray": {"address": address, "stage_nodes": nodes}}
     summary = runner.write_results()
     for name, secs in runner.times.items():
         console.print(f"{name:>24s}  {secs:8.1f} s")
