@@ -263,6 +263,7 @@ def system(episodes: int, repeat: int) -> list[dict[str, Any]]:
                          "observer_compute_ms_p50": nodes["observer"]["compute_ms"]["p50"],
                          "robot_compute_ms_p50": nodes["robot"]["compute_ms"]["p50"],
                          "bytes_per_message": {t: v["bytes"] / v["messages"] for t, v in s["topics"].items()},
+                         "payload_bits": {t: v["payload_bits"] for t, v in s["topics"].items() if "payload_bits" in v},
                          "rejected": s["rejected_by_node"]})
             print(f"  system run {i} auth={auth}: {s['steps']} steps, {s['steps_per_second']:.0f} steps/s", flush=True)
     return rows
