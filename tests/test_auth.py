@@ -159,6 +159,31 @@ def test_what_fails_and_why() -> None:
     assert off.check(Kind.ACTION, b"garbage") is None and not off.enabled
 
 
+@settings(max_examples=300, deadline=None)
+@given(kind=st.sampled_from(list(Kind)), data=st.one_of(
+    st.binary(max_size=120), st.builds(lambda tail: b"\x00\x01\x00\x00" + tail, st.binary(max_size=120))))
+def test_check_rejects_any_bytes_without_raising(kind: Kind, data: bytes) -> None:
+    why = LinkAuth(RunKey.new()).check(kind, data)
+    assert why is not None and why[0] in ("undecodable", "no_tag", "bad_tag") and why[1]
+
+
+def test_a_node_with_a_bad_key_file_exits_2_in_one_line(tmp_path: Path) -> None:
+    import subprocess
+    import sys
+
+    from dfc_ros.nodes.common import child_env
+
+    key = tmp_path / "open.key"
+    write_key_file(key)
+    os.chmod(key, 0o604)
+    domain = next_domain_id()
+    r = subprocess.run([sys.executable, "-m", "dfc_ros.nodes.sim_node", "--key-file", str(key), "--domain-id",
+                        str(domain)], env=child_env(domain), capture_output=True, text=True, timeout=120)
+    err = [ln for ln in r.stderr.splitlines() if ln.strip()]
+    assert r.returncode == 2 and len(err) == 1 and "group or others" in err[0], r.stderr
+    assert "Traceback" not in r.stdout + r.stderr
+
+
 def test_features_precheck_knows_the_tag() -> None:
     from dfc_ros.nodes.cores import features_cdr_problem
 
