@@ -490,7 +490,7 @@ def summarize(stats: dict[str, dict[str, Any] | None], bag: Path | None, wall_s:
 def _auth_line(auth: dict[str, Any]) -> str:
     if auth.get("scheme", "off") == "off":
         return "off"
-    return f"{auth['scheme']} ({auth['tag_bytes']} B a message, link overhead)"
+    return f"{auth['scheme']}, +{auth['tag_bytes']} B/msg"
 
 
 def _log_has(path: Path, text: str) -> bool:
