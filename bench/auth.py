@@ -70,10 +70,10 @@ def _samples() -> dict[str, tuple[str, dict[str, Any]]]:
 
 def message_bytes() -> list[dict[str, Any]]:
     """CDR bytes per message of every sample in every variant (see the module doc)."""
+    from dfc_msgs.msg import Action, Features, SimState
     from mcap_ros2._dynamic import serialize_dynamic
     from rclpy.serialization import serialize_message
 
-    from dfc_msgs.msg import Action, Features, SimState
     from dfc_ros.nodes.process import wire_size
     from dfc_ros.topics import TYPE_ACTION, TYPE_FEATURES, TYPE_SIM_STATE
 
@@ -97,7 +97,8 @@ def message_bytes() -> list[dict[str, Any]]:
         for k, v in fields.items():
             if k != "header":
                 setattr(m, k, v)
-        m.header.stamp.sec, m.header.stamp.nanosec = fields["header"]["stamp"]["sec"], fields["header"]["stamp"]["nanosec"]
+        stamp = fields["header"]["stamp"]
+        m.header.stamp.sec, m.header.stamp.nanosec = stamp["sec"], stamp["nanosec"]
         n_rclpy = len(serialize_message(m))
         assert n_rclpy == row["uint8[8] tag (shipped)"]["cdr"], (name, n_rclpy, row)
         rows.append(row)
@@ -124,9 +125,9 @@ def _median_us(fn: Any, n: int) -> float:
 
 def sign_check_us(n: int = 20_000) -> dict[str, dict[str, float]]:
     """Median microseconds per ``sign`` / ``check`` (and rclpy's serialize for scale)."""
+    from dfc_msgs.msg import Action, Features, SimState
     from rclpy.serialization import deserialize_message, serialize_message
 
-    from dfc_msgs.msg import Action, Features, SimState
     from dfc_ros.nodes.auth import Kind, LinkAuth, RunKey
 
     auth = LinkAuth(RunKey.new())
@@ -137,10 +138,10 @@ def sign_check_us(n: int = 20_000) -> dict[str, dict[str, float]]:
         data = serialize_message(m)
         signed = auth.sign(kind, data)
         assert auth.check(kind, signed) is None
-        out[kind.name] = {"sign_us": _median_us(lambda: auth.sign(kind, data), n),
-                          "check_us": _median_us(lambda: auth.check(kind, signed), n),
-                          "serialize_us": _median_us(lambda: serialize_message(m), n),
-                          "deserialize_us": _median_us(lambda: deserialize_message(signed, type(m)), n)}
+        out[kind.name] = {"sign_us": _median_us(lambda k=kind, d=data: auth.sign(k, d), n),
+                          "check_us": _median_us(lambda k=kind, d=signed: auth.check(k, d), n),
+                          "serialize_us": _median_us(lambda m=m: serialize_message(m), n),
+                          "deserialize_us": _median_us(lambda m=m, d=signed: deserialize_message(d, type(m)), n)}
     return out
 
 
@@ -151,10 +152,10 @@ def per_step(steps: int, block: int = 50) -> dict[str, Any]:
     the same either way). Per step: the whole callback, and inside it the time in ``check`` and
     ``sign`` alone."""
     import torch
+    from dfc_msgs.msg import Action, Features, SimState
     from gymnasium.envs.classic_control.cartpole import CartPoleEnv
     from rclpy.serialization import deserialize_message, serialize_message
 
-    from dfc_msgs.msg import Action, Features, SimState
     from dfc_ros.nodes.auth import Kind, LinkAuth, RunKey
     from dfc_ros.nodes.cores import (
         ObserverCore,
@@ -278,7 +279,8 @@ def main() -> int:
     a = ap.parse_args()
     result: dict[str, Any] = {"machine": platform.platform(), "python": platform.python_version()}
     result["bytes"] = message_bytes()
-    print("| message | payload bits | " + " | ".join(k for k in result["bytes"][0] if k not in ("message", "payload_bits"))
+    columns = [k for k in result["bytes"][0] if k not in ("message", "payload_bits")]
+    print("| message | payload bits | " + " | ".join(columns)
           + " |")
     for r in result["bytes"]:
         cells = [f"{v['cdr']} ({v['dds']})" for k, v in r.items() if k not in ("message", "payload_bits")]

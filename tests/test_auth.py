@@ -23,8 +23,8 @@ from node_procs import Peer, make_tiny_models
 
 from dfc_ros.nodes.auth import (
     TAG_BYTES,
-    Kind,
     KeyFileError,
+    Kind,
     LinkAuth,
     RunKey,
     ensure_key_file,
@@ -109,9 +109,8 @@ def test_every_message_signs_and_checks(kind: Kind, frame_id: str, bits: int, ep
     """rclpy puts the tag in the last 8 bytes (so ``sign`` may), the layout walk finds it there
     whatever the frame_id and payload, DDS's zero padding after it is accepted, and the signed
     message decodes with the tag in its field."""
-    from rclpy.serialization import deserialize_message
-
     from dfc_msgs.msg import Action, Features, SimState
+    from rclpy.serialization import deserialize_message
 
     data = _serialized(kind, episode=episode, step=step, frame_id=frame_id, bits=bits)
     assert tag_offset(kind, data) == len(data) - TAG_BYTES
@@ -278,14 +277,14 @@ def baseline(tmp_path_factory: pytest.TempPathFactory, models: dict[str, Path]) 
     """A run nobody attacks; its bag is what the replayer replays in the next run."""
     work = tmp_path_factory.mktemp("baseline")
     s = _run(work, models, next_domain_id())
-    assert s["ok"] and s["auth"]["scheme"] != "off" and s["rejected_by_node"] == {"sim": {}, "observer": {}, "robot": {}}
+    assert s["ok"] and s["auth"]["scheme"] != "off"
+    assert s["rejected_by_node"] == {"sim": {}, "observer": {}, "robot": {}}
     return {"summary": s, "bag": work / "run.mcap", "key": work / "run.key"}
 
 
 def _decode(topic: str, data: bytes) -> Any:
-    from rclpy.serialization import deserialize_message
-
     from dfc_msgs.msg import Action, Features, SimState
+    from rclpy.serialization import deserialize_message
 
     return deserialize_message(data, {TOPIC_SIM_STATE: SimState, TOPIC_FEATURES: Features, TOPIC_ACTION: Action}[topic])
 
@@ -324,7 +323,8 @@ class Attacker:
         self.pubs = {t: self.peer.node.create_publisher(c, t, qos_profile())
                      for t, c in ((TOPIC_SIM_STATE, SimState), (TOPIC_FEATURES, Features), (TOPIC_ACTION, Action))}
         for topic, cls in ((TOPIC_SIM_STATE, SimState), (TOPIC_FEATURES, Features), (TOPIC_ACTION, Action)):
-            self.peer.node.create_subscription(cls, topic, lambda d, t=topic: self._heard(t, d), qos_profile(), raw=True)
+            self.peer.node.create_subscription(cls, topic, lambda d, t=topic: self._heard(t, d), qos_profile(),
+                                               raw=True)
         self.error: Exception | None = None
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._spin, daemon=True)

@@ -56,9 +56,8 @@ def _state_free_reason(blob: bytes) -> str | None:
     """The rejection a Features blob gets whatever the robot's state, judged here on our own
     (rclpy's deserializer + the documented field rules); None when it would depend on the
     robot's state (episode / step order) or is valid."""
-    from rclpy.serialization import deserialize_message
-
     from dfc_msgs.msg import Features
+    from rclpy.serialization import deserialize_message
 
     try:
         m = deserialize_message(blob, Features)
@@ -114,9 +113,8 @@ def _fuzz_blobs(n: int, seed: int) -> list[tuple[bytes, str]]:
 
 def test_robot_node_survives_a_fuzzed_feature_topic(tmp_path: Path, ros_domain: int,
                                                      models: dict[str, Path]) -> None:
-    from rclpy.duration import Duration
-
     from dfc_msgs.msg import Action, Features
+    from rclpy.duration import Duration
 
     robot = NodeProc("robot", ros_domain, tmp_path, robot_path=models["robot"],
                      vqvae_path=models["vqvae"], action_subscribers="test_peer", match_timeout_s=UP_S)
@@ -200,10 +198,9 @@ def test_other_domain_and_foreign_type_are_ignored(tmp_path: Path, ros_domain: i
                                                    models: dict[str, Path]) -> None:
     """Valid Features on another ROS_DOMAIN_ID get no answer; a std_msgs/String publisher on
     /dfc/features does not even match the robot's subscription."""
+    from dfc_msgs.msg import Action, Features
     from rclpy.duration import Duration
     from std_msgs.msg import String
-
-    from dfc_msgs.msg import Action, Features
 
     robot = NodeProc("robot", ros_domain, tmp_path, robot_path=models["robot"],
                      vqvae_path=models["vqvae"], action_subscribers="test_peer", match_timeout_s=UP_S)
@@ -277,9 +274,9 @@ def test_unpack_accepts_exactly_the_well_formed(payload: bytes, bits: int) -> No
     st.builds(lambda tail: b"\x00\x01\x00\x00" + tail, st.binary(max_size=96)),
 ))
 def test_cdr_precheck_never_refuses_what_deserializes(data: bytes) -> None:
+    from dfc_msgs.msg import Features
     from rclpy.serialization import deserialize_message
 
-    from dfc_msgs.msg import Features
     from dfc_ros.nodes.cores import features_cdr_problem
 
     problem = features_cdr_problem(data)

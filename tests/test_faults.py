@@ -1,7 +1,9 @@
 """Faults in the running system, as real node processes over real DDS (loopback, own domain,
 tiny random models): kill -9 of the recorder (bag readable, `dfc bag recover`), kill -9 and
 restart of the robot or the observer mid-episode (the sim waits, interrupts the episode, marked
-so on the wire and in the bag; the new node takes over), kill -9 and restart of the sim (a new run the robot recognises), nodes that cannot match their peers (exit 3, no hang), start order independence."""
+so on the wire and in the bag; the new node takes over), kill -9 and restart of the sim (a new
+run the robot recognises), nodes that cannot match their peers (exit 3, no hang), start order
+independence."""
 
 from __future__ import annotations
 
@@ -139,6 +141,7 @@ def test_kill9_and_restart_resumes(tmp_path: Path, ros_domain: int, models: dict
     the states and actions (one more action subscriber, one more state subscriber); the
     recorder records, and its bag must mark the interrupted episodes too."""
     from dfc_msgs.msg import Action, SimState
+
     from dfc_ros.bag.info import bag_info
     from dfc_ros.nodes.launch import summarize
 
@@ -278,6 +281,7 @@ def test_sim_kill9_and_restart_starts_a_new_run(tmp_path: Path, ros_domain: int,
     (authenticated links, as under ``dfc run``): the new sim's tagged stamp, not a silent gap,
     is what marks the new run."""
     from dfc_msgs.msg import Action, SimState
+
     from dfc_ros.nodes.auth import write_key_file
 
     args = _node_args(models, record=False)

@@ -147,12 +147,11 @@ def test_robot_node_rejects_malformed_features_and_never_sees_the_state(
     tmp_path: Path, ros_domain: int, python_exe: str, repo_root: Path, tiny_models: dict[str, Path]
 ) -> None:
     import rclpy
+    from dfc_msgs.msg import Action, Features
     from rclpy.context import Context
     from rclpy.duration import Duration
     from rclpy.executors import SingleThreadedExecutor
     from rclpy.signals import SignalHandlerOptions
-
-    from dfc_msgs.msg import Action, Features
 
     stats_path = tmp_path / "robot.json"
     proc = subprocess.Popen(
@@ -204,7 +203,7 @@ def test_robot_node_rejects_malformed_features_and_never_sees_the_state(
             if valid:
                 expected_steps.append(msg.step)
                 n = len(expected_steps)
-                _wait(lambda: len(actions) >= n, 10.0, proc, spin, f"action {n}")
+                _wait(lambda n=n: len(actions) >= n, 10.0, proc, spin, f"action {n}")
         assert pub.wait_for_all_acked(Duration(seconds=5))
         # Let any (wrong) extra action arrive before judging.
         end = time.monotonic() + 0.3

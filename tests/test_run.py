@@ -151,11 +151,11 @@ def test_cli_errors_are_one_line(tmp_path: Path, python_exe: str, repo_root: Pat
 def test_bag_info_and_replay(run: dict[str, Any], python_exe: str, repo_root: Path) -> None:
     """`dfc bag info` agrees with the run; `dfc replay` republishes every message."""
     import rclpy
+    from dfc_msgs.msg import Action, Features, SimState
     from rclpy.context import Context
     from rclpy.executors import SingleThreadedExecutor
     from rclpy.signals import SignalHandlerOptions
 
-    from dfc_msgs.msg import Action, Features, SimState
     from dfc_ros.bag.info import bag_info
     from dfc_ros.nodes.qos import qos_profile
 

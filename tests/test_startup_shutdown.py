@@ -45,9 +45,8 @@ def tiny_models(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
 
 
 def _subscribe_everything(peer: Peer, got: dict[str, int], durability: Any = None) -> None:
-    from rclpy.qos import DurabilityPolicy, QoSProfile
-
     from dfc_msgs.msg import Action, Features, SimState
+    from rclpy.qos import DurabilityPolicy, QoSProfile
 
     qos = qos_profile() if durability is None else QoSProfile(depth=10, durability=durability)
     assert durability in (None, DurabilityPolicy.TRANSIENT_LOCAL)
@@ -61,9 +60,9 @@ def _subscribe_everything(peer: Peer, got: dict[str, int], durability: Any = Non
 def test_the_gate_waits_for_named_peers_not_a_count() -> None:
     """A publisher that needs ``dfc_observer``: a bystander subscriber (even two of them, one
     of whose QoS can never match) does not make it ready; the named peer, once matched, does."""
+    from dfc_msgs.msg import SimState
     from rclpy.qos import DurabilityPolicy
 
-    from dfc_msgs.msg import SimState
     from dfc_ros.nodes.runtime import PeerNeed
 
     domain = next_domain_id()

@@ -133,7 +133,6 @@ def parameter_list(payload: bytes) -> dict[int, bytes]:
             break
         out.setdefault(pid, payload[pos + 4 : pos + 4 + plen])
         pos += 4 + plen
-    out["little"] = little  # type: ignore[index]
     return out
 
 
@@ -273,7 +272,7 @@ def capture(iface: str, stop: list[bool], ready: Path | None = None) -> dict[str
     while not stop[0]:
         try:
             frame, addr = sock.recvfrom(65535)
-        except socket.timeout:
+        except TimeoutError:
             continue
         except InterruptedError:
             continue

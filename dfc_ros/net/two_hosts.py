@@ -80,7 +80,8 @@ class Hosts:
             _run("ip", "netns", "exec", ns, "nft", "add", "table", "inet", "dfc")
             _run("ip", "netns", "exec", ns, "nft", "add chain inet dfc out { type filter hook output priority 0 ; }")
             _run("ip", "netns", "exec", ns, "nft",
-                 f'add rule inet dfc out oifname "{iface}" meta l4proto udp numgen random mod 1000 < {int(10 * percent)} counter drop')
+                 f'add rule inet dfc out oifname "{iface}" meta l4proto udp numgen random mod 1000 '
+                 f'< {int(10 * percent)} counter drop')
 
     def dropped(self) -> dict[str, int]:
         """Packets the drop rules have dropped, per namespace."""
@@ -161,8 +162,8 @@ def run(hosts: Hosts, workdir: Path, episodes: int = 2, seed: int = 0, static_bi
     if dds_profile is not None:
         env["FASTRTPS_DEFAULT_PROFILES_FILE"] = str(Path(dds_profile).resolve())
     stats = {n: workdir / f"{n}.json" for n in ("recorder", "robot", "channel", "observer", "sim")}
-    for p in stats.values():
-        p.unlink(missing_ok=True)
+    for stats_path in stats.values():
+        stats_path.unlink(missing_ok=True)
     key_file = None
     if auth:
         key_file = workdir.absolute() / "run.key"
@@ -173,13 +174,15 @@ def run(hosts: Hosts, workdir: Path, episodes: int = 2, seed: int = 0, static_bi
     args = {
         "recorder": (hosts.ctl, {"domain_id": domain_id, "bag_path": workdir / "run.mcap",
                                  "received_features_topic": TOPIC_FEATURES_RX}),
-        "robot": (hosts.ctl, {**common, "robot_path": robot, "vqvae_path": vq, "action_subscribers": "dfc_sim,dfc_observer,dfc_recorder",
+        "robot": (hosts.ctl, {**common, "robot_path": robot, "vqvae_path": vq,
+                              "action_subscribers": "dfc_sim,dfc_observer,dfc_recorder",
                               "features_topic": TOPIC_FEATURES_RX}),
         "channel": (hosts.ctl, {**common, "delay_ms": delay_ms, "jitter_ms": jitter_ms, "seed": seed,
                                 "output_subscribers": "dfc_robot,dfc_recorder"}),
         "observer": (hosts.obs, {**common, "vqvae_path": vq, "static_bits": static_bits, "seed": seed,
                                  "features_subscribers": "dfc_channel,dfc_recorder"}),
-        "sim": (hosts.ctl, {**common, "episodes": episodes, "seed": seed, "state_subscribers": "dfc_observer,dfc_recorder"}),
+        "sim": (hosts.ctl, {**common, "episodes": episodes, "seed": seed,
+                            "state_subscribers": "dfc_observer,dfc_recorder"}),
     }
     if drop_percent > 0:
         hosts.drop(drop_percent)
@@ -238,7 +241,8 @@ def summary_table(result: dict[str, Any]) -> str:
     counted = {**{t: v for t, v in obs.get("sent", {}).items()}, **{t: v for t, v in sim.get("sent", {}).items()},
                **result["nodes"]["robot"].get("sent", {})}
     lines = ["| topic on the link | direction (observer host) | messages counted by the system | CDR bytes counted | "
-             "unique samples on the wire | extra copies (more readers, repairs) | payload bytes on the wire | frame bytes on the wire |",
+             "unique samples on the wire | extra copies (more readers, repairs) | payload bytes on the wire | "
+             "frame bytes on the wire |",
              "|---|---|---|---|---|---|---|---|"]
     for topic, dirs in sorted(result["wire"]["by_topic"].items()):
         for direction, w in sorted(dirs.items()):
@@ -284,7 +288,8 @@ def sweep_row(result: dict[str, Any]) -> dict[str, Any]:
 
 
 def sweep_table(rows: list[dict[str, Any]]) -> str:
-    lines = ["| drop each way | Fast DDS profile | auth | steps | steps/s | step latency p50 / p99 / max ms | packets dropped | "
+    lines = ["| drop each way | Fast DDS profile | auth | steps | steps/s | step latency p50 / p99 / max ms | "
+             "packets dropped | "
              "features: CDR B/step | features: wire B/step | heartbeats + acks: wire B/step | "
              "features sent / relayed / received / recorded |",
              "|---|---|---|---|---|---|---|---|---|---|---|"]

@@ -38,9 +38,11 @@ from collections import Counter
 from collections.abc import Sequence
 from typing import Any
 
-from rclpy.serialization import deserialize_message, serialize_message
-
 from dfc_msgs.msg import Features
+from rclpy.serialization import deserialize_message, serialize_message
+from rclpy.subscription import Subscription
+from rclpy.timer import Timer
+
 from dfc_ros.bag.traffic import TrafficCounter
 from dfc_ros.nodes.auth import Kind
 from dfc_ros.nodes.cores import ChannelCore
@@ -68,7 +70,7 @@ class ChannelNode(DfcNode):
     PROG = "dfc-channel"
     SUMMARY = ("dfc channel relay: /dfc/features -> erasures, delay and jitter -> /dfc/features_rx\n"
                "(what the robot receives).")
-    PARAMETERS: dict[str, tuple[Any, str]] = {
+    PARAMETERS = {
         "mode": ("lockstep", "lockstep | realtime (what an erasure becomes: a bits-0 message | silence)"),
         "loss": (0.0, "probability that a message with a payload is erased"),
         "delay_ms": (0.0, "fixed one-way delay added to every message"),
@@ -99,8 +101,8 @@ class ChannelNode(DfcNode):
         self._seq = 0
         self._qos = qos_profile()
         self.pub = self.create_publisher(Features, self.output_topic, self._qos)
-        self.sub = None
-        self._release_timer = None
+        self.sub: Subscription | None = None
+        self._release_timer: Timer | None = None
         peers = peer_names(p["output_subscribers"])
         self.get_logger().info(
             f"{self.mode} mode, loss {self.core.loss:g}, delay {p['delay_ms']:g} ms + U(0, {p['jitter_ms']:g}) ms; "

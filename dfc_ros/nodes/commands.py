@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
-from typing import Annotated, Optional
+from typing import Annotated
 
 import typer
 from rich.console import Console
@@ -34,33 +34,40 @@ def run_cmd(
     level: Annotated[Level, typer.Option(help="observer level")] = Level.C,
     beta: Annotated[float, typer.Option(help="observer cost per bit (picks the shipped observer)")] = 0.1,
     robot: Annotated[RobotVariant, typer.Option(help="robot variant")] = RobotVariant.robust,
-    static: Annotated[Optional[int], typer.Option(help="static codebook 0..6 every step instead of the observer policy")] = None,
+    static: Annotated[int | None, typer.Option(
+        help="static codebook 0..6 every step instead of the observer policy")] = None,
     mode: Annotated[Mode, typer.Option(help="lockstep, or realtime (50 Hz)")] = Mode.lockstep,
-    bag: Annotated[Optional[Path], typer.Option(help="MCAP output (default bags/run-<timestamp>.mcap)")] = None,
+    bag: Annotated[Path | None, typer.Option(help="MCAP output (default bags/run-<timestamp>.mcap)")] = None,
     no_bag: Annotated[bool, typer.Option("--no-bag", help="do not record")] = False,
-    json_path: Annotated[Optional[Path], typer.Option("--json", help="write the summary as JSON here")] = None,
+    json_path: Annotated[Path | None, typer.Option("--json", help="write the summary as JSON here")] = None,
     seed: Annotated[int, typer.Option(help="episode e is reset with seed + e")] = 0,
-    domain_id: Annotated[Optional[int], typer.Option(help="ROS_DOMAIN_ID 0..101 (default: environment, else 0)")] = None,
-    vqvae_path: Annotated[Optional[Path], typer.Option(help="VQ-VAE checkpoint (default: shipped)")] = None,
-    robot_path: Annotated[Optional[Path], typer.Option(help="robot checkpoint (default: shipped of --robot)")] = None,
-    observer_path: Annotated[Optional[Path], typer.Option(help="observer checkpoint (default: shipped of level/beta/robot)")] = None,
+    domain_id: Annotated[int | None, typer.Option(help="ROS_DOMAIN_ID 0..101 (default: environment, else 0)")] = None,
+    vqvae_path: Annotated[Path | None, typer.Option(help="VQ-VAE checkpoint (default: shipped)")] = None,
+    robot_path: Annotated[Path | None, typer.Option(help="robot checkpoint (default: shipped of --robot)")] = None,
+    observer_path: Annotated[Path | None, typer.Option(
+        help="observer checkpoint (default: shipped of level/beta/robot)")] = None,
     replica: Annotated[bool, typer.Option(
-        help="the shipped observer of level/beta/robot trained with a robot replica (ours; Level C, beta 0.1 and 0.05)")] = False,
+        help="the shipped observer of level/beta/robot trained with a robot replica (ours; Level C, beta 0.1 and "
+             "0.05)")] = False,
     distortion: Annotated[bool, typer.Option(
         help="the observer of level/beta/robot trained with distortion inputs (ours; Level A)")] = False,
-    timeout: Annotated[Optional[float], typer.Option(help="fail if the run takes longer (s)")] = None,
+    timeout: Annotated[float | None, typer.Option(help="fail if the run takes longer (s)")] = None,
     channel_loss: Annotated[float, typer.Option(help="channel relay: erasure probability per message, 0..1")] = 0.0,
     channel_delay_ms: Annotated[float, typer.Option(help="channel relay: one-way delay (ms)")] = 0.0,
     channel_jitter_ms: Annotated[float, typer.Option(help="channel relay: extra uniform delay 0..J ms")] = 0.0,
-    parallel: Annotated[Optional[int], typer.Option(
-        help="lockstep: episodes in flight at once (same episodes, higher throughput; default 3, at most --episodes)")] = None,
-    executor: Annotated[str, typer.Option(help="rclpy executor of the sim, observer, robot: events | single")] = DEFAULT_EXECUTOR,
-    action_timeout: Annotated[Optional[float], typer.Option(
-        help="lockstep: an unanswered step ends its episode as interrupted after this many s (0 = wait forever)")] = None,
-    key_file: Annotated[Optional[Path], typer.Option(
-        help="run key to share (e.g. across hosts; created, mode 0600, if missing); default: a fresh one per run")] = None,
+    parallel: Annotated[int | None, typer.Option(
+        help="lockstep: episodes in flight at once (same episodes, higher throughput; default 3, at most "
+             "--episodes)")] = None,
+    executor: Annotated[str, typer.Option(
+        help="rclpy executor of the sim, observer, robot: events | single")] = DEFAULT_EXECUTOR,
+    action_timeout: Annotated[float | None, typer.Option(
+        help="lockstep: an unanswered step ends its episode as interrupted after this many s (0 = wait "
+             "forever)")] = None,
+    key_file: Annotated[Path | None, typer.Option(
+        help="run key to share (e.g. across hosts; created, mode 0600, if missing); default: a fresh one per "
+             "run")] = None,
     no_auth: Annotated[bool, typer.Option(
-        "--no-auth", help="send messages without tags and accept any (comparison runs; see docs/reliability.md)")] = False,
+        "--no-auth", help="send messages without tags and accept any (comparison runs; docs/reliability.md)")] = False,
 ):
     """Start sim, observer, robot and recorder as separate processes, run N episodes, report.
 
@@ -99,8 +106,8 @@ def run_cmd(
 def replay_cmd(
     bag: Annotated[Path, typer.Argument(help="MCAP bag to republish")],
     rate: Annotated[float, typer.Option(help="playback speed factor (2 = twice as fast)")] = 1.0,
-    domain_id: Annotated[Optional[int], typer.Option(help="ROS_DOMAIN_ID (default: environment, else 0)")] = None,
-    topic: Annotated[Optional[list[str]], typer.Option(help="only this topic (repeatable)")] = None,
+    domain_id: Annotated[int | None, typer.Option(help="ROS_DOMAIN_ID (default: environment, else 0)")] = None,
+    topic: Annotated[list[str] | None, typer.Option(help="only this topic (repeatable)")] = None,
     wait_subscribers: Annotated[int, typer.Option(help="wait for this many subscribers per topic first")] = 1,
     match_timeout: Annotated[float, typer.Option(help="stop waiting for subscribers after this (s)")] = 5.0,
 ):
@@ -124,9 +131,10 @@ def replay_cmd(
 
 def replay_robot_cmd(
     bag: Annotated[Path, typer.Argument(help="MCAP bag recorded by `dfc run`")],
-    robot_path: Annotated[Optional[Path], typer.Option("--robot", help="robot checkpoint (default: shipped of --variant)")] = None,
+    robot_path: Annotated[Path | None, typer.Option(
+        "--robot", help="robot checkpoint (default: shipped of --variant)")] = None,
     variant: Annotated[str, typer.Option(help="robot variant for the default model: paper | robust")] = "robust",
-    vqvae_path: Annotated[Optional[Path], typer.Option("--vqvae", help="VQ-VAE checkpoint (default: shipped)")] = None,
+    vqvae_path: Annotated[Path | None, typer.Option("--vqvae", help="VQ-VAE checkpoint (default: shipped)")] = None,
     json_out: Annotated[bool, typer.Option("--json", help="print JSON")] = False,
 ):
     """Feed a bag's feature messages to a robot offline; compare with the recorded actions."""
@@ -152,7 +160,8 @@ def replay_robot_cmd(
             f"{out['missing_recorded']} not recorded; max |dP(right)| {out['max_abs_prob_right_diff']:.2e}"
         )
         for m in out["mismatches"]:
-            console.print(f"  episode {m['episode']} step {m['step']}: recorded {m['recorded']}, replayed {m['replayed']}")
+            console.print(f"  episode {m['episode']} step {m['step']}: recorded {m['recorded']}, "
+                          f"replayed {m['replayed']}")
         console.print("[green]exact reproduction[/green]" if out["exact"] else "[red]not reproduced exactly[/red]")
     if not out["exact"]:
         raise typer.Exit(1)
@@ -189,7 +198,7 @@ def _one_line(e: BaseException, context: str) -> str:
 @bag_app.command("recover")
 def bag_recover_cmd(
     bag: Annotated[Path, typer.Argument(help="MCAP bag, e.g. one left by a killed recorder")],
-    out: Annotated[Optional[Path], typer.Option("-o", "--out", help="output (default BAG with .recovered.mcap)")] = None,
+    out: Annotated[Path | None, typer.Option("-o", "--out", help="output (default BAG with .recovered.mcap)")] = None,
 ):
     """Write a clean copy of a crashed or truncated bag: every message of its complete
     chunks, with summary and index; prints what was saved per topic."""

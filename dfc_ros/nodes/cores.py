@@ -13,6 +13,7 @@ Importing this module does not import rclpy.
 
 from __future__ import annotations
 
+import os
 import struct
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -174,7 +175,7 @@ def load_observer_models(level: str, beta: float, robot: str, vqvae_path: str | 
                                   f"{' / '.join(models_registry.ROBOT_VARIANTS)}): evaluate it with `dfc eval`")
         from dfc_ros.envs.remote_pomdp import FeatureLink
 
-        link = FeatureLink(vq) if observer.spec.replica or observer.spec.estimate else None  # what their copies quantize with
+        link = FeatureLink(vq)  # what the replica's and the estimate copy's what-ifs quantize with
         replica = None
         if observer.spec.replica:
             from dfc_ros.agents.robot import Robot
@@ -350,7 +351,9 @@ class RobotCore:
         the robot already acted on in silence (real time) revises it: see :meth:`catch_up`."""
         if bits:
             idx = torch.from_numpy(wire.unpack(payload, bits))
-            zq = self.tables[bits][idx].reshape(1, FEATURE_DIM)
+            table = self.tables[bits]
+            assert table is not None  # bits in 1..6 (reason() checked it)
+            zq = table[idx].reshape(1, FEATURE_DIM)
         else:
             zq = self.zero
         revising = episode == self.episode and step <= self.last_step
@@ -383,13 +386,13 @@ class RobotCore:
         return RobotStep(episode, step, a, p, v, 0)
 
 
-def load_robot_models(vqvae_path: str | Path | None, robot_path: str | Path | None,
+def load_robot_models(vqvae_path: str | os.PathLike[str] | None, robot_path: str | os.PathLike[str] | None,
                 variant: str = "robust") -> tuple[VQVAE, Robot, dict[str, str]]:
     """Load the VQ-VAE (codebooks) and the robot; empty paths mean the shipped defaults."""
     from dfc_ros import checkpoint, models_registry
 
-    vq_p = models_registry.require(vqvae_path or models_registry.vqvae_path(), "VQ-VAE")
-    rb_p = models_registry.require(robot_path or models_registry.robot_path(variant), f"robot ({variant})")
+    vq_p = models_registry.require(Path(vqvae_path or models_registry.vqvae_path()), "VQ-VAE")
+    rb_p = models_registry.require(Path(robot_path or models_registry.robot_path(variant)), f"robot ({variant})")
     vq = VQVAE()
     checkpoint.load(vq, vq_p)
     robot = Robot.load(rb_p)

@@ -98,7 +98,7 @@ class RunConfig:
     channel_delay_ms: float = 0.0  # channel relay: one-way delay
     channel_jitter_ms: float = 0.0  # channel relay: extra uniform delay 0..J ms
     channel_seed: int = 0  # channel relay: seed of its draws
-    parallel_episodes: int | None = None  # lockstep episodes in flight (None: DEFAULT_PARALLEL_EPISODES, at most episodes)
+    parallel_episodes: int | None = None  # lockstep episodes in flight (None: DEFAULT_PARALLEL_EPISODES, <= episodes)
     executor: str = DEFAULT_EXECUTOR  # rclpy executor of the sim, observer, robot, channel: events | single
     auth: bool = True  # tag every message with the run key and reject what fails (nodes/auth.py)
     key_file: str | os.PathLike[str] | None = None  # the run key (created if missing); None: a fresh one in workdir
@@ -126,13 +126,14 @@ class RunConfig:
             raise ValueError(f"static_bits: a static codebook must be 0..6 bits, got {self.static_bits}")
         if self.beta < 0:
             raise ValueError(f"beta: must be >= 0, got {self.beta:g}")
-        if self.parallel_episodes is None:
+        lanes = self.parallel_episodes
+        if lanes is None:
             lanes = min(self.episodes, DEFAULT_PARALLEL_EPISODES) if self.mode is Mode.lockstep else 1
             object.__setattr__(self, "parallel_episodes", lanes)
-        if self.parallel_episodes < 1:
-            raise ValueError(f"parallel_episodes: must be >= 1, got {self.parallel_episodes}")
-        if self.parallel_episodes > 1 and self.mode is not Mode.lockstep:
-            raise ValueError("parallel_episodes: more than 1 needs lockstep mode (real time runs one episode at a time)")
+        if lanes < 1:
+            raise ValueError(f"parallel_episodes: must be >= 1, got {lanes}")
+        if lanes > 1 and self.mode is not Mode.lockstep:
+            raise ValueError("parallel_episodes: more than 1 needs lockstep mode (real time runs one episode)")
         try:
             check_channel(self.channel_loss, self.channel_delay_ms, self.channel_jitter_ms)
         except ValueError as e:
@@ -284,11 +285,11 @@ def _run(cfg: RunConfig, print_summary: bool) -> dict[str, Any]:
         raise ValueError(f"ROS domain id must be in 0..101, got {domain}")
 
     # Resolve and check every model before starting anything.
-    vq_p = models_registry.require(cfg.vqvae_path or models_registry.vqvae_path(), "VQ-VAE")
-    rb_p = models_registry.require(cfg.robot_path or models_registry.robot_path(robot), f"robot ({robot})")
+    vq_p = models_registry.require(Path(cfg.vqvae_path or models_registry.vqvae_path()), "VQ-VAE")
+    rb_p = models_registry.require(Path(cfg.robot_path or models_registry.robot_path(robot)), f"robot ({robot})")
     ob_p: Path | None = None
     if cfg.static_bits < 0:
-        ob_p = models_registry.require(cfg.observer_path or models_registry.observer_path(level, beta, robot),
+        ob_p = models_registry.require(Path(cfg.observer_path or models_registry.observer_path(level, beta, robot)),
                                        f"observer (level {level}, beta {beta:g}, robot {robot})")
     for model_path in (vq_p, rb_p, ob_p):  # a corrupt file fails here, in one line
         if model_path is not None:
@@ -401,7 +402,8 @@ def _run(cfg: RunConfig, print_summary: bool) -> dict[str, Any]:
         summary["channel"] = {**(ch.get("channel") or {}), "erased": ch.get("erased", 0),
                               "passed": ch.get("passed", 0), "held_ms": ch.get("held_ms", {})}
     summary.update({"mode": mode, "parallel_episodes": parallel_episodes, "level": level, "beta": beta,
-                    "robot": robot, "seed": cfg.seed, "static_bits": cfg.static_bits, "executor": cfg.executor, "domain_id": domain, "workdir": str(work),
+                    "robot": robot, "seed": cfg.seed, "static_bits": cfg.static_bits, "executor": cfg.executor,
+                    "domain_id": domain, "workdir": str(work),
                     "auth": {"scheme": SCHEME, "tag_bytes": TAG_BYTES, "key_file": str(key_path),
                              "nonce": run_key.nonce.hex()} if run_key is not None else {"scheme": "off"},
                     "models": {"vqvae": str(vq_p), "robot": str(rb_p),

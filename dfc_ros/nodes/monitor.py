@@ -23,10 +23,9 @@ def node_pids(domain: int) -> dict[str, int]:
         if not entry.isdigit():
             continue
         try:
-            args = Path(f"/proc/{entry}/cmdline").read_bytes().split(b"\0")
+            args = [a.decode(errors="replace") for a in Path(f"/proc/{entry}/cmdline").read_bytes().split(b"\0")]
         except OSError:
             continue
-        args = [a.decode(errors="replace") for a in args]
         if "--domain-id" not in args or args[args.index("--domain-id") + 1] != str(domain):
             continue
         for name in NODES:

@@ -53,10 +53,12 @@ import time
 from collections.abc import Sequence
 from typing import Any
 
+import numpy as np
 import torch
-from rclpy.serialization import deserialize_message, serialize_message
-
 from dfc_msgs.msg import Action, Features, SimState
+from rclpy.serialization import deserialize_message, serialize_message
+from rclpy.subscription import Subscription
+
 from dfc_ros.bag.traffic import TrafficCounter
 from dfc_ros.nodes.auth import Kind
 from dfc_ros.nodes.cores import ObserverCore, load_observer_models
@@ -85,7 +87,7 @@ class ObserverNode(DfcNode):
     PROG = "dfc-observer"
     SUMMARY = ("dfc observer: sim states -> camera frames -> VQ-VAE features -> codebook choice -> bit-packed\n"
                "Features on /dfc/features; the robot's actions on /dfc/action are its feedback.")
-    PARAMETERS: dict[str, tuple[Any, str]] = {
+    PARAMETERS = {
         "mode": ("lockstep", "lockstep (skips are explicit 0-bit messages) | realtime (skips are silence)"),
         "level": ("C", "observer level A|B|C (picks the default model)"),
         "beta": (0.1, "observer cost per bit (picks the default model)"),
@@ -132,7 +134,7 @@ class ObserverNode(DfcNode):
         self._qos = qos_profile()
         self.features_pub = self.create_publisher(Features, TOPIC_FEATURES, self._qos)
         self.action_sub = self.create_subscription(Action, TOPIC_ACTION, self._on_action, self._qos, raw=True)
-        self.state_sub = None
+        self.state_sub: Subscription | None = None
         peers = peer_names(p["features_subscribers"])
         self.get_logger().info(f"{self.mode} mode, observer {self.model_info['observer']}; waiting for "
                                f"{', '.join(peers)} on {TOPIC_FEATURES}")
@@ -175,7 +177,8 @@ class ObserverNode(DfcNode):
         stamp_ns = s.header.stamp.sec * 1_000_000_000 + s.header.stamp.nanosec
         why = core.admit_state(int(s.episode), int(s.step), stamp_ns, time.monotonic(), self.restart_gap_s)
         if why is not None:
-            self.reject(TOPIC_SIM_STATE, *why, what="SimState")
+            kind, text = why
+            self.reject(TOPIC_SIM_STATE, kind, text, what="SimState")
             return
         t1 = time.perf_counter()
         bits, payload = core.step(int(s.episode), int(s.step), s.x, s.theta, int(s.action))
@@ -204,7 +207,7 @@ class ObserverNode(DfcNode):
             "sum_codebook_bits": self.sum_bits,
             "avg_bits_per_feature": self.sum_bits / self.decisions if self.decisions else 0.0,
             "parallel_episodes": self.parallel_episodes,
-            "bits_histogram": sum(c.bits_hist for c in self.cores).tolist(),
+            "bits_histogram": np.sum([c.bits_hist for c in self.cores], axis=0).tolist(),
             "final_states": self.final_states,
             "feedback_from_action_topic": sum(c.feedback_from_topic for c in self.cores),
             "feedback_from_sim_state": sum(c.feedback_from_state for c in self.cores),

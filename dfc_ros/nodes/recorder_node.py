@@ -25,6 +25,7 @@ from pathlib import Path
 from typing import Any
 
 from dfc_msgs.msg import Action, Features, SimState
+
 from dfc_ros.bag.traffic import TrafficCounter
 from dfc_ros.bag.writer import BagWriter, default_bag_path
 from dfc_ros.nodes.process import TEARDOWN_LIMIT_S
@@ -54,7 +55,7 @@ class RecorderNode(DfcNode):
     # raw or not (reproduced with a plain one); the recorder needs that info (source stamp,
     # publication sequence number), so it spins the Python executor.
     EXECUTOR = "single"
-    PARAMETERS: dict[str, tuple[Any, str]] = {
+    PARAMETERS = {
         "sim_state_topic": (TOPIC_SIM_STATE, "SimState topic to record"),
         "features_topic": (TOPIC_FEATURES, "Features topic to record"),
         "action_topic": (TOPIC_ACTION, "Action topic to record"),

@@ -48,9 +48,9 @@ where episodes arrive in order as above.
 
 Start-up gate (no fixed sleeps): the features subscription is only created once the action
 publisher has matched the nodes named in ``action_subscribers`` (sim, observer feedback,
-recorder; a bystander does not count: ``runtime.PeerNeed``). The observer waits for the robot's features subscription before it subscribes to
-sim states, and the sim waits for that; so when the first state is published every link
-downstream of it is matched.
+recorder; a bystander does not count: ``runtime.PeerNeed``). The observer waits for the
+robot's features subscription before it subscribes to sim states, and the sim waits for that;
+so when the first state is published every link downstream of it is matched.
 """
 
 from __future__ import annotations
@@ -63,9 +63,11 @@ from collections.abc import Sequence
 from typing import Any
 
 import torch
-from rclpy.serialization import deserialize_message, serialize_message
-
 from dfc_msgs.msg import Action, Features
+from rclpy.serialization import deserialize_message, serialize_message
+from rclpy.subscription import Subscription
+from rclpy.timer import Timer
+
 from dfc_ros.bag.traffic import TrafficCounter
 from dfc_ros.codec.vqvae import MAX_BITS
 from dfc_ros.nodes.auth import Kind
@@ -97,7 +99,7 @@ class RobotNode(DfcNode):
     PROG = "dfc-robot"
     SUMMARY = ("dfc robot: Features on /dfc/features (validated, unpacked, looked up in the codebook) ->\n"
                "recurrent actor-critic -> Action on /dfc/action. It never sees the true state.")
-    PARAMETERS: dict[str, tuple[Any, str]] = {
+    PARAMETERS = {
         "mode": ("lockstep", "lockstep | realtime"),
         "robot": ("robust", "robot variant (picks the default model: models/robot_<variant>)"),
         "robot_path": ("", "robot checkpoint (default: the shipped one of the variant)"),
@@ -105,7 +107,8 @@ class RobotNode(DfcNode):
         "greedy": (True, "act greedily (deterministic); false = sample with the seed"),
         "seed": (0, "sampling seed (only when not greedy)"),
         "features_topic": (TOPIC_FEATURES, "Features topic to act on (/dfc/features_rx behind a channel relay)"),
-        "action_subscribers": (f"{SIM},{OBSERVER},{RECORDER}", "node names whose /dfc/action subscriptions to wait for"),
+        "action_subscribers": (f"{SIM},{OBSERVER},{RECORDER}",
+                               "node names whose /dfc/action subscriptions to wait for"),
         "match_timeout_s": MATCH_TIMEOUT_PARAMETER,
         "rate_hz": (1.0 / TAU, "realtime mode: the sim's step rate"),
         "silence_grace": (0.6, "realtime mode: act on silence this fraction of a step after the expected state time"),
@@ -140,8 +143,8 @@ class RobotNode(DfcNode):
         # Realtime phase reference: stamp (ns) and step of the last received message.
         self._ref: tuple[int, int, int] | None = None  # (episode, step, stamp_ns)
         self.action_pub = self.create_publisher(Action, TOPIC_ACTION, self._qos)
-        self.features_sub = None
-        self._silence_timer = None
+        self.features_sub: Subscription | None = None
+        self._silence_timer: Timer | None = None
         peers = peer_names(p["action_subscribers"])
         self.get_logger().info(f"{self.mode} mode, robot {self.model_paths['robot']}; waiting for "
                                f"{', '.join(peers)} on {TOPIC_ACTION}")

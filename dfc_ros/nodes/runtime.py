@@ -114,7 +114,8 @@ class PeerNeed:
         own = [i for i in mine if i.node_name == node.get_name() and i.node_namespace == node.get_namespace()]
         missing = [p for p in self.peers if p not in {i.node_name for i in others}]
         if not own or missing:
-            return False, False, f"{topic}: {kind} {', '.join(missing) or '(own endpoint not in the graph yet)'} missing"
+            who = ", ".join(missing) or "(own endpoint not in the graph yet)"
+            return False, False, f"{topic}: {kind} {who} missing"
         ours = own[0].qos_profile  # as discovered: the form the others' profiles come in
 
         def compatible(info: Any) -> bool:
@@ -160,7 +161,8 @@ class DfcNode(Node):
         if self.parallel_episodes < 1:
             raise ValueError(f"parallel_episodes must be >= 1, got {self.parallel_episodes}")
         if self.parallel_episodes > 1 and self.mode != "lockstep":
-            raise ValueError(f"parallel_episodes {self.parallel_episodes} needs lockstep mode (real time runs one episode)")
+            raise ValueError(f"parallel_episodes {self.parallel_episodes} needs lockstep mode "
+                             "(real time runs one episode)")
         self.ack_timeout_s = float(p.get("ack_timeout_s", 0.0))
         if self.ack_timeout_s < 0:
             raise ValueError(f"ack_timeout_s must be >= 0, got {self.ack_timeout_s}")

@@ -15,10 +15,10 @@ Modes:
   for step t must arrive before the next tick, and the last one for step t that arrived by
   then is applied (the robot may revise a provisional action: see ``robot_node``; an action
   for step t + 1 that arrives before state t + 1 is published, when this timer runs late, is
-  kept for it). If none has, that is a **deadline miss**:
-  the fallback repeats the previously applied action of the episode (push left before its
-  first action, so an episode does not depend on the one before), the resulting SimState has ``deadline_missed = true`` and the miss is counted. An
-  action that arrives after its tick is discarded (counted as late).
+  kept for it). If none has, that is a **deadline miss**: the fallback repeats the previously
+  applied action of the episode (push left before its first action, so an episode does not
+  depend on the one before), the resulting SimState has ``deadline_missed = true`` and the
+  miss is counted. An action that arrives after its tick is discarded (counted as late).
 
 Start-up (no fixed sleeps): the sim does not publish until ``/dfc/sim_state`` has matched
 the nodes named in ``state_subscribers`` (observer, recorder) and ``/dfc/action`` those in
@@ -70,9 +70,10 @@ from collections.abc import Sequence
 from typing import Any
 
 import numpy as np
-from rclpy.serialization import deserialize_message, serialize_message
-
 from dfc_msgs.msg import Action, SimState
+from rclpy.serialization import deserialize_message, serialize_message
+from rclpy.timer import Timer
+
 from dfc_ros.bag.traffic import TrafficCounter
 from dfc_ros.nodes.auth import Kind
 from dfc_ros.nodes.cores import Lane, SimCore
@@ -106,7 +107,7 @@ class SimNode(DfcNode):
     PROG = "dfc-sim"
     SUMMARY = ("dfc sim: Gymnasium's CartPole-v1 physics, published as SimState on /dfc/sim_state and\n"
                "stepped by the Action messages on /dfc/action, in lockstep or at 50 Hz (realtime).")
-    PARAMETERS: dict[str, tuple[Any, str]] = {
+    PARAMETERS = {
         "mode": ("lockstep", "lockstep | realtime"),
         "episodes": (0, "stop after this many episodes (0 = run until stopped)"),
         "seed": (0, "episode e is reset with seed + e"),
@@ -139,7 +140,7 @@ class SimNode(DfcNode):
         qos = qos_profile()
         self.state_pub = self.create_publisher(SimState, TOPIC_SIM_STATE, qos)
         self.action_sub = self.create_subscription(Action, TOPIC_ACTION, self._on_action, qos, raw=True)
-        self._timer = None  # realtime: the 50 Hz clock; lockstep: the unanswered-step check
+        self._timer: Timer | None = None  # realtime: the 50 Hz clock; lockstep: the unanswered-step check
         subs, pubs = peer_names(p["state_subscribers"]), peer_names(p["action_publishers"])
         in_flight = f", {self.parallel_episodes} in flight" if self.parallel_episodes > 1 else ""
         self.get_logger().info(
