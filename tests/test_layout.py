@@ -190,3 +190,12 @@ def test_every_module_imports():
     r = subprocess.run([sys.executable, "-c", code, *MODULES], cwd=ROOT, capture_output=True, text=True,
                        timeout=170)
     assert r.returncode == 0, r.stderr[-4000:]
+
+
+def test_ros_free_modules_do_not_load_rclpy():
+    """The per-step cores, the process helpers and the launcher work without ROS: importing them
+    (as the benchmarks, replay and the bag tools do) loads no rclpy."""
+    code = ("import sys; import dfc_ros.nodes.cores, dfc_ros.nodes.process, dfc_ros.nodes.launch, dfc_ros.bag.info; "
+            "sys.exit('rclpy' in sys.modules)")
+    r = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stderr or "rclpy was imported"
