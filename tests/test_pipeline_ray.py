@@ -4,9 +4,12 @@ evaluations on a local instance and on a two-node cluster on this machine."""
 
 import json
 import os
+import re
+import shutil
 import signal
 import subprocess
 import sys
+import tempfile
 import time
 from dataclasses import dataclass
 from functools import partial
@@ -115,6 +118,10 @@ def test_ray_engine_runs_fake_stages_by_their_needs(tmp_path):
             ray_engine.execute(r, table, console)
         log = (out / "logs" / "f.log").read_text()
         assert log.count("about to die") == 2 and not (out / "f").exists()
+        # a killed task's scratch folder stays behind (its log names it)
+        for name in ("e", "f"):
+            for folder in re.findall(r" in (/\S+dfc-stage-\S+)", (out / "logs" / f"{name}.log").read_text()):
+                shutil.rmtree(folder, ignore_errors=True)
     finally:
         ray_engine.shutdown()
     assert not ray.is_initialized()
@@ -163,25 +170,28 @@ def test_quick_pipeline_identical_on_a_two_node_cluster(tmp_path):
     env = {**os.environ, "RAY_USAGE_STATS_ENABLED": "0"}
     local, remote = tmp_path / "local", tmp_path / "cluster"
     t = time.perf_counter()
-    subprocess.run(DFC + ["pipeline", "--quick", "--cpus", "2", "--out", str(local)], check=True, env=env,
-                   capture_output=True, timeout=1800)
+    quick = ["pipeline", "--quick", "--threads", "1"]  # every stage fits a 1-CPU node
+    subprocess.run(DFC + quick + ["--cpus", "2", "--out", str(local)], check=True, env=env, capture_output=True,
+                   timeout=1800)
     local_s = time.perf_counter() - t
     ray_constants.ENABLE_RAY_CLUSTER = False  # the nodes bind 127.0.0.1
     common = dict(num_cpus=1, node_ip_address="127.0.0.1", object_store_memory=200 * 2**20)
+    temp = Path(tempfile.mkdtemp(prefix="dfc-ray-"))  # short: Ray's socket paths must fit in 107 bytes
     cluster = Cluster(initialize_head=True, enable_token_auth=False,
-                      head_node_args=dict(include_dashboard=False, temp_dir=str(tmp_path / "ray-head"), **common))
+                      head_node_args=dict(include_dashboard=False, temp_dir=str(temp / "head"), **common))
     try:
-        cluster.add_node(temp_dir=str(tmp_path / "ray-node2"), **common)
+        cluster.add_node(temp_dir=str(temp / "node2"), **common)
         assert cluster.address.startswith("127.0.0.1:")
         t = time.perf_counter()
-        p = subprocess.run(DFC + ["pipeline", "--quick", "--out", str(remote), "--address", cluster.address],
+        p = subprocess.run(DFC + quick + ["--out", str(remote), "--address", cluster.address],
                            env={**env, "RAY_AUTH_MODE": os.environ.get("RAY_AUTH_MODE", "disabled")},
                            capture_output=True, text=True, timeout=1800)
         assert p.returncode == 0, p.stdout[-3000:] + p.stderr[-3000:]
         cluster_s = time.perf_counter() - t
     finally:
         cluster.shutdown()
-        assert not ray.is_initialized()
+        shutil.rmtree(temp, ignore_errors=True)
+    assert not ray.is_initialized()
     record = json.loads((remote / "eval.json").read_text())["ray"]
     assert len(set(record["stage_nodes"].values())) == 2  # both nodes ran stages
     (w1, e1), (w2, e2) = _figures(local), _figures(remote)

@@ -277,8 +277,8 @@ class Progress:
         t = Table("stage", "state", "elapsed", "node", title="dfc pipeline on Ray")
         now = time.time()
         for name, r in self.rows.items():
-            if r.state == "waiting" and not r.note:
-                continue  # only what has started, is queued or is done
+            if r.state in ("waiting", "made") and not r.note:
+                continue  # what is to do, is being done or was done in this run (the caption counts the rest)
             elapsed = "" if r.started is None else f"{(r.ended or now) - r.started:7.1f} s"
             colour = {"done": "green", "failed": "red", "running": "yellow", "skipped": "dim"}.get(r.state, "")
             state = f"[{colour}]{r.state}[/{colour}]" if colour else r.state
@@ -309,6 +309,9 @@ def execute(runner: Runner, make_table: MakeTable, console: Console, stages: Seq
     remote = ray.remote(_stage_task)
     progress_actor: Any = ray.remote(num_cpus=0)(_Progress).remote()
     largest = max_node_cpus()
+    for s in pending:
+        if s.cpus > largest:  # it would wait for ever
+            raise StageFailed(f"{s.name} needs {s.cpus} CPUs (--threads); the largest Ray node has {largest:g}")
     view = Progress({s.name: _Row() for s in pending})
     finished: set[str] = set()
     started: set[str] = set()
@@ -345,8 +348,6 @@ def execute(runner: Runner, make_table: MakeTable, console: Console, stages: Seq
             if runner.skipped.get(stage.name):
                 view.rows[stage.name].note = runner.skipped[stage.name]
             return
-        if stage.cpus > largest:
-            raise StageFailed(f"{stage.name} needs {stage.cpus} CPUs; the largest Ray node has {largest:g}")
         inputs = [files_ref(n) for n in stage.needs if runner.by_name[n].made()]
         ref = remote.options(num_cpus=stage.cpus, max_retries=1, retry_exceptions=False,
                              name=f"dfc:{stage.name}").remote(
