@@ -159,6 +159,7 @@ def _figures(out: Path) -> tuple[dict, dict]:
 
 
 @pytest.mark.slow
+@pytest.mark.timeout(1200)  # two quick runs: ~100 s here alone, more on a busy machine
 def test_quick_pipeline_identical_on_a_two_node_cluster(tmp_path):
     """``dfc pipeline --quick`` on a local instance and on a two-node cluster (two raylets on
     this machine, 1 CPU each, their own temp folders): the same weights, bit for bit, and the

@@ -655,9 +655,14 @@ def run(preset_name: str, out_dir: Path, results_file: Path, seed: int = 0, cons
     if assemble_only:
         runner.run(runner.selected)
     else:
+        try:  # an earlier run's record: the live table's ETA
+            earlier = json.loads(results_file.read_text())
+        except (OSError, ValueError):
+            earlier = {}
+        expected = ray_engine.recorded_seconds(runner.selected, earlier) if earlier.get("preset") == preset_name else {}
         address = ray_engine.connect(address, cpus or os.cpu_count())
         try:
-            nodes = ray_engine.execute(runner, spec, console)
+            nodes = ray_engine.execute(runner, spec, console, expected=expected)
         finally:
             ray_engine.shutdown()
         runner.extra = {"wall_seconds": time.perf_counter() - t, "ray": {"address": address, "stage_nodes": nodes}}

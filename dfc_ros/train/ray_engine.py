@@ -265,29 +265,48 @@ class _Row:
     ended: float | None = None
     node: str = ""
     note: str = ""
+    expected: float | None = None  # seconds, as recorded by an earlier run
 
 
 @dataclass
 class Progress:
-    """What the live table shows: each stage's state and elapsed time."""
+    """What the live table shows: each stage's state, elapsed time and, where an earlier run
+    recorded the stage's time, how much of it is left (ETA)."""
 
     rows: dict[str, _Row] = field(default_factory=dict)
 
     def table(self) -> Table:
-        t = Table("stage", "state", "elapsed", "node", title="dfc pipeline on Ray")
+        t = Table("stage", "state", "elapsed", "ETA", "node", title="dfc pipeline on Ray")
         now = time.time()
         for name, r in self.rows.items():
             if r.state in ("waiting", "made") and not r.note:
                 continue  # what is to do, is being done or was done in this run (the caption counts the rest)
             elapsed = "" if r.started is None else f"{(r.ended or now) - r.started:7.1f} s"
+            eta = ""
+            if r.expected is not None and r.state in ("queued", "running"):
+                eta = f"{max(r.expected - (now - (r.started or now)), 0.0) / 60:5.1f} min"
             colour = {"done": "green", "failed": "red", "running": "yellow", "skipped": "dim"}.get(r.state, "")
             state = f"[{colour}]{r.state}[/{colour}]" if colour else r.state
-            t.add_row(name, state + (f" ({r.note})" if r.note else ""), elapsed, r.node[:8])
+            t.add_row(name, state + (f" ({r.note})" if r.note else ""), elapsed, eta, r.node[:8])
         counts: dict[str, int] = {}
         for r in self.rows.values():
             counts[r.state] = counts.get(r.state, 0) + 1
-        t.caption = ", ".join(f"{v} {k}" for k, v in sorted(counts.items()))
+        left = sum(r.expected or 0.0 for r in self.rows.values() if r.state in ("waiting", "queued", "running"))
+        t.caption = ", ".join(f"{v} {k}" for k, v in sorted(counts.items())) + (
+            f"; recorded time of what is left: {left / 60:.0f} CPU-min" if left else "")
         return t
+
+
+def recorded_seconds(stages: Sequence[Stage], results: dict) -> dict[str, float]:
+    """Each stage's time in an earlier run's results file (its training and its evaluations),
+    where that run recorded it."""
+    trained, evals = results.get("train_seconds_by_model", {}), results.get("eval_seconds_by_name", {})
+    out = {}
+    for s in stages:
+        parts = [trained.get(s.name)] * (s.train is not None) + [evals.get(ev.name) for ev in s.evaluations]
+        if parts and all(isinstance(v, int | float) for v in parts):
+            out[s.name] = float(sum(parts))
+    return out
 
 
 class StageFailed(RuntimeError):
@@ -295,11 +314,12 @@ class StageFailed(RuntimeError):
 
 
 def execute(runner: Runner, make_table: MakeTable, console: Console, stages: Sequence[Stage] | None = None,
-            poll_s: float = 0.5) -> dict[str, str]:
+            poll_s: float = 0.5, expected: dict[str, float] | None = None) -> dict[str, str]:
     """Run ``stages`` (default: the runner's selected ones) as Ray tasks on the connected
     cluster, each once the stages it needs are done (``Runner.ready``); returns the node id
     each task ran on. The runner's rules say what each stage does (``Runner.plan``); the
-    driver writes each task's files, evaluation rows and log (``OUT/logs/``) as it ends."""
+    driver writes each task's files, evaluation rows and log (``OUT/logs/``) as it ends.
+    ``expected``: seconds per stage for the live table's ETA (``recorded_seconds``)."""
     import ray
 
     pending = list(runner.selected if stages is None else stages)
@@ -312,7 +332,7 @@ def execute(runner: Runner, make_table: MakeTable, console: Console, stages: Seq
     for s in pending:
         if s.cpus > largest:  # it would wait for ever
             raise StageFailed(f"{s.name} needs {s.cpus} CPUs (--threads); the largest Ray node has {largest:g}")
-    view = Progress({s.name: _Row() for s in pending})
+    view = Progress({s.name: _Row(expected=(expected or {}).get(s.name)) for s in pending})
     finished: set[str] = set()
     started: set[str] = set()
     running: dict[Any, Stage] = {}
