@@ -162,8 +162,8 @@ def _figures(out: Path) -> tuple[dict, dict]:
 @pytest.mark.timeout(1200)  # two quick runs: ~100 s here alone, more on a busy machine
 def test_quick_pipeline_identical_on_a_two_node_cluster(tmp_path):
     """``dfc pipeline --quick`` on a local instance and on a two-node cluster (two raylets on
-    this machine, 1 CPU each, their own temp folders): the same weights, bit for bit, and the
-    same evaluation figures; the cluster ran stages on both nodes."""
+    this machine, 1 CPU each, their own temp folders, 127.0.0.1, token authentication): the same
+    weights, bit for bit, and the same evaluation figures; the cluster ran stages on both nodes."""
     import ray
     from ray._private import ray_constants
     from ray.cluster_utils import Cluster
@@ -178,14 +178,14 @@ def test_quick_pipeline_identical_on_a_two_node_cluster(tmp_path):
     ray_constants.ENABLE_RAY_CLUSTER = False  # the nodes bind 127.0.0.1
     common = dict(num_cpus=1, node_ip_address="127.0.0.1", object_store_memory=200 * 2**20)
     temp = Path(tempfile.mkdtemp(prefix="dfc-ray-"))  # short: Ray's socket paths must fit in 107 bytes
-    cluster = Cluster(initialize_head=True, enable_token_auth=False,
+    cluster = Cluster(initialize_head=True, enable_token_auth=True,  # sets RAY_AUTH_MODE here, for the driver
                       head_node_args=dict(include_dashboard=False, temp_dir=str(temp / "head"), **common))
     try:
         cluster.add_node(temp_dir=str(temp / "node2"), **common)
         assert cluster.address.startswith("127.0.0.1:")
         t = time.perf_counter()
         p = subprocess.run(DFC + quick + ["--out", str(remote), "--address", cluster.address],
-                           env={**env, "RAY_AUTH_MODE": os.environ.get("RAY_AUTH_MODE", "disabled")},
+                           env={**env, "RAY_AUTH_MODE": os.environ["RAY_AUTH_MODE"]},
                            capture_output=True, text=True, timeout=1800)
         assert p.returncode == 0, p.stdout[-3000:] + p.stderr[-3000:]
         cluster_s = time.perf_counter() - t
