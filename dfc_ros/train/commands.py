@@ -204,8 +204,8 @@ def pipeline_cmd(
              "C, statics, voi, B, C-replica, A-distortion, B-distortion, B-estimate, jpeg, A, paper, neural-codec, "
              "jpeg-dynamic, paper-retrained")] = None,
     threads: Annotated[int, typer.Option(
-        min=1, help="torch threads (and Ray CPUs) of the VQ-VAE, estimator and neural-codec stages; the RL "
-                    "trainings and evaluations take 1 each")] = 2,
+        min=1, help="torch threads (and Ray CPUs) of the shared stages (VQ-VAE, robust robot, estimator, "
+                    "estimator_for_static6); every other stage takes 1")] = 2,
     cpus: Annotated[int | None, typer.Option(
         min=1, help="CPUs of the local Ray instance (default: all of this machine's)")] = None,
     address: Annotated[str | None, typer.Option(

@@ -642,7 +642,7 @@ def run(preset_name: str, out_dir: Path, results_file: Path, seed: int = 0, cons
     evaluated (the baselines included); ``assemble_only`` trains and evaluates nothing: it writes
     the results file from the evaluations already made (without starting Ray). ``only``: just
     these of ``STAGE_GROUPS`` (the stages after the estimator). ``threads``: torch threads (and
-    Ray CPUs) of the VQ-VAE, the general estimator and the neural codecs; the other stages take 1."""
+    Ray CPUs) of the shared stages (``stage_table``); the other stages take 1."""
     from dfc_ros.train import ray_engine
 
     only = stage_groups(only) if only else None
