@@ -442,7 +442,7 @@ def test_nobody_without_the_key_steers_the_run(tmp_path: Path, models: dict[str,
     # Each receiver rejected, by reason, never more than the attacker sent of that kind.
     by = s["rejected_by_node"]
     robot = by["robot"]
-    assert set(robot) <= {"bad_tag", "out_of_order"}, robot
+    assert set(robot) <= {"bad_tag", "out_of_order", "stale_episode"}, robot  # replays: order rules
     assert 0 < robot["bad_tag"] <= sent[f"forge:{TOPIC_FEATURES}"] + sent[f"replay:{TOPIC_FEATURES}"]
     assert 0 < robot.get("out_of_order", 0) <= sent[f"echo:{TOPIC_FEATURES}"]
     received = s["received"]["robot"][TOPIC_FEATURES]["messages"]

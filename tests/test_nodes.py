@@ -244,3 +244,19 @@ def test_node_reports_missing_model_in_one_line(python_exe: str, repo_root: Path
     assert proc.returncode == 2
     err = proc.stderr.decode()
     assert "Traceback" not in err and "checkpoint not found" in err, err
+
+
+@pytest.mark.parametrize("module", ["sim_node", "observer_node", "robot_node", "channel_node", "recorder_node"])
+def test_every_node_prints_its_help(module: str) -> None:
+    """``dfc-<node> --help``: the node's short summary and one line per parameter (argparse
+    formats help texts with %, so a parameter's help may not break it), exit 0."""
+    import importlib
+
+    node = importlib.import_module(f"dfc_ros.nodes.{module}")
+    cls = next(v for v in vars(node).values() if isinstance(v, type) and v.__module__ == node.__name__
+               and hasattr(v, "PARAMETERS") and hasattr(v, "SUMMARY"))
+    from dfc_ros.nodes.process import parse_node_args
+
+    with pytest.raises(SystemExit) as done:
+        parse_node_args(cls.PROG, cls.SUMMARY, cls.PARAMETERS, ["--help"])
+    assert done.value.code == 0

@@ -49,10 +49,8 @@ from dfc_ros.nodes.cores import ChannelCore
 from dfc_ros.nodes.process import SampleWindow, percentiles
 from dfc_ros.nodes.qos import TOPIC_FEATURES, TOPIC_FEATURES_RX, qos_profile
 from dfc_ros.nodes.runtime import (
-    ACK_TIMEOUT_PARAMETER,
     CHANNEL,
-    KEY_FILE_PARAMETER,
-    MATCH_TIMEOUT_PARAMETER,
+    LINK_PARAMETERS,
     RECORDER,
     ROBOT,
     DfcNode,
@@ -79,10 +77,7 @@ class ChannelNode(DfcNode):
         "input_topic": (TOPIC_FEATURES, "Features topic the observer publishes"),
         "output_topic": (TOPIC_FEATURES_RX, "Features topic the robot subscribes"),
         "output_subscribers": (f"{ROBOT},{RECORDER}", "node names whose output-topic subscriptions to wait for"),
-        "match_timeout_s": MATCH_TIMEOUT_PARAMETER,
-        "key_file": KEY_FILE_PARAMETER,
-        "ack_timeout_s": ACK_TIMEOUT_PARAMETER,
-        "stats_json": ("", "write statistics as JSON here on exit"),
+        **LINK_PARAMETERS,
     }
 
     def __init__(self, parameter_overrides: list[Any] | None = None, stop: ShutdownRequest | None = None) -> None:

@@ -65,9 +65,7 @@ from dfc_ros.nodes.cores import ObserverCore, load_observer_models
 from dfc_ros.nodes.process import SampleWindow, percentiles, wire_size
 from dfc_ros.nodes.qos import TOPIC_ACTION, TOPIC_FEATURES, TOPIC_SIM_STATE, qos_profile
 from dfc_ros.nodes.runtime import (
-    ACK_TIMEOUT_PARAMETER,
-    KEY_FILE_PARAMETER,
-    MATCH_TIMEOUT_PARAMETER,
+    LINK_PARAMETERS,
     OBSERVER,
     PARALLEL_EPISODES_PARAMETER,
     RECORDER,
@@ -102,11 +100,8 @@ class ObserverNode(DfcNode):
         "fast_encoder": (True, "batch-1 encoder that computes only where the frame differs from the background "
                                "(codec/fast_encoder.py: StepEncoder; same weights)"),
         "features_subscribers": (f"{ROBOT},{RECORDER}", "node names whose /dfc/features subscriptions to wait for"),
-        "match_timeout_s": MATCH_TIMEOUT_PARAMETER,
         "parallel_episodes": PARALLEL_EPISODES_PARAMETER,
-        "key_file": KEY_FILE_PARAMETER,
-        "ack_timeout_s": ACK_TIMEOUT_PARAMETER,
-        "stats_json": ("", "write statistics as JSON here on exit"),
+        **LINK_PARAMETERS,
     }
 
     def __init__(self, parameter_overrides: list[Any] | None = None, stop: ShutdownRequest | None = None) -> None:

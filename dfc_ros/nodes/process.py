@@ -39,7 +39,7 @@ def parse_node_args(prog: str, summary: str, parameters: dict[str, tuple[Any, st
     for name, (default, help_text) in parameters.items():
         kind = _bool if isinstance(default, bool) else type(default)
         parser.add_argument(f"--{name.replace('_', '-')}", dest=name, type=kind, default=None,
-                            help=f"{help_text} (default {default!r})")
+                            help=f"{help_text} (default {default!r})".replace("%", "%%"))  # argparse formats help
     raw = list(sys.argv[1:] if argv is None else argv)
     if "--ros-args" in raw:
         cut = raw.index("--ros-args")

@@ -75,9 +75,7 @@ from dfc_ros.nodes.cores import RobotCore, RobotStep, features_cdr_problem, load
 from dfc_ros.nodes.process import SampleWindow, percentiles, wire_size
 from dfc_ros.nodes.qos import TOPIC_ACTION, TOPIC_FEATURES, qos_profile
 from dfc_ros.nodes.runtime import (
-    ACK_TIMEOUT_PARAMETER,
-    KEY_FILE_PARAMETER,
-    MATCH_TIMEOUT_PARAMETER,
+    LINK_PARAMETERS,
     OBSERVER,
     PARALLEL_EPISODES_PARAMETER,
     RECORDER,
@@ -109,13 +107,10 @@ class RobotNode(DfcNode):
         "features_topic": (TOPIC_FEATURES, "Features topic to act on (/dfc/features_rx behind a channel relay)"),
         "action_subscribers": (f"{SIM},{OBSERVER},{RECORDER}",
                                "node names whose /dfc/action subscriptions to wait for"),
-        "match_timeout_s": MATCH_TIMEOUT_PARAMETER,
         "rate_hz": (1.0 / TAU, "realtime mode: the sim's step rate"),
         "silence_grace": (0.6, "realtime mode: act on silence this fraction of a step after the expected state time"),
         "parallel_episodes": PARALLEL_EPISODES_PARAMETER,
-        "key_file": KEY_FILE_PARAMETER,
-        "ack_timeout_s": ACK_TIMEOUT_PARAMETER,
-        "stats_json": ("", "write statistics as JSON here on exit"),
+        **LINK_PARAMETERS,
     }
 
     def __init__(self, parameter_overrides: list[Any] | None = None, stop: ShutdownRequest | None = None) -> None:

@@ -62,6 +62,15 @@ KEY_FILE_PARAMETER: tuple[Any, str] = (
 # start after this long anyway, once the named peers' count is matched.
 BYSTANDER_SETTLE_S: float = 2.0
 
+# The tail every link node (sim, observer, robot, relay) declares: its peers' match timeout, the
+# run key, the wait for acknowledgements on exit, its stats file.
+LINK_PARAMETERS: dict[str, tuple[Any, str]] = {
+    "match_timeout_s": MATCH_TIMEOUT_PARAMETER,
+    "key_file": KEY_FILE_PARAMETER,
+    "ack_timeout_s": ACK_TIMEOUT_PARAMETER,
+    "stats_json": ("", "write statistics as JSON here on exit"),
+}
+
 # The node names of the dfc roles (the peers the gates wait for).
 SIM, OBSERVER, ROBOT, CHANNEL, RECORDER = "dfc_sim", "dfc_observer", "dfc_robot", "dfc_channel", "dfc_recorder"
 

@@ -80,9 +80,7 @@ from dfc_ros.nodes.cores import Lane, SimCore
 from dfc_ros.nodes.process import wire_size
 from dfc_ros.nodes.qos import TOPIC_ACTION, TOPIC_SIM_STATE, qos_profile
 from dfc_ros.nodes.runtime import (
-    ACK_TIMEOUT_PARAMETER,
-    KEY_FILE_PARAMETER,
-    MATCH_TIMEOUT_PARAMETER,
+    LINK_PARAMETERS,
     OBSERVER,
     PARALLEL_EPISODES_PARAMETER,
     RECORDER,
@@ -115,13 +113,10 @@ class SimNode(DfcNode):
         "rate_hz": (1.0 / cartpole.TAU, "realtime mode: step rate (50 Hz = tau 0.02 s)"),
         "state_subscribers": (f"{OBSERVER},{RECORDER}", "node names whose /dfc/sim_state subscriptions to wait for"),
         "action_publishers": (ROBOT, "node names whose /dfc/action publishers to wait for"),
-        "match_timeout_s": MATCH_TIMEOUT_PARAMETER,
         "action_timeout_s": (ACTION_TIMEOUT_S, "lockstep: end the episode as interrupted when its action has not "
                                                "arrived after this many seconds (0 = wait forever)"),
         "parallel_episodes": PARALLEL_EPISODES_PARAMETER,
-        "key_file": KEY_FILE_PARAMETER,
-        "ack_timeout_s": ACK_TIMEOUT_PARAMETER,
-        "stats_json": ("", "write run statistics as JSON here on exit"),
+        **LINK_PARAMETERS,
     }
 
     def __init__(self, parameter_overrides: list[Any] | None = None, stop: ShutdownRequest | None = None) -> None:

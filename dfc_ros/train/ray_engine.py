@@ -81,7 +81,9 @@ def connect(address: str | None = None, cpus: int | None = None) -> str:
         # The local instance's processes bind the node's IP, which Ray takes from the default
         # route unless clusters are "disabled" (its macOS/Windows default): then 127.0.0.1.
         ray_constants.ENABLE_RAY_CLUSTER = False
-        ray.init(num_cpus=cpus or os.cpu_count() or 1, _node_ip_address=LOCALHOST, **common)
+        # address="local": a new instance of its own even when another Ray runs on this machine
+        # (without it ray.init joins that one, and refuses num_cpus).
+        ray.init(address="local", num_cpus=cpus or os.cpu_count() or 1, _node_ip_address=LOCALHOST, **common)
     gcs = ray.get_runtime_context().gcs_address
     if not address and not gcs.startswith(LOCALHOST + ":"):
         ray.shutdown()
