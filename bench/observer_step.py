@@ -13,7 +13,9 @@ choose the same codebooks and actions, which the script checks.
 child process fed the same states and feedback in the same alternating blocks), which must
 choose and pack the same: a before/after of a speed change that machine-speed drift cannot fake.
 ``--replica`` (or ``--observer-path``): time another shipped observer, e.g. the Level C one with
-a robot replica that ``dfc run --replica`` runs.
+a robot replica that ``dfc run --replica`` runs. ``--gap-ms 18``: the process sleeps before every
+timed step, as the real-time node idles ~18 ms between 50 Hz steps; on this VM a step after such
+a gap takes about twice as long as back to back (the CPU wakes from idle).
 
     .venv/bin/python bench/observer_step.py [--steps 2000] [--replica] [--against REV] \
         [--json results/observer_step.json]
@@ -44,7 +46,7 @@ try:
     from dfc_ros.nodes.cores import ObserverCore, load_observer_models as load
 except ImportError:  # before the per-step cores had a module of their own
     from dfc_ros.nodes.observer_node import ObserverCore, load_models as load
-level, beta, vqvae, observer = pickle.load(sys.stdin.buffer)
+level, beta, vqvae, observer, gap_s = pickle.load(sys.stdin.buffer)
 vq, policy, _ = load(level, beta, "robust", vqvae, observer, -1)
 core = ObserverCore(vq, policy)
 sys.stdout.buffer.write(b"ready\n"); sys.stdout.buffer.flush()
@@ -56,6 +58,8 @@ with torch.inference_mode():
             break
         out = []
         for ep, t, x, theta, applied, robot_action in block:
+            if gap_s:
+                time.sleep(gap_s)  # --gap-ms: idle before the step, as between 50 Hz steps
             a = time.perf_counter()
             bits, payload = core.step(ep, t, x, theta, applied)
             out.append((time.perf_counter() - a, bits, payload))
@@ -70,7 +74,7 @@ class AgainstRevision:
     pipe and returns each step's time and output, so the two paths still alternate block by
     block (only one computes at a time) and each times its own steps."""
 
-    def __init__(self, rev: str, level: str, beta: float, vqvae: Path, observer: Path):
+    def __init__(self, rev: str, level: str, beta: float, vqvae: Path, observer: Path, gap_s: float = 0.0):
         root = Path(__file__).resolve().parents[1]
         self.dir = Path(tempfile.mkdtemp(prefix=f"dfc_at_{rev.replace('/', '_')}_"))
         try:
@@ -82,7 +86,7 @@ class AgainstRevision:
         env = {**os.environ, "PYTHONPATH": str(self.dir)}
         self.proc = subprocess.Popen([sys.executable, "-c", AGAINST_SERVER], stdin=subprocess.PIPE,
                                      stdout=subprocess.PIPE, env=env, cwd=self.dir)
-        pickle.dump((level, beta, str(vqvae), str(observer)), self.proc.stdin)
+        pickle.dump((level, beta, str(vqvae), str(observer), gap_s), self.proc.stdin)
         self.proc.stdin.flush()
         if self.proc.stdout.readline() != b"ready\n":
             raise SystemExit(f"--against {rev}: its observer did not start")
@@ -108,6 +112,8 @@ def main() -> None:
     ap.add_argument("--against", default=None, help="also time the observer node path of this git revision")
     ap.add_argument("--replica", action="store_true", help="the shipped observer of level/beta with a robot replica")
     ap.add_argument("--observer-path", type=Path, default=None, help="observer checkpoint (default: the shipped one)")
+    ap.add_argument("--gap-ms", type=float, default=0.0,
+                    help="sleep this long before every timed step (18: the idle time between 50 Hz steps in real time)")
     ap.add_argument("--json", type=Path, default=None, help="also write the numbers here")
     args = ap.parse_args()
     if args.steps < 10 or args.block < 1:
@@ -132,7 +138,9 @@ def main() -> None:
     rng = np.random.default_rng(args.seed)
     against = None
     if args.against:
-        against = AgainstRevision(args.against, args.level, args.beta, Path(info["vqvae"]), Path(info["observer"]))
+        against = AgainstRevision(args.against, args.level, args.beta, Path(info["vqvae"]), Path(info["observer"]),
+                                  args.gap_ms / 1e3)
+    gap_s = args.gap_ms / 1e3
     timings: dict[str, list[float]] = {k: [] for k in ("observer reference", "observer node", "robot reference",
                                                          "robot node")}
     mismatches = {"codebook": 0, "action": 0}
@@ -147,6 +155,8 @@ def main() -> None:
             # observations: each runs with its own weights warm in cache, as in a node.
             record = []
             for _ in range(args.block):
+                if gap_s:
+                    time.sleep(gap_s)
                 a = time.perf_counter()
                 bits, payload = node.step(episode, t, float(state[0]), float(state[2]), action)
                 b = time.perf_counter()
@@ -169,6 +179,8 @@ def main() -> None:
                     timings[f"observer node @{args.against}"].append(dt)
                     mismatches[f"@{args.against}"] += (old_bits, old_payload) != (bits, payload)
             for i, (step_t, obs, bits, _payload, _node_action, *_) in enumerate(record):
+                if gap_s:
+                    time.sleep(gap_s)
                 d = time.perf_counter()
                 if step_t == 0:
                     ref_policy.reset()
