@@ -16,16 +16,11 @@ from pathlib import Path
 from typing import Any
 
 import pytest
-import torch
 from conftest import next_domain_id
-from node_procs import Peer, wait_until
+from node_procs import Peer, make_tiny_models, wait_until
 from rosbags.highlevel import AnyReader
 
-from dfc_ros import checkpoint
-from dfc_ros.agents.observer import Observer, ObserverSpec
-from dfc_ros.agents.robot import Robot, RobotSpec
 from dfc_ros.bag.reader import is_complete
-from dfc_ros.codec.vqvae import VQVAE
 from dfc_ros.nodes.common import child_env
 from dfc_ros.nodes.monitor import node_pids
 from dfc_ros.nodes.qos import TOPIC_ACTION, TOPIC_FEATURES, TOPIC_SIM_STATE, qos_profile
@@ -35,13 +30,7 @@ TOPICS = (TOPIC_SIM_STATE, TOPIC_FEATURES, TOPIC_ACTION)
 
 @pytest.fixture(scope="module")
 def tiny_models(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
-    d = tmp_path_factory.mktemp("models")
-    torch.manual_seed(5)
-    paths = {"vqvae": d / "vqvae", "robot": d / "robot_robust", "observer": d / "observer_C"}
-    checkpoint.save(VQVAE(), paths["vqvae"], {})
-    checkpoint.save(Robot(RobotSpec("robust")), paths["robot"], RobotSpec("robust"))
-    checkpoint.save(Observer(ObserverSpec("C", 0.1)), paths["observer"], ObserverSpec("C", 0.1))
-    return paths
+    return make_tiny_models(tmp_path_factory.mktemp("models"), seed=5)
 
 
 def _subscribe_everything(peer: Peer, got: dict[str, int], durability: Any = None) -> None:

@@ -91,8 +91,8 @@ class BackgroundEncoder:
         feeds = torch.full((oh, ow, 4), -1, dtype=torch.long)
         offset = torch.zeros((oh, ow, 4), dtype=torch.long)
         for i in range(oh):
-            rows = range(cells_seeing(i, i, k2h, s2h, p2h, out2.shape[1])[0],
-                         cells_seeing(i, i, k2h, s2h, p2h, out2.shape[1])[1] + 1)
+            top, bottom = cells_seeing(i, i, k2h, s2h, p2h, out2.shape[1])
+            rows = range(top, bottom + 1)
             for j in range(ow):
                 lo, hi = cells_seeing(j, j, k2w, s2w, p2w, out2.shape[2])
                 for q, (orow, ocol) in enumerate((r, c) for r in rows for c in range(lo, hi + 1)):

@@ -181,7 +181,8 @@ def spin_until_shutdown(
     stop = stop or ShutdownRequest()
     previous = install_signal_handlers(stop)
     own_executor = executor is None or isinstance(executor, str)  # an executor kind: ours to shut down
-    executor = make_executor(node.context, executor) if executor is None or isinstance(executor, str) else executor
+    if executor is None or isinstance(executor, str):
+        executor = make_executor(node.context, executor)
     executor.add_node(node)
     try:
         # rcl's wait set does not wake on signals, so wait in short slices: a Python signal
