@@ -62,7 +62,8 @@ def _samples() -> dict[str, tuple[str, dict[str, Any]]]:
     out["Action"] = (TYPE_ACTION, {"header": header, "episode": 7, "step": 120, "action": 1, "prob_right": 0.75,
                                    "value": 12.5, "codebook_bits": 3})
     out["SimState"] = (TYPE_SIM_STATE, {"header": header, "episode": 7, "step": 121, "x": 0.1, "x_dot": -0.2,
-                                        "theta": 0.01, "theta_dot": 0.3, "action": 1, "reward": 0.9,
+                                        "theta": 0.01, "theta_dot": 0.3, "action": 1, "action_codebook_bits": 3,
+                                        "reward": 0.9,
                                         "terminated": False, "truncated": False, "deadline_missed": False,
                                         "interrupted": False})
     return out

@@ -80,7 +80,7 @@ def in_process(episodes: int, seed: int, vq_p: Path, rb_p: Path, ob_p: Path | No
             c = time.perf_counter()
             obs_ms.append(1e3 * (b - a))
             rob_ms.append(1e3 * (c - b))
-            obs_core.robot_acted(e, t, r.action)
+            obs_core.robot_acted(e, t, r.action, bits=r.codebook_bits)
             env.step(r.action)
             t += 1
             steps += 1

@@ -119,6 +119,14 @@ def plain_observers(level: str, robot: str, models_dir: Path = MODELS_DIR) -> li
     return [Path(models_dir) / _stem(p) for p in found]
 
 
+def observers(level: str, robot: str, models_dir: Path = MODELS_DIR) -> list[Path]:
+    """Every observer of ``level`` for ``robot`` in ``models_dir``, with or without side inputs
+    (``observer_name(level, <beta>, robot[, ...])``), by name; paths without suffix."""
+    found = sorted(Path(models_dir).glob(f"observer_{level}_beta*_{robot}.safetensors"))
+    found += sorted(Path(models_dir).glob(f"observer_{level}_beta*_{robot}_*.safetensors"))
+    return [Path(models_dir) / _stem(p) for p in found]
+
+
 def require(path: str | Path, what: str) -> Path:
     """``path`` if its checkpoint exists, else a ``CheckpointError`` saying what is missing."""
     if not exists(path):

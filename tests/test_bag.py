@@ -52,7 +52,7 @@ def features(i: int, episode: int = 0) -> dict[str, Any]:
 def sim_state(i: int, episode: int = 0, last: bool = False) -> dict[str, Any]:
     return {"header": _header(i), "episode": episode, "step": i, "x": 0.01 * i,
             "x_dot": -0.5 + i / 100, "theta": 0.001 * i, "theta_dot": 0.25,
-            "action": i % 2 if i else -1,
+            "action": i % 2 if i else -1, "action_codebook_bits": i % 7 if i else 255,
             "reward": 0.5 if i else 0.0, "terminated": last, "truncated": False,
             "deadline_missed": False, "interrupted": False}
 

@@ -23,9 +23,9 @@ from dfc_ros.nodes.qos import TOPIC_FEATURES, TOPIC_FEATURES_RX
 
 def test_channel_core_erasure_rate_and_delays():
     core = ChannelCore(loss=0.3, delay_ms=5.0, jitter_ms=2.0, seed=0, lockstep=True)
-    erased = sum(core.erase(4) for _ in range(10_000))
+    erased = sum(core.erase(e, t, 4) for e in range(100) for t in range(100))
     assert 2800 < erased < 3200  # binomial(10000, 0.3): sd 46
-    assert not any(core.erase(0) for _ in range(1000))  # "nothing sent" markers pass
+    assert not any(core.erase(0, t, 0) for t in range(1000))  # "nothing sent" markers pass
     delays = np.array([core.delay() for _ in range(1000)])
     assert delays.min() >= 0.005 and delays.max() <= 0.007 and delays.std() > 1e-4
     assert core.erased == erased and core.passed == 10_000 - erased + 1000

@@ -3,9 +3,16 @@
 Action ``v`` in 0..6: 0 = no transmission, v >= 1 = quantize the 8 features with the
 ``2**v``-word codebook and send 8 v bits.
 Input per step: the unquantized encoder output (64), a one-hot of the robot's last action
-(none / left / right: the robot's actions are fed back), a one-hot of the level it sent last
-step, and the age of information at the robot / 10 (clipped at 1). Its LSTM is the memory of
-what the robot has been told.
+(none / left / right: the robot's actions are fed back), a one-hot of the level the robot
+received last step, and the age of information at the robot / 10 (clipped at 1). Its LSTM is
+the memory of what the robot has been told.
+
+Feedback closes the loop on a lossy channel: every robot Action reports the ``codebook_bits``
+of the message it was computed from (0 = none received), and the observer gets it before its
+next choice (``robot_acted(action, received)``). Its memory and every copy of the robot side
+(replica, held copy, estimate copy) first advance with what was sent (``commit``), then take
+the step again with what the robot received where that differs (``received``): a lost message
+is known one step later at no channel cost. On a lossless link the two are the same.
 
 With ``replica`` (ours, beyond the paper): the observer also runs a copy of the robot
 (``RobotReplica``: it knows the robot's policy and what it has sent it) and its input gains
@@ -114,6 +121,7 @@ class ObserverMemory:
         self.last_action = torch.zeros(n, dtype=torch.long)  # 0 = none yet, 1 = left, 2 = right
         self.last_bits = torch.zeros(n, dtype=torch.long)
         self.aoi = torch.zeros(n)
+        self._aoi_before = self.aoi  # the AoI before the last message (received() recomputes it)
 
     def features(self, z: torch.Tensor, what_if: torch.Tensor | None = None) -> torch.Tensor:
         parts = [
@@ -127,8 +135,15 @@ class ObserverMemory:
         return torch.cat(parts, 1)
 
     def sent(self, bits: torch.Tensor) -> None:
+        self._aoi_before = self.aoi
         self.last_bits = bits.clone()
         self.aoi = torch.where(bits > 0, torch.zeros_like(self.aoi), self.aoi + 1)
+
+    def received(self, bits: torch.Tensor) -> None:
+        """The robot's report of what it received of the last message sent (``bits``, 0 = none):
+        the last level and the AoI become the robot's, not what was sent."""
+        self.last_bits = bits.long().clone()
+        self.aoi = torch.where(self.last_bits > 0, torch.zeros_like(self.aoi), self._aoi_before + 1)
 
     def robot_acted(self, action: torch.Tensor) -> None:
         self.last_action = action.long() + 1
@@ -166,8 +181,9 @@ class RobotReplica:
 
     ``predict(z)`` gives the robot's P(right) after each possible message of this step
     (level 0 = none .. 6 bits), ``(7, N)``, without advancing the copy; ``commit(bits)`` then
-    advances it with the message actually sent. With no acknowledgements, on a lossy channel
-    the copy can drift from the real robot, as any open-loop estimate would.
+    advances it with the message actually sent, and ``received(bits)`` re-advances it with what
+    the robot reports it received (its Action's ``codebook_bits``), so on a lossy channel the
+    copy follows the real robot one step later instead of drifting from it.
     """
 
     def __init__(self, robot: Robot, link: FeatureLink, n: int, fused: bool = False):
@@ -177,6 +193,7 @@ class RobotReplica:
         self.n = n
         self.fused = fused
         self._pending: tuple[Receiver, LSTMState] | None = None
+        self._last: tuple[Receiver, LSTMState, torch.Tensor] | None = None  # the last commit's what-ifs and bits
 
     def spawn(self) -> RobotReplica:
         """A new replica of the same robot, with its own memory."""
@@ -184,7 +201,7 @@ class RobotReplica:
 
     def reset(self, mask: torch.Tensor | None = None) -> None:
         self.runtime.reset(mask)
-        self._pending = None
+        self._pending = self._last = None
 
     @torch.no_grad()
     def predict(self, z: torch.Tensor) -> torch.Tensor:
@@ -217,12 +234,26 @@ class RobotReplica:
     def commit(self, bits: torch.Tensor) -> None:
         assert self._pending is not None, "predict() first"
         what_if, new_state = self._pending
+        self._apply(what_if, new_state, bits.long().clone())
+        self._last, self._pending = (what_if, new_state, bits.long().clone()), None
+
+    def _apply(self, what_if: Receiver, new_state: LSTMState, bits: torch.Tensor) -> None:
         rt = self.runtime
-        rows = bits.long() * self.n + torch.arange(self.n)
+        rows = bits * self.n + torch.arange(self.n)
         rt.receiver.held, rt.receiver.aoi = what_if.held[rows], what_if.aoi[rows]
-        rt.receiver.bits = bits.long().clone()
+        rt.receiver.bits = bits
         rt.state = (new_state[0][:, rows], new_state[1][:, rows])
-        self._pending = None
+
+    def received(self, bits: torch.Tensor) -> None:
+        """What the robot received of the last committed message (``(N,)``, 0 = nothing): where
+        it differs from what was committed, the copy takes that step again with it."""
+        if self._last is None:
+            return
+        what_if, new_state, committed = self._last
+        bits = bits.long()
+        if not torch.equal(bits, committed):
+            self._apply(what_if, new_state, bits.clone())
+            self._last = (what_if, new_state, bits.clone())
 
     def acted(self, action: torch.Tensor | np.ndarray) -> None:
         pass  # the copy is greedy on what it was sent: the real robot's action tells it nothing
@@ -247,14 +278,15 @@ class HeldCopy:
     """The observer's copy of the features the robot side holds (``Receiver.held``), fed what
     was sent. ``predict(z)`` gives the latent PSNR, -10 log10(MSE to ``z``) in dB, of what the
     robot side would hold after each possible message of this step, ``(7, N)`` (level 0 =
-    none: the held features); ``commit(bits)`` then updates the copy with the message sent.
-    As the replica, with no acknowledgements it drifts from the robot side on a lossy channel."""
+    none: the held features); ``commit(bits)`` then updates the copy with the message sent and
+    ``received(bits)`` with what the robot reports it received (as the replica)."""
 
     def __init__(self, vqvae: VQVAE, n: int):
         self.vqvae = vqvae
         self.n = n
         self.held = torch.zeros(n, FEATURE_DIM)
         self._pending: torch.Tensor | None = None
+        self._last: torch.Tensor | None = None  # the last commit's options
 
     def spawn(self) -> HeldCopy:
         return HeldCopy(self.vqvae, self.n)
@@ -264,7 +296,7 @@ class HeldCopy:
             self.held.zero_()
         else:
             self.held[mask] = 0.0
-        self._pending = None
+        self._pending = self._last = None
 
     @torch.no_grad()
     def predict(self, z: torch.Tensor) -> torch.Tensor:
@@ -278,7 +310,12 @@ class HeldCopy:
     def commit(self, bits: torch.Tensor) -> None:
         assert self._pending is not None, "predict() first"
         self.held = self._pending[torch.arange(self.n), bits.long()].clone()
-        self._pending = None
+        self._last, self._pending = self._pending, None
+
+    def received(self, bits: torch.Tensor) -> None:
+        """As ``RobotReplica.received``: the held features after what the robot received."""
+        if self._last is not None:
+            self.held = self._last[torch.arange(self.n), bits.long()].clone()
 
     def acted(self, action: torch.Tensor | np.ndarray) -> None:
         pass
@@ -310,13 +347,14 @@ class EstimatorCopy:
         self.input = EstimatorInput(n, estimator.spec.actions)
         self.state: LSTMState = estimator.net.initial_state(n)
         self._pending: tuple[Receiver, LSTMState] | None = None
+        self._last: tuple[Receiver, LSTMState, torch.Tensor, torch.Tensor] | None = None  # + levels, choice
 
     def reset(self, mask: torch.Tensor) -> None:
         self.receiver.reset(mask)
         self.input.last_action[mask] = 0
         keep = (~mask).float().view(1, -1, 1)
         self.state = (self.state[0] * keep, self.state[1] * keep)
-        self._pending = None
+        self._pending = self._last = None
 
     @torch.no_grad()
     def predict(self, z: torch.Tensor, levels: torch.Tensor) -> torch.Tensor:
@@ -327,16 +365,39 @@ class EstimatorCopy:
             x = torch.cat([x, F.one_hot(self.input.last_action.repeat(k), 3).float()], 1)
         est, new_state = self.estimator.step(x, (self.state[0].repeat(1, k, 1), self.state[1].repeat(1, k, 1)))
         self._pending = (what_if, new_state)
+        self._levels = levels
         return est.view(k, len(z), -1)
 
     def commit(self, choice: torch.Tensor) -> None:
         assert self._pending is not None, "predict() first"
         what_if, new_state = self._pending
-        rows = choice.long() * self.n + torch.arange(self.n)
+        self._apply(what_if, new_state, choice.long())
+        self._last, self._pending = (what_if, new_state, self._levels, choice.long().clone()), None
+
+    def _apply(self, what_if: Receiver, new_state: LSTMState, choice: torch.Tensor) -> None:
+        rows = choice * self.n + torch.arange(self.n)
         receiver = self.receiver
         receiver.held, receiver.aoi, receiver.bits = what_if.held[rows], what_if.aoi[rows], what_if.bits[rows]
         self.state = (new_state[0][:, rows], new_state[1][:, rows])
-        self._pending = None
+
+    def received(self, bits: torch.Tensor) -> None:
+        """What the robot received of the last committed message (bits per feature, 0 = none):
+        where it differs from the committed level, the copy takes that step again with it
+        (level 0 must be among the predicted ones; it is for ``EstimateCopy``'s copy)."""
+        if self._last is None:
+            return
+        what_if, new_state, levels, choice = self._last
+        committed = levels[choice]
+        bits = bits.long()
+        if torch.equal(bits, committed):
+            return
+        position = torch.full((int(levels.max()) + 1,), -1, dtype=torch.long)
+        position[levels] = torch.arange(len(levels))
+        new_choice = position[bits]
+        if (new_choice < 0).any():
+            raise ValueError(f"received levels {bits.tolist()} were not among the predicted {levels.tolist()}")
+        self._apply(what_if, new_state, new_choice)
+        self._last = (what_if, new_state, levels, new_choice)
 
     def acted(self, action: torch.Tensor | np.ndarray) -> None:
         self.input.last_action = torch.as_tensor(action).long() + 1
@@ -348,8 +409,8 @@ class EstimateCopy:
     step, the observer's own estimate of the state. ``predict(z)`` gives the mean squared
     distance (raw units, over the 4 state variables) of the robot side's estimate after each
     possible message of this step (level 0 = none .. 6 bits) to the reference estimate,
-    ``(7, N)``; ``commit(bits)`` then advances both. As the replica, with no acknowledgements
-    it drifts from the robot side on a lossy channel."""
+    ``(7, N)``; ``commit(bits)`` then advances both, and ``received(bits)`` re-advances the
+    robot side's copy with what the robot reports it received (as the replica)."""
 
     def __init__(self, receiver: Estimator, reference: Estimator, link: FeatureLink, n: int):
         self.copy = EstimatorCopy(receiver, link, n)
@@ -393,6 +454,9 @@ class EstimateCopy:
         self.copy.commit(bits)
         self.reference.commit(torch.zeros(self.n, dtype=torch.long))  # its one level, 6 bits
 
+    def received(self, bits: torch.Tensor) -> None:
+        self.copy.received(bits)  # the reference is the observer's own: it got the 6-bit message
+
     def acted(self, action: torch.Tensor | np.ndarray) -> None:
         self.copy.acted(action)
         self.reference.acted(action)
@@ -420,11 +484,15 @@ class SideInput(Protocol):
     """One of the observer's copies of the robot side (``RobotReplica``, ``HeldCopy``,
     ``EstimateCopy``), fed what was sent: ``predict(z)`` gives its ``(7, N)`` what-if figures
     for each possible message of this step without advancing; ``commit(bits)`` then advances it
-    with the message sent; ``acted`` tells it the robot's action; ``spawn`` makes a fresh copy."""
+    with the message sent; ``received(bits)`` corrects that step with what the robot reports it
+    received (before the next ``predict``); ``acted`` tells it the robot's action; ``spawn``
+    makes a fresh copy."""
 
     def predict(self, z: torch.Tensor) -> torch.Tensor: ...
 
     def commit(self, bits: torch.Tensor) -> None: ...
+
+    def received(self, bits: torch.Tensor) -> None: ...
 
     def reset(self, mask: torch.Tensor | None = None) -> None: ...
 
@@ -494,6 +562,10 @@ class SideInputs:
     def commit(self, bits: torch.Tensor) -> None:
         for p in self.parts:
             p.commit(bits)
+
+    def received(self, bits: torch.Tensor) -> None:
+        for p in self.parts:
+            p.received(bits)
 
     def reset(self, mask: torch.Tensor | None = None) -> None:
         for p in self.parts:
@@ -580,7 +652,13 @@ class ObserverRuntime:
         self.side.commit(bits)
         return bits.numpy()
 
-    def robot_acted(self, action: np.ndarray) -> None:
+    def robot_acted(self, action: np.ndarray, received: np.ndarray | None = None) -> None:
+        """The robot's feedback on the last step: its ``action`` and, where known, the bits per
+        feature it received of the message sent (0 = none: erased; None = as sent)."""
+        if received is not None:
+            got = torch.as_tensor(received).long()
+            self.memory.received(got)
+            self.side.received(got)
         self.memory.robot_acted(torch.as_tensor(action))
         self.side.acted(action)
 
@@ -603,7 +681,7 @@ class StaticObserver:
     def choose(self, z: torch.Tensor) -> np.ndarray:
         return np.full(len(z), self.bits, dtype=np.int64)
 
-    def robot_acted(self, action: np.ndarray) -> None:
+    def robot_acted(self, action: np.ndarray, received: np.ndarray | None = None) -> None:
         pass
 
 
@@ -616,8 +694,8 @@ class VoIObserver:
     predicts the robot's P(right) after each possible message (0 = none .. 6 bits). It sends the
     cheapest level whose predicted P(right) is within ``threshold`` of the 6-bit one, so nothing
     is sent when silence leaves the robot's action distribution (nearly) unchanged. One knob:
-    ``threshold`` in [0, 1]. On a lossy channel the replica can drift from the real robot (no
-    acknowledgements), as any open-loop estimate would.
+    ``threshold`` in [0, 1]. On a lossy channel the replica follows what the robot reports it
+    received (``robot_acted``'s ``received``), so a lost message is resent when it still matters.
     """
 
     def __init__(self, robot: Robot, link: FeatureLink, n: int, threshold: float):
@@ -636,8 +714,9 @@ class VoIObserver:
         self.replica.commit(bits)
         return bits.numpy()
 
-    def robot_acted(self, action: np.ndarray) -> None:
-        pass
+    def robot_acted(self, action: np.ndarray, received: np.ndarray | None = None) -> None:
+        if received is not None:
+            self.replica.received(torch.as_tensor(received))
 
 
 class DistortionRule:
@@ -662,8 +741,9 @@ class DistortionRule:
         self.held.commit(bits)
         return bits.numpy()
 
-    def robot_acted(self, action: np.ndarray) -> None:
-        pass
+    def robot_acted(self, action: np.ndarray, received: np.ndarray | None = None) -> None:
+        if received is not None:
+            self.held.received(torch.as_tensor(received))
 
 
 class EstimateRule:
@@ -695,5 +775,8 @@ class EstimateRule:
         self.replica.commit(bits)
         return bits.numpy()
 
-    def robot_acted(self, action: np.ndarray) -> None:
+    def robot_acted(self, action: np.ndarray, received: np.ndarray | None = None) -> None:
+        if received is not None:
+            self.estimate.received(torch.as_tensor(received))
+            self.replica.received(torch.as_tensor(received))
         self.estimate.acted(action)

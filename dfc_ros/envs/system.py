@@ -9,12 +9,16 @@ One step, for every episode slot:
 The per-step measurements (``StepResult``) feed the observer rewards of every level and the
 evaluation metrics, so training and evaluation measure the same thing.
 
-Channel: with ``loss > 0`` each sent message is erased independently with that probability
-(the bits are paid all the same); the robot side treats an erasure exactly like "no
-transmission". The observer is not told (there is no acknowledgement), so its memory of what
-the robot knows can be wrong, as on a real link. A message late for the robot's deadline is an
-erasure too (the real-time robot node acts on silence and drops it), so the step-level model
-has no separate delay; the ROS-level relay (``nodes/channel_node.py``) adds real delay and jitter.
+Channel: with ``loss > 0`` each sent message is erased with that probability (the bits are
+paid all the same; ``envs/erasure.py``: one draw per (episode, step), the relay's pattern;
+a range ``(lo, hi)`` draws each episode's probability in it); the robot side treats an
+erasure exactly like "no transmission". ``StepResult.delivered_bits`` is what the robot
+received, the ``codebook_bits`` its Action reports: the observer's feedback
+(``robot_acted(action, received)``). The slots number their episodes as the sim does (slot
+i's first is i, then the next free id as each ends), so with one slot the ids are 0, 1, 2, ...
+A message late for the robot's deadline is an erasure too (the real-time robot node acts on
+silence and drops it), so the step-level model has no separate delay; the ROS-level relay
+(``nodes/channel_node.py``) adds real delay and jitter.
 
 ``ImageRemoteSystem`` is the same loop over an image-codec link (the dynamic-JPEG observer,
 beyond the paper, which claims its policy applies to any codec with a quality knob): level v
@@ -39,6 +43,7 @@ from dfc_ros.agents.estimator import Estimator, EstimatorRuntime
 from dfc_ros.agents.robot import Robot, RobotRuntime, pick_actions
 from dfc_ros.codec import jpeg
 from dfc_ros.codec.vqvae import EMBED_DIM, MAX_BITS, N_FEATURES, VQVAE, psnr
+from dfc_ros.envs.erasure import Erasures
 from dfc_ros.envs.image_link import ImageLink, ImageSetting
 from dfc_ros.envs.remote_pomdp import CameraCartPole, FeatureLink
 
@@ -117,12 +122,13 @@ class DecodedFrames:
 
 class RemoteSystem(_ObservedEpisodes):
     def __init__(self, n: int, seed: int, vqvae: VQVAE, robot: Robot, estimator: Estimator | None = None,
-                 reconstruct: bool = False, robot_greedy: bool = True, loss: float = 0.0):
-        if not 0.0 <= loss <= 1.0:
-            raise ValueError(f"channel loss probability must be in [0, 1], got {loss}")
+                 reconstruct: bool = False, robot_greedy: bool = True, loss: float | tuple[float, float] = 0.0):
+        """``loss``: the erasure probability per message, or a range drawn per episode."""
+        self.erasures = Erasures(loss, seed)  # checks ``loss`` first
         super().__init__(n, seed, vqvae)
         self.loss = loss
-        self._channel_rng = np.random.default_rng([seed, 0xC4A7])  # its own stream: loss 0 changes nothing
+        self.episode = np.arange(n)  # each slot's current episode id
+        self._next_episode = n
         self.robot = RobotRuntime(robot, n, greedy=robot_greedy, seed=seed)
         self.estimator = EstimatorRuntime(estimator, n) if estimator is not None else None
         self.reconstruct = reconstruct
@@ -155,8 +161,8 @@ class RemoteSystem(_ObservedEpisodes):
         assert self._observed, "observe() first"
         sent = np.asarray(bits)
         delivered = sent
-        if self.loss > 0:
-            delivered = np.where(self._channel_rng.random(self.n) < self.loss, 0, sent)
+        if not self.erasures.lossless:
+            delivered = np.where(self.erasures.erased(self.episode, self.env.t), 0, sent)
         bits_t = torch.as_tensor(delivered, dtype=torch.long)  # what the robot side gets
         idx, zq = self.link.quantize(self._z, bits_t)
         state = self.env.state.copy()
@@ -182,6 +188,9 @@ class RemoteSystem(_ObservedEpisodes):
         if self.estimator is not None:
             self.estimator.acted(action, done)
         if done.any():
+            k = int(done.sum())
+            self.episode[done] = np.arange(self._next_episode, self._next_episode + k)
+            self._next_episode += k
             mask = torch.as_tensor(done)
             self.robot.reset(mask)
             if self.estimator is not None:
@@ -242,13 +251,13 @@ class ImageRemoteSystem(_ObservedEpisodes):
 
 
 def make_system(n: int, seed: int, vqvae: VQVAE, robot: Robot, estimator: Estimator | None = None,
-                reconstruct: bool = False, loss: float = 0.0) -> RemoteSystem | ImageRemoteSystem:
+                reconstruct: bool = False, loss: float | tuple[float, float] = 0.0) -> RemoteSystem | ImageRemoteSystem:
     """The loop for ``robot``: over the JPEG link for a ``jpeg`` robot (it has no state
     estimator and no loss model; PSNR is always measured), else over the VQ-VAE's."""
     if robot.spec.variant != "jpeg":
         return RemoteSystem(n, seed, vqvae, robot, estimator, reconstruct=reconstruct, loss=loss)
     if estimator is not None:
         raise ValueError("the JPEG link has no Level B estimate (the estimator reads VQ messages)")
-    if loss > 0:
+    if Erasures(loss, seed).hi > 0:
         raise ValueError("the JPEG link has no channel loss model")
     return ImageRemoteSystem(n, seed, vqvae, robot)

@@ -64,6 +64,9 @@ def eval_cmd(
     seed: Annotated[int, typer.Option(help="test seed (training seeds are < 1000)")] = 10_000,
     psnr: Annotated[bool, typer.Option(help="measure robot-side reconstruction PSNR")] = True,
     loss: Annotated[float, typer.Option(min=0.0, max=1.0, help="channel erasure probability per message")] = 0.0,
+    feedback: Annotated[bool, typer.Option(
+        help="the observer's copies of the robot side follow what the robot reports it received "
+             "(--no-feedback: open loop, they assume every message arrived)")] = True,
     estimator: Annotated[str, typer.Option(
         help="Level B estimator for state_mse: general (models/estimator) | adapted (the one fine-tuned on "
              "this observer's or codebook's traffic, `dfc train estimator --adapt-to`) | a checkpoint path")
@@ -80,7 +83,7 @@ def eval_cmd(
     if jpeg is not None or neural_codec is not None:
         _eval_image_codec(jpeg, neural_codec, episodes, seed, json_path, models)  # type: ignore[arg-type]
         return
-    cfg = EvalConfig(episodes=episodes, seed=seed, psnr=psnr, loss=loss,
+    cfg = EvalConfig(episodes=episodes, seed=seed, psnr=psnr, loss=loss, feedback=feedback,
                      robot=str(models_registry.model_path(models_registry.robot_name(robot), models)),
                      vqvae=str(models_registry.vqvae_path(models)),
                      estimator=str(models_registry.estimator_path(models)))
@@ -210,12 +213,21 @@ def _losses(value: str) -> list[float]:
     return values
 
 
+def _levels(value: str) -> list[str]:
+    levels = [x.strip().upper() for x in value.split(",") if x.strip()]
+    if not levels or any(x not in ("A", "B", "C") for x in levels):
+        raise typer.BadParameter(f"levels must be among A, B, C, got {value!r}")
+    return levels
+
+
 def channel_sweep_cmd(
     losses: Annotated[str, typer.Option(callback=_losses, help="comma-separated erasure probabilities, each 0..1")
                       ] = "0,0.05,0.1,0.3",
     episodes: Annotated[int, typer.Option(min=1, help="episodes per point")] = 50,
     seed: Annotated[int, typer.Option(help="episode seed")] = 20_000,
     robot: Annotated[Literal["paper", "robust"], typer.Option(help="robot variant")] = "robust",
+    levels: Annotated[str, typer.Option(callback=_levels, help="comma-separated levels to sweep (C, B, A)")
+                      ] = "C,B,A",
     out: Annotated[Path, typer.Option(
         help="folder for channel_sweep.json / .md and channel_loss.png")] = Path("results"),
 ):
@@ -225,7 +237,7 @@ def channel_sweep_cmd(
 
     values: list[float] = losses  # type: ignore[assignment]  # as _losses parsed it
     try:
-        result = channel_sweep.sweep(values, episodes, seed, robot, echo=typer.echo)
+        result = channel_sweep.sweep(values, episodes, seed, robot, levels=levels, echo=typer.echo)  # type: ignore[arg-type]
     except CheckpointError as e:
         typer.echo(f"error: {e}", err=True)
         raise typer.Exit(2) from None

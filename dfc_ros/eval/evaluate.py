@@ -63,6 +63,8 @@ class EvalConfig:
     estimator: str = str(models_registry.estimator_path())  # Level B estimator ("" = skip MSE)
     psnr: bool = True  # measure the robot-side reconstruction PSNR (costs a decode per message)
     loss: float = 0.0  # channel erasure probability per sent message (see envs/system.py)
+    # observers' copies of the robot side follow what the robot reports it received (False: open loop)
+    feedback: bool = True
     threads: int = 2  # torch threads
 
 
@@ -108,7 +110,7 @@ def evaluate(cfg: EvalConfig, probe: StepProbe | None = None) -> dict:
             raise ValueError("step probes read the VQ-VAE link: not over the JPEG link")
         probe.attach(system)
     t0 = time.perf_counter()
-    run = run_episodes(system, chooser, n, probe)
+    run = run_episodes(system, chooser, n, probe, feedback=cfg.feedback)
     steps, sums, length = run.steps, run.sums, run.length
     out = {
         "episodes": n,
@@ -146,9 +148,10 @@ Chooser = ObserverRuntime | StaticObserver | VoIObserver | DistortionRule | Esti
 
 
 def run_episodes(system: RemoteSystem | ImageRemoteSystem, chooser: Chooser, n: int,
-                 probe: StepProbe | None = None) -> EpisodeSums:
+                 probe: StepProbe | None = None, feedback: bool = True) -> EpisodeSums:
     """One episode in each of the ``n`` slots of a fresh ``system`` (a slot idles once its
-    episode ends), ``chooser`` picking the codebook each step; the sums of what evaluation reports.
+    episode ends), ``chooser`` picking the codebook each step and told the robot's action and
+    (``feedback``) what it received; the sums of what evaluation reports.
     Also the observers' and robots' validation during training (train/observer.py, train/robot.py)."""
     active = np.ones(n, bool)
     length = np.zeros(n, np.int64)
@@ -160,7 +163,7 @@ def run_episodes(system: RemoteSystem | ImageRemoteSystem, chooser: Chooser, n: 
         z = system.observe()
         bits = chooser.choose(z)
         res = system.transmit(bits, measured=active)
-        chooser.robot_acted(res.action)
+        chooser.robot_acted(res.action, res.delivered_bits if feedback else None)
         a = active
         if probe is not None:
             probe.step(z, res, a)

@@ -122,7 +122,7 @@ class ChannelNode(DfcNode):
                 msg = deserialize_message(data, Features)
             except Exception:  # noqa: BLE001 - malformed CDR: the network delivers it anyway
                 self.unparsed += 1
-        if msg is not None and self.core.erase(int(msg.codebook_bits)):
+        if msg is not None and self.core.erase(int(msg.episode), int(msg.step), int(msg.codebook_bits)):
             if not self.core.lockstep:
                 return  # silence
             msg.codebook_bits = 0

@@ -35,11 +35,16 @@ from dfc_ros.agents.robot import FEATURE_DIM, Robot, RobotRuntime
 from dfc_ros.codec import wire
 from dfc_ros.codec.fast_encoder import StepEncoder
 from dfc_ros.codec.vqvae import MAX_BITS, VQVAE
+from dfc_ros.envs.erasure import Erasures
 from dfc_ros.nodes.auth import TAG_BYTES
 from dfc_ros.nodes.process import SampleWindow, percentiles
 from dfc_ros.sim import cartpole
 from dfc_ros.sim.cartpole import MAX_STEPS
 from dfc_ros.sim.render import DEFAULT_CAMERA, Camera
+
+# SimState.action_codebook_bits when the sim does not know what the applied action was computed
+# from (step 0, an interruption marker, a real-time fallback action).
+UNKNOWN_BITS = 255
 
 # -- observer ---------------------------------------------------------------------------------
 
@@ -65,9 +70,14 @@ class ObserverCore:
         self._scale = np.float32(1.0 / 255.0)
         self._action = np.zeros(1, dtype=np.int64)
         self.episode: int | None = None
-        self.feedback: dict[tuple[int, int], tuple[int, int]] = {}  # (episode, step) -> (stamp ns, action)
+        # (episode, step) -> (stamp ns, action, codebook bits it was computed from)
+        self.feedback: dict[tuple[int, int], tuple[int, int, int]] = {}
         self.feedback_from_topic = 0
         self.feedback_from_state = 0
+        self.feedback_unknown = 0  # steps whose received bits no feedback told (taken as delivered)
+        self.lost_messages = 0  # steps the robot reported receiving other than what was sent
+        self._received = np.zeros(1, dtype=np.int64)
+        self._last_bits = 0
         self.bits_hist = np.zeros(MAX_BITS + 1, dtype=np.int64)
         # admit_state(): the last state stepped on, its stamp, when; sim restarts recognised.
         self.last_state: tuple[int, int] | None = None
@@ -79,18 +89,20 @@ class ObserverCore:
     def warm_up(self) -> None:
         """One step on an empty scene, then forget it: the first real step (real time: within
         its 20 ms) does not pay for first-call allocations and cold caches."""
-        self.step(-1, 0, 0.0, 0.0, -1)
+        self.step(-1, 0, 0.0, 0.0, -1, UNKNOWN_BITS)
         self.policy.reset()
         self.episode = None
         self.bits_hist[:] = 0
 
-    def robot_acted(self, episode: int, step: int, action: int, stamp_ns: int = 0) -> None:
-        """An Action message from the robot (feedback for the next step's choice). Of several
-        for one step (real time: a provisional action and its revision) the latest by the
-        robot's stamp counts, so a late copy of an older one (a replay) changes nothing."""
+    def robot_acted(self, episode: int, step: int, action: int, stamp_ns: int = 0,
+                    bits: int = UNKNOWN_BITS) -> None:
+        """An Action message from the robot (feedback for the next step's choice: the action
+        and the codebook ``bits`` it reports it received). Of several for one step (real time:
+        a provisional action and its revision) the latest by the robot's stamp counts, so a
+        late copy of an older one (a replay) changes nothing."""
         old = self.feedback.get((episode, step))
         if old is None or stamp_ns >= old[0]:
-            self.feedback[(episode, step)] = (stamp_ns, action)
+            self.feedback[(episode, step)] = (stamp_ns, action, bits)
 
     def admit_state(self, episode: int, step: int, stamp_ns: int, now: float,
                     restart_gap_s: float | None = None) -> tuple[str, str] | None:
@@ -112,8 +124,10 @@ class ObserverCore:
         return None
 
     @torch.inference_mode()
-    def step(self, episode: int, step: int, x: float, theta: float, applied_action: int) -> tuple[int, bytes]:
-        """One non-final state -> (codebook bits v, payload of v bytes)."""
+    def step(self, episode: int, step: int, x: float, theta: float, applied_action: int,
+             applied_bits: int = UNKNOWN_BITS) -> tuple[int, bytes]:
+        """One non-final state -> (codebook bits v, payload of v bytes). ``applied_action`` /
+        ``applied_bits``: what the state says reached it (the feedback if the Action is late)."""
         self._state[0], self._state[2] = x, theta
         if step == 0 or episode != self.episode:
             self.policy.reset()
@@ -124,13 +138,19 @@ class ObserverCore:
         else:
             fed = self.feedback.pop((episode, step - 1), None)
             if fed is None:
-                a = applied_action
+                a, got = applied_action, applied_bits
                 self.feedback_from_state += 1
             else:
-                a = fed[1]
+                _, a, got = fed
                 self.feedback_from_topic += 1
             self._action[0] = a
-            self.policy.robot_acted(self._action)
+            if got == UNKNOWN_BITS:  # assume it arrived (real time: a late Action and a fallback state)
+                self.feedback_unknown += 1
+                self.policy.robot_acted(self._action)
+            else:
+                self._received[0] = got
+                self.lost_messages += got != self._last_bits
+                self.policy.robot_acted(self._action, self._received)
             if len(self.feedback) > 4:  # drop feedback for steps already past
                 for key in [k for k in self.feedback if k < (episode, step)]:
                     del self.feedback[key]
@@ -140,6 +160,7 @@ class ObserverCore:
         np.multiply(self.cur, self._scale, out=self._obs_np[0, 1])
         z = self.encoder(self.obs, (self.prev, self.cur)) if self.encoder is not None else self.vqvae.encode(self.obs)
         bits = int(self.policy.choose(z)[0])
+        self._last_bits = bits
         payload = b""
         if bits:
             idx = self.vqvae.codebook(bits).indices(z)[0].numpy()
@@ -416,14 +437,16 @@ class Lane:
     ep_return: float = 0.0
     pending_action: int | None = None  # the action applied (lockstep) / to apply (realtime) this step
     early_action: int | None = None  # realtime: an action for the next step, received before its state
+    pending_bits: int = UNKNOWN_BITS  # the codebook_bits those two Actions reported
+    early_bits: int = UNKNOWN_BITS
     pending_stamp: int | None = None  # realtime: robot stamps (ns) of pending_action / early_action
     early_stamp: int | None = None
     publish_t: float = 0.0  # perf_counter when its current state was published
     last_action: int = 0  # realtime fallback: the episode's last applied action (0 before its first)
 
 
-# publish(lane, applied action, reward, terminated, truncated, deadline missed, interrupted)
-PublishState = Callable[["Lane", int, float, bool, bool, bool, bool], None]
+# publish(lane, applied action, its codebook bits, reward, terminated, truncated, deadline missed, interrupted)
+PublishState = Callable[["Lane", int, int, float, bool, bool, bool, bool], None]
 
 
 class SimCore:
@@ -478,7 +501,7 @@ class SimCore:
                 continue
             out.append((lane.episode, lane.step_idx))
             self.interrupted.append({"episode": lane.episode, "step": lane.step_idx})
-            self._publish(lane, -1, 0.0, False, False, False, True)
+            self._publish(lane, -1, UNKNOWN_BITS, 0.0, False, False, False, True)
             self._next_episode(lane)
         return out
 
@@ -493,9 +516,10 @@ class SimCore:
         lane.episode, lane.next_episode = episode, episode + self.parallel_episodes
         lane.step_idx, lane.ep_return, lane.pending_action, lane.last_action = 0, 0.0, None, 0
         lane.early_action = lane.pending_stamp = lane.early_stamp = None
+        lane.pending_bits = lane.early_bits = UNKNOWN_BITS
         lane.env.reset(seed=self.seed + episode)
         self._lane_of[episode] = lane
-        self._publish(lane, -1, 0.0, False, False, False, False)
+        self._publish(lane, -1, UNKNOWN_BITS, 0.0, False, False, False, False)
 
     def _next_episode(self, lane: Lane) -> None:
         """The lane's episode is over: its next one (an interruption may also give a retired
@@ -508,8 +532,9 @@ class SimCore:
             self.done = True
             self._finished()
 
-    def _advance(self, lane: Lane, action: int, missed: bool = False) -> None:
-        """Apply ``action`` to the lane's current step, publish the new state; next episode if done."""
+    def _advance(self, lane: Lane, action: int, bits: int, missed: bool = False) -> None:
+        """Apply ``action`` (computed from a ``bits`` message) to the lane's current step, publish
+        the new state; next episode if done."""
         lane.env.step(int(action))
         lane.step_idx += 1
         self.total_steps += 1
@@ -519,23 +544,26 @@ class SimCore:
         truncated = not terminated and lane.step_idx >= self.max_steps
         reward = 0.0 if terminated else float(cartpole.control_reward(state[None])[0])
         lane.ep_return += reward
-        self._publish(lane, action, reward, terminated, truncated, missed, False)
+        self._publish(lane, action, bits, reward, terminated, truncated, missed, False)
         if not (terminated or truncated):
             lane.pending_action, lane.early_action = lane.early_action, None
             lane.pending_stamp, lane.early_stamp = lane.early_stamp, None
+            lane.pending_bits, lane.early_bits = lane.early_bits, UNKNOWN_BITS
             return
         self.lengths_by_episode[lane.episode] = lane.step_idx
         self.returns_by_episode[lane.episode] = lane.ep_return
         self._next_episode(lane)
 
-    def action(self, episode: int, step: int, action: int, t_recv: float, stamp_ns: int | None = None) -> None:
-        """An Action message (``stamp_ns``: its header stamp, the robot's clock). Lockstep: the
-        current step's (first) one steps its lane at once; real time: see :meth:`_realtime_action`."""
+    def action(self, episode: int, step: int, action: int, t_recv: float, stamp_ns: int | None = None,
+               bits: int = UNKNOWN_BITS) -> None:
+        """An Action message (``stamp_ns``: its header stamp, the robot's clock; ``bits``: its
+        codebook_bits). Lockstep: the current step's (first) one steps its lane at once; real
+        time: see :meth:`_realtime_action`."""
         if self.done or not self.started:
             self.ignored_actions += 1
             return
         if self.realtime:
-            self._realtime_action(episode, step, action, t_recv, stamp_ns)
+            self._realtime_action(episode, step, action, t_recv, stamp_ns, bits)
             return
         lane = self._lane_of.get(episode)
         if lane is None or step != lane.step_idx or lane.pending_action is not None:
@@ -543,10 +571,10 @@ class SimCore:
             return
         self.latencies_s.append(t_recv - lane.publish_t)
         lane.pending_action = action
-        self._advance(lane, action)
+        self._advance(lane, action, bits)
 
     def _realtime_action(self, episode: int, step: int, action: int, t_recv: float,
-                         stamp_ns: int | None = None) -> None:
+                         stamp_ns: int | None = None, bits: int = UNKNOWN_BITS) -> None:
         """The last action for the current step before the tick wins (see the module doc):
         the last by the robot's stamp when there is one (the robot stamps its actions in
         increasing order), so a copy of an older action that arrives later -- a replay of a
@@ -564,12 +592,12 @@ class SimCore:
                 return
             else:
                 self.revised_actions += 1
-            lane.pending_action, lane.pending_stamp = action, stamp_ns
+            lane.pending_action, lane.pending_stamp, lane.pending_bits = action, stamp_ns, bits
         elif key == (lane.episode, lane.step_idx + 1):
             if stamp_ns is not None and lane.early_stamp is not None and stamp_ns <= lane.early_stamp:
                 self.ignored_actions += 1
                 return
-            lane.early_action, lane.early_stamp = action, stamp_ns
+            lane.early_action, lane.early_stamp, lane.early_bits = action, stamp_ns, bits
             self.early_actions += 1
         else:
             self.ignored_actions += 1
@@ -587,9 +615,9 @@ class SimCore:
         if lane.pending_action is None:
             self.deadline_misses += 1
             self._fault(lane.episode, "deadline_misses")
-            self._advance(lane, lane.last_action, missed=True)
+            self._advance(lane, lane.last_action, UNKNOWN_BITS, missed=True)
         else:
-            self._advance(lane, lane.pending_action)
+            self._advance(lane, lane.pending_action, lane.pending_bits)
 
     def stats(self) -> dict[str, Any]:
         return {
@@ -623,18 +651,22 @@ def check_channel(loss: float, delay_ms: float, jitter_ms: float) -> None:
 
 
 class ChannelCore:
-    """The relay's decisions, without ROS: erase or not, and when to deliver."""
+    """The relay's decisions, without ROS: erase or not (``envs/erasure.py``: one draw per
+    (episode, step), the pattern of the batched system with the same seed), and when to deliver."""
 
     def __init__(self, loss: float, delay_ms: float, jitter_ms: float, seed: int, lockstep: bool):
         check_channel(loss, delay_ms, jitter_ms)
         self.loss, self.delay_s, self.jitter_s = loss, delay_ms / 1e3, jitter_ms / 1e3
         self.lockstep = lockstep
-        self.rng = np.random.default_rng(seed)
+        self.erasures = Erasures(loss, seed)
+        self.rng = np.random.default_rng(seed)  # the delays' jitter
         self.erased = 0
         self.passed = 0
 
-    def erase(self, codebook_bits: int) -> bool:
-        if codebook_bits > 0 and self.loss > 0 and self.rng.random() < self.loss:
+    def erase(self, episode: int, step: int, codebook_bits: int) -> bool:
+        """Whether the message of (episode, step) with ``codebook_bits`` is erased (a "nothing
+        sent" marker never is)."""
+        if codebook_bits > 0 and bool(self.erasures.erased(episode, step)[0]):
             self.erased += 1
             return True
         self.passed += 1

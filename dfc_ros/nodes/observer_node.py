@@ -8,11 +8,14 @@ benchmark uses too):
 1. render the frame with ``sim.render.DEFAULT_CAMERA``; the observation is the previous and
    the current frame (step 0 duplicates its frame, and the policy's memory is reset);
 2. encode (VQ-VAE encoder, batch 1, ``torch.inference_mode``, one thread);
-3. feedback: before choosing for step t the policy is told the robot's action for step t-1.
+3. feedback: before choosing for step t the policy is told the robot's action for step t-1
+   and the codebook bits the robot reports it received for it (0 = the message was lost: the
+   policy's copies of the robot side take that step again without it, ``agents/observer.py``).
    That is the Action (e, t-1) from ``/dfc/action`` if it has already arrived, otherwise the
-   action the SimState says was applied to reach step t (in lockstep the two are the same
-   action by construction; the Action and the next SimState come from different writers, so
-   either may arrive first);
+   action and ``action_codebook_bits`` the SimState says were applied to reach step t (in
+   lockstep the two are the same Action by construction; the Action and the next SimState
+   come from different writers, so either may arrive first; in real time a fallback state
+   does not know the bits, and the message is taken as delivered);
 4. choose the codebook bits v (``ObserverRuntime``, greedy by default, or a
    ``StaticObserver`` when ``static_bits`` >= 0), quantize with the 2**v-word codebook and
    ``wire.pack`` the 8 indices into v bytes;
@@ -157,7 +160,7 @@ class ObserverNode(DfcNode):
             return
         stamp_ns = m.header.stamp.sec * 1_000_000_000 + m.header.stamp.nanosec
         self.cores[m.episode % self.parallel_episodes].robot_acted(int(m.episode), int(m.step), int(m.action),
-                                                                   stamp_ns)
+                                                                   stamp_ns, int(m.codebook_bits))
 
     def _on_state(self, data: bytes) -> None:
         t0 = time.perf_counter()
@@ -176,7 +179,7 @@ class ObserverNode(DfcNode):
             self.reject(TOPIC_SIM_STATE, kind, text, what="SimState")
             return
         t1 = time.perf_counter()
-        bits, payload = core.step(int(s.episode), int(s.step), s.x, s.theta, int(s.action))
+        bits, payload = core.step(int(s.episode), int(s.step), s.x, s.theta, int(s.action), int(s.action_codebook_bits))
         self.core_s.append(time.perf_counter() - t1)
         self.decisions += 1
         self.sum_bits += bits
@@ -206,6 +209,8 @@ class ObserverNode(DfcNode):
             "final_states": self.final_states,
             "feedback_from_action_topic": sum(c.feedback_from_topic for c in self.cores),
             "feedback_from_sim_state": sum(c.feedback_from_state for c in self.cores),
+            "feedback_bits_unknown": sum(c.feedback_unknown for c in self.cores),
+            "messages_reported_lost": sum(c.lost_messages for c in self.cores),
             "sim_restarts": max(c.restarts for c in self.cores),
             **self.rejection_stats(),
             "compute_ms": percentiles(1e3 * self.core_s.values()),

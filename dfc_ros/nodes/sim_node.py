@@ -156,13 +156,13 @@ class SimNode(DfcNode):
             self.get_logger().warning(f"no action for episode {episode} step {step} within "
                                       f"{self.action_timeout_s:g} s: episode interrupted; starting the next one")
 
-    def _publish_state(self, lane: Lane, action: int, reward: float, terminated: bool, truncated: bool,
+    def _publish_state(self, lane: Lane, action: int, bits: int, reward: float, terminated: bool, truncated: bool,
                        missed: bool, interrupted: bool) -> None:
         m = self._msg
         m.header.stamp.sec, m.header.stamp.nanosec = divmod(time.time_ns(), 1_000_000_000)
         m.episode, m.step = lane.episode, lane.step_idx
         m.x, m.x_dot, m.theta, m.theta_dot = (float(v) for v in lane.env.state)
-        m.action, m.reward = int(action), float(reward)
+        m.action, m.action_codebook_bits, m.reward = int(action), int(bits), float(reward)
         m.terminated, m.truncated, m.deadline_missed, m.interrupted = terminated, truncated, missed, interrupted
         data = self.auth.sign(Kind.SIM_STATE, serialize_message(m))
         self.state_pub.publish(data)
@@ -191,7 +191,7 @@ class SimNode(DfcNode):
             self.reject(TOPIC_ACTION, "undecodable", f"{type(e).__name__}: {e}", what="Action")
             return
         stamp_ns = msg.header.stamp.sec * 1_000_000_000 + msg.header.stamp.nanosec
-        self.core.action(int(msg.episode), int(msg.step), int(msg.action), t_recv, stamp_ns)
+        self.core.action(int(msg.episode), int(msg.step), int(msg.action), t_recv, stamp_ns, int(msg.codebook_bits))
 
     # -- the node contract (runtime.run_node_main) ----------------------------------------
     def finished(self) -> bool:

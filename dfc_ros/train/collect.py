@@ -34,6 +34,7 @@ def write_bag(data: Transitions, path: Path, tau_ns: int = 20_000_000) -> int:
                 "episode": int(data.episode[i]), "step": step,
                 "x": float(s[0]), "x_dot": float(s[1]), "theta": float(s[2]), "theta_dot": float(s[3]),
                 "action": -1 if step == 0 else prev_action,
+                "action_codebook_bits": 255,  # no observer: a random policy's episodes
                 "reward": 0.0 if step == 0 else float(cartpole.control_reward(s[None])[0]),
                 "terminated": bool(cartpole.terminated(s[None])[0]),
                 "truncated": False, "deadline_missed": False, "interrupted": False,

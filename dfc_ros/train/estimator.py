@@ -124,7 +124,7 @@ def collect_traffic(cfg: AdaptConfig, vq: VQVAE, robot: Robot, chunks: int, seed
         sender = StaticObserver(cfg.static_bits, cfg.num_envs)
 
     def after(res: StepResult) -> None:
-        sender.robot_acted(res.action)
+        sender.robot_acted(res.action, res.delivered_bits)
         if res.done.any():
             sender.reset(torch.as_tensor(res.done))
 

@@ -30,6 +30,11 @@ inputs (Level B) imitate ``estimate_choice`` (the distance of the robot side's e
 observer's reference estimate + lambda x bits, under the replica's VoI constraint when it has
 one: with no constraint the rule let the pole fall).
 
+Erasures (``loss_min`` / ``loss_max``): each episode of training and validation loses each
+message with its own probability drawn in that range; the memory and side inputs follow what
+the robot reports it received (``agents/observer.py``: feedback), so the policy sees a loss one
+step later and can resend.
+
 Checkpoint selection (``select_every``): every ``select_every`` updates, at the end of the
 warm start and at the end, the greedy policy (what ``dfc eval`` runs) plays ``select_episodes``
 validation episodes (their own seed stream, ``VALIDATION_SEED + seed``: neither training's nor
@@ -93,6 +98,10 @@ class ObserverConfig:
     out: str = ""  # checkpoint path; default models/observer_<level>_beta<beta>_<robot>
     select_every: int = 8  # validate the greedy policy every this many updates, keep the best (0 = keep the last)
     select_episodes: int = 32  # validation episodes per validation
+    # erasures on the link: each training (and validation) episode's erasure probability is drawn
+    # uniformly in [loss_min, loss_max] (envs/erasure.py); the observer learns to resend what was lost
+    loss_min: float = 0.0
+    loss_max: float = 0.0
     ppo: ppo.PPOConfig = field(default_factory=ppo.PPOConfig)
 
 
@@ -141,7 +150,8 @@ def validate(cfg: ObserverConfig, observer: Observer, robot: Robot, vq: VQVAE, e
     """``observer``'s greedy policy on ``cfg.select_episodes`` validation episodes (the same ones
     every call): its ``validation_score``, mean episode length and bits per feature."""
     n = cfg.select_episodes
-    system = make_system(n, VALIDATION_SEED + cfg.seed, vq, robot, est, reconstruct=cfg.level == "A")
+    system = make_system(n, VALIDATION_SEED + cfg.seed, vq, robot, est, reconstruct=cfg.level == "A",
+                         loss=(cfg.loss_min, cfg.loss_max))
     chooser = ObserverRuntime.greedy_with(observer, robot, system.link, n, estimate_copy(cfg, est, system.link, n))
     run = run_episodes(system, chooser, n)
     return {"score": validation_score(cfg.level, cfg.beta, run, survival_reward(cfg)),
@@ -161,7 +171,8 @@ def train(cfg: ObserverConfig) -> dict:
     checkpoint.load(vq, Path(cfg.vqvae))
     robot = Robot.load(Path(cfg.robot_path or models_registry.model_path(models_registry.robot_name(cfg.robot))))
     est = Estimator.load(Path(cfg.estimator)) if cfg.level == "B" else None
-    system = make_system(p.num_envs, cfg.seed + 100, vq, robot, est, reconstruct=cfg.level == "A")
+    system = make_system(p.num_envs, cfg.seed + 100, vq, robot, est, reconstruct=cfg.level == "A",
+                         loss=(cfg.loss_min, cfg.loss_max))
     observer = Observer(ObserverSpec(cfg.level, cfg.beta, cfg.robot, cfg.hidden, cfg.replica, cfg.distortion,
                                      cfg.estimate, rule_lambda=lam, rule_threshold=cfg.imitate_threshold))
     side = SideInputs.for_spec(observer.spec, robot, system.link, p.num_envs,
@@ -206,6 +217,9 @@ def train(cfg: ObserverConfig) -> dict:
             res = system.transmit(action.numpy())
             memory.sent(action)
             side.commit(action)
+            received = torch.as_tensor(res.delivered_bits)  # the robot's report (an erasure: 0)
+            memory.received(received)
+            side.received(received)
             side.acted(res.action)
             memory.robot_acted(torch.as_tensor(res.action))
             reward = level_reward(cfg.level, res, cfg.beta, survival)

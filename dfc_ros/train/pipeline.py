@@ -66,6 +66,9 @@ VOI_THRESHOLDS = [0.5, 0.3, 0.2, 0.1, 0.03]
 # 1M robot steps and the discount: docs/pipeline.md, "Dynamic JPEG".
 JPEG_DYNAMIC_ROBOT_STEPS = 1_000_000
 JPEG_DYNAMIC_BETAS = (0.003, 0.002, 0.001)
+# The VQ observers' erasure range in training: a policy that has seen losses resends what was
+# lost (docs/reliability.md); lossless evaluation stays the default.
+OBSERVER_LOSS = (0.0, 0.2)
 JPEG_DYNAMIC_GAMMA = 0.995  # as the replica observers: with 0.98 a fall 50+ steps ahead is barely seen
 
 
@@ -91,6 +94,8 @@ class Preset:
     estimate_betas: dict = field(default_factory=lambda: dict(ESTIMATE_BETAS))
     estimate_imitate_steps: int = 100_000  # estimate observers: estimate_choice warm start
     voi_thresholds: list = field(default_factory=lambda: list(VOI_THRESHOLDS))
+    # the VQ observers train with erasures: each episode's probability drawn in this range (train/observer.py)
+    observer_loss: tuple = OBSERVER_LOSS
     jpeg_grid: tuple = jpeg.GRID  # JPEG baseline settings (codec/jpeg.py)
     jpeg_episodes: int = 30  # per JPEG setting (18 settings: fewer episodes than the VQ schemes)
     neural_episodes: int = 20  # per neural codec and robot (a neural decode is ~20 ms a frame)
@@ -312,7 +317,7 @@ class _Table:
                 gamma=pre.replica_gamma if replica and not estimate else 0.0, seed=self.seed,
                 total_steps=pre.observer_steps, vqvae=self.vq, robot_path=str(self.rb_robust), estimator=self.est,
                 reference_estimator=str(self.reference), out=str(path), select_episodes=pre.select_episodes,
-                threads=self.threads, ppo=self.ppo())
+                loss_min=pre.observer_loss[0], loss_max=pre.observer_loss[1], threads=self.threads, ppo=self.ppo())
             eval_cfg = EvalConfig(observer=str(path), robot=str(self.rb_robust), **self.common)
             ev = Evaluation(path.name, eval_cfg, dict(scheme=scheme, level=level, beta=beta, robot="robust"),
                             metrics_of=str(path))

@@ -9,6 +9,9 @@ float64 x_dot              # cart velocity, m/s
 float64 theta              # pole angle from vertical, rad (positive = leaning right)
 float64 theta_dot          # pole angular velocity, rad/s
 int8 action                # action applied to reach this state (-1 at step 0)
+uint8 action_codebook_bits # codebook_bits of the Action applied (what the robot had received for that step,
+                           # 0 = none): the observer's feedback when the Action itself is late. 255 = unknown
+                           # (step 0, an interruption marker, a real-time fallback action)
 float32 reward             # control reward of this state (paper's reward + survival offset), 0 at step 0
 bool terminated            # the cart left the track or the pole fell past 12 degrees: episode over
 bool truncated             # the 500-step cap was reached: episode over

@@ -1,0 +1,153 @@
+"""Observers on a lossy channel: their copies of the robot side follow the robot's feedback
+(what it reports it received), in the batched system and in the node's per-step code alike."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from dfc_ros import checkpoint, models_registry
+from dfc_ros.agents.observer import HeldCopy, Observer, ObserverRuntime, RobotReplica, VoIObserver
+from dfc_ros.agents.robot import Robot
+from dfc_ros.codec.vqvae import VQVAE
+from dfc_ros.envs.erasure import Erasures, uniform
+from dfc_ros.envs.system import RemoteSystem
+from dfc_ros.nodes.cores import ChannelCore, ObserverCore, RobotCore, load_observer_models
+from dfc_ros.sim import cartpole
+
+REPLICA_C = models_registry.model_path("observer_C_beta0.1_robust_replica")
+
+
+@pytest.fixture(scope="module")
+def shipped() -> tuple[VQVAE, Robot]:
+    vq = VQVAE()
+    checkpoint.load(vq, models_registry.vqvae_path())
+    return vq.eval(), Robot.load(models_registry.robot_path("robust"))
+
+
+def test_erasure_pattern_is_keyed_by_message() -> None:
+    e = Erasures(0.3, seed=4)
+    episodes, steps = np.arange(200).repeat(50), np.tile(np.arange(50), 200)
+    erased = e.erased(episodes, steps)
+    assert 0.27 < erased.mean() < 0.33  # binomial(10000, 0.3): sd 0.005
+    # The same message, asked alone or in another order, gets the same draw.
+    assert all(bool(e.erased(int(a), int(b))[0]) == x for a, b, x in zip(episodes[::97], steps[::97], erased[::97]))
+    assert not Erasures(0.3, seed=5).erased(episodes, steps).tolist() == erased.tolist()
+    assert not Erasures(0.0, seed=4).erased(episodes, steps).any()
+    ranged = Erasures((0.0, 0.2), seed=4).probability(np.arange(1000))
+    assert ranged.min() >= 0.0 and ranged.max() <= 0.2 and 0.08 < ranged.mean() < 0.12
+    assert 0.0 <= float(uniform(1, 2, 3)[0]) < 1.0
+    for bad in (-0.1, 1.5, (0.3, 0.1)):
+        with pytest.raises(ValueError, match="loss probability"):
+            Erasures(bad, seed=0)
+
+
+def test_copies_follow_what_the_robot_received(shipped: tuple[VQVAE, Robot]) -> None:
+    """A replica and a held copy told what the robot received stay equal to the robot; told
+    nothing (open loop) they drift from it at the first loss."""
+    vq, robot = shipped
+    n = 8
+    system = RemoteSystem(n, seed=7, vqvae=vq, robot=robot, loss=0.4)
+    synced, open_loop = RobotReplica(robot, system.link, n), RobotReplica(robot, system.link, n)
+    held = HeldCopy(vq, n)
+    drift = 0.0
+    for _ in range(40):
+        z = system.observe()
+        bits = torch.full((n,), 2, dtype=torch.long)
+        for copy in (synced, open_loop, held):
+            copy.predict(z)
+            copy.commit(bits)
+        res = system.transmit(bits.numpy())
+        synced.received(torch.as_tensor(res.delivered_bits))
+        held.received(torch.as_tensor(res.delivered_bits))
+        live = ~res.done  # a finished slot's robot was reset; the copies are reset with it below
+        rt = system.robot.receiver
+        torch.testing.assert_close(synced.runtime.receiver.held[live], rt.held[live], rtol=0, atol=0)
+        torch.testing.assert_close(held.held[live], rt.held[live], rtol=0, atol=0)
+        drift = max(drift, float((open_loop.runtime.receiver.held[live] - rt.held[live]).abs().max()))
+        if res.done.any():
+            mask = torch.as_tensor(res.done)
+            for copy in (synced, open_loop, held):
+                copy.reset(mask)
+    assert drift > 0  # open loop, the copy believes erased messages arrived
+
+
+def test_voi_baseline_resends_what_was_lost(shipped: tuple[VQVAE, Robot]) -> None:
+    vq, robot = shipped
+    n = 16
+    system = RemoteSystem(n, seed=11, vqvae=vq, robot=robot, loss=1.0)  # every message lost
+    voi = VoIObserver(robot, system.link, n, threshold=0.1)
+    sent_after_loss = 0
+    for t in range(30):
+        bits = voi.choose(system.observe())
+        res = system.transmit(bits)
+        voi.robot_acted(res.action, res.delivered_bits)
+        if t:
+            sent_after_loss += int((bits > 0).sum())
+    # The robot has never received anything: a synced replica knows it and keeps sending.
+    assert sent_after_loss >= 29 * n * 0.9
+
+
+@pytest.mark.skipif(not checkpoint.exists(REPLICA_C), reason="shipped replica observer missing")
+def test_node_core_and_batched_system_choose_alike_on_one_erasure_pattern(shipped: tuple[VQVAE, Robot]) -> None:
+    """The shipped Level C replica observer over a 30 % erasure channel: the batched system
+    (training / ``dfc eval``: one slot, its own encoder and batched what-ifs) and the nodes'
+    per-step code (``ObserverCore`` with the fast encoder, the relay's ``ChannelCore``,
+    ``RobotCore``) make the same choices and the robot the same actions, every step."""
+    vq, robot = shipped
+    seed, loss = 21, 0.3
+    system = RemoteSystem(1, seed=seed, vqvae=vq, robot=robot, loss=loss)
+    batched = ObserverRuntime.greedy_with(Observer.load(REPLICA_C), robot, system.link, 1)
+    state0 = system.env.state[0].copy()
+    choices, actions = [], []
+    for _ in range(cartpole.MAX_STEPS):
+        bits = batched.choose(system.observe())
+        res = system.transmit(bits)
+        batched.robot_acted(res.action, res.delivered_bits)
+        choices.append(int(bits[0]))
+        actions.append(int(res.action[0]))
+        if res.done[0]:
+            break
+    assert sum(choices) > 0 and (system.erasures.erased(0, np.arange(len(choices))) & (np.array(choices) > 0)).any()
+
+    _, policy, _ = load_observer_models("C", 0.1, "robust", None, REPLICA_C, -1)
+    obs_core = ObserverCore(vq, policy)
+    channel = ChannelCore(loss, 0.0, 0.0, seed=seed, lockstep=True)
+    rob_core = RobotCore(vq, robot)
+    state, node_choices, node_actions = state0[None].copy(), [], []
+    applied = -1
+    for t in range(len(choices)):
+        bits, payload = obs_core.step(0, t, float(state[0, 0]), float(state[0, 2]), applied)
+        if channel.erase(0, t, bits):
+            bits, payload = 0, b""  # lockstep: the relay forwards a "nothing received" marker
+        r = rob_core.receive(0, t, bits, payload)
+        obs_core.robot_acted(0, t, r.action, bits=r.codebook_bits)
+        node_choices.append(obs_core._last_bits)
+        node_actions.append(r.action)
+        state = cartpole.step_batch(state, np.array([r.action]))
+        applied = r.action
+    assert node_choices == choices
+    assert node_actions == actions
+    assert obs_core.lost_messages == int((system.erasures.erased(0, np.arange(len(choices)))
+                                          & (np.array(choices) > 0)).sum())
+
+
+def test_robot_runtime_is_what_the_replica_copies(shipped: tuple[VQVAE, Robot]) -> None:
+    """The replica's P(right) for the level the robot received is the robot's own."""
+    vq, robot = shipped
+    n = 4
+    system = RemoteSystem(n, seed=3, vqvae=vq, robot=robot, loss=0.5)
+    replica = RobotReplica(robot, system.link, n)
+    for _ in range(20):
+        z = system.observe()
+        p = replica.predict(z)
+        bits = torch.full((n,), 3, dtype=torch.long)
+        replica.commit(bits)
+        res = system.transmit(bits.numpy())
+        replica.received(torch.as_tensor(res.delivered_bits))
+        got = torch.as_tensor(res.delivered_bits)
+        live = torch.as_tensor(~res.done)
+        np.testing.assert_allclose(p[got, torch.arange(n)][live].numpy(), res.prob_right[live.numpy()], atol=1e-5)
+        if res.done.any():
+            replica.reset(torch.as_tensor(res.done))
