@@ -98,10 +98,9 @@ class ObserverConfig:
     out: str = ""  # checkpoint path; default models/observer_<level>_beta<beta>_<robot>
     select_every: int = 8  # validate the greedy policy every this many updates, keep the best (0 = keep the last)
     select_episodes: int = 32  # validation episodes per validation
-    # erasures on the link: each training (and validation) episode's erasure probability is drawn
-    # uniformly in [loss_min, loss_max] (envs/erasure.py); the observer learns to resend what was lost
+    # erasures: each training and validation episode's probability drawn in [loss_min, loss_max] (envs/erasure.py)
     loss_min: float = 0.0
-    loss_max: float = 0.0
+    loss_max: float = 0.0  # the top of that range (0: a lossless link)
     ppo: ppo.PPOConfig = field(default_factory=ppo.PPOConfig)
 
 
