@@ -96,6 +96,10 @@ def test_run_through_lossy_late_relay(tmp_path: Path, mode: str):
         # Every step still reaches the robot: an erasure arrives as a bits-0 message.
         assert len(rx) == len(sent) == summary["steps"]
         assert rx.count(0) == ch["erased"] and all(b == 6 for b in sent)
+        # The robot reports each erasure (its Action's codebook_bits 0) and the observer takes
+        # it as feedback before its next choice: every one but an episode's last step's.
+        lost = json.loads((tmp_path / "work" / "observer.json").read_text())["messages_reported_lost"]
+        assert ch["erased"] - episodes <= lost <= ch["erased"]
     else:
         assert len(rx) == len(sent) - ch["erased"] and all(b == 6 for b in rx)
     robot = summary["received"]["robot"]
