@@ -99,6 +99,9 @@ REQUIREMENTS=(
     tqdm
     matplotlib
     ray  # dfc pipeline's engine: a local instance by default (train/ray_engine.py)
+    pillow  # dfc bag video's GIFs
+    foxglove-sdk  # dfc run --live (no dependencies of its own)
+    websockets  # the live view's test client
     pytest
     pytest-timeout
     hypothesis

@@ -26,6 +26,7 @@ RUN_FLAGS: dict[str, str] = {
     "episodes": "--episodes", "level": "--level", "beta": "--beta", "robot": "--robot", "mode": "--mode",
     "static_bits": "--static", "domain_id": "--domain-id", "parallel_episodes": "--parallel",
     "channel": "--channel-*", "executor": "--executor", "key_file": "--key-file",
+    "live_host": "--live-host", "live_port": "--live-port", "live_wait_clients": "--live-wait",
 }
 
 
@@ -68,6 +69,16 @@ def run_cmd(
              "run")] = None,
     no_auth: Annotated[bool, typer.Option(
         "--no-auth", help="send messages without tags and accept any (comparison runs; docs/reliability.md)")] = False,
+    images: Annotated[bool, typer.Option(
+        "--images", help="a viewer node publishes (and the bag records) /dfc/camera and /dfc/reconstruction as "
+                         "sensor_msgs/Image (docs/system.md#images)")] = False,
+    live: Annotated[bool, typer.Option(
+        "--live", help="serve the topics over the Foxglove WebSocket protocol while it runs (docs/system.md#live-view)"
+    )] = False,
+    live_host: Annotated[str, typer.Option(help="--live: address to bind (loopback only)")] = "127.0.0.1",
+    live_port: Annotated[int, typer.Option(help="--live: TCP port")] = 8765,
+    live_wait: Annotated[int, typer.Option(
+        help="--live: start the run once this many WebSocket clients have subscribed")] = 0,
 ):
     """Start sim, observer, robot and recorder as separate processes, run N episodes, report.
 
@@ -91,7 +102,8 @@ def run_cmd(
             robot_path=robot_path, observer_path=observer_path, record=not no_bag, timeout_s=timeout,
             channel_loss=channel_loss, channel_delay_ms=channel_delay_ms, channel_jitter_ms=channel_jitter_ms,
             parallel_episodes=parallel, executor=executor, action_timeout_s=action_timeout,
-            auth=not no_auth, key_file=key_file)
+            auth=not no_auth, key_file=key_file, images=images, live=live, live_host=live_host, live_port=live_port,
+            live_wait_clients=live_wait)
     except ValueError as e:
         field, _, reason = str(e).partition(": ")
         raise typer.BadParameter(reason or str(e), param_hint=RUN_FLAGS.get(field)) from None

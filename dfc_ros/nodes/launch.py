@@ -35,7 +35,7 @@ from pathlib import Path
 from typing import Any
 
 from dfc_ros.nodes.auth import SCHEME, TAG_BYTES
-from dfc_ros.nodes.process import CUT_SHORT_MARK, write_json_atomic
+from dfc_ros.nodes.process import CUT_SHORT_MARK, is_loopback, write_json_atomic
 
 # Network safety: the launcher's own environment (and so its children's) is localhost-only.
 os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
@@ -105,6 +105,11 @@ class RunConfig:
     # Node names (a monitor, a bridge, a test's peer) whose subscriptions on every dfc topic the
     # start-up gates wait for too, so that they hear the run from its step 0.
     extra_subscribers: tuple[str, ...] = ()
+    images: bool = False  # viewer node: /dfc/camera and /dfc/reconstruction (sensor_msgs/Image), recorded
+    live: bool = False  # live node: the topics over the Foxglove WebSocket protocol on live_host:live_port
+    live_host: str = "127.0.0.1"  # live: the address the server binds to (a loopback one)
+    live_port: int = 8765  # live: its TCP port
+    live_wait_clients: int = 0  # live: start the run once this many WebSocket clients subscribed
 
     def __post_init__(self) -> None:
         from dfc_ros.nodes.common import EXECUTORS
@@ -145,6 +150,13 @@ class RunConfig:
         object.__setattr__(self, "extra_subscribers", tuple(self.extra_subscribers))
         if not all(isinstance(n, str) and n and "," not in n for n in self.extra_subscribers):
             raise ValueError(f"extra_subscribers: node names, got {self.extra_subscribers!r}")
+        if not 0 <= self.live_port <= 65535:
+            raise ValueError(f"live_port: must be in 0..65535, got {self.live_port}")
+        if self.live_wait_clients < 0:
+            raise ValueError(f"live_wait_clients: must be >= 0, got {self.live_wait_clients}")
+        if not is_loopback(self.live_host):
+            raise ValueError(f"live_host: {self.live_host!r} is not a loopback address (the live view stays on "
+                             "this machine; dfc-live --allow-remote true serves beyond it)")
         if self.key_file is not None and not self.auth:
             raise ValueError("key_file: a key file with authentication off (--no-auth) would not be used")
 
@@ -153,7 +165,8 @@ class RunConfig:
         return self.channel_loss > 0 or self.channel_delay_ms > 0 or self.channel_jitter_ms > 0
 
 
-NODES = ("recorder", "robot", "channel", "observer", "sim")
+NODES = ("recorder", "live", "viewer", "robot", "channel", "observer", "sim")
+OPT_IN = {"recorder": "record", "live": "live", "viewer": "images", "channel": "uses_channel"}  # node -> the flag
 
 
 class RunError(RuntimeError):
@@ -275,8 +288,8 @@ def run_system(config: RunConfig | None = None, print_summary: bool = True, **fi
 def _run(cfg: RunConfig, print_summary: bool) -> dict[str, Any]:
     from dfc_ros import checkpoint, models_registry
     from dfc_ros.nodes.common import child_env
-    from dfc_ros.nodes.qos import TOPIC_FEATURES_RX
-    from dfc_ros.nodes.runtime import CHANNEL, OBSERVER, RECORDER, ROBOT, SIM
+    from dfc_ros.nodes.qos import IMAGE_TOPICS, TOPIC_ACTION, TOPIC_FEATURES, TOPIC_FEATURES_RX, TOPIC_SIM_STATE
+    from dfc_ros.nodes.runtime import CHANNEL, LIVE, OBSERVER, RECORDER, ROBOT, SIM, VIEWER
 
     level, robot, mode, beta = cfg.level.value, cfg.robot.value, cfg.mode.value, cfg.beta
     record, use_channel, parallel_episodes = cfg.record, cfg.uses_channel, cfg.parallel_episodes
@@ -305,12 +318,17 @@ def _run(cfg: RunConfig, print_summary: bool) -> dict[str, Any]:
         bag_path = Path(cfg.bag) if cfg.bag is not None else default_bag_path()
         bag_path.parent.mkdir(parents=True, exist_ok=True)
 
-    nodes = [n for n in NODES if (n != "recorder" or record) and (n != "channel" or use_channel)]
+    nodes = [n for n in NODES if n not in OPT_IN or getattr(cfg, OPT_IN[n])]
     stats_paths = {n: work / f"{n}.json" for n in nodes}
     for p in stats_paths.values():
         p.unlink(missing_ok=True)
     rec = [RECORDER] if record else []
     rec += list(cfg.extra_subscribers)  # they wait for these like for the recorder
+    if cfg.live:
+        rec.append(LIVE)
+    image_subscribers = [n for n in (RECORDER, LIVE) if n in rec]  # the viewer waits for them on its images
+    # The viewer draws the states the observer gets and the features the robot gets, from step 0.
+    viewer = [VIEWER] if cfg.images else []
     common = {"domain_id": domain, "match_timeout_s": cfg.match_timeout_s, "key_file": key_path}
     lanes = {"parallel_episodes": parallel_episodes}
     node_args: dict[str, dict[str, Any]] = {
@@ -320,19 +338,32 @@ def _run(cfg: RunConfig, print_summary: bool) -> dict[str, Any]:
         "observer": {**common, **lanes, "mode": mode, "level": level, "beta": beta, "robot": robot,
                      "vqvae_path": vq_p, "observer_path": ob_p, "static_bits": cfg.static_bits,
                      "robot_path": rb_p,  # a replica-trained observer predicts this robot
-                     "seed": cfg.seed, "features_subscribers": ",".join([CHANNEL if use_channel else ROBOT, *rec]),
+                     "seed": cfg.seed, "features_subscribers": ",".join([CHANNEL if use_channel else ROBOT, *rec,
+                                                       *([] if use_channel else viewer)]),
                      "stats_json": stats_paths["observer"]},
         "sim": {**common, **lanes, "mode": mode, "episodes": cfg.episodes, "seed": cfg.seed,
-                "state_subscribers": ",".join([OBSERVER, *rec]), "stats_json": stats_paths["sim"],
+                "state_subscribers": ",".join([OBSERVER, *rec, *viewer]), "stats_json": stats_paths["sim"],
                 "action_timeout_s": cfg.action_timeout_s},
     }
     if use_channel:
         node_args["channel"] = {**common, "mode": mode, "loss": cfg.channel_loss, "delay_ms": cfg.channel_delay_ms,
                                 "jitter_ms": cfg.channel_jitter_ms, "seed": cfg.channel_seed,
-                                "output_subscribers": ",".join([ROBOT, *rec]), "stats_json": stats_paths["channel"]}
+                                "output_subscribers": ",".join([ROBOT, *rec, *viewer]),
+                                "stats_json": stats_paths["channel"]}
     if record:
         node_args["recorder"] = {"domain_id": domain, "bag_path": bag_path, "stats_json": stats_paths["recorder"],
-                                 "received_features_topic": TOPIC_FEATURES_RX if use_channel else None}
+                                 "received_features_topic": TOPIC_FEATURES_RX if use_channel else None,
+                                 "image_topics": ",".join(IMAGE_TOPICS) if cfg.images else None}
+    if cfg.images:
+        node_args["viewer"] = {**common, "vqvae_path": vq_p, "stats_json": stats_paths["viewer"],
+                               "features_topic": TOPIC_FEATURES_RX if use_channel else TOPIC_FEATURES,
+                               "image_subscribers": ",".join(image_subscribers)}
+    if cfg.live:
+        served = [TOPIC_SIM_STATE, TOPIC_FEATURES, TOPIC_ACTION, *([TOPIC_FEATURES_RX] if use_channel else []),
+                  *(IMAGE_TOPICS if cfg.images else ())]
+        node_args["live"] = {"domain_id": domain, "match_timeout_s": cfg.match_timeout_s, "host": cfg.live_host,
+                             "port": cfg.live_port, "topics": ",".join(served),
+                             "wait_clients": cfg.live_wait_clients, "stats_json": stats_paths["live"]}
     env = {**child_env(domain), "DFC_EXECUTOR": cfg.executor}
     timeout_s, json_path, python = cfg.timeout_s, cfg.json_path, cfg.python
     procs: dict[str, subprocess.Popen[bytes]] = {}
@@ -371,7 +402,8 @@ def _run(cfg: RunConfig, print_summary: bool) -> dict[str, Any]:
     finally:
         # Producers first, together (each waits until its last messages are acknowledged),
         # then the recorder, which drains what DDS still holds and closes the bag.
-        others = {n: p for n, p in procs.items() if n not in ("recorder", "sim")}
+        # The viewer and the live bridge after the sim: they take what is still on its way.
+        others = {n: p for n, p in procs.items() if n not in ("recorder", "sim", "viewer", "live")}
         codes = _stop_all(others, STOP_GRACE_S)
         if "sim" in procs:
             try:  # a finished sim exits by itself once its last states are acknowledged
@@ -379,6 +411,7 @@ def _run(cfg: RunConfig, print_summary: bool) -> dict[str, Any]:
             except subprocess.TimeoutExpired:
                 pass
             codes = {"sim": _stop_all({"sim": procs["sim"]}, STOP_GRACE_S)["sim"], **codes}
+        codes.update(_stop_all({n: p for n, p in procs.items() if n in ("viewer", "live")}, STOP_GRACE_S))
         if "recorder" in procs:
             codes.update(_stop_all({"recorder": procs["recorder"]}, STOP_GRACE_S))
         for sig, handler in previous_handlers.items():
@@ -401,6 +434,12 @@ def _run(cfg: RunConfig, print_summary: bool) -> dict[str, Any]:
         ch = stats.get("channel") or {}
         summary["channel"] = {**(ch.get("channel") or {}), "erased": ch.get("erased", 0),
                               "passed": ch.get("passed", 0), "held_ms": ch.get("held_ms", {})}
+    if cfg.images:  # not link traffic: apart from "topics", which the paper's numbers come from
+        summary["images"] = (stats.get("viewer") or {}).get("sent", {})
+    if cfg.live:
+        lv = stats.get("live") or {}
+        summary["live"] = {"url": f"ws://{cfg.live_host}:{lv.get('port', cfg.live_port)}",
+                           "clients": lv.get("clients", 0), "forwarded": lv.get("forwarded", {})}
     summary.update({"mode": mode, "parallel_episodes": parallel_episodes, "level": level, "beta": beta,
                     "robot": robot, "seed": cfg.seed, "static_bits": cfg.static_bits, "executor": cfg.executor,
                     "domain_id": domain, "workdir": str(work),
@@ -548,6 +587,10 @@ def print_run_summary(summary: dict[str, Any], console: Any | None = None) -> No
         tt.add_row(topic, f"{v['messages']:,}", f"{v['bytes']:,}", "-" if pb is None else f"{pb:,}",
                    "-" if rec is None else f"{rec:,}")
     console.print(tt)
+    for topic, v in (summary.get("images") or {}).items():
+        console.print(f"{topic} (sensor_msgs/Image, not link traffic): {v['messages']:,} images, {v['bytes']:,} bytes")
+    if summary.get("live"):
+        console.print(f"live view: {summary['live']['url']} ({summary['live']['clients']} client(s))")
     if summary.get("bag"):
         console.print(f"bag: [bold]{summary['bag']}[/bold]")
     for name in summary.get("shutdowns_cut_short") or []:

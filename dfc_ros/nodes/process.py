@@ -49,6 +49,18 @@ def parse_node_args(prog: str, summary: str, parameters: dict[str, tuple[Any, st
     return parser.parse_args(raw), ros_args
 
 
+def is_loopback(host: str) -> bool:
+    """Whether every address ``host`` names is a loopback one (``localhost`` resolved)."""
+    import ipaddress
+    import socket
+
+    try:
+        infos = socket.getaddrinfo(host, None)
+    except OSError:
+        return False
+    return bool(infos) and all(ipaddress.ip_address(i[4][0]).is_loopback for i in infos)
+
+
 def wire_size(serialized: bytes) -> int:
     """Bytes a serialized message occupies on DDS: rclpy's CDR (4-byte encapsulation header
     included) padded to a multiple of 4, as the DDS writer sends it (and the recorder's raw

@@ -10,13 +10,17 @@ from functools import lru_cache
 from typing import TYPE_CHECKING
 
 from dfc_ros.topics import (  # noqa: F401  (re-exported: `from dfc_ros.nodes.qos import TOPIC_X`)
+    IMAGE_TOPICS,
     TOPIC_ACTION,
+    TOPIC_CAMERA,
     TOPIC_FEATURES,
     TOPIC_FEATURES_RX,
+    TOPIC_RECONSTRUCTION,
     TOPIC_SIM_STATE,
     TOPIC_TYPES,
     TYPE_ACTION,
     TYPE_FEATURES,
+    TYPE_IMAGE,
     TYPE_SIM_STATE,
 )
 

@@ -25,6 +25,7 @@ from pathlib import Path
 from typing import Any
 
 from dfc_msgs.msg import Action, Features, SimState
+from sensor_msgs.msg import Image
 
 from dfc_ros.bag.traffic import TrafficCounter
 from dfc_ros.bag.writer import BagWriter, default_bag_path
@@ -35,12 +36,14 @@ from dfc_ros.nodes.qos import (
     TOPIC_SIM_STATE,
     TYPE_ACTION,
     TYPE_FEATURES,
+    TYPE_IMAGE,
     TYPE_SIM_STATE,
     recorder_qos_profile,
 )
 from dfc_ros.nodes.runtime import RECORDER, DfcNode, run_node_main
 
-MSG_CLASSES: dict[str, Any] = {TYPE_SIM_STATE: SimState, TYPE_FEATURES: Features, TYPE_ACTION: Action}
+MSG_CLASSES: dict[str, Any] = {TYPE_SIM_STATE: SimState, TYPE_FEATURES: Features, TYPE_ACTION: Action,
+                               TYPE_IMAGE: Image}
 
 
 class RecorderNode(DfcNode):
@@ -60,6 +63,7 @@ class RecorderNode(DfcNode):
         "features_topic": (TOPIC_FEATURES, "Features topic to record"),
         "action_topic": (TOPIC_ACTION, "Action topic to record"),
         "received_features_topic": ("", "also record this Features topic (the robot side of a channel relay)"),
+        "image_topics": ("", "also record these comma-separated sensor_msgs/Image topics (dfc run --images)"),
         "bag_path": ("", "output .mcap (default bags/run-<timestamp>.mcap)"),
         "stats_json": ("", "write per-topic counts as JSON here on exit"),
         "flush_interval_s": (1.0, "close the open chunk after this many seconds"),
@@ -88,6 +92,9 @@ class RecorderNode(DfcNode):
         }
         if p["received_features_topic"]:
             self.topics[str(p["received_features_topic"])] = TYPE_FEATURES
+        for topic in (t.strip() for t in str(p["image_topics"]).split(",")):
+            if topic:
+                self.topics[topic] = TYPE_IMAGE
         qos = recorder_qos_profile()
         for topic, msgtype in self.topics.items():
             self.writer.add_topic(topic, msgtype)

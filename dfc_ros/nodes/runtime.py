@@ -73,6 +73,8 @@ LINK_PARAMETERS: dict[str, tuple[Any, str]] = {
 
 # The node names of the dfc roles (the peers the gates wait for).
 SIM, OBSERVER, ROBOT, CHANNEL, RECORDER = "dfc_sim", "dfc_observer", "dfc_robot", "dfc_channel", "dfc_recorder"
+# The opt-in ones: images (dfc run --images) and the Foxglove WebSocket bridge (dfc run --live).
+VIEWER, LIVE = "dfc_viewer", "dfc_live"
 
 
 def parameter_overrides(args: argparse.Namespace, parameters: dict[str, tuple[Any, str]]) -> list[Any]:
