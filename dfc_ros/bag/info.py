@@ -1,7 +1,8 @@
 """``dfc bag info``: what a recorded bag holds, per topic and per episode.
 
 Per topic: message count, serialized bytes, payload bits (Features: 8 x codebook_bits each),
-mean rate. Per episode: length in steps (from SimState; from Features if the bag has no
+mean rate. Image topics (``dfc run --images``: sensor_msgs/Image) are listed apart, with their
+bytes and size: they are pictures for people, not the link traffic the paper counts. Per episode: length in steps (from SimState; from Features if the bag has no
 states), Features messages, transmissions, payload bits, average bits per feature, and how it
 ended: terminated, truncated, or interrupted (the sim's marker state: no action came in time).
 The mean length is over the completed episodes, as in the run summary.
@@ -18,7 +19,7 @@ from typing import Any
 
 from dfc_ros.bag.reader import is_complete, iter_raw
 from dfc_ros.bag.traffic import N_FEATURES
-from dfc_ros.topics import TYPE_FEATURES, TYPE_SIM_STATE
+from dfc_ros.topics import TYPE_FEATURES, TYPE_IMAGE, TYPE_SIM_STATE
 
 
 def _new_episode(episode: int) -> dict[str, Any]:
@@ -88,7 +89,8 @@ def bag_info(path: str | os.PathLike[str]) -> dict[str, Any]:
         first_ns = raw.log_time_ns if first_ns is None else min(first_ns, raw.log_time_ns)
         last_ns = raw.log_time_ns if last_ns is None else max(last_ns, raw.log_time_ns)
 
-        if raw.msgtype not in (TYPE_FEATURES, TYPE_SIM_STATE) or raw.schema is None:
+        wanted = raw.msgtype in (TYPE_FEATURES, TYPE_SIM_STATE) or (raw.msgtype == TYPE_IMAGE and "width" not in t)
+        if not wanted or raw.schema is None:
             continue
         decoder = decoders.get(raw.schema.id)
         if decoder is None:
@@ -97,6 +99,9 @@ def bag_info(path: str | os.PathLike[str]) -> dict[str, Any]:
                 raise ValueError(f"{raw.topic}: no ros2msg/cdr decoder for its schema")
             decoders[raw.schema.id] = decoder
         msg = decoder(raw.data)
+        if raw.msgtype == TYPE_IMAGE:  # its size, from the first one
+            t.update(width=int(msg.width), height=int(msg.height), encoding=str(msg.encoding))
+            continue
         ep = episodes.get(int(msg.episode))
         if ep is None:
             ep = episodes[int(msg.episode)] = _new_episode(int(msg.episode))
@@ -158,7 +163,8 @@ def bag_info(path: str | os.PathLike[str]) -> dict[str, Any]:
             (last_ns - first_ns) / 1e9 if first_ns is not None and last_ns is not None else 0.0
         ),
         "messages": sum(t["messages"] for t in topics.values()),
-        "topics": dict(sorted(topics.items())),
+        "topics": {k: v for k, v in sorted(topics.items()) if v["type"] != TYPE_IMAGE},
+        "images": {k: v for k, v in sorted(topics.items()) if v["type"] == TYPE_IMAGE},
         "episodes": episode_rows,
         "interrupted_episodes": sum(e["interrupted"] for e in episode_rows),
         "mean_episode_length": sum(lengths) / len(lengths) if lengths else 0.0,
@@ -189,6 +195,14 @@ def print_bag_info(info: dict[str, Any], console: Any | None = None,
                        f"{t['payload_bits']:,}" if t["type"] == TYPE_FEATURES else "-",
                        f"{t['rate_hz']:.1f}")
     console.print(topics)
+    if info.get("images"):
+        images = Table(title="Images (dfc run --images; not link traffic, not in the bits above)")
+        for col in ("topic", "size", "images", "bytes", "rate Hz"):
+            images.add_column(col, justify="left" if col in ("topic", "size") else "right")
+        for name, t in info["images"].items():
+            size = f"{t['width']}x{t['height']} {t['encoding']}" if "width" in t else "-"
+            images.add_row(name, size, f"{t['messages']:,}", f"{t['bytes']:,}", f"{t['rate_hz']:.1f}")
+        console.print(images)
     if not info["episodes"]:
         return
     cut = info.get("interrupted_episodes", 0)

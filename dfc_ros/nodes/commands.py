@@ -1,4 +1,4 @@
-"""``dfc run``, ``dfc replay``, ``dfc replay-robot``, ``dfc bag info``, ``dfc bag recover``."""
+"""``dfc run``, ``dfc replay``, ``dfc replay-robot``, ``dfc bag info``, ``dfc bag video``, ``dfc bag recover``."""
 
 from __future__ import annotations
 
@@ -198,6 +198,38 @@ def bag_info_cmd(
         print(json.dumps(info, indent=2, default=float))
     else:
         print_bag_info(info, console)
+
+
+@bag_app.command("video")
+def bag_video_cmd(
+    bag: Annotated[Path, typer.Argument(help="MCAP bag")],
+    out: Annotated[Path, typer.Option("--out", "-o", help="FILE.mp4 (OpenCV) or FILE.gif (Pillow)")],
+    episode: Annotated[int | None, typer.Option(help="episode to draw (default: the first in the bag)")] = None,
+    source: Annotated[str, typer.Option(
+        help="auto | images (the bag's /dfc/camera, /dfc/reconstruction) | render (from its states and "
+             "features)")] = "auto",
+    fps: Annotated[float, typer.Option(help="frames per second (50 = the sim's real time at --every 1)")] = 50.0,
+    every: Annotated[int, typer.Option(help="draw every k-th step (smaller GIFs)")] = 1,
+    max_steps: Annotated[int | None, typer.Option(help="only the episode's first N steps")] = None,
+    scale: Annotated[float, typer.Option(help="size factor of the 722 x 204 frame")] = 1.0,
+    vqvae: Annotated[Path | None, typer.Option(
+        help="--source render: the VQ-VAE of the run (default: the shipped one)")] = None,
+):
+    """One episode as a video: camera | reconstruction side by side, with the step, the bits
+    chosen and the action on each frame."""
+    from dfc_ros.bag.video import VideoConfig, write_video
+    from dfc_ros.checkpoint import CheckpointError
+
+    if not bag.is_file():
+        raise _fail(f"no such file: {bag}", 2)
+    try:
+        config = VideoConfig(episode=episode, source=source, fps=fps, every=every, max_steps=max_steps,
+                             scale=scale, vqvae_path=str(vqvae) if vqvae is not None else None)
+        result = write_video(bag, out, config)
+    except (CheckpointError, ValueError) as e:
+        raise _fail(str(e), 2) from None
+    console.print(f"{result['out']}: {result['frames']} frames, {result['width']}x{result['height']}, "
+                  f"{result['bytes']:,} bytes")
 
 
 def _one_line(e: BaseException, context: str) -> str:
