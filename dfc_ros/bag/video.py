@@ -103,7 +103,10 @@ def _decoded(path: Path, topics: set[str]) -> Iterator[tuple[str, Any]]:
             raise ValueError(f"{raw.topic}: channel has no schema; cannot decode")
         decoder = decoders.get(raw.schema.id)
         if decoder is None:
-            decoder = decoders[raw.schema.id] = factory.decoder_for("cdr", raw.schema)
+            decoder = factory.decoder_for("cdr", raw.schema)
+            if decoder is None:
+                raise ValueError(f"{raw.topic}: no ros2msg/cdr decoder for its schema")
+            decoders[raw.schema.id] = decoder
         yield raw.topic, decoder(raw.data)
 
 
