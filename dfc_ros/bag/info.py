@@ -4,7 +4,8 @@ Per topic: message count, serialized bytes, payload bits (Features: 8 x codebook
 mean rate. Image topics (``dfc run --images``: sensor_msgs/Image) are listed apart, with their
 bytes and size: they are pictures for people, not the link traffic the paper counts. Per
 episode: length in steps (from SimState; from Features if the bag has no states), Features
-messages, transmissions, payload bits, average bits per feature, and how it ended: terminated, truncated, or interrupted (the sim's marker state: no action came in time).
+messages, transmissions, payload bits, average bits per feature, and how it ended: terminated,
+truncated, or interrupted (the sim's marker state: no action came in time).
 The mean length is over the completed episodes, as in the run summary.
 """
 
