@@ -246,7 +246,8 @@ def test_node_reports_missing_model_in_one_line(python_exe: str, repo_root: Path
     assert "Traceback" not in err and "checkpoint not found" in err, err
 
 
-@pytest.mark.parametrize("module", ["sim_node", "observer_node", "robot_node", "channel_node", "recorder_node"])
+@pytest.mark.parametrize("module", ["sim_node", "observer_node", "robot_node", "channel_node", "recorder_node",
+                                    "viewer_node", "live_node"])
 def test_every_node_prints_its_help(module: str) -> None:
     """``dfc-<node> --help``: the node's short summary and one line per parameter (argparse
     formats help texts with %, so a parameter's help may not break it), exit 0."""
