@@ -107,7 +107,7 @@ class LiveNode(DfcNode):
             for topic, msgtype in self.topics.items()}
         self.server = foxglove.start_server(name="dfc_ros", host=host, port=port, server_listener=Listener())
         self.port = int(self.server.port)
-        self.forwarded = TrafficCounter()
+        self.forwarded = TrafficCounter(feature_topics=())  # messages and bytes (payload bits: the link nodes)
         self._qos = qos_profile()
         self.get_logger().info(f"Foxglove WebSocket server on ws://{host}:{self.port} ({', '.join(self.topics)})")
         if self.wait_clients > 0:
