@@ -237,7 +237,7 @@ def channel_sweep_cmd(
 
     values: list[float] = losses  # type: ignore[assignment]  # as _losses parsed it
     try:
-        result = channel_sweep.sweep(values, episodes, seed, robot, levels=levels, echo=typer.echo)  # type: ignore[arg-type]
+        result = channel_sweep.sweep(values, episodes, seed, robot, levels=levels, echo=typer.echo)
     except CheckpointError as e:
         typer.echo(f"error: {e}", err=True)
         raise typer.Exit(2) from None

@@ -56,6 +56,9 @@ def run_cmd(
     channel_loss: Annotated[float, typer.Option(help="channel relay: erasure probability per message, 0..1")] = 0.0,
     channel_delay_ms: Annotated[float, typer.Option(help="channel relay: one-way delay (ms)")] = 0.0,
     channel_jitter_ms: Annotated[float, typer.Option(help="channel relay: extra uniform delay 0..J ms")] = 0.0,
+    channel_seed: Annotated[int, typer.Option(
+        help="channel relay: seed of its erasure pattern (one draw per episode and step, as dfc eval --loss's) "
+             "and jitter")] = 0,
     parallel: Annotated[int | None, typer.Option(
         help="lockstep: episodes in flight at once (same episodes, higher throughput; default 3, at most "
              "--episodes)")] = None,
@@ -101,7 +104,7 @@ def run_cmd(
             seed=seed, static_bits=-1 if static is None else static, domain_id=domain_id, vqvae_path=vqvae_path,
             robot_path=robot_path, observer_path=observer_path, record=not no_bag, timeout_s=timeout,
             channel_loss=channel_loss, channel_delay_ms=channel_delay_ms, channel_jitter_ms=channel_jitter_ms,
-            parallel_episodes=parallel, executor=executor, action_timeout_s=action_timeout,
+            channel_seed=channel_seed, parallel_episodes=parallel, executor=executor, action_timeout_s=action_timeout,
             auth=not no_auth, key_file=key_file, images=images, live=live, live_host=live_host, live_port=live_port,
             live_wait_clients=live_wait)
     except ValueError as e:
