@@ -12,7 +12,7 @@ from conftest import invoke_dfc
 
 from dfc_ros.codec import jpeg
 from dfc_ros.config import ConfigError, apply_overrides
-from dfc_ros.train import pipeline
+from dfc_ros.train import pipeline, ray_engine
 from dfc_ros.train.observer import ObserverConfig
 
 DFC = [sys.executable, "-m", "dfc_ros.cli"]
@@ -120,44 +120,29 @@ def _pipeline_budget():
     return module
 
 
-def test_budget_group_order_takes_every_group_once_longest_first():
-    budget = _pipeline_budget()
-    order = budget.group_order(pipeline.STAGE_GROUPS)
-    assert sorted(order) == sorted(pipeline.STAGE_GROUPS)
-    free = [g for g in order if g not in budget.GROUP_NEEDS and g != "jpeg"]
-    minutes = [budget.GROUP_MINUTES[g] for g in free]
-    assert minutes == sorted(minutes, reverse=True)
-    assert budget.group_order(["C", "A", "B", "statics"]) == ["A", "B", "statics", "C"]
-    assert budget.group_order(["voi"]) == ["voi"]
-    # robot_jpeg's group (73 min) goes before the two groups that fine-tune its robot (103, 61 min)
-    assert budget.group_order(["A", "neural-codec", "jpeg", "jpeg-dynamic"]) == [
-        "jpeg", "neural-codec", "jpeg-dynamic", "A"]
-    for group, needs in budget.GROUP_NEEDS.items():
-        assert all(order.index(n) < order.index(group) for n in needs)
-    assert budget.next_group(["jpeg", "neural-codec", "A"], running=[]) == "jpeg"
-    # jpeg running: its dependents wait, a free group goes first
-    assert budget.next_group(["neural-codec", "jpeg-dynamic", "A"], running=["jpeg"]) == "A"
-    assert budget.next_group(["neural-codec", "jpeg-dynamic"], running=["jpeg", "C"]) is None
-    assert budget.next_group(["neural-codec", "jpeg-dynamic"], running=["C"]) == "neural-codec"
-    assert budget.next_group([], running=["C"]) is None
+def test_pipeline_budget_replays_the_ray_engine():
+    from dfc_ros.train.pipeline import Stage
 
-
-def test_pipeline_budget_replays_the_scheduler():
     budget = _pipeline_budget()
-    # jpeg first (its dependents wait for it), A beside it, then neural-codec once jpeg is done
-    assert budget.makespan({"jpeg": 10.0, "neural-codec": 5.0, "A": 3.0}, ["A", "neural-codec", "jpeg"], 2) == 15.0
-    assert budget.makespan({"jpeg": 10.0, "neural-codec": 5.0, "A": 3.0}, ["A", "neural-codec", "jpeg"], 1) == 18.0
-    # every model and evaluation of the shipped set's run has its group, and every group is there
+    # a -> b, c independent of both: on 2 CPUs c runs beside a; on 1 after b; a 2-CPU stage waits for both
+    a, b, c = Stage("a"), Stage("b", needs=("a",)), Stage("c")
+    seconds = {"a": 10.0, "b": 5.0, "c": 3.0}
+    assert budget.replay([a, b, c], seconds, 2)[0] == 15.0
+    assert budget.replay([a, b, c], seconds, 1)[0] == 18.0
+    wide = Stage("w", cpus=2)
+    span, start = budget.replay([a, c, wide], {**seconds, "w": 4.0}, 2)
+    assert start["w"] == 10.0 and span == 14.0
+    assert budget.critical_chain([a, b, c], seconds) == (15.0, ["a", "b"])
+    # the shipped set's run recorded a time for every stage of the full table that trains or evaluates
+    # (data collection aside), and its two-CPU replay is at least its CPU-seconds / 2
     run = json.loads((Path(__file__).parents[1] / "results" / "pipeline_core_shipped.json").read_text())
-    assert set(budget.group_minutes(run)) == {*pipeline.STAGE_GROUPS, "shared"}
-    with pytest.raises(ValueError):
-        budget.stage_group("something_else")
-    # a lower bound: the run recorded there took its wall_seconds with every stage of it in the file
-    old = json.loads((Path(__file__).parents[1] / "results" / "pipeline_core.json").read_text())
-    minutes = budget.group_minutes(old)
-    groups = [g for g in pipeline.STAGE_GROUPS if g in minutes]
-    wall_minutes = old["wall_seconds"] / 60
-    assert 0.9 * wall_minutes < minutes["shared"] + budget.makespan(minutes, groups, 2) <= wall_minutes
+    stages = pipeline.stage_table("full", Path("unused"))
+    secs = ray_engine.recorded_seconds(stages, run)
+    assert {s.name for s in stages if s.train is not None or s.evaluations} - set(secs) == {"collect"}
+    span, _ = budget.replay(stages, secs, 2)
+    assert sum(secs[s.name] * min(s.cpus, 2) for s in stages if s.name in secs) / 2 <= span
+    shipped = str(Path(__file__).parents[1] / "results" / "pipeline_core_shipped.json")
+    assert budget.main([shipped, "--only", "C,nope"]) == 2
 
 
 def test_config_overrides():
