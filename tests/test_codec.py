@@ -306,3 +306,4 @@ def test_quantize_all_small_batch_path_gives_the_same_codewords() -> None:
             want_idx = torch.stack([cb.indices(z) for cb in vq.codebooks], 1)
             want_zq = torch.stack([cb.lookup(want_idx[:, i]) for i, cb in enumerate(vq.codebooks)], 1)
         assert torch.equal(idx, want_idx) and torch.equal(zq, want_zq)
+        vq.codebook(1 + n % 6).embedding.mul_(1.5)  # its joint table is kept: a changed codebook renews it

@@ -222,12 +222,22 @@ class VQVAE(nn.Module):
         """``quantize_all`` for a few rows (the observer node's what-ifs): the distances to every
         level's codewords in one op over the 126 concatenated ones (the same sums, so the same
         indices), one lookup. At batch 1 it is 1.5x faster; at training batches, slower."""
-        table = torch.cat([cb.embedding for cb in self.levels])  # (126, D)
+        table, sizes, first = self._joint_table()
         d = (z.unsqueeze(-2) - table).pow(2).sum(-1)  # (N, F, 126)
-        sizes = [cb.size for cb in self.levels]
         idx = torch.stack([part.argmin(-1) for part in d.split(sizes, -1)], 1)  # (N, 6, F)
-        first = torch.tensor([0, *sizes[:-1]]).cumsum(0).view(1, -1, 1)
         return idx, table[idx + first]
+
+    def _joint_table(self) -> tuple[torch.Tensor, list[int], torch.Tensor]:
+        """The 126 codewords concatenated, the levels' sizes and first rows: made again only when a
+        codebook changed (an in-place update or a load bumps its tensor's version)."""
+        key = tuple((cb.embedding.data_ptr(), cb.embedding._version) for cb in self.levels)
+        if getattr(self, "_joint_key", None) != key:
+            sizes = [cb.size for cb in self.levels]
+            with torch.no_grad():
+                table = torch.cat([cb.embedding for cb in self.levels])  # (126, D)
+            self._joint = (table, sizes, torch.tensor([0, *sizes[:-1]]).cumsum(0).view(1, -1, 1))
+            self._joint_key = key
+        return self._joint
 
     def decode(self, zq: torch.Tensor) -> torch.Tensor:
         """Quantized features -> reconstructed observation in [0, 1] (for evaluation and rewards:
