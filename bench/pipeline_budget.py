@@ -28,9 +28,10 @@ from dfc_ros.train.pipeline import STAGE_GROUPS
 # Rough minutes of each stage group in the full preset here, in a 1-thread process beside
 # another (from the lanes of results/pipeline_core_shipped.json where that run made the group
 # whole, else from results/pipeline_core.json; A-distortion estimated): only to order ``group_order``
-# (the order the old ``--workers`` lanes took the groups in, which ``makespan`` replays).
-GROUP_MINUTES = {"C": 16.5, "statics": 18, "voi": 5, "B": 32, "C-replica": 10, "A-distortion": 40, "B-distortion": 15,
-                 "B-estimate": 30, "jpeg": 73, "A": 38, "paper": 16.5,
+# (the order the old ``--workers`` lanes took the groups in, which ``makespan`` replays). action:
+# its two evaluations' times in dfc_ros/models/eval/action*_robust.json.
+GROUP_MINUTES = {"C": 16.5, "statics": 18, "voi": 5, "action": 2, "B": 32, "C-replica": 10, "A-distortion": 40,
+                 "B-distortion": 15, "B-estimate": 30, "jpeg": 73, "A": 38, "paper": 16.5,
                  "neural-codec": 103, "jpeg-dynamic": 61, "paper-retrained": 109}
 
 
@@ -71,6 +72,7 @@ GROUP_PATTERNS = (
     (r"^(robot_paper|static\d_paper)$", "paper"),
     (r"^(static|estimator_for_static)", "statics"),
     (r"^voi", "voi"),
+    (r"^action", "action"),
     (r"_A_.*_distortion", "A-distortion"),
     (r"_B_.*_distortion", "B-distortion"),
     (r"_estimate", "B-estimate"),

@@ -38,7 +38,8 @@ def test_quick_pipeline_end_to_end(tmp_path):
     assert {"collect", "vqvae", "estimator", "total"} <= set(data["stage_seconds"])
     schemes = {r["scheme"] for r in data["results"]}
     assert schemes == {"dynamic-A", "dynamic-A-distortion", "dynamic-B", "dynamic-B-distortion", "dynamic-B-estimate",
-                       "dynamic-C", "dynamic-C-replica", "static", "voi", "jpeg", "neural-codec", "dynamic-jpeg"}
+                       "dynamic-C", "dynamic-C-replica", "static", "voi", "action", "action-on-change", "jpeg",
+                       "neural-codec", "dynamic-jpeg"}
     # Level B with each sender's own estimator (the general one fine-tuned on its traffic): the
     # robust robot's static rows and the Level B observer.
     adapted = [r for r in data["results"] if r.get("state_mse_adapted") is not None]
@@ -80,6 +81,11 @@ def test_quick_pipeline_end_to_end(tmp_path):
             assert r["robot"] in ("jpeg", "jpeg_dynamic") and 100 < r["bytes_per_step"] < 5000
             continue
         if r["scheme"] == "dynamic-jpeg":
+            continue
+        if r["scheme"].startswith("action"):  # Level C's lower bound: 1 bit per message, no features
+            assert r["level_histogram"] is None and r["psnr_db"] is None and r["state_mse"] is None
+            assert r["avg_bits_per_step"] == pytest.approx(r["sent_fraction"])
+            assert r["avg_bits_per_feature"] == pytest.approx(r["sent_fraction"] / 8)
             continue
         if r["scheme"] == "neural-codec":  # real range-coded sizes
             assert r["bytes_per_step"] > 0 and r["lmbda"] == 0.004
@@ -149,7 +155,8 @@ def test_pipeline_budget_replays_the_scheduler():
     assert budget.makespan({"jpeg": 10.0, "neural-codec": 5.0, "A": 3.0}, ["A", "neural-codec", "jpeg"], 1) == 18.0
     # every model and evaluation of the shipped set's run has its group, and every group is there
     run = json.loads((Path(__file__).parents[1] / "results" / "pipeline_core_shipped.json").read_text())
-    assert set(budget.group_minutes(run)) == {*pipeline.STAGE_GROUPS, "shared"}
+    # (but the action baselines, added after that run)
+    assert set(budget.group_minutes(run)) == {*pipeline.STAGE_GROUPS, "shared"} - {"action"}
     with pytest.raises(ValueError):
         budget.stage_group("something_else")
     # a lower bound: the run recorded there took its wall_seconds with every stage of it in the file

@@ -68,6 +68,10 @@ def synthetic_results(path: Path, models: dict | None = None) -> Path:
         for bits in range(1, 7):
             rows.append(_row("static", float(bits), min(500.0, scale * 80 * bits), 20 + 2 * bits, 0.2 / bits,
                              robot=robot, bits=bits, models=models))
+    for scheme, sent in (("action", 1.0), ("action-on-change", 0.3)):  # Level C's lower bound
+        row = _row(scheme, sent / 8, 500.0, None, None)
+        row.update(avg_bits_per_step=sent, level_histogram=None, sent_fraction=sent, cdr_bytes_per_step=48.0 * sent)
+        rows.append(row)
     data = {"preset": "synthetic", "seed": 3, "stage_seconds": {"eval": 12.0, "total": 12.0},
             "vqvae": {"psnr_db_6bit": 32.0}, "results": rows}
     path.write_text(json.dumps(data, indent=1))
@@ -119,8 +123,18 @@ def test_make_report_writes_every_figure_the_report_and_the_readme_headline(tmp_
     assert "5 episodes per point (episode seed 10000)" in report
     assert "(performance.png)" in report and "(levels.png)" in report and "(rmsd.png)" in report
     assert "(results/performance.png)" not in report
-    assert "| dynamic-C | C | 0.15 | robust | 0.80 |" in report
-    assert "| static | – | 6-bit | paper | 6.00 |" in report
+    assert "| dynamic-C | C | 0.15 | robust | 0.800 | 6.40 | 38.4 |" in report  # CDR B/step from its histogram
+    assert "| static | – | 6-bit | paper | 6.000 | 48.00 | 52.0 |" in report
+    assert "| action-on-change | – | – | robust | 0.037 | 0.30 | 14.4 | 500.0 ± 25.0 |" in report
+    # Level C's lower bound against the learnt observers, computed: dynamic-C beta 0.15 is the only
+    # one at <= 1.5 bits/feature and the cheapest: 0.8 / 0.0375 = 21.3x the bits, 250 steps shorter
+    assert "## Level C's lower bound: sending the action (computed)" in report
+    assert ("only when the action changes: 500.0 ± 25.0 steps at 0.037 bits/feature, 14.4 CDR B/step, "
+            "a message on 30.0 % of steps") in report
+    assert ("the longest-balancing one at <= 1.5 bits/feature, dynamic-C beta 0.15, 250.0 ± 12.5 steps at "
+            "0.800 bits/feature, 38.4 CDR B/step: 21.3x the bits per feature of action-on-change, episodes "
+            "250.0 steps shorter.") in report
+    assert summary["action_bound"]["best_within_budget"]["bits_ratio"] == pytest.approx(0.8 / 0.0375)
     assert "dynamic-C Pareto-dominates static (robot_paper) on (bits/feature, episode length): yes, 6 of 6" in report
     assert "## The paper's Pareto claims vs our numbers" in report
     assert any(ln.startswith("Level C: dynamic-C Pareto-dominates") for ln in lines)

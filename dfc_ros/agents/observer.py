@@ -640,6 +640,51 @@ class VoIObserver:
         pass
 
 
+class ActionObserver:
+    """Baseline for Level C, the lower bound of remote control: the observer sends the action
+    itself, not features. It runs a replica of the robot (greedy, the same weights) fed this
+    step's 6-bit message every step, i.e. the robot's policy on the 6-bit features, and sends
+    the action the replica takes: 1 bit (``codec/wire.py: ACTION_BITS``) = 1/8 bit per feature.
+    The robot side applies it (``agents/robot.py: ActionReceiver``), so on a lossless channel
+    the episode is the static 6-bit codebook's with the same robot, action for action.
+
+    ``on_change``: send only where the action differs from the last one sent in the episode
+    (the first step of an episode always sends); the robot repeats its last action on silence.
+    With channel loss a lost message leaves the robot repeating its last received action; the
+    observer is not told (no acknowledgement), so after a lost change the robot can keep the
+    stale action until the next change is sent.
+    """
+
+    def __init__(self, robot: Robot, link: FeatureLink, n: int, on_change: bool = False):
+        self.replica = RobotRuntime(robot, n, greedy=True)
+        self.link = link
+        self.n = n
+        self.on_change = on_change
+        self.last_sent = np.full(n, -1, np.int64)  # -1: nothing sent yet in the episode
+        self._six = torch.full((n,), N_LEVELS - 1, dtype=torch.long)
+
+    @property
+    def scheme(self) -> str:
+        return "action-on-change" if self.on_change else "action"
+
+    def reset(self, mask: torch.Tensor | None = None) -> None:
+        mask = torch.ones(self.n, dtype=torch.bool) if mask is None else mask
+        self.replica.reset(mask)
+        self.last_sent[mask.numpy()] = -1
+
+    @torch.no_grad()
+    def command(self, z: torch.Tensor) -> tuple[np.ndarray, np.ndarray]:
+        """Encoder output ``z (N, 8, 8)`` -> (send ``(N,)`` bool, the replica's action ``(N,)``)."""
+        _, zq = self.link.quantize(z, self._six)
+        action, _, _ = self.replica.act(zq, self._six)
+        send = action != self.last_sent if self.on_change else np.ones(self.n, bool)
+        self.last_sent = np.where(send, action, self.last_sent)
+        return send, action
+
+    def robot_acted(self, action: np.ndarray) -> None:
+        pass
+
+
 class DistortionRule:
     """Baseline without learning for Levels A and B: each step the level maximising latent PSNR
     - ``lam`` x bits (``distortion_choice`` on a ``HeldCopy``): nothing is sent while the

@@ -15,6 +15,9 @@ Variants:
   grid settings.
 
 Action space: {0: push left, 1: push right}. The robot never sees the true state.
+
+``ActionReceiver`` is the robot side of the action baselines (``agents/observer.py:
+ActionObserver``): no network, it applies the action it receives and repeats it on silence.
 """
 
 from __future__ import annotations
@@ -134,3 +137,22 @@ class RobotRuntime:
         logits, value, self.state = self.step(self.receiver.features(self.robot.spec.with_level), self.state)
         action, probs = pick_actions(logits, self.greedy, self.gen)
         return action.numpy(), probs[:, 1].numpy(), value.numpy()
+
+
+class ActionReceiver:
+    """The robot side of the action baselines for ``n`` episodes: it applies the action it
+    receives and, on a step without one (silence, or a message the channel lost), repeats the
+    last one it received; before the first of an episode it pushes left (0), as the sim's
+    deadline fallback does (``nodes/sim_node.py``)."""
+
+    def __init__(self, n: int):
+        self.last = np.zeros(n, np.int64)
+
+    def act(self, received: np.ndarray, action: np.ndarray) -> np.ndarray:
+        """``received (n,)`` bool: an action arrived this step; ``action (n,)``: what it carries
+        (read only where received). Returns the actions applied."""
+        self.last = np.where(np.asarray(received, bool), np.asarray(action, np.int64), self.last)
+        return self.last.copy()
+
+    def reset(self, mask: np.ndarray | torch.Tensor) -> None:
+        self.last[np.asarray(mask, bool)] = 0

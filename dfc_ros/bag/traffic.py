@@ -29,6 +29,14 @@ class TopicTraffic:
     payload_bits: int = 0
 
 
+def wire_size(serialized: bytes) -> int:
+    """Bytes a serialized message occupies on DDS: rclpy's CDR (4-byte encapsulation header
+    included) padded to a multiple of 4, as the DDS writer sends it (and the recorder's raw
+    subscription receives it)."""
+    n = len(serialized)
+    return n + (-n % 4)
+
+
 def _align(offset: int, n: int) -> int:
     # CDR aligns relative to the end of the 4-byte encapsulation header.
     rel = offset - 4

@@ -15,6 +15,7 @@ without a summary are still readable with :func:`dfc_ros.bag.reader.read_message
 
 from __future__ import annotations
 
+import functools
 import os
 import time
 from collections.abc import Mapping
@@ -235,6 +236,17 @@ class BagWriter:
         tb: TracebackType | None,
     ) -> None:
         self.close()
+
+
+def serialize(msgtype: str, msg: Any) -> bytes:
+    """CDR bytes (encapsulation header included) of a dict / object for ``msgtype``, without a
+    writer: ``BagWriter.serialize``'s encoder (mcap_ros2's; no rclpy)."""
+    return bytes(_shared_encoder(normalize_type(msgtype))(msg))
+
+
+@functools.cache
+def _shared_encoder(full_type: str) -> Any:
+    return _encoder_for(full_type)
 
 
 def _encoder_for(full_type: str) -> Any:

@@ -3,6 +3,10 @@
 A message quantized with ``v`` bits per feature carries 8 indices of v bits each = 8 v bits =
 exactly v bytes, most significant bit first, feature 0 first. ``v = 0`` (no transmission) is
 the empty payload. This module is the only place that packs or unpacks payloads.
+
+The action baselines (``agents/observer.py: ActionObserver``) send the robot's action instead:
+``ACTION_BITS`` = 1 bit (0 = push left, 1 = push right), which on the wire fills one byte
+(MSB first, as codeword indices: right = 0x80, left = 0x00).
 """
 
 from __future__ import annotations
@@ -44,6 +48,23 @@ def unpack(payload: bytes, bits: int) -> np.ndarray:
     bit_matrix = bit_stream.reshape(N_FEATURES, bits)
     weights = 1 << np.arange(bits - 1, -1, -1)
     return bit_matrix.astype(np.int64) @ weights
+
+
+ACTION_BITS = 1  # an action message's payload bits: {left, right}
+
+
+def pack_action(action: int) -> bytes:
+    """An action 0 / 1 -> its one-byte payload (the bit MSB first, zero padded)."""
+    if action not in (0, 1):
+        raise PayloadError(f"action must be 0 or 1, got {action}")
+    return np.packbits(np.array([action], np.uint8)).tobytes()
+
+
+def unpack_action(payload: bytes) -> int:
+    """A one-byte action payload -> the action. Raises ``PayloadError`` on a mismatch."""
+    if len(payload) != 1 or payload[0] & 0x7F:
+        raise PayloadError(f"an action payload is one byte 0x00 or 0x80, got {payload.hex() or 'nothing'}")
+    return payload[0] >> 7
 
 
 def payload_bits(bits: int) -> int:

@@ -25,6 +25,11 @@ same input as over the VQ link (the encoder's features of the true observation).
 ``StepResult.payload_bytes`` is what a step puts on the link: a VQ message of v bits per
 feature is 8 features x v bits = v bytes, so a cost per byte is the paper's cost per bit per
 feature; for JPEG it is the real encoded size.
+
+``RemoteSystem.transmit_action`` is the same step for the action baselines
+(``agents/observer.py: ActionObserver``): the message is the robot's action (1 bit, one byte on
+the wire), the robot side applies it or repeats its last one (``agents/robot.py:
+ActionReceiver``); the channel erases action messages as it does feature messages.
 """
 
 from __future__ import annotations
@@ -36,8 +41,8 @@ import numpy as np
 import torch
 
 from dfc_ros.agents.estimator import Estimator, EstimatorRuntime
-from dfc_ros.agents.robot import Robot, RobotRuntime, pick_actions
-from dfc_ros.codec import jpeg
+from dfc_ros.agents.robot import ActionReceiver, Robot, RobotRuntime, pick_actions
+from dfc_ros.codec import jpeg, wire
 from dfc_ros.codec.vqvae import EMBED_DIM, MAX_BITS, N_FEATURES, VQVAE, psnr
 from dfc_ros.envs.image_link import ImageLink, ImageSetting
 from dfc_ros.envs.remote_pomdp import CameraCartPole, FeatureLink
@@ -56,10 +61,17 @@ class StepResult:
     psnr_db: np.ndarray | None  # robot-side reconstruction vs the observation (Level A)
     state_mse: np.ndarray | None  # robot-side estimate vs the true state, mean of 4 (Level B)
     payload_bytes: np.ndarray  # bytes sent this step (VQ: = bits; JPEG: the encoded size)
+    payload_bits: np.ndarray | None = None  # bits sent this step where not 8 x payload_bytes (an action: 1)
 
     @property
     def done(self) -> np.ndarray:
         return self.terminated | self.truncated
+
+    @property
+    def message_bits(self) -> np.ndarray:
+        """The paper's cost of the step: the payload bits sent (8 x v for a VQ message of v
+        bits per feature, 8 x bytes for JPEG, 1 for an action message)."""
+        return 8 * self.payload_bytes if self.payload_bits is None else self.payload_bits
 
 
 class _ObservedEpisodes:
@@ -124,6 +136,7 @@ class RemoteSystem(_ObservedEpisodes):
         self.loss = loss
         self._channel_rng = np.random.default_rng([seed, 0xC4A7])  # its own stream: loss 0 changes nothing
         self.robot = RobotRuntime(robot, n, greedy=robot_greedy, seed=seed)
+        self.action_receiver = ActionReceiver(n)  # the robot side of the action baselines
         self.estimator = EstimatorRuntime(estimator, n) if estimator is not None else None
         self.reconstruct = reconstruct
         self.recon: torch.Tensor | None = None
@@ -191,6 +204,31 @@ class RemoteSystem(_ObservedEpisodes):
         self._observed = False
         return StepResult(sent, delivered, state, action, prob_right, reward, term, trunc, psnr_db, state_mse,
                           payload_bytes=sent.astype(np.float64))
+
+
+    def transmit_action(self, send: np.ndarray, action: np.ndarray) -> StepResult:
+        """The step of the action baselines: ``send (N,)`` bool, a message carrying ``action
+        (N,)`` goes out (read where ``send``); the channel may erase it; the robot side applies
+        what arrives or repeats its last action (``ActionReceiver``). No features reach the robot
+        side: ``psnr_db`` and ``state_mse`` are None. ``bits`` / ``delivered_bits`` are 1 where an
+        action message was sent / arrived, ``payload_bytes`` its one byte, ``payload_bits`` its
+        1 bit; ``prob_right`` is the applied action's (0 or 1: the robot side has no policy)."""
+        assert self._observed, "observe() first"
+        sent = np.asarray(send, bool)
+        delivered = sent
+        if self.loss > 0:
+            delivered = sent & ~(self._channel_rng.random(self.n) < self.loss)
+        state = self.env.state.copy()
+        applied = self.action_receiver.act(delivered, action)
+        reward, term, trunc = self.env.step(applied)
+        done = term | trunc
+        if done.any():
+            self.action_receiver.reset(done)
+        self._observed = False
+        one = sent.astype(np.int64)
+        return StepResult(one, delivered.astype(np.int64), state, applied, applied.astype(np.float64), reward, term,
+                          trunc, None, None, payload_bytes=one * float(len(wire.pack_action(1))),
+                          payload_bits=one * float(wire.ACTION_BITS))
 
 
 class ImageRemoteSystem(_ObservedEpisodes):

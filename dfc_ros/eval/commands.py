@@ -50,6 +50,10 @@ def eval_cmd(
                       "observer's 6-bit one (estimator_for_static6) + LAMBDA x bits")] = None,
     estimate_threshold: Annotated[float, typer.Option(
         min=0.0, max=1.0, help="the estimate rule's VoI threshold on the robot replica's P(right)")] = 0.3,
+    send_action: Annotated[Literal["every-step", "on-change"] | None, typer.Option(
+        help="Level C's lower bound (no learning): send the action the robot's policy takes on the 6-bit features "
+             "(1 bit) every step, or only when it changes (the robot repeats its last action on silence or loss)")
+    ] = None,
     jpeg: Annotated[str | None, typer.Option(
         callback=_jpeg_setting,
         help="JPEG baseline SCALE,QUALITY,GRAY_LEVELS (e.g. 0.25,30,256) with robot_jpeg")] = None,
@@ -84,7 +88,9 @@ def eval_cmd(
                      robot=str(models_registry.model_path(models_registry.robot_name(robot), models)),
                      vqvae=str(models_registry.vqvae_path(models)),
                      estimator=str(models_registry.estimator_path(models)))
-    if voi is not None:
+    if send_action is not None:
+        cfg.send_action = send_action
+    elif voi is not None:
         cfg.voi_threshold = voi
     elif distortion_rule is not None:
         cfg.distortion_lambda = distortion_rule
@@ -106,6 +112,10 @@ def eval_cmd(
             raise typer.BadParameter(f"no observer model at {observer} (see `dfc models`)")
         cfg.observer = str(observer)
     cfg.estimator = _estimator_for(estimator, cfg, models)
+    if cfg.send_action and checkpoint.exists(cfg.robot) and \
+            checkpoint.load_meta(Path(cfg.robot)).get("config", {}).get("variant") == "jpeg":
+        raise typer.BadParameter("the action baselines drive a robot of the VQ-VAE link, not a JPEG one",
+                                 param_hint="--send-action")
     try:
         result = evaluate(cfg)
     except checkpoint.CheckpointError as e:
@@ -114,7 +124,8 @@ def eval_cmd(
     hist = result.pop("level_histogram")
     result.pop("config")
     table = _metrics_table(result)
-    table.add_row("levels 0..6", " ".join(f"{h:.2f}" for h in hist))
+    if hist is not None:
+        table.add_row("levels 0..6", " ".join(f"{h:.2f}" for h in hist))
     console.print(table)
     if json_path:
         json_path.write_text(json.dumps({**result, "level_histogram": hist, "config": vars(cfg)}, indent=2) + "\n")
@@ -126,8 +137,8 @@ def _estimator_for(choice: str, cfg: EvalConfig, models: Path) -> str:
     if choice == "general":
         return cfg.estimator
     if choice == "adapted":
-        if cfg.voi_threshold >= 0:
-            raise typer.BadParameter("no adapted estimator for the VoI baseline", param_hint="--estimator")
+        if cfg.voi_threshold >= 0 or cfg.send_action:
+            raise typer.BadParameter("no adapted estimator for the VoI or action baselines", param_hint="--estimator")
         path = models_registry.model_path(models_registry.adapted_estimator_name(cfg.observer, cfg.static_bits), models)
         how = f"`dfc train estimator --adapt-to {cfg.observer}`" if cfg.observer else \
             f"`dfc train estimator --adapt-static {cfg.static_bits}`"

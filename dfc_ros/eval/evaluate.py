@@ -3,15 +3,21 @@
 Runs ``episodes`` episodes as parallel slots of one ``RemoteSystem`` (each slot runs one
 episode and then idles), and reports:
 - ``mean_episode_length`` (steps, max 500) and its standard error;
-- ``avg_bits_per_feature`` over all steps (0 on skipped steps), ``avg_bits_per_step`` = 8 x,
-  ``bytes_per_step`` = bits per feature (a VQ message of v bits per feature is v bytes); over
-  the JPEG link (a ``jpeg`` robot: ``envs/system.py: ImageRemoteSystem``) the real JPEG bytes,
-  and bits per feature = bytes, the image codecs' convention (``eval/image_codecs.py``);
+- ``avg_bits_per_step``: the payload bits sent per step over all steps (0 on skipped steps),
+  ``avg_bits_per_feature`` = that / 8; ``bytes_per_step``: the payload bytes (a VQ message of v
+  bits per feature is v bytes); over the JPEG link (a ``jpeg`` robot: ``envs/system.py:
+  ImageRemoteSystem``) the real JPEG bytes, and bits per feature = bytes, the image codecs'
+  convention (``eval/image_codecs.py``); the action baselines (``send_action``) send 1 bit
+  (= 0.125 bits per feature) in one byte per message;
+- ``cdr_bytes_per_step`` / ``cdr_bytes_per_step_lockstep``: the serialized Features messages'
+  bytes on DDS per step, silence sending nothing / an empty message (``eval/message_bytes.py``;
+  None over the JPEG link, which has no ROS message);
 - ``psnr_db`` of the robot-side reconstruction vs the observation, per step (Level A);
 - ``state_mse`` of the robot-side Level B estimate vs the true state, per step;
 - ``rmsd_angle`` / ``rmsd_position``: true RMS deviation of theta / x from the centre over
   all steps (the authors' "RMS position" was (sum x)^2; this is sqrt(mean x^2));
-- ``level_histogram``: fraction of steps at each codebook level 0..6;
+- ``level_histogram``: fraction of steps at each codebook level 0..6 (None for the action
+  baselines); ``sent_fraction``: of the steps, the fraction that sent a message;
 - ``delivered_fraction``: of the messages sent, the fraction the channel delivered (``loss``).
 """
 
@@ -28,6 +34,7 @@ import torch
 from dfc_ros import checkpoint, models_registry
 from dfc_ros.agents.estimator import Estimator
 from dfc_ros.agents.observer import (
+    ActionObserver,
     DistortionRule,
     EstimateCopy,
     EstimateRule,
@@ -37,13 +44,16 @@ from dfc_ros.agents.observer import (
     VoIObserver,
 )
 from dfc_ros.agents.robot import Robot
-from dfc_ros.codec.vqvae import MAX_BITS, VQVAE
+from dfc_ros.codec.vqvae import MAX_BITS, N_FEATURES, VQVAE
 from dfc_ros.envs.system import ImageRemoteSystem, RemoteSystem, StepResult, make_system
+from dfc_ros.eval import message_bytes
 
 # Checkpoint selection in training (train/observer.py, train/robot.py) plays its validation
 # episodes from the seed stream VALIDATION_SEED + the config's seed: apart from training's
 # (seeds < 1000) and from the test episodes' (EvalConfig.seed).
 VALIDATION_SEED = 5000
+# ``EvalConfig.send_action`` -> the scheme's name in the results (agents/observer.py: ActionObserver).
+ACTION_SCHEMES = {"every-step": "action", "on-change": "action-on-change"}
 
 
 @dataclass
@@ -56,6 +66,8 @@ class EvalConfig:
     distortion_lambda: float = -1.0  # >= 0: the distortion-rule baseline (agents/observer.py: DistortionRule)
     estimate_lambda: float = -1.0  # >= 0: the Level B estimate-rule baseline (agents/observer.py: EstimateRule)
     estimate_threshold: float = 0.3  # the estimate rule's VoI threshold on the robot replica's P(right)
+    # the action baselines (agents/observer.py: ActionObserver): "every-step" or "on-change" ("" = none)
+    send_action: str = ""
     # the estimate rule's reference
     reference_estimator: str = str(models_registry.model_path(models_registry.adapted_estimator_name(static_bits=6)))
     robot: str = str(models_registry.robot_path("robust"))  # robot checkpoint
@@ -84,13 +96,20 @@ def evaluate(cfg: EvalConfig, probe: StepProbe | None = None) -> dict:
     robot = Robot.load(Path(cfg.robot))
     n = cfg.episodes
     image_link = robot.spec.variant == "jpeg"  # the JPEG link: no estimator, no VoI (its replica reads VQ)
-    if image_link and (cfg.voi_threshold >= 0 or cfg.distortion_lambda >= 0 or cfg.estimate_lambda >= 0):
-        raise ValueError("over the JPEG link there is no VoI, distortion- or estimate-rule baseline")
+    if cfg.send_action and cfg.send_action not in ACTION_SCHEMES:
+        raise ValueError(f"send_action must be one of {', '.join(ACTION_SCHEMES)}, got {cfg.send_action!r}")
+    if image_link and (cfg.voi_threshold >= 0 or cfg.distortion_lambda >= 0 or cfg.estimate_lambda >= 0
+                       or cfg.send_action):
+        raise ValueError("over the JPEG link there is no VoI, distortion-, estimate-rule or action baseline")
+    # The action baselines send no features: no robot-side image, no Level B estimate.
     est = (Estimator.load(Path(cfg.estimator))
-           if cfg.estimator and checkpoint.exists(cfg.estimator) and not image_link else None)
-    system = make_system(n, cfg.seed, vq, robot, est, reconstruct=cfg.psnr, loss=cfg.loss)
+           if cfg.estimator and checkpoint.exists(cfg.estimator) and not image_link and not cfg.send_action else None)
+    system = make_system(n, cfg.seed, vq, robot, est, reconstruct=cfg.psnr and not cfg.send_action, loss=cfg.loss)
     chooser: Chooser
-    if cfg.voi_threshold >= 0:
+    if cfg.send_action:
+        assert isinstance(system, RemoteSystem)
+        chooser = ActionObserver(robot, system.link, n, on_change=cfg.send_action == "on-change")
+    elif cfg.voi_threshold >= 0:
         chooser = VoIObserver(robot, system.link, n, cfg.voi_threshold)
     elif cfg.distortion_lambda >= 0:
         chooser = DistortionRule(vq, n, cfg.distortion_lambda)
@@ -110,19 +129,30 @@ def evaluate(cfg: EvalConfig, probe: StepProbe | None = None) -> dict:
     t0 = time.perf_counter()
     run = run_episodes(system, chooser, n, probe)
     steps, sums, length = run.steps, run.sums, run.length
+    hist = run.hist / run.hist.sum()
+    sent_fraction = 1.0 - float(hist[0])
+    if isinstance(chooser, ActionObserver):
+        cdr: dict[str, float | None] = {**message_bytes.action_cdr_bytes_per_step(sent_fraction)}
+    elif isinstance(system, RemoteSystem):
+        cdr = {**message_bytes.cdr_bytes_per_step(hist.tolist())}
+    else:
+        cdr = {"realtime": None, "lockstep": None}
     out = {
         "episodes": n,
         "seed": cfg.seed,
         "mean_episode_length": float(length.mean()),
         "sem_episode_length": float(length.std(ddof=1) / np.sqrt(n)) if n > 1 else 0.0,
-        "avg_bits_per_feature": sums["bytes"] / steps,
-        "avg_bits_per_step": 8 * sums["bytes"] / steps,
+        "avg_bits_per_feature": sums["bits"] / N_FEATURES / steps,
+        "avg_bits_per_step": sums["bits"] / steps,
         "bytes_per_step": sums["bytes"] / steps,
+        "cdr_bytes_per_step": cdr["realtime"],
+        "cdr_bytes_per_step_lockstep": cdr["lockstep"],
         "psnr_db": sums["psnr"] / steps if run.with_psnr else None,
         "state_mse": sums["mse"] / steps if est is not None else None,
         "rmsd_angle": float(np.sqrt(sums["th2"] / steps)),
         "rmsd_position": float(np.sqrt(sums["x2"] / steps)),
-        "level_histogram": (run.hist / run.hist.sum()).tolist(),
+        "level_histogram": None if isinstance(chooser, ActionObserver) else hist.tolist(),
+        "sent_fraction": sent_fraction,
         "loss": cfg.loss,
         "delivered_fraction": sums["delivered"] / sums["sent"] if sums["sent"] else 1.0,
         "eval_seconds": time.perf_counter() - t0,
@@ -137,35 +167,42 @@ class EpisodeSums:
 
     length: np.ndarray  # (n,) steps per episode
     steps: int  # all steps of all episodes
-    sums: dict[str, float]  # bytes, reward, psnr, mse, x2, th2 (squared x, theta), sent, delivered
-    hist: np.ndarray  # (MAX_BITS + 1,) steps at each codebook level 0..6
+    sums: dict[str, float]  # bits, bytes, reward, psnr, mse, x2, th2 (squared x, theta), sent, delivered
+    hist: np.ndarray  # (MAX_BITS + 1,) steps at each codebook level 0..6 (action baselines: 0 none, 1 sent)
     with_psnr: bool  # whether the system measured PSNR
 
 
-Chooser = ObserverRuntime | StaticObserver | VoIObserver | DistortionRule | EstimateRule
+Chooser = ObserverRuntime | StaticObserver | VoIObserver | DistortionRule | EstimateRule | ActionObserver
 
 
 def run_episodes(system: RemoteSystem | ImageRemoteSystem, chooser: Chooser, n: int,
                  probe: StepProbe | None = None) -> EpisodeSums:
     """One episode in each of the ``n`` slots of a fresh ``system`` (a slot idles once its
-    episode ends), ``chooser`` picking the codebook each step; the sums of what evaluation reports.
+    episode ends), ``chooser`` picking the codebook each step (an ``ActionObserver``: the action
+    message, ``RemoteSystem.transmit_action``); the sums of what evaluation reports.
     Also the observers' and robots' validation during training (train/observer.py, train/robot.py)."""
     active = np.ones(n, bool)
     length = np.zeros(n, np.int64)
-    sums = {"bytes": 0.0, "reward": 0.0, "psnr": 0.0, "mse": 0.0, "x2": 0.0, "th2": 0.0, "sent": 0, "delivered": 0}
+    sums = {"bits": 0.0, "bytes": 0.0, "reward": 0.0, "psnr": 0.0, "mse": 0.0, "x2": 0.0, "th2": 0.0,
+            "sent": 0, "delivered": 0}
     hist = np.zeros(MAX_BITS + 1)
     steps = 0
     with_psnr = False
     while active.any():
         z = system.observe()
-        bits = chooser.choose(z)
-        res = system.transmit(bits, measured=active)
+        if isinstance(chooser, ActionObserver):
+            if not isinstance(system, RemoteSystem):
+                raise ValueError("the action baselines run over the VQ-VAE link's system")
+            res = system.transmit_action(*chooser.command(z))
+        else:
+            res = system.transmit(chooser.choose(z), measured=active)
         chooser.robot_acted(res.action)
         a = active
         if probe is not None:
             probe.step(z, res, a)
         steps += int(a.sum())
         length[a] += 1
+        sums["bits"] += float(res.message_bits[a].sum())
         sums["bytes"] += float(res.payload_bytes[a].sum())
         sums["reward"] += float(res.reward[a].sum())
         hist += np.bincount(res.bits[a], minlength=MAX_BITS + 1)

@@ -14,7 +14,11 @@ Writes into ``out_dir`` (default ``results/``), each figure with the CSV and JSO
   observer) and Level A at beta 1, from fresh episodes;
 - ``codecs.png``: mean episode length and PSNR vs bytes per step (log x) for every scheme, the
   image codecs (JPEG, ``eval/image_codecs.py``) beside the VQ schemes' payload bytes;
-- ``table.md``/``table.csv``, ``pareto.txt``/``pareto.json``, ``report.json``;
+- ``table.md``/``table.csv`` (with the CDR bytes per step of each VQ scheme's Features messages,
+  ``eval/message_bytes.py``), ``pareto.txt``/``pareto.json``, ``report.json``;
+- in ``REPORT.md``, Level C's lower bound (``action_bound``): the action baselines ("action",
+  "action-on-change": ``agents/observer.py: ActionObserver``) against the learnt Level C
+  observers, in episode length and bits per feature;
 - ``REPORT.md``: the full generated report (every figure, the full table, the Pareto statements);
 - ``README-section.md``: its headline part (the performance figure, one row per level against the
   paper and the static baseline, a link to ``REPORT.md``), which also replaces the README section
@@ -39,7 +43,7 @@ from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
-from dfc_ros.eval import pareto, reference
+from dfc_ros.eval import message_bytes, pareto, reference
 
 REPO_ROOT = Path(__file__).resolve().parents[2]
 RESULTS_FILE = REPO_ROOT / "results" / "eval.json"
@@ -51,7 +55,10 @@ REPORT_NAME = "REPORT.md"
 HEADLINE_BUDGET = {"A": 3.0, "B": 3.0, "C": 1.5}
 
 SCHEME_ORDER = ("dynamic-A", "dynamic-A-distortion", "dynamic-B", "dynamic-B-distortion", "dynamic-B-estimate",
-                "dynamic-C", "dynamic-C-replica", "static", "jpeg", "neural-codec", "voi", "dynamic-jpeg")
+                "dynamic-C", "dynamic-C-replica", "static", "jpeg", "neural-codec", "voi", "action",
+                "action-on-change", "dynamic-jpeg")
+# Level C's lower bound: the observer sends the robot's action, not features (agents/observer.py: ActionObserver).
+ACTION_SCHEMES = ("action", "action-on-change")
 ROBOT_ORDER = ("robust", "paper")
 # (colour, marker) per series label; unknown labels take the next free colour.
 STYLE = {
@@ -59,6 +66,7 @@ STYLE = {
     "dynamic-C-replica": ("darkred", "*"), "dynamic-A-distortion": ("navy", "p"),
     "dynamic-B-distortion": ("darkgreen", "H"), "dynamic-B-estimate": ("limegreen", "d"),
     "static (robot_paper)": ("0.35", "D"), "static (robot_robust)": ("tab:purple", "v"),
+    "action": ("black", "X"), "action-on-change": ("0.45", "P"),
 }
 _EXTRA_COLOURS = ("tab:orange", "tab:brown", "tab:pink", "tab:olive", "tab:cyan", "0.6")
 _EXTRA_MARKERS = ("P", "X", "*", "h", "<", ">")
@@ -390,6 +398,19 @@ def _fmt(v: Any, spec: str) -> str:
     return "–" if v is None else format(v, spec)
 
 
+def cdr_bytes_per_step(row: Mapping) -> float | None:
+    """A row's Features-message bytes on DDS per step, silence sending nothing (real-time mode):
+    its own figure, or, for a VQ scheme's row from before evaluations recorded it, the same from
+    its level histogram (a message's size depends on its level only: ``eval/message_bytes.py``).
+    None for the image codecs (no ROS message)."""
+    if row.get("cdr_bytes_per_step") is not None:
+        return float(row["cdr_bytes_per_step"])
+    hist = row.get("level_histogram")
+    if row["scheme"] in IMAGE_CODECS or row.get("setting") or not isinstance(hist, list) or len(hist) != 7:
+        return None
+    return message_bytes.cdr_bytes_per_step(hist)["realtime"]
+
+
 def table_rows(series: Mapping[str, Sequence[Mapping]]) -> list[dict]:
     out = []
     for lbl, rows in series.items():
@@ -399,6 +420,7 @@ def table_rows(series: Mapping[str, Sequence[Mapping]]) -> list[dict]:
                         "robot": r.get("robot"),
                         "episodes": r["episodes"],
                         "bits_per_feature": r["avg_bits_per_feature"], "bits_per_step": r["avg_bits_per_step"],
+                        "cdr_bytes_per_step": cdr_bytes_per_step(r),
                         "mean_episode_length": r["mean_episode_length"],
                         "sem_episode_length": r.get("sem_episode_length"), "psnr_db": r.get("psnr_db"),
                         "state_mse": r.get("state_mse"), "state_mse_adapted": r.get("state_mse_adapted"),
@@ -408,9 +430,9 @@ def table_rows(series: Mapping[str, Sequence[Mapping]]) -> list[dict]:
 
 
 def markdown_table(rows: Sequence[Mapping]) -> str:
-    head = ("| scheme | level | beta / codebook | robot | bits/feature | bits/step | episode length ± sem | PSNR (dB) "
-            "| state MSE | state MSE, adapted estimator | RMSD angle (rad) | RMSD position (m) |")
-    lines = [head, "|" + "---|" * 12]
+    head = ("| scheme | level | beta / codebook | robot | bits/feature | bits/step | CDR B/step | episode length ± sem "
+            "| PSNR (dB) | state MSE | state MSE, adapted estimator | RMSD angle (rad) | RMSD position (m) |")
+    lines = [head, "|" + "---|" * 13]
     for r in rows:
         if r["beta"] is not None:
             knob = _fmt(r["beta"], "g")
@@ -421,12 +443,91 @@ def markdown_table(rows: Sequence[Mapping]) -> str:
         else:
             knob = f"{r['bits']}-bit" if r["bits"] else "–"
         lines.append(
-            f"| {r['scheme']} | {r['level'] or '–'} | {knob} | {r['robot'] or '–'} | {r['bits_per_feature']:.2f} "
-            f"| {r['bits_per_step']:.1f} | {r['mean_episode_length']:.1f} ± {_fmt(r['sem_episode_length'], '.1f')} "
+            f"| {r['scheme']} | {r['level'] or '–'} | {knob} | {r['robot'] or '–'} | {r['bits_per_feature']:.3f} "
+            f"| {r['bits_per_step']:.2f} | {_fmt(r.get('cdr_bytes_per_step'), '.1f')} "
+            f"| {r['mean_episode_length']:.1f} ± {_fmt(r['sem_episode_length'], '.1f')} "
             f"| {_fmt(r['psnr_db'], '.2f')} | {_fmt(r['state_mse'], '.4f')} | {_fmt(r['state_mse_adapted'], '.4f')} "
             f"| {_fmt(r['rmsd_angle'], '.4f')} "
             f"| {_fmt(r['rmsd_position'], '.3f')} |")
     return "\n".join(lines)
+
+
+def action_bound(rows: Sequence[Mapping], budget: float = HEADLINE_BUDGET["C"]) -> dict | None:
+    """Level C's lower bound against the learnt feature observers, from the results rows (robust
+    robot): the action baselines' points, and of the learnt Level C observers (``dynamic-C``,
+    ``dynamic-C-*``) the one with the longest episodes at or under ``budget`` bits/feature (ties:
+    fewer bits) and the one with the fewest bits, each with its gap to "action-on-change" (or
+    "action" where that is missing): episode length difference and bits ratio. None without an
+    action row."""
+    def point(r: Mapping) -> dict:
+        return {"scheme": r["scheme"], "beta": r.get("beta"), "bits_per_feature": float(r["avg_bits_per_feature"]),
+                "bits_per_step": float(r["avg_bits_per_step"]), "episode_length": float(r["mean_episode_length"]),
+                "sem_episode_length": r.get("sem_episode_length"), "cdr_bytes_per_step": cdr_bytes_per_step(r),
+                "sent_fraction": r.get("sent_fraction"), "episodes": r["episodes"], "seed": r.get("seed")}
+
+    robust = [r for r in rows if r.get("robot") in (None, "robust")]
+    bounds = {r["scheme"]: point(r) for r in robust if r["scheme"] in ACTION_SCHEMES}
+    if not bounds:
+        return None
+    ref = bounds.get("action-on-change") or bounds["action"]
+    learnt = [point(r) for r in robust if r["scheme"] == "dynamic-C" or r["scheme"].startswith("dynamic-C-")]
+
+    def gap(p: dict | None) -> dict | None:
+        if p is None:
+            return None
+        return {**p, "steps_shorter": ref["episode_length"] - p["episode_length"],
+                "bits_ratio": p["bits_per_feature"] / ref["bits_per_feature"] if ref["bits_per_feature"] else None}
+
+    inside = [p for p in learnt if p["bits_per_feature"] <= budget + 1e-9]
+    best = max(inside, key=lambda p: (p["episode_length"], -p["bits_per_feature"]), default=None)
+    cheapest = min(learnt, key=lambda p: (p["bits_per_feature"], -p["episode_length"]), default=None)
+    return {"budget": budget, "bounds": bounds, "reference": ref["scheme"], "best_within_budget": gap(best),
+            "cheapest": gap(cheapest)}
+
+
+def action_bound_text(bound: Mapping) -> list[str]:
+    """The REPORT.md paragraphs of ``action_bound``'s figures."""
+    def name(p: Mapping) -> str:
+        return p["scheme"] + (f" beta {p['beta']:g}" if p.get("beta") is not None else "")
+
+    def at(p: Mapping) -> str:
+        sem = f" ± {p['sem_episode_length']:.1f}" if p.get("sem_episode_length") is not None else ""
+        cdr = f", {p['cdr_bytes_per_step']:.1f} CDR B/step" if p.get("cdr_bytes_per_step") is not None else ""
+        return f"{p['episode_length']:.1f}{sem} steps at {p['bits_per_feature']:.3f} bits/feature{cdr}"
+
+    b = bound["bounds"]
+    out = ["An observer that knows the robot's policy can send the action itself: the robust robot's greedy "
+           "action on this step's 6-bit features, 1 bit (0.125 bits/feature); the robot side applies it, and on "
+           "silence or a lost message repeats the last one it received (`agents/observer.py: ActionObserver`). "
+           "The cheapest message that keeps control, the reference the Level C observers are measured against."]
+    parts = []
+    if "action" in b:
+        parts.append(f"every step: {at(b['action'])}")
+    if "action-on-change" in b:
+        p = b["action-on-change"]
+        sent = f", a message on {100 * p['sent_fraction']:.1f} % of steps" if p.get("sent_fraction") is not None else ""
+        parts.append(f"only when the action changes: {at(p)}{sent}")
+    out.append("Measured: " + "; ".join(parts) + ".")
+    ref = bound["reference"]
+    gaps = []
+    for key, what in (("best_within_budget", f"the longest-balancing one at <= {bound['budget']:g} bits/feature"),
+                      ("cheapest", "the cheapest one")):
+        p = bound.get(key)
+        if p is None:
+            continue
+        if key == "cheapest" and bound.get("best_within_budget") and \
+                name(bound["best_within_budget"]) == name(p):
+            continue
+        ratio = f"{p['bits_ratio']:.1f}x the bits per feature of {ref}" if p.get("bits_ratio") else ""
+        steps = (f"{p['steps_shorter']:.1f} steps shorter" if p["steps_shorter"] > 0 else
+                 f"{-p['steps_shorter']:.1f} steps longer" if p["steps_shorter"] < 0 else "as long")
+        gaps.append(f"{what}, {name(p)}, {at(p)}: {ratio}, episodes {steps}")
+    if gaps:
+        out.append("The gap of the learnt feature observers (Level C, robust robot) to this bound: "
+                   + "; ".join(gaps) + ".")
+    else:
+        out.append("No learnt Level C observer with the robust robot in the results to compare.")
+    return out
 
 
 def _rel(path: str | Path, readme: Path) -> str:
@@ -435,7 +536,7 @@ def _rel(path: str | Path, readme: Path) -> str:
 
 def report_markdown(data: Mapping, prov: Mapping, table: str, dominance: Mapping[str, Sequence[pareto.Dominance]],
                     claims: Sequence[Mapping], files: Mapping[str, Mapping[str, str] | None], report: Path,
-                    results_path: str, notes: Sequence[str]) -> str:
+                    results_path: str, notes: Sequence[str], bound: Mapping | None = None) -> str:
     """The full report (``REPORT.md``), links relative to ``report``. A pure function of its inputs."""
     link = {k: {kind: _rel(p, report) for kind, p in v.items()} for k, v in files.items() if v}
     out = ["# Results", "",
@@ -469,8 +570,16 @@ def report_markdown(data: Mapping, prov: Mapping, table: str, dominance: Mapping
             "`robot_robust` is the robot every observer drives. Bits per step = 8 features x bits per feature. "
             "State MSE: the general Level B estimator (the one the observers are trained against); adapted "
             "estimator: the general one fine-tuned on that row's own traffic (`dfc train estimator --adapt-to`, "
-            "Level B observers and the robust robot's static rows).", "",
-            "## Pareto dominance (computed)", "",
+            "Level B observers and the robust robot's static rows). CDR B/step: the bytes on DDS per step of the "
+            "Features messages the observer node sends (serialized CDR with its encapsulation header and "
+            "authentication tag, padded to 4; `eval/message_bytes.py`), silence sending nothing as in real-time "
+            f"mode (lockstep adds an empty {message_bytes.features_bytes(0)}-byte message on every silent step); "
+            "for rows evaluated before "
+            "evaluations recorded it, computed from their level histogram.", ""]
+    if bound is not None:
+        out += ["## Level C's lower bound: sending the action (computed)", "", *(
+            line for para in action_bound_text(bound) for line in (para, ""))]
+    out += ["## Pareto dominance (computed)", "",
             "Scheme x Pareto-dominates scheme y when every configuration of y is dominated by some configuration "
             "of x (no worse in bits and metric, better in one) — the paper's definition; point estimates, "
             "no confidence margin.", ""]
@@ -865,8 +974,9 @@ def make_report(results_json: str | Path = RESULTS_FILE, out_dir: str | Path = "
     except ValueError:  # another drive (Windows)
         results_name = str(results_json)
     report_path = out_dir / REPORT_NAME  # names the results file as the README does (from the checkout)
+    bound = action_bound(rows)
     report_path.write_text(report_markdown(data, prov, table, dominance, claims, files, report_path,
-                                           results_name, notes))
+                                           results_name, notes, bound))
     levels = headline_rows(rows)
     section = headline_markdown(prov, levels, files, readme, report_path, results_name)
     (out_dir / "README-section.md").write_text(section)
@@ -875,7 +985,7 @@ def make_report(results_json: str | Path = RESULTS_FILE, out_dir: str | Path = "
                "readme_changed": changed, "report": str(report_path), "section": str(out_dir / "README-section.md"),
                "headline": levels,
                "figures": files, "table": str(out_dir / "table.md"), "pareto": statements,
-               "paper_claims": claims, "policy_maps": map_summary, "notes": notes,
+               "paper_claims": claims, "policy_maps": map_summary, "notes": notes, "action_bound": bound,
                "seconds": time.perf_counter() - t0}
     _write_json(out_dir / "report.json", summary)
     echo(f"report written to {report_path} in {summary['seconds']:.1f} s; README section "

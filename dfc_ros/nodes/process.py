@@ -16,6 +16,8 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
+from dfc_ros.bag.traffic import wire_size as wire_size  # the nodes' traffic counters' size
+
 MODES: tuple[str, ...] = ("lockstep", "realtime")  # how the sim steps: see sim_node
 
 
@@ -47,14 +49,6 @@ def parse_node_args(prog: str, summary: str, parameters: dict[str, tuple[Any, st
     else:
         ros_args = []
     return parser.parse_args(raw), ros_args
-
-
-def wire_size(serialized: bytes) -> int:
-    """Bytes a serialized message occupies on DDS: rclpy's CDR (4-byte encapsulation header
-    included) padded to a multiple of 4, as the DDS writer sends it (and the recorder's raw
-    subscription receives it)."""
-    n = len(serialized)
-    return n + (-n % 4)
 
 
 def write_json_atomic(path: str | os.PathLike[str], data: Any) -> None:

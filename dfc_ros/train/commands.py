@@ -201,8 +201,8 @@ def pipeline_cmd(
     only: Annotated[str | None, typer.Option(
         callback=_stage_groups,
         help="comma-separated stage groups after the estimator (see `dfc_ros/train/pipeline.py: STAGE_GROUPS`): "
-             "C, statics, voi, B, C-replica, A-distortion, B-distortion, B-estimate, jpeg, A, paper, neural-codec, "
-             "jpeg-dynamic, paper-retrained")] = None,
+             "C, statics, voi, action, B, C-replica, A-distortion, B-distortion, B-estimate, jpeg, A, paper, "
+             "neural-codec, jpeg-dynamic, paper-retrained")] = None,
     threads: Annotated[int, typer.Option(
         min=1, help="torch threads (and Ray CPUs) of the shared stages (VQ-VAE, robust robot, estimator, "
                     "estimator_for_static6); every other stage takes 1")] = 2,

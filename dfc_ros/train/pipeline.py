@@ -24,7 +24,7 @@ from rich.console import Console
 from dfc_ros import checkpoint, models_registry
 from dfc_ros.codec import jpeg
 from dfc_ros.codec.vqvae import MAX_BITS
-from dfc_ros.eval.evaluate import EvalConfig, evaluate
+from dfc_ros.eval.evaluate import ACTION_SCHEMES, EvalConfig, evaluate
 from dfc_ros.eval.image_codecs import ImageEvalConfig, evaluate_image_codec
 from dfc_ros.train import collect, estimator, neural_codec, observer, robot, vqvae
 from dfc_ros.train.ppo import PPOConfig
@@ -56,8 +56,8 @@ ESTIMATE_THRESHOLD = 0.3
 NEURAL_LAMBDAS = (0.00025, 0.001, 0.004)  # ascending: the last is the zero-shot check's
 NEURAL_ROBOT_STEPS = 40_000
 # What ``run(only=...)`` can select, in run order (the stages after the estimator).
-STAGE_GROUPS = ("C", "statics", "voi", "B", "C-replica", "A-distortion", "B-distortion", "B-estimate", "jpeg", "A",
-                "paper", "neural-codec", "jpeg-dynamic", "paper-retrained")
+STAGE_GROUPS = ("C", "statics", "voi", "action", "B", "C-replica", "A-distortion", "B-distortion", "B-estimate",
+                "jpeg", "A", "paper", "neural-codec", "jpeg-dynamic", "paper-retrained")
 # The value-of-information baseline's one knob (agents/observer.py: VoIObserver), largest first.
 VOI_THRESHOLDS = [0.5, 0.3, 0.2, 0.1, 0.03]
 # Dynamic JPEG (beyond the paper): robot_jpeg fine-tuned on per-step palette settings and skips,
@@ -200,6 +200,7 @@ def stage_table(preset_name: str, out_dir: Path, seed: int = 0, threads: int = 2
         *g.observers("C", "C"),
         *g.statics("robust", "statics", adapt=True),
         *g.voi("voi"),
+        *g.action("action"),
         *g.observers("B", "B"),
         *g.observers("C", "C-replica", replica=True),
         *g.observers("A", "A-distortion", distortion=True),  # a decode per message, as A
@@ -345,6 +346,18 @@ class _Table:
             cfg = EvalConfig(voi_threshold=th, robot=str(self.rb_robust), **self.common)
             labels = dict(scheme="voi", level=None, beta=None, robot="robust", threshold=th)
             stages.append(Stage(name, self.core, evaluations=(Evaluation(name, cfg, labels),), groups=(group,)))
+        return stages
+
+    def action(self, group: str) -> list[Stage]:
+        """Level C's lower bound (agents/observer.py: ActionObserver): the robust robot's action on
+        the 6-bit features sent every step, and only when it changes."""
+        stages = []
+        for mode, scheme in ACTION_SCHEMES.items():
+            name = f"{scheme.replace('-', '_')}_robust"
+            cfg = EvalConfig(send_action=mode, robot=str(self.rb_robust), **self.common)
+            labels = dict(scheme=scheme, level=None, beta=None, robot="robust")
+            stages.append(Stage(name, (models_registry.VQVAE, self.rb_robust.name),
+                                evaluations=(Evaluation(name, cfg, labels),), groups=(group,)))
         return stages
 
     def jpeg(self, group: str) -> list[Stage]:
