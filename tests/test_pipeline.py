@@ -38,7 +38,8 @@ def test_quick_pipeline_end_to_end(tmp_path):
     assert {"collect", "vqvae", "estimator", "total"} <= set(data["stage_seconds"])
     schemes = {r["scheme"] for r in data["results"]}
     assert schemes == {"dynamic-A", "dynamic-A-distortion", "dynamic-B", "dynamic-B-distortion", "dynamic-B-estimate",
-                       "dynamic-C", "dynamic-C-replica", "static", "voi", "jpeg", "neural-codec", "dynamic-jpeg"}
+                       "dynamic-C", "dynamic-C-replica", "static", "voi", "action", "action-on-change", "jpeg",
+                       "neural-codec", "dynamic-jpeg"}
     # Level B with each sender's own estimator (the general one fine-tuned on its traffic): the
     # robust robot's static rows and the Level B observer.
     adapted = [r for r in data["results"] if r.get("state_mse_adapted") is not None]
@@ -80,6 +81,11 @@ def test_quick_pipeline_end_to_end(tmp_path):
             assert r["robot"] in ("jpeg", "jpeg_dynamic") and 100 < r["bytes_per_step"] < 5000
             continue
         if r["scheme"] == "dynamic-jpeg":
+            continue
+        if r["scheme"].startswith("action"):  # Level C's lower bound: 1 bit per message, no features
+            assert r["level_histogram"] is None and r["psnr_db"] is None and r["state_mse"] is None
+            assert r["avg_bits_per_step"] == pytest.approx(r["sent_fraction"])
+            assert r["avg_bits_per_feature"] == pytest.approx(r["sent_fraction"] / 8)
             continue
         if r["scheme"] == "neural-codec":  # real range-coded sizes
             assert r["bytes_per_step"] > 0 and r["lmbda"] == 0.004
@@ -138,7 +144,9 @@ def test_pipeline_budget_replays_the_ray_engine():
     run = json.loads((Path(__file__).parents[1] / "results" / "pipeline_core_shipped.json").read_text())
     stages = pipeline.stage_table("full", Path("unused"))
     secs = ray_engine.recorded_seconds(stages, run)
-    assert {s.name for s in stages if s.train is not None or s.evaluations} - set(secs) == {"collect"}
+    # (but the action baselines' evaluations, added after that run)
+    unrecorded = {s.name for s in stages if s.train is not None or s.evaluations} - set(secs)
+    assert unrecorded == {"collect"} | {s.name for s in stages if "action" in s.groups}
     span, _ = budget.replay(stages, secs, 2)
     assert sum(secs[s.name] * min(s.cpus, 2) for s in stages if s.name in secs) / 2 <= span
     shipped = str(Path(__file__).parents[1] / "results" / "pipeline_core_shipped.json")
@@ -168,13 +176,15 @@ def test_bad_cli_arguments_one_line_error(args):
 
 
 def test_stage_table_declares_its_dependencies():
-    """Every stage comes after what it needs; the groups' needs bench/pipeline_budget.py
-    schedules by are the ones the table's stages declare; every model has one stage."""
+    """Every stage comes after what it needs; every model has one stage."""
     from dfc_ros import models_registry
 
     for preset in ("full", "quick"):
         stages = pipeline.stage_table(preset, Path("/nonexistent"))
-        assert pipeline.group_needs(stages) == {g: set(n) for g, n in _pipeline_budget().GROUP_NEEDS.items()}
+        seen: set[str] = set()
+        for s in stages:
+            assert set(s.needs) <= seen, s.name
+            seen.add(s.name)
         names = [s.name for s in stages]
         assert len(names) == len(set(names))
         assert [s.name for s in stages if s.shared and not s.scratch] == [

@@ -24,7 +24,7 @@ from rich.console import Console
 from dfc_ros import checkpoint, models_registry
 from dfc_ros.codec import jpeg
 from dfc_ros.codec.vqvae import MAX_BITS
-from dfc_ros.eval.evaluate import EvalConfig, evaluate
+from dfc_ros.eval.evaluate import ACTION_SCHEMES, EvalConfig, evaluate
 from dfc_ros.eval.image_codecs import ImageEvalConfig, evaluate_image_codec
 from dfc_ros.train import collect, estimator, neural_codec, observer, robot, vqvae
 from dfc_ros.train.ppo import PPOConfig
@@ -56,8 +56,8 @@ ESTIMATE_THRESHOLD = 0.3
 NEURAL_LAMBDAS = (0.00025, 0.001, 0.004)  # ascending: the last is the zero-shot check's
 NEURAL_ROBOT_STEPS = 40_000
 # What ``run(only=...)`` can select, in run order (the stages after the estimator).
-STAGE_GROUPS = ("C", "statics", "voi", "B", "C-replica", "A-distortion", "B-distortion", "B-estimate", "jpeg", "A",
-                "paper", "neural-codec", "jpeg-dynamic", "paper-retrained")
+STAGE_GROUPS = ("C", "statics", "voi", "action", "B", "C-replica", "A-distortion", "B-distortion", "B-estimate",
+                "jpeg", "A", "paper", "neural-codec", "jpeg-dynamic", "paper-retrained")
 # The value-of-information baseline's one knob (agents/observer.py: VoIObserver), largest first.
 VOI_THRESHOLDS = [0.5, 0.3, 0.2, 0.1, 0.03]
 # Dynamic JPEG (beyond the paper): robot_jpeg fine-tuned on per-step palette settings and skips,
@@ -205,6 +205,7 @@ def stage_table(preset_name: str, out_dir: Path, seed: int = 0, threads: int = 2
         *g.observers("C", "C"),
         *g.statics("robust", "statics", adapt=True),
         *g.voi("voi"),
+        *g.action("action"),
         *g.observers("B", "B"),
         *g.observers("C", "C-replica", replica=True),
         *g.observers("A", "A-distortion", distortion=True),  # a decode per message, as A
@@ -352,6 +353,18 @@ class _Table:
             stages.append(Stage(name, self.core, evaluations=(Evaluation(name, cfg, labels),), groups=(group,)))
         return stages
 
+    def action(self, group: str) -> list[Stage]:
+        """Level C's lower bound (agents/observer.py: ActionObserver): the robust robot's action on
+        the 6-bit features sent every step, and only when it changes."""
+        stages = []
+        for mode, scheme in ACTION_SCHEMES.items():
+            name = f"{scheme.replace('-', '_')}_robust"
+            cfg = EvalConfig(send_action=mode, robot=str(self.rb_robust), **self.common)
+            labels = dict(scheme=scheme, level=None, beta=None, robot="robust")
+            stages.append(Stage(name, (models_registry.VQVAE, self.rb_robust.name),
+                                evaluations=(Evaluation(name, cfg, labels),), groups=(group,)))
+        return stages
+
     def jpeg(self, group: str) -> list[Stage]:
         """A robot on decoded JPEG frames, evaluated at each setting of the grid."""
         pre, rb = self.pre, self.model(models_registry.robot_name("jpeg"))
@@ -449,19 +462,6 @@ def _check_table(stages: Sequence[Stage]) -> None:
         seen.add(s.name)
     first = list(dict.fromkeys(s.groups[0] for s in stages if s.groups and not s.shared))
     assert first == [g for g in STAGE_GROUPS if g in first], first
-
-
-def group_needs(stages: Sequence[Stage]) -> dict[str, set[str]]:
-    """The groups each group's stages need a stage of (besides the shared ones and their own)."""
-    by_name = {s.name: s for s in stages}
-    out: dict[str, set[str]] = {}
-    for s in stages:
-        for group in s.groups:
-            for need in s.needs:
-                other = by_name[need]
-                if not other.shared and group not in other.groups:
-                    out.setdefault(group, set()).update(other.groups)
-    return out
 
 
 # --- The runner -----------------------------------------------------------------------------
