@@ -32,9 +32,10 @@ the distances alone the warm start did not take (its greedy policy sent nothing)
 the robot side's estimate towards the reference, so the rule's estimate can be better than the
 6-bit one's with the same estimator (results/level_b_estimate.json).
 
-Rewards (``train/observer.py: level_reward``): Level A = PSNR of the robot-side reconstruction, Level B =
--state MSE of the robot-side estimator plus a survival reward per step (0.1: without it ending
-the episode early paid), Level C = the robot's control reward; each minus ``beta * v``.
+Rewards (``envs/system.py: level_reward``, what training pays): Level A = PSNR of the robot-side
+reconstruction, Level B = -state MSE of the robot-side estimator plus a survival reward per step
+(0.1: without it ending the episode early paid), Level C = the robot's control reward; each minus
+``beta * v``.
 """
 
 from __future__ import annotations

@@ -62,6 +62,27 @@ class StepResult:
         return self.terminated | self.truncated
 
 
+# Reward per step of the episode (``train/observer.py``'s module doc); Level C's control reward has
+# its own offset (+1, sim/cartpole.py: SURVIVAL_OFFSET), Level A's PSNR (~20-25 dB a step) is never near 0.
+DEFAULT_SURVIVAL = {"A": 0.0, "B": 0.1, "C": 0.0}
+
+
+def level_reward(level: str, res: StepResult, beta: float, survival: float = 0.0) -> np.ndarray:
+    """The observer's reward of a step for ``level``: A = the robot-side PSNR (dB), B = -the
+    robot-side estimate's state MSE, C = the robot's control reward; plus ``survival``, minus
+    ``beta`` per payload byte (VQ: per bit per feature). Observer training
+    (``train/observer.py``) and the Gymnasium environment (``envs/gym_env.py``) pay this."""
+    if level == "A":
+        quality = res.psnr_db
+    elif level == "B":
+        quality = None if res.state_mse is None else -res.state_mse
+    else:
+        quality = res.reward
+    if quality is None:  # a system made without reconstruct (PSNR) or without an estimator (MSE)
+        raise ValueError(f"the Level {level} reward needs a system that measures its quality")
+    return quality + survival - beta * res.payload_bytes
+
+
 class _ObservedEpisodes:
     """What both loops share: ``n`` camera episodes and the observer's encoder (``observe``)."""
 

@@ -1,7 +1,8 @@
 """Train an observer (codebook-selection policy) for one level and beta with recurrent PPO.
 
 The robot (greedy, frozen), the VQ-VAE and, for Level B, the estimator are fixed; every step
-the observer picks 0..6 bits per feature and is rewarded
+the observer picks 0..6 bits per feature and is rewarded (``envs/system.py: level_reward``, which
+the Gymnasium environment ``envs/gym_env.py`` pays too)
   A: PSNR(robot-side reconstruction, observation) [dB]      - beta * bits
   B: -MSE(robot-side state estimate, true state) + survival  - beta * bits
   C: the robot's control reward                              - beta * bits
@@ -54,14 +55,11 @@ from dfc_ros.agents.estimator import Estimator
 from dfc_ros.agents.observer import EstimateCopy, Observer, ObserverMemory, ObserverRuntime, ObserverSpec, SideInputs
 from dfc_ros.agents.robot import Robot
 from dfc_ros.codec.vqvae import VQVAE
-from dfc_ros.envs.system import StepResult, make_system
+from dfc_ros.envs.system import DEFAULT_SURVIVAL, level_reward, make_system
 from dfc_ros.eval.evaluate import VALIDATION_SEED, EpisodeSums, run_episodes
 from dfc_ros.train import ppo
 
 DEFAULT_GAMMA = {"A": 0.9, "B": 0.9, "C": 0.98}
-# Reward per step of the episode (see the module doc); Level C's control reward has its own
-# offset (+1, sim/cartpole.py: SURVIVAL_OFFSET), Level A's PSNR (~20-25 dB a step) is never near 0.
-DEFAULT_SURVIVAL = {"A": 0.0, "B": 0.1, "C": 0.0}
 
 
 @dataclass
@@ -103,18 +101,6 @@ def default_path(level: str, beta: float, robot: str, replica: bool = False, dis
 
 def survival_reward(cfg: ObserverConfig) -> float:
     return DEFAULT_SURVIVAL[cfg.level] if cfg.survival < 0 else cfg.survival
-
-
-def level_reward(level: str, res: StepResult, beta: float, survival: float = 0.0) -> np.ndarray:
-    if level == "A":
-        quality = res.psnr_db
-    elif level == "B":
-        quality = None if res.state_mse is None else -res.state_mse
-    else:
-        quality = res.reward
-    if quality is None:  # a system made without reconstruct (PSNR) or without an estimator (MSE)
-        raise ValueError(f"the Level {level} reward needs a system that measures its quality")
-    return quality + survival - beta * res.payload_bytes
 
 
 def validation_score(level: str, beta: float, run: EpisodeSums, survival: float = 0.0) -> float:
