@@ -1,9 +1,10 @@
 """Steps per second of the Gymnasium environment ``dfc_ros/RemoteCartPole-v0`` (``envs/gym_env.py``):
 the single environment as ``gymnasium.make`` makes it (its wrappers included) and the vector
 environment of ``gymnasium.make_vec`` over the batched system, each sub-environment step
-counted as one step. Uniformly random actions from a seeded generator (episodes end by falls and
-at 500 steps, so resets are in the timing); the models' loading and the first reset are not.
-One torch thread.
+counted as one step; and, for what the environment adds, ``RemoteSystem``'s own
+``observe`` + ``transmit`` loop at the same batch sizes (``system``). Uniformly random actions
+from a seeded generator (episodes end by falls and at 500 steps, so resets are in the timing);
+the models' loading and the first reset are not. One torch thread.
 
     .venv/bin/python bench/gym_env.py [--steps 3000] [--num-envs 16] [--level C] [--replica] \
         [--json results/gym_env_speed.json]
@@ -54,6 +55,22 @@ def vector(steps: int, n: int, options: dict) -> dict:
             "calls_per_s": calls / dt, "episodes_ended": episodes}
 
 
+def system(steps: int, n: int, options: dict) -> dict:
+    from dfc_ros.envs.gym_env import Models, RemoteCartPoleConfig
+    from dfc_ros.envs.system import RemoteSystem
+
+    models = Models.load(RemoteCartPoleConfig(**options))
+    sys_ = RemoteSystem(n, 0, models.vqvae, models.robot)
+    rng = np.random.default_rng(0)
+    calls = max(1, steps // n)
+    t0 = time.perf_counter()
+    for _ in range(calls):
+        sys_.observe()
+        sys_.transmit(rng.integers(7, size=n))
+    dt = time.perf_counter() - t0
+    return {"num_envs": n, "steps": calls * n, "seconds": dt, "steps_per_s": calls * n / dt}
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--steps", type=int, default=3000, help="environment steps per measurement")
@@ -66,6 +83,8 @@ def main() -> None:
     options = {"level": args.level, "beta": 0.1, "replica": args.replica}
     out = {"options": options, "single": single(args.steps, options),
            "vector": vector(args.steps, args.num_envs, options),
+           "system_1": system(args.steps, 1, options),
+           f"system_{args.num_envs}": system(args.steps, args.num_envs, options),
            "machine": {"cpu": platform.processor() or platform.machine(), "torch_threads": torch.get_num_threads()}}
     print(json.dumps(out, indent=1))
     if args.json:

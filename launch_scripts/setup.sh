@@ -103,6 +103,7 @@ REQUIREMENTS=(
     pytest-timeout
     hypothesis
     psutil
+    stable-baselines3  # the Gymnasium environment's PPO test; with torch pinned above it keeps the CPU build
     ruff  # lint and type checks that .ci/run runs before the tests
     mypy
 )

@@ -139,6 +139,8 @@ def test_vector_env_is_the_batched_system_with_same_step_autoreset() -> None:
     assert finished >= n
     with pytest.raises(ValueError, match="actions must be in 0..6"):
         envs.step(np.full(n, 7))
+    with pytest.raises(ValueError, match="partial resets"):
+        envs.reset(options={"reset_mask": np.ones(n, bool)})
 
 
 def test_vector_env_of_one_matches_the_single_env() -> None:
@@ -209,3 +211,39 @@ def test_stable_baselines3_ppo_trains_on_it() -> None:
             obs, _ = env.reset()
     assert before == pytest.approx(3.0, abs=0.1)
     assert after < before - 0.5, (before, after)
+
+
+def test_shipped_observer_acts_on_it_as_in_evaluation() -> None:
+    """The shipped Level C replica observer, its LSTM stepped on the environment's observations,
+    chooses what it chooses in evaluation's loop (``ObserverRuntime`` on a ``RemoteSystem`` of
+    the same seed), step for step: the observation is the observer's input."""
+    from dfc_ros import models_registry
+    from dfc_ros.agents.observer import Observer, ObserverRuntime
+    from dfc_ros.envs.system import RemoteSystem
+
+    n, seed = 4, 21
+    observer = Observer.load(models_registry.observer_path("C", 0.1, replica=True))
+    cfg = gym_env.RemoteCartPoleConfig(level="C", beta=0.1, replica=True)
+    models = gym_env.Models.load(cfg)
+    problem = gym_env.ObserverProblem(cfg, models, n, seed)
+    system = RemoteSystem(n, seed, models.vqvae, models.robot)
+    runtime = ObserverRuntime.greedy_with(observer, models.robot, system.link, n)
+    state = observer.net.initial_state(n)
+    sent = 0
+    for _ in range(150):
+        with torch.no_grad():
+            logits, _, state = observer.net.step(torch.as_tensor(problem.obs), state)
+        bits = logits.argmax(-1).numpy()
+        expected = runtime.choose(system.observe())
+        res = system.transmit(expected)
+        runtime.robot_acted(res.action)
+        assert bits.tolist() == expected.tolist()
+        env_res, _, _ = problem.step(bits)
+        assert env_res.action.tolist() == res.action.tolist()
+        sent += int((bits > 0).sum())
+        if res.done.any():
+            mask = torch.as_tensor(res.done)
+            runtime.reset(mask)
+            keep = (~mask).float().view(1, -1, 1)
+            state = (state[0] * keep, state[1] * keep)
+    assert 0 < sent < 150 * n  # it both sends and keeps silent

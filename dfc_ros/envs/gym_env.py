@@ -376,6 +376,9 @@ class RemoteCartPoleVectorEnv(VectorEnv):
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None
               ) -> tuple[np.ndarray, dict[str, Any]]:
         """Starts ``num_envs`` new episodes (a new system, its stream from ``seed``)."""
+        if options and "reset_mask" in options:
+            raise ValueError("partial resets (reset_mask) are not supported: finished episodes restart by themselves "
+                             "(autoreset SAME_STEP)")
         super().reset(seed=seed)
         self._problem = ObserverProblem(self.config, self.models, self.num_envs, int(self.np_random.integers(2**31)))
         state = self._problem.system.env.state.copy()
