@@ -184,7 +184,7 @@ def test_bad_options_and_actions() -> None:
 def test_stable_baselines3_ppo_trains_on_it() -> None:
     """PPO (MlpPolicy) for 2048 steps at a beta where every bit costs more than a step of
     control earns: it runs, its actions are valid, and its policy's expected bits fall from
-    the untrained policy's ~3 (to 1.6-1.75 with seeds 0, 1, 2)."""
+    the untrained policy's ~3 (to 1.60-1.74 with seeds 0, 1, 2)."""
     import stable_baselines3 as sb3  # a test dependency (setup.sh installs it): missing, this fails
     env = gym.make(ID, level="C", beta=1.0)
     model = sb3.PPO("MlpPolicy", env, n_steps=512, batch_size=128, seed=0, device="cpu", verbose=0)
