@@ -46,20 +46,19 @@ this order:
   each message to the observer's reference estimate, log-scaled ((log10(d + 1e-6) + 4) / 2,
   >= -1), then a one-hot of the estimate rule's pick.
 
-The observer learns the policy's memory of what the robot has been told itself (the shipped
-observers use an LSTM); the environment keeps only the memory above. The trained observers
-standardise the 64 features with fixed statistics (``FeatureLink.feature_stats``): their scale
-is ~0.2.
+The environment keeps only the memory above; a policy that wants more keeps its own (the
+shipped observers use an LSTM). The shipped observers standardise the 64 features with fixed
+statistics (``FeatureLink.feature_stats``): their scale is ~0.2.
 
 ## Rewards
 
-``envs/system.py: level_reward``, what observer training pays, minus ``beta`` x bits:
+``envs/system.py: level_reward``, what observer training pays:
 
 - Level A: the PSNR (dB) of the robot side's reconstruction of the camera frames;
 - Level B: -the mean squared error of the robot side's state estimate (4 state variables),
   plus a survival reward of 0.1 per step (``survival``);
 - Level C: the robot's control reward, 1 - |x| / 4.8 - |theta| / (2 pi / 15), 0 on the step
-  the pole falls;
+  that ends the episode by a fall;
 
 each minus ``beta`` x v (v bits per feature sent, 0 for silence; paid also when the channel
 erases the message).
