@@ -583,6 +583,20 @@ class SideInputs:
                           self.rule_lambda, self.rule_threshold)
 
 
+def observe_step(memory: ObserverMemory, side: SideInputs, sent: torch.Tensor, action: np.ndarray,
+                 received: np.ndarray) -> None:
+    """What an observer learns from one step (training and the Gymnasium environment; the
+    runtime does the same in ``choose`` and ``robot_acted``): it sent ``sent``, the robot took
+    ``action`` and reports it received ``received`` (0 where the channel erased the message)."""
+    got = torch.as_tensor(received).long()
+    memory.sent(sent)
+    side.commit(sent)
+    memory.received(got)
+    side.received(got)
+    side.acted(action)
+    memory.robot_acted(torch.as_tensor(action))
+
+
 class ObserverRuntime:
     """An observer choosing codebooks step by step for ``n`` parallel episodes, with the side
     inputs it was trained with (``SideInputs``: e.g. a ``RobotReplica`` of the robot it drives)."""

@@ -18,7 +18,7 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
-from dfc_ros.bag.reader import is_complete, iter_raw
+from dfc_ros.bag.reader import Decoders, is_complete, iter_raw
 from dfc_ros.bag.traffic import N_FEATURES
 from dfc_ros.topics import TYPE_FEATURES, TYPE_IMAGE, TYPE_SIM_STATE
 
@@ -63,11 +63,8 @@ def _summary_channels(path: Path) -> dict[str, str]:
 
 def bag_info(path: str | os.PathLike[str]) -> dict[str, Any]:
     """A JSON-ready summary of a bag (see module doc). Reads truncated bags too."""
-    from mcap_ros2.decoder import DecoderFactory
-
     p = Path(path)
-    factory = DecoderFactory()
-    decoders: dict[int, Any] = {}
+    decoders = Decoders()
     topics: dict[str, dict[str, Any]] = {}
     episodes: dict[int, dict[str, Any]] = {}
     first_ns: int | None = None
@@ -93,13 +90,7 @@ def bag_info(path: str | os.PathLike[str]) -> dict[str, Any]:
         wanted = raw.msgtype in (TYPE_FEATURES, TYPE_SIM_STATE) or (raw.msgtype == TYPE_IMAGE and "width" not in t)
         if not wanted or raw.schema is None:
             continue
-        decoder = decoders.get(raw.schema.id)
-        if decoder is None:
-            decoder = factory.decoder_for("cdr", raw.schema)
-            if decoder is None:
-                raise ValueError(f"{raw.topic}: no ros2msg/cdr decoder for its schema")
-            decoders[raw.schema.id] = decoder
-        msg = decoder(raw.data)
+        msg = decoders.decode(raw)
         if raw.msgtype == TYPE_IMAGE:  # its size, from the first one
             t.update(width=int(msg.width), height=int(msg.height), encoding=str(msg.encoding))
             continue

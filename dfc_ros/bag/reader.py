@@ -136,25 +136,34 @@ def iter_raw(
         yield from _iter_tolerant(p, wanted)
 
 
+class Decoders:
+    """mcap_ros2's CDR decoder of each schema, made once: ``decode(raw)`` -> the message."""
+
+    def __init__(self) -> None:
+        self._factory = DecoderFactory()
+        self._by_schema: dict[int, Any] = {}
+
+    def decode(self, raw: RawMessage) -> Any:
+        if raw.schema is None:
+            raise ValueError(f"{raw.topic}: channel has no schema; cannot decode")
+        decoder = self._by_schema.get(raw.schema.id)
+        if decoder is None:
+            decoder = self._factory.decoder_for("cdr", raw.schema)
+            if decoder is None:
+                raise ValueError(f"{raw.topic}: no decoder for schema {raw.schema.encoding}")
+            self._by_schema[raw.schema.id] = decoder
+        return decoder(raw.data)
+
+
 def read_messages(
     path: str | os.PathLike[str],
     topics: Iterable[str] | str | None = None,
     tolerant: bool = True,
 ) -> Iterator[tuple[str, int, Any]]:
     """``(topic, log_time_ns, decoded message)`` for every message (mcap_ros2 decoder)."""
-    factory = DecoderFactory()
-    decoders: dict[tuple[int, str], Any] = {}
+    decoders = Decoders()
     for raw in iter_raw(path, topics, tolerant):
-        if raw.schema is None:
-            raise ValueError(f"{raw.topic}: channel has no schema; cannot decode")
-        key = (raw.schema.id, raw.topic)
-        decoder = decoders.get(key)
-        if decoder is None:
-            decoder = factory.decoder_for("cdr", raw.schema)
-            if decoder is None:
-                raise ValueError(f"{raw.topic}: no decoder for schema {raw.schema.encoding}")
-            decoders[key] = decoder
-        yield raw.topic, raw.log_time_ns, decoder(raw.data)
+        yield raw.topic, raw.log_time_ns, decoders.decode(raw)
 
 
 def topic_stats(

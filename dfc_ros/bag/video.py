@@ -31,7 +31,7 @@ from typing import Any
 import cv2
 import numpy as np
 
-from dfc_ros.bag.reader import iter_raw
+from dfc_ros.bag.reader import read_messages
 from dfc_ros.bag.traffic import N_FEATURES
 from dfc_ros.topics import (
     TOPIC_ACTION,
@@ -94,20 +94,8 @@ def _stamp_ns(header: Any) -> int:
 
 
 def _decoded(path: Path, topics: set[str]) -> Iterator[tuple[str, Any]]:
-    from mcap_ros2.decoder import DecoderFactory
-
-    factory = DecoderFactory()
-    decoders: dict[int, Any] = {}
-    for raw in iter_raw(path, topics):
-        if raw.schema is None:
-            raise ValueError(f"{raw.topic}: channel has no schema; cannot decode")
-        decoder = decoders.get(raw.schema.id)
-        if decoder is None:
-            decoder = factory.decoder_for("cdr", raw.schema)
-            if decoder is None:
-                raise ValueError(f"{raw.topic}: no ros2msg/cdr decoder for its schema")
-            decoders[raw.schema.id] = decoder
-        yield raw.topic, decoder(raw.data)
+    for topic, _t, msg in read_messages(path, topics):
+        yield topic, msg
 
 
 def _topics(path: Path) -> set[str]:

@@ -32,7 +32,7 @@ quantize the 8 features with the ``2**v``-word codebook and send them (8 v bits)
 |------------|----------------------------------------------------------------------|-----------|
 | 0:64       | the VQ-VAE encoder's output for this step's frame pair, unquantized  | unbounded |
 | 64:67      | one-hot of the robot's last action: none yet / left / right         | {0, 1}    |
-| 67:74      | one-hot of the level sent last step (0..6)                           | {0, 1}    |
+| 67:74      | one-hot of the level the robot received last step (0..6)            | {0, 1}    |
 | 74         | age of the robot's information (steps since a message arrived) / 10, clipped at 1 | [0, 1] |
 
 ``d`` = 75, and with the optional side inputs (``agents/observer.py: SideInputs``) appended in
@@ -121,6 +121,7 @@ from dfc_ros.agents.observer import (
     ObserverSpec,
     SideInputs,
     input_dim,
+    observe_step,
 )
 from dfc_ros.agents.robot import FEATURE_DIM, N_LEVELS, Robot
 from dfc_ros.checkpoint import load as load_checkpoint
@@ -260,10 +261,7 @@ class ObserverProblem:
         their next episodes' first ones)."""
         bits_t = torch.as_tensor(bits, dtype=torch.long)
         res = self.system.transmit(bits_t.numpy())
-        self.memory.sent(bits_t)
-        self.side.commit(bits_t)
-        self.side.acted(res.action)
-        self.memory.robot_acted(torch.as_tensor(res.action))
+        observe_step(self.memory, self.side, bits_t, res.action, res.delivered_bits)
         reward = level_reward(self.cfg.level, res, self.cfg.beta, self.survival)
         final = None
         done = res.done

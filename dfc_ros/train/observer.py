@@ -57,7 +57,15 @@ from tqdm import tqdm
 
 from dfc_ros import checkpoint, models_registry
 from dfc_ros.agents.estimator import Estimator
-from dfc_ros.agents.observer import EstimateCopy, Observer, ObserverMemory, ObserverRuntime, ObserverSpec, SideInputs
+from dfc_ros.agents.observer import (
+    EstimateCopy,
+    Observer,
+    ObserverMemory,
+    ObserverRuntime,
+    ObserverSpec,
+    SideInputs,
+    observe_step,
+)
 from dfc_ros.agents.robot import Robot
 from dfc_ros.codec.vqvae import VQVAE
 from dfc_ros.envs.system import DEFAULT_SURVIVAL, level_reward, make_system
@@ -200,13 +208,7 @@ def train(cfg: ObserverConfig) -> dict:
             if imitate:
                 action = expert.clone()
             res = system.transmit(action.numpy())
-            memory.sent(action)
-            side.commit(action)
-            received = torch.as_tensor(res.delivered_bits)  # the robot's report (an erasure: 0)
-            memory.received(received)
-            side.received(received)
-            side.acted(res.action)
-            memory.robot_acted(torch.as_tensor(res.action))
+            observe_step(memory, side, action, res.action, res.delivered_bits)
             reward = level_reward(cfg.level, res, cfg.beta, survival)
             reward_sum += float(reward.mean())
             buf.x[t], buf.actions[t], buf.logprobs[t], buf.values[t] = x, action, logprob, value
