@@ -3,13 +3,15 @@
 
 from __future__ import annotations
 
+import json
+
 import numpy as np
 import pytest
 import torch
 
 from dfc_ros import checkpoint, models_registry
 from dfc_ros.agents.observer import HeldCopy, Observer, ObserverRuntime, RobotReplica, VoIObserver
-from dfc_ros.agents.robot import Robot
+from dfc_ros.agents.robot import Robot, RobotSpec
 from dfc_ros.codec.vqvae import VQVAE
 from dfc_ros.envs.erasure import Erasures, uniform
 from dfc_ros.envs.system import RemoteSystem
@@ -151,3 +153,34 @@ def test_robot_runtime_is_what_the_replica_copies(shipped: tuple[VQVAE, Robot]) 
         np.testing.assert_allclose(p[got, torch.arange(n)][live].numpy(), res.prob_right[live.numpy()], atol=1e-5)
         if res.done.any():
             replica.reset(torch.as_tensor(res.done))
+
+
+def test_channel_sweep_covers_every_observer_of_each_level(tmp_path) -> None:
+    """Random-weight models named as shipped ones: every observer kind of each level is a scheme,
+    each evaluated at every loss with its level's own figure; the files and tables are written."""
+    from dfc_ros.agents.estimator import Estimator, EstimatorSpec
+    from dfc_ros.agents.observer import ObserverSpec
+    from dfc_ros.eval import channel_sweep
+
+    torch.manual_seed(0)
+    checkpoint.save(VQVAE(), tmp_path / "vqvae", {})
+    checkpoint.save(Robot(RobotSpec("robust")), tmp_path / "robot_robust", RobotSpec("robust"))
+    checkpoint.save(Estimator(EstimatorSpec()), tmp_path / "estimator", EstimatorSpec())
+    for name, spec in {"observer_C_beta0.1_robust": ObserverSpec("C", 0.1),
+                       "observer_C_beta0.1_robust_replica": ObserverSpec("C", 0.1, replica=True),
+                       "observer_B_beta0.001_robust_distortion": ObserverSpec("B", 0.001, distortion=True)}.items():
+        checkpoint.save(Observer(spec), tmp_path / name, spec)
+    result = channel_sweep.sweep((0.5,), {"C": 2, "B": 2}, seed=1, models_dir=tmp_path, levels=("C", "B"),
+                                 echo=lambda s: None)
+    by_level = {lv: {r["scheme"] for r in result["rows"] if r["level"] == lv} for lv in ("C", "B")}
+    assert by_level["C"] == {"static-1", "static-2", "static-6", "voi threshold=0.1", "dynamic-C beta=0.1",
+                             "dynamic-C beta=0.1 replica"}
+    assert by_level["B"] == {"static-1", "static-2", "static-6", "dynamic-B beta=0.001 distortion"}
+    assert len(result["rows"]) == 6 + 4
+    assert all(r["state_mse"] is not None for r in result["rows"] if r["level"] == "B")
+    lossy = [r for r in result["rows"] if r["loss"] == 0.5 and r["scheme"] == "static-6"]
+    assert all(r["delivered_fraction"] < 1.0 for r in lossy)
+    js, png = channel_sweep.write(result, tmp_path / "out")
+    assert png.stat().st_size > 0 and json.loads(js.read_text())["episodes"] == {"C": 2, "B": 2}
+    table = (tmp_path / "out" / "channel_sweep.md").read_text()
+    assert "Level C (mean episode length" in table and "Level B (state MSE" in table

@@ -14,7 +14,7 @@ from __future__ import annotations
 
 import json
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -46,9 +46,11 @@ def schemes(level: str, models_dir: Path = checkpoint.MODELS_DIR, robot: str = "
     return out
 
 
-def sweep(losses: Sequence[float] = LOSSES, episodes: int = 50, seed: int = 20_000, robot: str = "robust",
-          models_dir: Path = checkpoint.MODELS_DIR, levels: Sequence[str] = LEVELS,
+def sweep(losses: Sequence[float] = LOSSES, episodes: int | Mapping[str, int] = 50, seed: int = 20_000,
+          robot: str = "robust", models_dir: Path = checkpoint.MODELS_DIR, levels: Sequence[str] = LEVELS,
           echo: Callable[[str], None] = print) -> dict[str, Any]:
+    """``episodes``: per point, or per level (``{"C": 100, "B": 20, ...}``)."""
+    per_level = {lv: episodes if isinstance(episodes, int) else episodes[lv] for lv in levels}
     robot_p = models_registry.require(models_registry.robot_path(robot, models_dir), f"robot ({robot})")
     vq_p = models_registry.require(models_registry.vqvae_path(models_dir), "VQ-VAE")
     est_p = models_registry.require(models_registry.estimator_path(models_dir), "Level B estimator")
@@ -58,7 +60,7 @@ def sweep(losses: Sequence[float] = LOSSES, episodes: int = 50, seed: int = 20_0
         key = METRIC[level][0]
         for sch in schemes(level, models_dir, robot):
             for loss in losses:
-                cfg = EvalConfig(episodes=episodes, seed=seed, robot=str(robot_p), vqvae=str(vq_p),
+                cfg = EvalConfig(episodes=per_level[level], seed=seed, robot=str(robot_p), vqvae=str(vq_p),
                                  estimator=str(est_p) if level == "B" else "", psnr=level == "A", loss=loss,
                                  observer=sch.get("observer", ""), static_bits=sch.get("static_bits", -1),
                                  voi_threshold=sch.get("voi_threshold", -1.0))
@@ -68,7 +70,7 @@ def sweep(losses: Sequence[float] = LOSSES, episodes: int = 50, seed: int = 20_0
                     "state_mse", "psnr_db", "rmsd_angle", "episodes", "seed")}, "config": r["config"]})
                 echo(f"{level} {sch['scheme']:>40s}  loss {loss:4.2f}: {key} {r[key]:.4g}, "
                      f"{r['mean_episode_length']:6.1f} steps, {r['avg_bits_per_feature']:.2f} bits/feature")
-    return {"episodes": episodes, "seed": seed, "robot": robot, "losses": list(losses), "levels": list(levels),
+    return {"episodes": per_level, "seed": seed, "robot": robot, "losses": list(losses), "levels": list(levels),
             "seconds": time.perf_counter() - t0, "rows": rows}
 
 
@@ -96,11 +98,11 @@ def plot(result: dict[str, Any], path: Path) -> None:
             ax_bits.plot(loss, [r["avg_bits_per_feature"] for r in rows], style + "o", label=name)
         if level == "B":
             ax_q.set_yscale("log")
-        ax_q.set(title=f"Level {level}", xlabel="erasure probability (%)", ylabel=label)
+        n = result["episodes"] if isinstance(result["episodes"], int) else result["episodes"][level]
+        ax_q.set(title=f"Level {level} ({n} episodes per point)", xlabel="erasure probability (%)", ylabel=label)
         ax_bits.set(xlabel="erasure probability (%)", ylabel="bits per feature sent")
         ax_q.legend(fontsize=6)
-    fig.suptitle(f"Lossy channel, robot {result['robot']}: {result['episodes']} episodes per point, "
-                 f"seed {result['seed']}")
+    fig.suptitle(f"Lossy channel, robot {result['robot']}, seed {result['seed']}")
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)

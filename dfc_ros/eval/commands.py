@@ -239,6 +239,10 @@ def channel_sweep_cmd(
     robot: Annotated[Literal["paper", "robust"], typer.Option(help="robot variant")] = "robust",
     levels: Annotated[str, typer.Option(callback=_levels, help="comma-separated levels to sweep (C, B, A)")
                       ] = "C,B,A",
+    episodes_b: Annotated[int | None, typer.Option(min=1, help="episodes per Level B point (default: --episodes)")
+                          ] = None,
+    episodes_a: Annotated[int | None, typer.Option(
+        min=1, help="episodes per Level A point (default: --episodes; each step decodes an image)")] = None,
     out: Annotated[Path, typer.Option(
         help="folder for channel_sweep.json / .md and channel_loss.png")] = Path("results"),
 ):
@@ -248,7 +252,8 @@ def channel_sweep_cmd(
 
     values: list[float] = losses  # type: ignore[assignment]  # as _losses parsed it
     try:
-        result = channel_sweep.sweep(values, episodes, seed, robot, levels=levels, echo=typer.echo)
+        per_level = {"C": episodes, "B": episodes_b or episodes, "A": episodes_a or episodes}
+        result = channel_sweep.sweep(values, per_level, seed, robot, levels=levels, echo=typer.echo)
     except CheckpointError as e:
         typer.echo(f"error: {e}", err=True)
         raise typer.Exit(2) from None

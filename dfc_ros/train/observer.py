@@ -102,6 +102,7 @@ class ObserverConfig:
     # estimate inputs: the observer's own reference estimator
     reference_estimator: str = str(models_registry.model_path(models_registry.adapted_estimator_name(static_bits=6)))
     out: str = ""  # checkpoint path; default models/observer_<level>_beta<beta>_<robot>
+    init: str = ""  # start from this observer checkpoint's weights (fine-tuning; same inputs and size)
     select_every: int = 8  # validate the greedy policy every this many updates, keep the best (0 = keep the last)
     select_episodes: int = 32  # validation episodes per validation
     # erasures: each training and validation episode's probability drawn in [loss_min, loss_max] (envs/erasure.py)
@@ -182,6 +183,11 @@ def train(cfg: ObserverConfig) -> dict:
 
     net = observer.net
     net.trunk.set_input_norm(*system.link.feature_stats(seed=cfg.seed))
+    if cfg.init:
+        start = Observer.load(Path(cfg.init))
+        if start.net.trunk.in_dim != net.trunk.in_dim or start.spec.hidden != cfg.hidden:
+            raise ValueError(f"init {cfg.init}: its inputs / LSTM size differ from this observer's")
+        net.load_state_dict(start.net.state_dict())
     opt = torch.optim.Adam(net.parameters(), lr=p.lr, eps=1e-5)
     memory = ObserverMemory(p.num_envs)
     gen = torch.Generator().manual_seed(cfg.seed)
