@@ -225,10 +225,10 @@ def test_observer_admits_states_in_order_and_a_restarted_sim() -> None:
     assert core.admit_state(0, 0, 999, 99.0)[0] == "stale_episode"  # old stamp: a gap alone is not enough
     assert core.admit_state(0, 0, 999, 99.0, restart_gap_s=2.0) is None  # without a key it is
     assert core.admit_state(0, 0, 5_000, 99.0) is None and core.restarts == 2  # a later stamp: a new sim
-    core.robot_acted(0, 0, 1, stamp_ns=10)
-    core.robot_acted(0, 0, 0, stamp_ns=20)  # the revision
-    core.robot_acted(0, 0, 1, stamp_ns=10)  # the provisional one replayed
-    assert core.feedback[(0, 0)] == (20, 0)
+    core.robot_acted(0, 0, 1, stamp_ns=10, bits=0)
+    core.robot_acted(0, 0, 0, stamp_ns=20, bits=3)  # the revision (the late message arrived)
+    core.robot_acted(0, 0, 1, stamp_ns=10, bits=0)  # the provisional one replayed
+    assert core.feedback[(0, 0)] == (20, 0, 3)
 
 
 def test_robot_with_a_key_needs_a_later_stamp_to_restart() -> None:
