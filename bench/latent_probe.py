@@ -18,8 +18,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from dfc_ros import checkpoint
-from dfc_ros.codec.vqvae import LEVELS, VQVAE
+from dfc_ros.codec.vqvae import LEVELS, load_vqvae
 from dfc_ros.models_registry import vqvae_path
 from dfc_ros.sim.episodes import collect_random
 from dfc_ros.train.vqvae import latents
@@ -59,8 +58,7 @@ def main() -> None:
     ap.add_argument("--json", type=Path, default=None, help="also write the table here")
     args = ap.parse_args()
     torch.set_num_threads(2)
-    model = VQVAE()
-    checkpoint.load(model, Path(args.vqvae))
+    model = load_vqvae(Path(args.vqvae))
     model.eval()
     train_d, test_d = collect_random(args.train, args.seed), collect_random(args.test, args.seed + 1)
     z_train, z_test = latents(model, train_d, args.train), latents(model, test_d, args.test)

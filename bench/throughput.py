@@ -100,15 +100,13 @@ def in_process(episodes: int, seed: int, vq_p: Path, rb_p: Path, ob_p: Path | No
 def remote_system(episodes: int, seed: int, vq_p: Path, rb_p: Path, ob_p: Path | None,
                   static_bits: int) -> dict[str, Any]:
     """``envs.system.RemoteSystem`` at n = 1 (the training/eval pipeline)."""
-    from dfc_ros import checkpoint
     from dfc_ros.agents.observer import Observer, ObserverRuntime, StaticObserver
     from dfc_ros.agents.robot import Robot
-    from dfc_ros.codec.vqvae import VQVAE
+    from dfc_ros.codec.vqvae import load_vqvae
     from dfc_ros.envs.system import RemoteSystem
 
     torch.set_num_threads(1)
-    vq = VQVAE()
-    checkpoint.load(vq, vq_p)
+    vq = load_vqvae(vq_p)
     system = RemoteSystem(1, seed, vq, Robot.load(rb_p))
     policy = StaticObserver(static_bits) if static_bits >= 0 else ObserverRuntime(Observer.load(ob_p))
     done_eps, steps = 0, 0

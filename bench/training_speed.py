@@ -99,13 +99,12 @@ def main() -> None:
 
     from dfc_ros import checkpoint, models_registry
     from dfc_ros.agents.robot import Robot
-    from dfc_ros.codec.vqvae import LEVELS, VQVAE
+    from dfc_ros.codec.vqvae import LEVELS, load_vqvae
     from dfc_ros.envs.remote_pomdp import CameraCartPole, FeatureLink
     from dfc_ros.envs.system import RemoteSystem
 
     checkpoint.set_threads(args.threads)
-    vq = VQVAE()
-    checkpoint.load(vq, models_registry.vqvae_path())
+    vq = load_vqvae(models_registry.vqvae_path())
     vq.eval()
     links = {"dense": FeatureLink(vq, background_encoder=False), "background": FeatureLink(vq)}
     rng = np.random.default_rng(args.seed)

@@ -11,16 +11,21 @@ frozen encoder's latents (``fit_codebook``), as the paper does.
 from __future__ import annotations
 
 from collections.abc import Sequence
+from pathlib import Path
 from typing import TypeGuard, cast
 
 import torch
 import torch.nn.functional as F
 from torch import nn
 
+from dfc_ros import checkpoint
+from dfc_ros.codec.scene import SceneDecoder
+
 N_FEATURES = 8
 EMBED_DIM = 8
 MAX_BITS = 6
 LEVELS = tuple(range(1, MAX_BITS + 1))  # codebook bits per feature that can be sent
+DECODERS = ("conv", "scene")  # the paper's transposed-conv decoder; the scene decoder (codec/scene.py)
 
 
 class Residual(nn.Module):
@@ -183,12 +188,18 @@ SMALL_BATCH: int = 8
 
 
 class VQVAE(nn.Module):
-    """Shared encoder/decoder and one codebook per level (1..6 bits per feature)."""
+    """Shared encoder/decoder and one codebook per level (1..6 bits per feature). ``decoder``:
+    ``"conv"`` (the paper's) or ``"scene"`` (:class:`~dfc_ros.codec.scene.SceneDecoder`)."""
 
-    def __init__(self):
+    decoder: Decoder | SceneDecoder
+
+    def __init__(self, decoder: str = "conv"):
         super().__init__()
+        if decoder not in DECODERS:
+            raise ValueError(f"decoder must be one of {', '.join(DECODERS)}, got {decoder!r}")
+        self.decoder_kind = decoder
         self.encoder = Encoder()
-        self.decoder = Decoder()
+        self.decoder = Decoder() if decoder == "conv" else SceneDecoder()
         self.codebooks = nn.ModuleList([Codebook(b) for b in LEVELS])
 
     @property
@@ -231,7 +242,9 @@ class VQVAE(nn.Module):
 
     def decode(self, zq: torch.Tensor) -> torch.Tensor:
         """Quantized features -> reconstructed observation in [0, 1] (for evaluation and rewards:
-        the decoder by blocks; training differentiates ``self.decoder`` itself)."""
+        the conv decoder by blocks; training differentiates ``self.decoder`` itself)."""
+        if isinstance(self.decoder, SceneDecoder):
+            return self.decoder(zq)
         return self.decoder.logits_by_blocks(zq).sigmoid_()  # the logits are a fresh tensor
 
     def forward_train(self, obs: torch.Tensor, bits: int = MAX_BITS, commitment: float = 0.25):
@@ -244,6 +257,16 @@ class VQVAE(nn.Module):
         commit = F.mse_loss(z, zq)
         zq_st = z + (zq - z).detach()  # straight-through estimator
         return zq_st, commitment * commit, idx, z
+
+
+def load_vqvae(path: Path | str) -> VQVAE:
+    """A VQ-VAE checkpoint with the decoder its config names (``"conv"`` when it names none)."""
+    decoder = checkpoint.load_meta(Path(path)).get("config", {}).get("decoder", "conv")
+    if decoder not in DECODERS:
+        raise checkpoint.CheckpointError(f"checkpoint {path}: unknown decoder {decoder!r}")
+    model = VQVAE(decoder)
+    checkpoint.load(model, Path(path))
+    return model
 
 
 def psnr(recon: torch.Tensor, target: torch.Tensor, overwrite_target: bool = False) -> torch.Tensor:

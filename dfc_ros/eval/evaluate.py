@@ -37,7 +37,7 @@ from dfc_ros.agents.observer import (
     VoIObserver,
 )
 from dfc_ros.agents.robot import Robot
-from dfc_ros.codec.vqvae import MAX_BITS, VQVAE
+from dfc_ros.codec.vqvae import MAX_BITS, load_vqvae
 from dfc_ros.envs.system import ImageRemoteSystem, RemoteSystem, StepResult, make_system
 
 # Checkpoint selection in training (train/observer.py, train/robot.py) plays its validation
@@ -79,8 +79,7 @@ class StepProbe(Protocol):
 def evaluate(cfg: EvalConfig, probe: StepProbe | None = None) -> dict:
     checkpoint.set_threads(cfg.threads)
     torch.manual_seed(cfg.seed)
-    vq = VQVAE()
-    checkpoint.load(vq, Path(cfg.vqvae))
+    vq = load_vqvae(Path(cfg.vqvae))
     robot = Robot.load(Path(cfg.robot))
     n = cfg.episodes
     image_link = robot.spec.variant == "jpeg"  # the JPEG link: no estimator, no VoI (its replica reads VQ)

@@ -23,7 +23,7 @@ from dfc_ros import checkpoint, models_registry
 from dfc_ros.agents.robot import Robot
 from dfc_ros.codec import jpeg
 from dfc_ros.codec.neural import NeuralSetting
-from dfc_ros.codec.vqvae import VQVAE, psnr
+from dfc_ros.codec.vqvae import load_vqvae, psnr
 from dfc_ros.envs.image_link import ImageLink, ImageSetting
 from dfc_ros.envs.remote_pomdp import CameraCartPole
 
@@ -51,8 +51,7 @@ def evaluate_image_codec(cfg: ImageEvalConfig) -> dict:
     setting: ImageSetting = (NeuralSetting.load(cfg.neural_codec) if cfg.neural_codec
                              else jpeg.JpegSetting(cfg.scale, cfg.quality, cfg.gray_levels))
     torch.manual_seed(cfg.seed)
-    vq = VQVAE()
-    checkpoint.load(vq, Path(cfg.vqvae))
+    vq = load_vqvae(Path(cfg.vqvae))
     robot = Robot.load(Path(cfg.robot))
     if robot.spec.variant != "jpeg":
         raise ValueError(f"{cfg.robot} is a {robot.spec.variant!r} robot; an image-codec baseline needs a 'jpeg' one")

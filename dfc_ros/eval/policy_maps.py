@@ -36,7 +36,7 @@ import torch
 from dfc_ros import checkpoint
 from dfc_ros.agents.observer import Observer, ObserverRuntime
 from dfc_ros.agents.robot import Robot, RobotRuntime
-from dfc_ros.codec.vqvae import MAX_BITS, N_FEATURES, VQVAE
+from dfc_ros.codec.vqvae import MAX_BITS, N_FEATURES, VQVAE, load_vqvae
 from dfc_ros.envs.remote_pomdp import FeatureLink
 from dfc_ros.sim.cartpole import TAU, THETA_THRESHOLD
 from dfc_ros.sim.render import DEFAULT_CAMERA
@@ -147,8 +147,7 @@ def compute(cfg: PolicyMapConfig) -> dict:
         raise ValueError("grid and warmup must be >= 1")
     t0 = time.perf_counter()
     checkpoint.set_threads(cfg.threads)
-    vq = VQVAE()
-    checkpoint.load(vq, Path(cfg.vqvae))
+    vq = load_vqvae(Path(cfg.vqvae))
     vq.eval()
     link = FeatureLink(vq)
     robot = Robot.load(Path(cfg.robot))

@@ -34,7 +34,7 @@ from dfc_ros.agents.observer import (
 from dfc_ros.agents.robot import FEATURE_DIM, Robot, RobotRuntime
 from dfc_ros.codec import wire
 from dfc_ros.codec.fast_encoder import StepEncoder
-from dfc_ros.codec.vqvae import MAX_BITS, VQVAE
+from dfc_ros.codec.vqvae import MAX_BITS, VQVAE, load_vqvae
 from dfc_ros.nodes.auth import TAG_BYTES
 from dfc_ros.nodes.process import SampleWindow, percentiles
 from dfc_ros.sim import cartpole
@@ -159,8 +159,7 @@ def load_observer_models(level: str, beta: float, robot: str, vqvae_path: str | 
     from dfc_ros import checkpoint, models_registry
 
     vq_p = models_registry.require(vqvae_path or models_registry.vqvae_path(), "VQ-VAE")
-    vq = VQVAE()
-    checkpoint.load(vq, vq_p)
+    vq = load_vqvae(vq_p)
     info: dict[str, Any] = {"vqvae": str(vq_p)}
     if static_bits >= 0:
         policy: ObserverRuntime | StaticObserver = StaticObserver(int(static_bits))
@@ -393,8 +392,7 @@ def load_robot_models(vqvae_path: str | os.PathLike[str] | None, robot_path: str
 
     vq_p = models_registry.require(Path(vqvae_path or models_registry.vqvae_path()), "VQ-VAE")
     rb_p = models_registry.require(Path(robot_path or models_registry.robot_path(variant)), f"robot ({variant})")
-    vq = VQVAE()
-    checkpoint.load(vq, vq_p)
+    vq = load_vqvae(vq_p)
     robot = Robot.load(rb_p)
     if robot.spec.variant not in models_registry.ROBOT_VARIANTS:
         raise checkpoint.CheckpointError(f"{rb_p} is a {robot.spec.variant!r} robot (it acts on decoded images); "

@@ -29,7 +29,7 @@ from dfc_ros import checkpoint, models_registry
 from dfc_ros.agents.estimator import Estimator, EstimatorInput, EstimatorSpec
 from dfc_ros.agents.observer import Observer, ObserverRuntime, StaticObserver
 from dfc_ros.agents.robot import Robot
-from dfc_ros.codec.vqvae import MAX_BITS, VQVAE
+from dfc_ros.codec.vqvae import MAX_BITS, VQVAE, load_vqvae
 from dfc_ros.envs.remote_pomdp import FeatureLink
 from dfc_ros.envs.system import RemoteSystem, StepResult
 from dfc_ros.train.robot import Channel
@@ -163,8 +163,7 @@ def fit(est: Estimator, data: Data, test: Data, epochs: int, lr: float, desc: st
 
 
 def _models(vqvae: str, robot_path: str) -> tuple[VQVAE, Robot]:
-    vq = VQVAE()
-    checkpoint.load(vq, Path(vqvae))
+    vq = load_vqvae(Path(vqvae))
     return vq, Robot.load(Path(robot_path))
 
 

@@ -53,7 +53,7 @@ from dfc_ros import checkpoint, models_registry
 from dfc_ros.agents.estimator import Estimator
 from dfc_ros.agents.observer import EstimateCopy, Observer, ObserverMemory, ObserverRuntime, ObserverSpec, SideInputs
 from dfc_ros.agents.robot import Robot
-from dfc_ros.codec.vqvae import VQVAE
+from dfc_ros.codec.vqvae import VQVAE, load_vqvae
 from dfc_ros.envs.system import StepResult, make_system
 from dfc_ros.eval.evaluate import VALIDATION_SEED, EpisodeSums, run_episodes
 from dfc_ros.train import ppo
@@ -157,8 +157,7 @@ def train(cfg: ObserverConfig) -> dict:
     survival = survival_reward(cfg)
     lam = cfg.imitate_lambda or cfg.beta
     out = Path(cfg.out or default_path(cfg.level, cfg.beta, cfg.robot, cfg.replica, cfg.distortion, cfg.estimate))
-    vq = VQVAE()
-    checkpoint.load(vq, Path(cfg.vqvae))
+    vq = load_vqvae(Path(cfg.vqvae))
     robot = Robot.load(Path(cfg.robot_path or models_registry.model_path(models_registry.robot_name(cfg.robot))))
     est = Estimator.load(Path(cfg.estimator)) if cfg.level == "B" else None
     system = make_system(p.num_envs, cfg.seed + 100, vq, robot, est, reconstruct=cfg.level == "A")

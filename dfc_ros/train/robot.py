@@ -44,7 +44,7 @@ from dfc_ros.agents.observer import StaticObserver
 from dfc_ros.agents.robot import JPEG_SETTING_DIM, Receiver, Robot, RobotSpec
 from dfc_ros.codec import jpeg
 from dfc_ros.codec.neural import NeuralSetting
-from dfc_ros.codec.vqvae import MAX_BITS, VQVAE
+from dfc_ros.codec.vqvae import MAX_BITS, VQVAE, load_vqvae
 from dfc_ros.envs.image_link import ImageLink, ImageSetting
 from dfc_ros.envs.remote_pomdp import CameraCartPole, FeatureLink
 from dfc_ros.envs.system import RemoteSystem
@@ -179,8 +179,7 @@ def train(cfg: RobotConfig) -> dict:
     if per_step and (cfg.variant != "jpeg" or cfg.neural_codecs):
         raise ValueError("image_schedule='step' is the JPEG robot's (variant 'jpeg', no neural_codecs)")
     out = Path(cfg.out or default_path(cfg.variant, cfg.paper_bits, cfg.image_schedule))
-    vq = VQVAE()
-    checkpoint.load(vq, Path(cfg.vqvae))
+    vq = load_vqvae(Path(cfg.vqvae))
     link = FeatureLink(vq)
     p = cfg.ppo
     if cfg.neural_codecs and cfg.variant != "jpeg":

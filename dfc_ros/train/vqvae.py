@@ -7,8 +7,10 @@ read from an MCAP bag written by ``dfc collect`` or generated from the same seed
 
 from __future__ import annotations
 
+import json
 import math
 import time
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -18,7 +20,8 @@ import torch.nn.functional as F
 from tqdm import tqdm
 
 from dfc_ros import checkpoint, models_registry
-from dfc_ros.codec.vqvae import LEVELS, MAX_BITS, VQVAE, fit_codebook, perplexity, psnr
+from dfc_ros.codec.scene import SceneDecoder, window_mse
+from dfc_ros.codec.vqvae import DECODERS, EMBED_DIM, LEVELS, MAX_BITS, VQVAE, Codebook, fit_codebook, perplexity, psnr
 from dfc_ros.sim.episodes import Transitions, collect_random
 from dfc_ros.sim.render import DEFAULT_CAMERA, stack_observation
 
@@ -42,6 +45,17 @@ class VQVAEConfig:
     kmeans_samples: int = 20_000  # frame pairs whose latents fit the 1..5-bit codebooks
     kmeans_iters: int = 60  # Lloyd iterations per codebook
     threads: int = 2  # torch intra-op threads
+    decoder: str = "conv"  # "conv" (the paper's transposed convs) or "scene" (parameters + soft rasterizer)
+    scene_weight: float = 1.0  # scene decoder: weight of its x/theta regression on the true states of both frames
+    edge_start: float = 1.0  # scene decoder: edge softness floor (px) at the start, annealed geometrically ...
+    edge_end: float = 0.05  # ... to this at the last step
+    # after warm-up every codebook is EMA-trained and each pair decoded through a random one (all
+    # levels' decodes are trained); the lower codebooks are then not re-fitted at the end.
+    joint_levels: bool = False
+    eval_every: int = 0  # steps between learning-curve points (held-out PSNR per codebook; 0 = none)
+    eval_transitions: int = 500  # held-out frame pairs of each learning-curve point
+    eval_kmeans_samples: int = 2_000  # frame pairs whose latents fit the lower codebooks at a curve point
+    curve_out: str = ""  # learning-curve results JSON, rewritten at every point ("" = only the checkpoint's)
     # train the convs channels-last: oneDNN's faster layout here, another float rounding (docs/pipeline.md).
     channels_last: bool = True
     out: str = str(models_registry.vqvae_path())  # checkpoint path (without suffix)
@@ -62,9 +76,16 @@ def latents(model: VQVAE, data: Transitions, n: int, batch: int = 256) -> torch.
     return torch.cat(out)
 
 
+def head(data: Transitions, n: int) -> Transitions:
+    """The first ``n`` transitions."""
+    return Transitions(episode=data.episode[:n], step=data.step[:n], prev_state=data.prev_state[:n],
+                       state=data.state[:n], action=data.action[:n])
+
+
 @torch.no_grad()
-def evaluate(model: VQVAE, data: Transitions, batch: int = 256) -> dict:
-    """PSNR (dB) and perplexity of every codebook on ``data``."""
+def evaluate(model: VQVAE, data: Transitions, batch: int = 256, books: Sequence[Codebook] | None = None) -> dict:
+    """PSNR (dB) and perplexity of every codebook on ``data`` (the model's, or ``books`` for levels 1..6)."""
+    books = books if books is not None else model.levels
     metrics: dict = {}
     sums = {b: 0.0 for b in LEVELS}
     idx_all: dict[int, list[torch.Tensor]] = {b: [] for b in LEVELS}
@@ -73,8 +94,9 @@ def evaluate(model: VQVAE, data: Transitions, batch: int = 256) -> dict:
         obs = observations(data, idx)
         z = model.encode(obs)
         for b in LEVELS:
-            ids, zq = model.quantize(z, b)
-            sums[b] += float(psnr(model.decode(zq), obs).sum())
+            cb = books[b - 1]
+            ids = cb.indices(z)
+            sums[b] += float(psnr(model.decode(cb.lookup(ids)), obs).sum())
             idx_all[b].append(ids)
     for b in LEVELS:
         metrics[f"psnr_db_{b}bit"] = sums[b] / len(data)
@@ -128,32 +150,100 @@ def set_layout(model: VQVAE, channels_last: bool) -> torch.memory_format:
     return layout
 
 
+def scene_loss(decoder: SceneDecoder, zq: torch.Tensor, obs: torch.Tensor, scene_target: torch.Tensor,
+               cfg: VQVAEConfig) -> tuple[torch.Tensor, torch.Tensor]:
+    """The scene decoder's loss: mean over the batch of log MSE (what PSNR averages: every frame's
+    error counts relative to its own) plus ``scene_weight`` x the regression of the drawn frames'
+    x/theta on the true ones ``(N, 2, 2)``, which places the cart while the image loss cannot see
+    it (the drawn window misses it). Returns (loss, per-sample MSE)."""
+    p = decoder.params(zq)
+    win, col0 = decoder.windows(p)
+    mse = window_mse(decoder.geo, win, col0, obs)
+    loss = torch.log(mse + 1e-6).mean()
+    if cfg.scene_weight > 0:
+        scale = decoder.scale[:2]
+        loss = loss + cfg.scene_weight * F.mse_loss(p[..., :2] / scale, scene_target / scale)
+    return loss, mse
+
+
 def step_loss(model: VQVAE, state_head: torch.nn.Module, obs: torch.Tensor, state_target: torch.Tensor,
-              cfg: VQVAEConfig, warmup: bool
+              cfg: VQVAEConfig, warmup: bool, scene_target: torch.Tensor | None = None
               ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor | None]:
     """One batch's loss (warm-up: a plain autoencoder; then through the 6-bit codebook with the
-    straight-through estimator and commitment): (loss, logits, indices, latents, state loss)."""
+    straight-through estimator and commitment): (loss, reconstruction MSE, indices, latents, state
+    loss). ``scene_target``: the frames' true (x, theta) ``(N, 2, 2)``, for the scene decoder."""
     if warmup:
         z = model.encode(obs)
         zq_st, commit, idx = z, torch.zeros(()), model.codebook(MAX_BITS).indices(z.detach())
+    elif cfg.joint_levels:
+        z = model.encoder(obs)
+        idx_levels = torch.stack([cb.indices(z.detach()) for cb in model.levels], 1)  # (N, 6, F)
+        pick = torch.randint(0, len(LEVELS), (len(z),))
+        idx_pick = idx_levels[torch.arange(len(z)), pick]  # (N, F)
+        table = torch.cat([cb.embedding for cb in model.levels])
+        first = torch.tensor([0, *[cb.size for cb in model.levels]]).cumsum(0)[:-1]
+        zq = table[idx_pick + first[pick].unsqueeze(1)]
+        commit = cfg.commitment * F.mse_loss(z, zq)
+        zq_st = z + (zq - z).detach()
+        idx = idx_levels  # every level's indices: each codebook's EMA update
     else:
         zq_st, commit, idx, z = model.forward_train(obs, MAX_BITS, cfg.commitment)
-    logits = model.decoder(zq_st)
-    loss = reconstruction_loss(logits, obs, cfg.fg_weight) + commit
+    if isinstance(model.decoder, SceneDecoder):
+        if scene_target is None:
+            raise ValueError("the scene decoder trains on the frames' true (x, theta): pass scene_target")
+        loss, mse = scene_loss(model.decoder, zq_st, obs, scene_target, cfg)
+        loss = loss + commit
+        recon_mse = mse.detach().mean()
+    else:
+        logits = model.decoder(zq_st)
+        loss = reconstruction_loss(logits, obs, cfg.fg_weight) + commit
+        with torch.no_grad():
+            recon_mse = F.mse_loss(torch.sigmoid(logits), obs)
     state_loss = None
     if cfg.state_weight > 0:
         state_loss = F.mse_loss(state_head(zq_st), state_target)
         loss = loss + cfg.state_weight * state_loss
-    return loss, logits, idx, z, state_loss
+    return loss, recon_mse, idx, z, state_loss
+
+
+@torch.no_grad()
+def curve_point(model: VQVAE, data: Transitions, test: Transitions, cfg: VQVAEConfig, joint: bool) -> dict:
+    """One learning-curve point: held-out PSNR and perplexity per codebook on the first
+    ``eval_transitions`` test pairs. The lower codebooks (and, before the joint phase, the 6-bit
+    one) are fitted by k-means on the latents of ``eval_kmeans_samples`` training pairs, as the
+    end of training fits them on more; the model's own codebooks are left as they are."""
+    was_training, rng = model.training, torch.get_rng_state()  # Codebook() draws: training's draws stay the same
+    model.eval()
+    z = latents(model, data, cfg.eval_kmeans_samples).reshape(-1, EMBED_DIM)
+    books = [model.codebook(b) if joint and (b == MAX_BITS or cfg.joint_levels) else Codebook(b) for b in LEVELS]
+    for b, cb in zip(LEVELS, books):
+        if cb is not model.codebook(b):
+            fit_codebook(cb, z, cfg.kmeans_iters, seed=cfg.seed + b)
+    out = evaluate(model, head(test, cfg.eval_transitions), books=books)
+    model.train(was_training)
+    torch.set_rng_state(rng)
+    return out
+
+
+def write_curve(path: str, cfg: VQVAEConfig, curve: list[dict]) -> None:
+    """The learning curve as a results JSON (``eval/learning_curve.py`` plots it)."""
+    if not path:
+        return
+    Path(path).parent.mkdir(parents=True, exist_ok=True)
+    from dataclasses import asdict
+
+    Path(path).write_text(json.dumps({"config": asdict(cfg), "curve": curve}, indent=2) + "\n")
 
 
 def train(cfg: VQVAEConfig, data: Transitions | None = None, test: Transitions | None = None) -> dict:
+    if cfg.decoder not in DECODERS:
+        raise ValueError(f"decoder must be one of {', '.join(DECODERS)}, got {cfg.decoder!r}")
     checkpoint.set_threads(cfg.threads)
     torch.manual_seed(cfg.seed)
     rng = np.random.default_rng(cfg.seed)
     data = data if data is not None else collect_random(cfg.n_transitions, cfg.data_seed)
     test = test if test is not None else collect_random(cfg.test_transitions, cfg.data_seed + 1000)
-    model = VQVAE()
+    model = VQVAE(cfg.decoder)
     layout = set_layout(model, cfg.channels_last)
     cb = model.codebook(MAX_BITS)
     cb.decay = cfg.ema_decay
@@ -167,41 +257,71 @@ def train(cfg: VQVAEConfig, data: Transitions | None = None, test: Transitions |
     )
     t0 = time.perf_counter()
     bar = tqdm(range(cfg.steps), desc="vqvae 6-bit", mininterval=5)
-    log = []
+    log: list[dict] = []
+    curve: list[dict] = []
+    eval_s = 0.0  # time spent on learning-curve points, not counted in the curve's wall time
+
+    def add_point(done: int) -> None:
+        nonlocal eval_s
+        t = time.perf_counter()
+        train_s = t - t0 - eval_s
+        point = curve_point(model, data, test, cfg, joint=done > cfg.warmup_steps)
+        dt = time.perf_counter() - t
+        eval_s += dt
+        curve.append({"step": done, "train_seconds": train_s, "eval_seconds": dt, **point})
+        write_curve(cfg.curve_out, cfg, curve)
+        bar.write(f"step {done}: " + " ".join(f"{b}b {point[f'psnr_db_{b}bit']:.2f}" for b in LEVELS))
+
     for step in bar:
+        if cfg.eval_every and step % cfg.eval_every == 0:
+            add_point(step)
         batch = rng.integers(0, len(data), cfg.batch_size)
         obs = observations(data, batch).contiguous(memory_format=layout)
         if step == cfg.warmup_steps:
             # Codewords start on the k-means centres of the warmed-up latents: a VQ trained from
             # scratch on these sparse frames collapses onto two codewords.
             model.eval()
-            fit_codebook(cb, latents(model, data, 4_000).reshape(-1, 8), 30, seed=cfg.seed)
+            warm = latents(model, data, 4_000).reshape(-1, 8)
+            for b in LEVELS if cfg.joint_levels else (MAX_BITS,):
+                fit_codebook(model.codebook(b), warm, 30, seed=cfg.seed + (b != MAX_BITS) * b)
+                model.codebook(b).decay = cfg.ema_decay
             model.train()
         target = (torch.as_tensor(data.state[batch], dtype=torch.float32) - state_mean) / state_std
-        loss, logits, idx, z, state_loss = step_loss(model, state_head, obs, target, cfg, step < cfg.warmup_steps)
+        scene_target = torch.as_tensor(np.stack([data.prev_state[batch], data.state[batch]], 1)[..., [0, 2]],
+                                       dtype=torch.float32)
+        if isinstance(model.decoder, SceneDecoder):
+            model.decoder.edge.fill_(cfg.edge_start * (cfg.edge_end / cfg.edge_start) ** (step / max(1, cfg.steps - 1)))
+        loss, recon_mse, idx, z, state_loss = step_loss(model, state_head, obs, target, cfg,
+                                                        step < cfg.warmup_steps, scene_target)
         opt.zero_grad(set_to_none=True)
         loss.backward()
         opt.step()
         sched.step()
         if step >= cfg.warmup_steps:
-            cb.ema_update(z.detach(), idx)
-            if (step + 1) % cfg.dead_reset_every == 0:
-                cb.reset_dead(z.detach(), cfg.dead_threshold)
+            updates = zip(model.levels, idx.unbind(1)) if cfg.joint_levels else [(cb, idx)]
+            for book, ids in updates:
+                book.ema_update(z.detach(), ids)
+                if (step + 1) % cfg.dead_reset_every == 0:
+                    book.reset_dead(z.detach(), cfg.dead_threshold)
+            if cfg.joint_levels:
+                idx = idx[:, -1]  # the 6-bit indices, for the log
         if step % 50 == 0:
-            with torch.no_grad():
-                recon_loss = F.mse_loss(torch.sigmoid(logits), obs)
-            p = float(-10 * torch.log10(recon_loss))
+            p = float(-10 * torch.log10(recon_mse))
             sl = float(state_loss.detach()) if state_loss is not None else None
             log.append({"step": step, "loss": float(loss.detach()), "psnr_db": p,
                         "perplexity": perplexity(idx, cb.size), "state_loss": sl})
             bar.set_postfix(psnr=f"{p:.2f}", perp=f"{log[-1]['perplexity']:.1f}", state=f"{sl or 0:.3f}")
-    joint_s = time.perf_counter() - t0
+    if cfg.eval_every:
+        add_point(cfg.steps)
+    joint_s = time.perf_counter() - t0 - eval_s
     model.to(memory_format=torch.contiguous_format)  # type: ignore[call-overload]  # what the checkpoint's users expect
     model.eval()
-    z = latents(model, data, cfg.kmeans_samples).reshape(-1, 8)
-    for b in LEVELS[:-1]:
-        fit_codebook(model.codebook(b), z, cfg.kmeans_iters, seed=cfg.seed + b)
+    if not cfg.joint_levels:
+        z = latents(model, data, cfg.kmeans_samples).reshape(-1, 8)
+        for b in LEVELS[:-1]:
+            fit_codebook(model.codebook(b), z, cfg.kmeans_iters, seed=cfg.seed + b)
     metrics = evaluate(model, test)
-    metrics.update(train_seconds=time.perf_counter() - t0, joint_seconds=joint_s)
-    checkpoint.save(model, Path(cfg.out), cfg, metrics, log=log)
+    metrics.update(train_seconds=time.perf_counter() - t0 - eval_s, joint_seconds=joint_s)
+    extra = {"curve": curve} if curve else {}
+    checkpoint.save(model, Path(cfg.out), cfg, metrics, log=log, **extra)
     return metrics

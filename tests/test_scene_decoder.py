@@ -1,0 +1,127 @@
+"""The scene decoder and its soft rasterizer, the decoder choice in checkpoints, and the Level A limit."""
+
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from dfc_ros import checkpoint, models_registry
+from dfc_ros.codec import scene
+from dfc_ros.codec.vqvae import VQVAE, load_vqvae, psnr
+from dfc_ros.eval import oracle
+from dfc_ros.sim.episodes import collect_random
+from dfc_ros.sim.render import DEFAULT_CAMERA, stack_observation
+from dfc_ros.train.vqvae import VQVAEConfig, train
+
+
+def _frames(states: np.ndarray) -> torch.Tensor:
+    return torch.from_numpy(DEFAULT_CAMERA.render_batch(states)).float() / 255.0
+
+
+def test_rasterizer_draws_what_the_camera_renders() -> None:
+    """At the true state and a sharp edge the soft frames are the camera's up to a few boundary pixels."""
+    states = collect_random(100, seed=5).state
+    x = torch.tensor(states[:, 0], dtype=torch.float32)
+    theta = torch.tensor(states[:, 2], dtype=torch.float32)
+    geo = scene.Geometry()
+    col0 = scene.window_origin(geo, x)
+    zero = torch.zeros_like(x)
+    win = scene.rasterize(geo, x, theta, zero, zero, col0, edge=0.05)
+    full = scene.paste(geo, torch.stack([win, win], 1), torch.stack([col0, col0], 1))[:, 0]
+    p = psnr(full, _frames(states))
+    assert p.mean() > 40.0 and p.min() > 34.0
+    # A wrong state is visibly wrong: the same check fails for a cart 3 cm off.
+    col_off = scene.window_origin(geo, x + 0.03)
+    off = scene.rasterize(geo, x + 0.03, theta, zero, zero, col_off, edge=0.05)
+    full_off = scene.paste(geo, torch.stack([off, off], 1), torch.stack([col_off, col_off], 1))[:, 0]
+    assert psnr(full_off, _frames(states)).mean() < 30.0
+
+
+def test_window_mse_is_the_full_frames_mse() -> None:
+    torch.manual_seed(0)
+    dec = scene.SceneDecoder()
+    z = torch.randn(5, 8, 8)
+    win, col0 = dec.windows(dec.params(z))
+    obs = torch.from_numpy(stack_observation(DEFAULT_CAMERA.render_batch(collect_random(5, seed=2).prev_state),
+                                             DEFAULT_CAMERA.render_batch(collect_random(5, seed=2).state)))
+    full = scene.paste(dec.geo, win, col0)
+    want = (full - obs).square().flatten(1).mean(1)
+    assert torch.allclose(scene.window_mse(dec.geo, win, col0, obs), want, rtol=1e-4, atol=1e-8)
+
+
+def test_scene_vqvae_shapes_and_gradients() -> None:
+    torch.manual_seed(0)
+    vq = VQVAE("scene")
+    obs = torch.rand(3, 2, 160, 360)
+    z = vq.encode(obs)
+    with torch.no_grad():
+        out = vq.decode(z)
+    assert out.shape == (3, 2, 160, 360) and 0.0 <= float(out.min()) and float(out.max()) <= 1.0
+    p = vq.decoder.params(z)
+    assert p.shape == (3, 2, 4) and bool((p[..., 2:] > 0).all())  # softnesses are positive
+    win, col0 = vq.decoder.windows(p)
+    scene.window_mse(vq.decoder.geo, win, col0, obs).mean().backward()
+    assert vq.encoder.net[0].weight.grad is not None and float(vq.encoder.net[0].weight.grad.abs().sum()) > 0
+    assert all(q.grad is not None for q in vq.decoder.net.parameters())
+    with pytest.raises(ValueError, match="decoder must be one of"):
+        VQVAE("deconv")
+
+
+def test_shipped_checkpoint_loads_and_decodes_as_before() -> None:
+    """The shipped checkpoint names no decoder: it loads as the conv decoder and gives the codeword
+    indices and pixels it gave before the scene decoder existed (values from that code)."""
+    torch.set_num_threads(1)
+    path = models_registry.vqvae_path()
+    assert "decoder" not in checkpoint.load_meta(path)["config"]
+    vq = load_vqvae(path).eval()
+    assert vq.decoder_kind == "conv"
+    states = np.array([[0.0, 0, 0.0, 0], [1.5, 0, 0.1, 0], [-2.0, 0, -0.15, 0]])
+    prev = states.copy()
+    prev[:, 0] -= 0.02
+    obs = torch.from_numpy(stack_observation(DEFAULT_CAMERA.render_batch(prev), DEFAULT_CAMERA.render_batch(states)))
+    with torch.no_grad():
+        z = vq.encode(obs)
+        idx1, zq1 = vq.quantize(z, 1)
+        idx6, zq6 = vq.quantize(z, 6)
+        rec6 = vq.decode(zq6)
+    assert idx1.tolist() == [[1, 0, 1, 0, 0, 1, 1, 1], [1, 1, 0, 1, 0, 0, 0, 0], [1, 1, 0, 0, 1, 1, 1, 1]]
+    assert idx6.tolist() == [[59, 23, 32, 41, 5, 39, 26, 12], [3, 15, 46, 51, 19, 4, 4, 60],
+                             [10, 25, 18, 56, 51, 48, 24, 11]]
+    assert rec6.mean((1, 2, 3)).tolist() == pytest.approx([0.0154214, 0.0160442, 0.0129121], abs=1e-5)
+    assert rec6[0, 1, 100, 170:175].tolist() == pytest.approx([0.032277, 0.079655, 0.290342, 0.308491, 0.354641],
+                                                              abs=1e-4)
+
+
+def test_scene_training_writes_a_loadable_scene_checkpoint(tmp_path) -> None:
+    out = tmp_path / "vq"
+    cfg = VQVAEConfig(n_transitions=200, test_transitions=32, steps=4, warmup_steps=2, batch_size=4,
+                      kmeans_samples=64, kmeans_iters=2, decoder="scene", eval_every=2, eval_transitions=16,
+                      eval_kmeans_samples=32, curve_out=str(tmp_path / "curve.json"), threads=1, out=str(out))
+    metrics = train(cfg)
+    assert set(f"psnr_db_{b}bit" for b in range(1, 7)) <= set(metrics)
+    vq = load_vqvae(out)
+    assert vq.decoder_kind == "scene" and float(vq.decoder.edge) == pytest.approx(cfg.edge_end)
+    curve = json.loads((tmp_path / "curve.json").read_text())["curve"]
+    assert [p["step"] for p in curve] == [0, 2, 4]
+    assert all(f"psnr_db_{b}bit" in p for p in curve for b in range(1, 7))
+    assert json.loads(out.with_suffix(".json").read_text())["curve"] == curve
+
+
+def test_oracle_quantizes_and_redraws() -> None:
+    states = np.array([[0.3, 0.5, 0.05, -0.2], [-1.7, 0.0, -0.1, 0.3]])
+    q1 = oracle.quantize_state(states, 1)  # 4 bits each: 16 cells
+    assert np.all(np.abs(q1[:, 0] - states[:, 0]) <= 2 * oracle.X_RANGE / 16 / 2 + 1e-12)
+    assert np.all(np.abs(q1[:, 2] - states[:, 2]) <= 2 * oracle.THETA_RANGE / 16 / 2 + 1e-12)
+    assert np.all(q1[:, [1, 3]] == 0)
+    prev = states.copy()
+    prev[:, 0] -= 0.01
+    p = np.stack([oracle.step_psnr(prev, states, v) for v in (1, 2, 6)])
+    assert np.all(p[0] < p[1]) and np.all(p[1] < p[2])
+    assert np.all(p[0] < 30) and np.all(p[2] > 60)
+
+
+def test_upright_controller_keeps_the_pole_up() -> None:
+    prev, cur = oracle.upright_episodes(2, seed=0, max_steps=500)
+    assert len(cur) == 1000 and np.abs(cur[:, 2]).max() < oracle.THETA_RANGE
+    assert np.all(prev[1:500] == cur[:499])
