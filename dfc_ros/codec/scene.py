@@ -27,7 +27,9 @@ from dfc_ros.sim.render import DEFAULT_CAMERA, Camera
 N_LATENT = 64  # 8 features x 8 numbers
 PARAMS = 4  # per frame: x, theta, log position softness, log angle softness
 WINDOW_ROWS = (44, 144)  # rows drawn: the pole's top at its most upright to below the cart
-WINDOW_COLS = 104  # columns drawn, centred on the cart (pole tip at |theta| <= 0.35 plus blur)
+WINDOW_COLS = 80  # columns drawn, centred on the cart (pole tip at |theta| <= 0.3 plus ~18 px)
+POLE_ROWS = 80  # the window's first rows that the pole can cover (its foot is at the axle, row 118)
+AXLE_ROWS = (68, 82)  # the window's rows that the axle can cover
 HALF_PIXEL = 0.5  # OpenCV fills pixels whose centre is within half a pixel of the shape
 
 
@@ -73,33 +75,41 @@ def rasterize(geo: Geometry, x: torch.Tensor, theta: torch.Tensor, soft_x: torch
     cx = (x * geo.scale + geo.centre).unsqueeze(-1)  # S + (1,)
     tau_x = (edge + soft_x).unsqueeze(-1)
     tau0 = edge
-    # Cart: separable, columns x rows.
+    # Track and cart: separable, rows x columns.
     col_in = torch.sigmoid((geo.hw + HALF_PIXEL - (xs - cx).abs()) / tau_x)  # S + (C,)
     row_in = torch.sigmoid((geo.hh + HALF_PIXEL - (ys - geo.track_y).abs()) / tau0)  # (R,)
+    track = torch.zeros_like(ys)
+    if r0 <= geo.track_row < r1:
+        track[geo.track_row - r0] = geo.track
     cart = row_in.unsqueeze(-1) * col_in.unsqueeze(-2)  # S + (R, C)
-    # Pole: the pixel in the pole's frame (u along it from the axle, v across).
+    img = track.unsqueeze(-1) + (geo.cart - track.unsqueeze(-1)) * cart
+    # Pole, in its rows: the pixel in the pole's frame (u along it from the axle, v across).
     ay = geo.track_y - geo.hh
     dx = (xs - cx).unsqueeze(-2)  # S + (1, C)
-    dy = (ys - ay).view(-1, 1)  # (R, 1)
+    dy = (ys[:POLE_ROWS] - ay).view(-1, 1)  # (P, 1)
     sin, cos = torch.sin(theta)[..., None, None], torch.cos(theta)[..., None, None]
     u = dx * sin - dy * cos
     v = dx * cos + dy * sin
     tau_v = tau_x.unsqueeze(-1) + soft_theta[..., None, None] * u.clamp_min(0)
     pole = (torch.sigmoid((u + HALF_PIXEL) / tau0) * torch.sigmoid((geo.pole_len + HALF_PIXEL - u) / tau0)
             * torch.sigmoid((geo.pw + HALF_PIXEL - v.abs()) / tau_v))
-    r = torch.sqrt(dx.square() + dy.square() + 1e-6)
+    top = img[..., :POLE_ROWS, :]
+    top = top + (geo.pole - top) * pole
+    # Axle, in its rows.
+    a0, a1 = AXLE_ROWS
+    mid = torch.cat([top, img[..., POLE_ROWS:, :]], -2)[..., a0:a1, :]
+    da = (ys[a0:a1] - ay).view(-1, 1)
+    r = torch.sqrt(dx.square() + da.square() + 1e-6)
     axle = torch.sigmoid((geo.axle_r + HALF_PIXEL - r) / tau_x.unsqueeze(-1))
-    img = torch.zeros_like(cart)
-    if r0 <= geo.track_row < r1:
-        img[..., geo.track_row - r0, :] = geo.track
-    img = img + (geo.cart - img) * cart
-    img = img + (geo.pole - img) * pole
-    return img + (geo.axle - img) * axle
+    mid = mid + (geo.axle - mid) * axle
+    rows = torch.cat([top, img[..., POLE_ROWS:, :]], -2)
+    return torch.cat([rows[..., :a0, :], mid, rows[..., a1:, :]], -2)
 
 
 class SceneDecoder(nn.Module):
     """``(N, F, D)`` quantized features -> ``(N, 2, H, W)`` frames in [0, 1] (``forward``), via
-    ``params``: ``(N, 2, 4)`` = per frame x, theta, position and angle softness."""
+    ``params``: ``(N, 2, 4)`` = per frame x, theta, position and angle softness (theta from the cart's
+    and the pole tip's x)."""
 
     edge: torch.Tensor  # () buffer: the edge softness floor in pixels (annealed while training)
     scale: torch.Tensor  # (4,) buffer: output scales (m, rad, softnesses)
@@ -110,15 +120,25 @@ class SceneDecoder(nn.Module):
         self.net = nn.Sequential(nn.Linear(N_LATENT, hidden), nn.ReLU(), nn.Linear(hidden, hidden), nn.ReLU(),
                                  nn.Linear(hidden, 2 * PARAMS))
         self.register_buffer("edge", torch.tensor(0.05))
-        # Output scales: x in metres over the track, theta in radians; softness starts at ~1 px.
-        self.register_buffer("scale", torch.tensor([1.5, 0.15, 1.0, 1.0]))
+        # Output scales: cart and pole tip x in metres over the track; softness starts at ~1 px.
+        self.register_buffer("scale", torch.tensor([1.5, 1.5, 1.0, 1.0]))
+
+    def raw(self, z: torch.Tensor) -> torch.Tensor:
+        """``(N, F, D)`` -> ``(N, 2, 4)``: per frame the cart's and the pole tip's x (m), and the
+        softness outputs before their activation. The tip, not the angle: both are positions the
+        encoder sees (the angle is a relation between two places in the frame, slow to learn)."""
+        return self.net(z.flatten(1)).view(-1, 2, PARAMS) * self.scale
 
     def params(self, z: torch.Tensor) -> torch.Tensor:
         """``(N, F, D)`` -> ``(N, 2, 4)``: x (m), theta (rad), position softness (px), angle softness
         (px per px along the pole), for the previous and the current frame."""
-        out = self.net(z.flatten(1)).view(-1, 2, PARAMS) * self.scale
-        soft = nn.functional.softplus(out[..., 2:] - 1.0) * torch.tensor([1.0, 0.05], device=z.device)
-        return torch.cat([out[..., :2], soft], -1)
+        return self.from_raw(self.raw(z))
+
+    def from_raw(self, out: torch.Tensor) -> torch.Tensor:
+        """``raw``'s outputs -> ``params``'."""
+        theta = torch.asin(((out[..., 1] - out[..., 0]) / (2 * POLE_HALF_LENGTH)).clamp(-0.95, 0.95))
+        soft = nn.functional.softplus(out[..., 2:] - 1.0) * torch.tensor([1.0, 0.05], device=out.device)
+        return torch.cat([out[..., :1], theta.unsqueeze(-1), soft], -1)
 
     def windows(self, p: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """Drawn windows ``(N, 2, rows, WINDOW_COLS)`` and their first columns ``(N, 2)``."""

@@ -181,6 +181,11 @@ def report_cmd(
         "--quick", help="CI-sized run: small policy maps, 3 episodes per observer for the AoI figure")] = False,
     no_maps: Annotated[bool, typer.Option(
         "--no-maps", help="skip the figures that run models (policy maps, AoI / entropy)")] = False,
+    limit: Annotated[Path, typer.Option(
+        help="Level A limit from bench/level_a_limit.py (drawn as 'limit' when the file exists)")] = Path(
+        "results/level_a_limit.json"),
+    vqvae: Annotated[list[str] | None, typer.Option(
+        help="NAME=CHECKPOINT for the reconstructions figure, repeatable (default: the shipped VQ-VAE)")] = None,
 ):
     """Regenerate the paper's figures, the results table and the Pareto statements from a results file."""
     import torch
@@ -188,13 +193,21 @@ def report_cmd(
     from dfc_ros.eval.report import ResultsError, load_results, make_report
 
     torch.set_num_threads(1)
+    ckpts = {}
+    for item in vqvae or []:
+        name, sep, path = item.partition("=")
+        if not sep or not name or not path:
+            typer.echo(f"error: --vqvae wants NAME=CHECKPOINT, got {item!r}", err=True)
+            raise typer.Exit(2)
+        ckpts[name] = path
     try:
         load_results(results)
     except ResultsError as e:
         typer.echo(f"error: {e}", err=True)
         raise typer.Exit(2) from None
     try:
-        make_report(results, out, readme, quick=quick, maps=not no_maps, echo=typer.echo)
+        make_report(results, out, readme, quick=quick, maps=not no_maps, echo=typer.echo, limit_json=limit,
+                    vqvae_checkpoints=ckpts or None)
     except (ResultsError, OSError) as e:
         typer.echo(f"error: {str(e).splitlines()[0]}", err=True)
         raise typer.Exit(2) from None

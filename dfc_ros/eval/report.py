@@ -43,6 +43,7 @@ from dfc_ros.eval import pareto, reference
 
 REPO_ROOT = Path(__file__).resolve().parents[2]
 RESULTS_FILE = REPO_ROOT / "results" / "eval.json"
+LIMIT_FILE = REPO_ROOT / "results" / "level_a_limit.json"  # bench/level_a_limit.py: the Level A panel's "limit"
 MARK_START = "<!-- results:start -->"
 MARK_END = "<!-- results:end -->"
 REPORT_NAME = "REPORT.md"
@@ -244,9 +245,36 @@ def _write_json(path: Path, obj: Any) -> Path:
     return path
 
 
+def load_limit(path: str | Path | None) -> list[tuple[float, float]] | None:
+    """The renderer-aware Level A limit (bits per feature, PSNR dB) from ``bench/level_a_limit.py``'s
+    results file, or None when there is none."""
+    if path is None or not Path(path).is_file():
+        return None
+    try:
+        rows = json.loads(Path(path).read_text())["limit"]
+        return [(float(r["bits_per_feature"]), float(r["psnr_db"])) for r in rows]
+    except (ValueError, KeyError, TypeError) as e:
+        raise ResultsError(f"{path} is not a Level A limit file from bench/level_a_limit.py ({e})") from None
+
+
+def _draw_limit(ax, points: Sequence[tuple[float, float]]) -> Any:
+    """The limit as a dotted black line, clipped at the top of the panel's data (its values at
+    the clipped points written beside them)."""
+    top = max(ax.get_ylim()[1], 36.0)
+    xs, ys = zip(*points)
+    (h,) = ax.plot(xs, [min(y, top) for y in ys], ls=":", lw=1.6, color="black", marker="x", ms=6,
+                   label="limit (renderer-aware oracle)")
+    for x, y in points:
+        if y > top:
+            ax.annotate(f"{y:.0f}", (x, top), textcoords="offset points", xytext=(0, -11), ha="center", fontsize=7)
+    ax.set_ylim(top=top + 1.0)
+    return h
+
+
 def metric_figure(series: Mapping[str, Sequence[Mapping]], panels: Sequence[tuple], path: Path, title: str,
-                  with_reference: bool) -> Path:
-    """One panel per metric, y vs bits per feature, ours solid, theirs dashed and hollow."""
+                  with_reference: bool, limits: Mapping[str, Sequence[tuple[float, float]]] | None = None) -> Path:
+    """One panel per metric, y vs bits per feature, ours solid, theirs dashed and hollow;
+    ``limits``: per metric, a bound drawn as a dotted line (the Level A panel's "limit")."""
     plt = _plt()
     sty = styles(list(series))
     fig, axs = plt.subplots(1, len(panels), figsize=(5.2 * len(panels), 4.4), squeeze=False)
@@ -271,6 +299,8 @@ def metric_figure(series: Mapping[str, Sequence[Mapping]], panels: Sequence[tupl
                 (h,) = ax.plot(xs, ys, ls="--", lw=1.1, color=colour, marker=marker, ms=6, mfc="none", alpha=0.8,
                                label=lbl)
                 handles.setdefault(lbl, h)
+        if limits and limits.get(key):
+            handles.setdefault("limit (renderer-aware oracle)", _draw_limit(ax, limits[key]))
         if logy:
             ax.set_yscale("log")
         if key == "mean_episode_length":
@@ -464,6 +494,12 @@ def report_markdown(data: Mapping, prov: Mapping, table: str, dominance: Mapping
         "panel gives each Level B observer and static codebook the estimator adapted to its own traffic. "
         "Dashed, hollow: "
         f"{reference.SOURCE}, from their plot scripts (their system, not ours).")
+    out += ["## VQ-VAE reconstructions", ""]
+    fig("reconstructions", "frames and their reconstructions at 1..6 bits per feature",
+        "A few current frames (upright, tilted, at both track ends; `dfc_ros/eval/reconstructions.py`) and the "
+        "VQ-VAE's reconstruction of each at every codebook, with the observation's PSNR. The Level A panel above "
+        "also draws the renderer-aware limit (`bench/level_a_limit.py`: x and theta of the current frame sent "
+        "with 4 v bits each, both frames re-rendered by the receiver).")
     out += ["## All evaluated configurations", "", table, "",
             "Static rows: `robot_paper` is trained with 6-bit messages only (the paper's static baseline); "
             "`robot_robust` is the robot every observer drives. Bits per step = 8 features x bits per feature. "
@@ -736,13 +772,18 @@ def aoi_entropy_config(data: Mapping, quick: bool):
 
 def make_report(results_json: str | Path = RESULTS_FILE, out_dir: str | Path = "results",
                 readme: str | Path = "README.md", quick: bool = False, maps: bool = True,
-                map_config: Any = None, echo: Callable[[str], None] | None = print) -> dict:
+                map_config: Any = None, echo: Callable[[str], None] | None = print,
+                limit_json: str | Path | None = LIMIT_FILE, vqvae_checkpoints: Mapping[str, str | Path] | None = None
+                ) -> dict:
     """Write every figure (+ CSV/JSON), the table, the Pareto statements, the full report
     (``REPORT.md``) and the README's headline section.
 
     ``quick``: CI-sized policy maps (7 x 7 cells, 3 warm-up steps instead of 15 x 15, 4);
     ``maps=False`` skips them; ``map_config`` (a ``PolicyMapConfig``) overrides the models and
-    grid they use. Returns a summary: paths of everything written, the Pareto results, seconds.
+    grid they use. ``limit_json``: the Level A limit (``bench/level_a_limit.py``; none drawn when
+    the file is absent). ``vqvae_checkpoints``: name -> VQ-VAE checkpoint for the reconstructions
+    figure (default: the shipped one). Returns a summary: paths of everything written, the Pareto
+    results, seconds.
     """
     t0 = time.perf_counter()
     echo = echo or (lambda s: None)
@@ -758,15 +799,19 @@ def make_report(results_json: str | Path = RESULTS_FILE, out_dir: str | Path = "
 
     vq_series = {lbl: rs for lbl, rs in series.items() if rs[0]["scheme"] not in IMAGE_CODECS}
     # 1. performance panels
+    limit = load_limit(limit_json)
+    if limit is None:
+        notes.append("No Level A limit drawn: run `python bench/level_a_limit.py` to make results/level_a_limit.json.")
     png = metric_figure(vq_series, PERFORMANCE_PANELS, out_dir / "performance.png",
-                        f"Performance vs bits — {cap}", with_reference=True)
+                        f"Performance vs bits — {cap}", with_reference=True, limits={"psnr_db": limit or []})
     perf_rows = _long_rows(vq_series, [p[0] for p in PERFORMANCE_PANELS], with_reference=True)
     files["performance"] = {
         "png": str(png), "csv": str(_write_csv(out_dir / "performance.csv", perf_rows)),
         "json": str(_write_json(out_dir / "performance.json", {
             "title": "Performance vs bits", **prov,
             "reference": [s.as_dict() for m, *_ in PERFORMANCE_PANELS for s in reference.series_for(m)],
-            "points": [r for r in perf_rows if r["source"] == "ours"]}))}
+            "points": [r for r in perf_rows if r["source"] == "ours"],
+            "level_a_limit": {"file": str(limit_json), "points": limit} if limit else None}))}
     # 2. RMSD
     png = metric_figure(vq_series, RMSD_PANELS, out_dir / "rmsd.png", f"RMSD from the centre vs bits — {cap}",
                         with_reference=False)
@@ -840,6 +885,18 @@ def make_report(results_json: str | Path = RESULTS_FILE, out_dir: str | Path = "
     files["codecs"] = {"png": str(png), "csv": str(_write_csv(out_dir / "codecs.csv", codec_points)),
                        "json": str(_write_json(out_dir / "codecs.json", {"title": "Codec comparison", **prov,
                                                                          "points": codec_points}))}
+
+    # 7. VQ-VAE reconstructions
+    files["reconstructions"] = None
+    from dfc_ros import models_registry
+    from dfc_ros.eval import reconstructions
+
+    ckpts = dict(vqvae_checkpoints) if vqvae_checkpoints else {"shipped VQ-VAE": models_registry.vqvae_path()}
+    try:
+        files["reconstructions"] = reconstructions.figure(ckpts, out_dir)
+    except Exception as e:  # a checkpoint that does not load must not lose the rest of the report
+        notes.append(f"Reconstructions figure failed: {str(e).splitlines()[0]}.")
+        echo(f"reconstructions figure failed: {e}")
 
     # table, Pareto
     trows = table_rows(series)

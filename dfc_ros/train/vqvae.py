@@ -22,6 +22,7 @@ from tqdm import tqdm
 from dfc_ros import checkpoint, models_registry
 from dfc_ros.codec.scene import SceneDecoder, window_mse
 from dfc_ros.codec.vqvae import DECODERS, EMBED_DIM, LEVELS, MAX_BITS, VQVAE, Codebook, fit_codebook, perplexity, psnr
+from dfc_ros.sim.cartpole import POLE_HALF_LENGTH
 from dfc_ros.sim.episodes import Transitions, collect_random
 from dfc_ros.sim.render import DEFAULT_CAMERA, stack_observation
 
@@ -46,6 +47,7 @@ class VQVAEConfig:
     kmeans_iters: int = 60  # Lloyd iterations per codebook
     threads: int = 2  # torch intra-op threads
     decoder: str = "conv"  # "conv" (the paper's transposed convs) or "scene" (parameters + soft rasterizer)
+    image_weight: float = 1.0  # scene decoder: weight of its image loss (the batch's mean log MSE)
     scene_weight: float = 1.0  # scene decoder: weight of its x/theta regression on the true states of both frames
     edge_start: float = 1.0  # scene decoder: edge softness floor (px) at the start, annealed geometrically ...
     edge_end: float = 0.05  # ... to this at the last step
@@ -154,15 +156,18 @@ def scene_loss(decoder: SceneDecoder, zq: torch.Tensor, obs: torch.Tensor, scene
                cfg: VQVAEConfig) -> tuple[torch.Tensor, torch.Tensor]:
     """The scene decoder's loss: mean over the batch of log MSE (what PSNR averages: every frame's
     error counts relative to its own) plus ``scene_weight`` x the regression of the drawn frames'
-    x/theta on the true ones ``(N, 2, 2)``, which places the cart while the image loss cannot see
-    it (the drawn window misses it). Returns (loss, per-sample MSE)."""
-    p = decoder.params(zq)
+    cart and pole-tip x on the true ones (from the true x/theta ``(N, 2, 2)``), which places the
+    cart while the image loss cannot see it (the drawn window misses it). Returns (loss, per-sample MSE)."""
+    raw = decoder.raw(zq)
+    p = decoder.from_raw(raw)
     win, col0 = decoder.windows(p)
     mse = window_mse(decoder.geo, win, col0, obs)
-    loss = torch.log(mse + 1e-6).mean()
+    loss = cfg.image_weight * torch.log(mse + 1e-6).mean()
     if cfg.scene_weight > 0:
+        x, theta = scene_target[..., 0], scene_target[..., 1]
+        target = torch.stack([x, x + 2 * POLE_HALF_LENGTH * torch.sin(theta)], -1)  # cart and pole tip x
         scale = decoder.scale[:2]
-        loss = loss + cfg.scene_weight * F.mse_loss(p[..., :2] / scale, scene_target / scale)
+        loss = loss + cfg.scene_weight * F.mse_loss(raw[..., :2] / scale, target / scale)
     return loss, mse
 
 
