@@ -95,9 +95,9 @@ def test_shipped_checkpoint_loads_and_decodes_as_before() -> None:
 
 def test_scene_training_writes_a_loadable_scene_checkpoint(tmp_path) -> None:
     out = tmp_path / "vq"
-    cfg = VQVAEConfig(n_transitions=200, test_transitions=32, steps=4, warmup_steps=2, batch_size=4,
-                      kmeans_samples=64, kmeans_iters=2, decoder="scene", eval_every=2, eval_transitions=16,
-                      eval_kmeans_samples=32, curve_out=str(tmp_path / "curve.json"), threads=1, out=str(out))
+    cfg = VQVAEConfig(n_transitions=100, test_transitions=16, steps=4, warmup_steps=2, batch_size=4,
+                      kmeans_samples=64, kmeans_iters=2, decoder="scene", eval_every=2, eval_transitions=8,
+                      eval_kmeans_samples=16, joint_levels=True, curve_out=str(tmp_path / "curve.json"), threads=1, out=str(out))
     metrics = train(cfg)
     assert set(f"psnr_db_{b}bit" for b in range(1, 7)) <= set(metrics)
     vq = load_vqvae(out)
@@ -125,3 +125,27 @@ def test_upright_controller_keeps_the_pole_up() -> None:
     prev, cur = oracle.upright_episodes(2, seed=0, max_steps=500)
     assert len(cur) == 1000 and np.abs(cur[:, 2]).max() < oracle.THETA_RANGE
     assert np.all(prev[1:500] == cur[:499])
+
+
+def test_reconstructions_figure(tmp_path) -> None:
+    from dfc_ros.eval import reconstructions
+
+    out = reconstructions.figure({"shipped": models_registry.vqvae_path()}, tmp_path,
+                                 frames=reconstructions.FRAMES[1:2])
+    table = json.loads((tmp_path / "reconstructions.json").read_text())["models"]["shipped"]["psnr_db"]
+    assert (tmp_path / "reconstructions.png").stat().st_size > 10_000 and out["json"].endswith(".json")
+    assert sorted(table) == [f"{b}bit" for b in range(1, 7)]
+    assert all(15.0 < v < 40.0 for row in table.values() for v in row.values())
+
+
+def test_report_draws_the_limit_from_its_file(tmp_path) -> None:
+    from dfc_ros.eval import report
+
+    assert report.load_limit(tmp_path / "absent.json") is None
+    (tmp_path / "bad.json").write_text("{}")
+    with pytest.raises(report.ResultsError, match="not a Level A limit file"):
+        report.load_limit(tmp_path / "bad.json")
+    out = oracle.compute(oracle.OracleConfig(episodes=1, max_steps=20, out=str(tmp_path / "limit.json")))
+    points = report.load_limit(tmp_path / "limit.json")
+    assert points == [(float(r["bits_per_feature"]), r["psnr_db"]) for r in out["limit"]]
+    assert [p[0] for p in points] == [1.0, 2.0, 3.0, 4.0, 5.0, 6.0]

@@ -305,6 +305,9 @@ def fit_codebook(cb: Codebook, latents: torch.Tensor, iters: int = 50, seed: int
         empty = counts == 0
         centers = torch.where(empty.unsqueeze(1), centers, sums / counts.clamp_min(1).unsqueeze(1))
     assign = torch.cdist(latents, centers).argmin(1)
+    counts = torch.bincount(assign, minlength=k).float()
     cb.embedding.copy_(centers)
-    cb.embed_sum.copy_(centers)
-    cb.cluster_size.copy_(torch.bincount(assign, minlength=k).float())
+    # The EMA state that keeps these centres (embedding = embed_sum / cluster_size): with the
+    # centres alone as sums, the first EMA update would shrink every codeword towards 0.
+    cb.embed_sum.copy_(centers * counts.unsqueeze(1))
+    cb.cluster_size.copy_(counts)

@@ -43,7 +43,7 @@ def plot(curves: Mapping[str, Sequence[Mapping]], path: str | Path, title: str =
         ax.set_xlabel(xl)
         ax.set_ylabel("held-out PSNR (dB)")
         ax.grid(alpha=0.3)
-    axs[0].legend(fontsize=7, ncol=2)
+    axs[1].legend(fontsize=7, loc="lower right")
     fig.suptitle(title, fontsize=11)
     fig.tight_layout()
     path = Path(path)

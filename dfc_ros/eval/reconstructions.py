@@ -44,25 +44,26 @@ def reconstruct(path: str | Path, obs: torch.Tensor) -> tuple[dict[int, torch.Te
     return recs, ps
 
 
-def figure(checkpoints: Mapping[str, str | Path], out_dir: str | Path, name: str = "reconstructions") -> dict:
-    """One PNG with a block of rows per checkpoint, and a JSON of the PSNRs; returns their paths."""
+def figure(checkpoints: Mapping[str, str | Path], out_dir: str | Path, name: str = "reconstructions",
+           frames=FRAMES) -> dict:
+    """One PNG with a block of rows (``frames``) per checkpoint, and a JSON of the PSNRs; returns their paths."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    obs = observations()
+    obs = observations(frames)
     r0, r1 = CROP_ROWS
-    n_rows = len(checkpoints) * len(FRAMES)
+    n_rows = len(checkpoints) * len(frames)
     fig, axs = plt.subplots(n_rows, 1 + len(LEVELS), figsize=(2.3 * (1 + len(LEVELS)), 0.95 * n_rows + 0.6),
                             squeeze=False)
     table: dict[str, dict] = {}
     for k, (label, path) in enumerate(checkpoints.items()):
         recs, ps = reconstruct(path, obs)
         table[label] = {"checkpoint": str(path),
-                        "psnr_db": {f"{b}bit": dict(zip([f[0] for f in FRAMES], ps[b])) for b in LEVELS}}
-        for i, (fname, _, _) in enumerate(FRAMES):
-            row = axs[k * len(FRAMES) + i]
+                        "psnr_db": {f"{b}bit": dict(zip([f[0] for f in frames], ps[b])) for b in LEVELS}}
+        for i, (fname, _, _) in enumerate(frames):
+            row = axs[k * len(frames) + i]
             row[0].imshow(obs[i, 1, r0:r1].numpy(), cmap="gray", vmin=0, vmax=1)
             row[0].set_title(f"{label}: {fname}", fontsize=7)
             for j, b in enumerate(LEVELS, 1):
@@ -79,6 +80,6 @@ def figure(checkpoints: Mapping[str, str | Path], out_dir: str | Path, name: str
     png, js = out_dir / f"{name}.png", out_dir / f"{name}.json"
     fig.savefig(png, dpi=100)
     plt.close(fig)
-    frames = [{"name": n, "x": x, "theta": th, "prev_x": x - PREV_DX} for n, x, th in FRAMES]
-    js.write_text(json.dumps({"title": "VQ-VAE reconstructions", "frames": frames, "models": table}, indent=1) + "\n")
+    rows = [{"name": n, "x": x, "theta": th, "prev_x": x - PREV_DX} for n, x, th in frames]
+    js.write_text(json.dumps({"title": "VQ-VAE reconstructions", "frames": rows, "models": table}, indent=1) + "\n")
     return {"png": str(png), "json": str(js)}

@@ -54,6 +54,8 @@ class VQVAEConfig:
     # after warm-up every codebook is EMA-trained and each pair decoded through a random one (all
     # levels' decodes are trained); the lower codebooks are then not re-fitted at the end.
     joint_levels: bool = False
+    top_level_share: float = 0.5  # joint_levels: share of pairs decoded through the 6-bit codebook (others: 1..5)
+    time_budget_s: float = 0.0  # >0: training also ends when this much wall time is spent (schedules follow it)
     eval_every: int = 0  # steps between learning-curve points (held-out PSNR per codebook; 0 = none)
     eval_transitions: int = 500  # held-out frame pairs of each learning-curve point
     eval_kmeans_samples: int = 2_000  # frame pairs whose latents fit the lower codebooks at a curve point
@@ -183,7 +185,8 @@ def step_loss(model: VQVAE, state_head: torch.nn.Module, obs: torch.Tensor, stat
     elif cfg.joint_levels:
         z = model.encoder(obs)
         idx_levels = torch.stack([cb.indices(z.detach()) for cb in model.levels], 1)  # (N, 6, F)
-        pick = torch.randint(0, len(LEVELS), (len(z),))
+        lower = torch.randint(0, len(LEVELS) - 1, (len(z),))
+        pick = torch.where(torch.rand(len(z)) < cfg.top_level_share, len(LEVELS) - 1, lower)
         idx_pick = idx_levels[torch.arange(len(z)), pick]  # (N, F)
         table = torch.cat([cb.embedding for cb in model.levels])
         first = torch.tensor([0, *[cb.size for cb in model.levels]]).cumsum(0)[:-1]
@@ -257,14 +260,22 @@ def train(cfg: VQVAEConfig, data: Transitions | None = None, test: Transitions |
     state_std = torch.as_tensor(data.state.std(0), dtype=torch.float32)
     params = [*model.encoder.parameters(), *model.decoder.parameters(), *state_head.parameters()]
     opt = torch.optim.Adam(params, lr=cfg.lr)
-    sched = torch.optim.lr_scheduler.LambdaLR(
-        opt, lambda s: 0.05 + 0.95 * 0.5 * (1 + math.cos(math.pi * min(s, cfg.steps) / cfg.steps))
-    )
     t0 = time.perf_counter()
+    eval_s = 0.0  # time spent on learning-curve points, not counted in the curve's wall time
+
+    def progress(step: int) -> float:
+        """Fraction of training done: of the steps, or of the time budget when that runs out first."""
+        done = step / cfg.steps
+        if cfg.time_budget_s > 0:
+            done = max(done, (time.perf_counter() - t0 - eval_s) / cfg.time_budget_s)
+        return min(done, 1.0)
+
+    sched = torch.optim.lr_scheduler.LambdaLR(  # cosine to 5 %
+        opt, lambda s: 0.05 + 0.95 * 0.5 * (1 + math.cos(math.pi * progress(s))))
     bar = tqdm(range(cfg.steps), desc="vqvae 6-bit", mininterval=5)
     log: list[dict] = []
     curve: list[dict] = []
-    eval_s = 0.0  # time spent on learning-curve points, not counted in the curve's wall time
+    steps_done = cfg.steps
 
     def add_point(done: int) -> None:
         nonlocal eval_s
@@ -280,6 +291,9 @@ def train(cfg: VQVAEConfig, data: Transitions | None = None, test: Transitions |
     for step in bar:
         if cfg.eval_every and step % cfg.eval_every == 0:
             add_point(step)
+        if step > 0 and progress(step) >= 1.0:  # the time budget is spent
+            steps_done = step
+            break
         batch = rng.integers(0, len(data), cfg.batch_size)
         obs = observations(data, batch).contiguous(memory_format=layout)
         if step == cfg.warmup_steps:
@@ -295,7 +309,7 @@ def train(cfg: VQVAEConfig, data: Transitions | None = None, test: Transitions |
         scene_target = torch.as_tensor(np.stack([data.prev_state[batch], data.state[batch]], 1)[..., [0, 2]],
                                        dtype=torch.float32)
         if isinstance(model.decoder, SceneDecoder):
-            model.decoder.edge.fill_(cfg.edge_start * (cfg.edge_end / cfg.edge_start) ** (step / max(1, cfg.steps - 1)))
+            model.decoder.edge.fill_(cfg.edge_start * (cfg.edge_end / cfg.edge_start) ** progress(step + 1))
         loss, recon_mse, idx, z, state_loss = step_loss(model, state_head, obs, target, cfg,
                                                         step < cfg.warmup_steps, scene_target)
         opt.zero_grad(set_to_none=True)
@@ -316,8 +330,10 @@ def train(cfg: VQVAEConfig, data: Transitions | None = None, test: Transitions |
             log.append({"step": step, "loss": float(loss.detach()), "psnr_db": p,
                         "perplexity": perplexity(idx, cb.size), "state_loss": sl})
             bar.set_postfix(psnr=f"{p:.2f}", perp=f"{log[-1]['perplexity']:.1f}", state=f"{sl or 0:.3f}")
+    if isinstance(model.decoder, SceneDecoder):
+        model.decoder.edge.fill_(cfg.edge_end)
     if cfg.eval_every:
-        add_point(cfg.steps)
+        add_point(steps_done)
     joint_s = time.perf_counter() - t0 - eval_s
     model.to(memory_format=torch.contiguous_format)  # type: ignore[call-overload]  # what the checkpoint's users expect
     model.eval()
@@ -326,7 +342,7 @@ def train(cfg: VQVAEConfig, data: Transitions | None = None, test: Transitions |
         for b in LEVELS[:-1]:
             fit_codebook(model.codebook(b), z, cfg.kmeans_iters, seed=cfg.seed + b)
     metrics = evaluate(model, test)
-    metrics.update(train_seconds=time.perf_counter() - t0 - eval_s, joint_seconds=joint_s)
+    metrics.update(train_seconds=time.perf_counter() - t0 - eval_s, joint_seconds=joint_s, steps_done=steps_done)
     extra = {"curve": curve} if curve else {}
     checkpoint.save(model, Path(cfg.out), cfg, metrics, log=log, **extra)
     return metrics
