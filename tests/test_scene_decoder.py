@@ -97,7 +97,8 @@ def test_scene_training_writes_a_loadable_scene_checkpoint(tmp_path) -> None:
     out = tmp_path / "vq"
     cfg = VQVAEConfig(n_transitions=100, test_transitions=16, steps=4, warmup_steps=2, batch_size=4,
                       kmeans_samples=64, kmeans_iters=2, decoder="scene", eval_every=2, eval_transitions=8,
-                      eval_kmeans_samples=16, joint_levels=True, curve_out=str(tmp_path / "curve.json"), threads=1, out=str(out))
+                      eval_kmeans_samples=16, joint_levels=True, curve_out=str(tmp_path / "curve.json"), threads=1,
+                      out=str(out))
     metrics = train(cfg)
     assert set(f"psnr_db_{b}bit" for b in range(1, 7)) <= set(metrics)
     vq = load_vqvae(out)
