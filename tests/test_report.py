@@ -147,6 +147,10 @@ def test_make_report_writes_every_figure_the_report_and_the_readme_headline(tmp_
     perf = (out / "performance.csv").read_text()
     assert reference.SOURCE in perf and "ours" in perf
     assert summary["figures"]["policy_maps"] is None
+    # the reconstructions figure (the shipped VQ-VAE by default) and the Level A limit from its results file
+    assert (out / "reconstructions.png").is_file() and "(reconstructions.png)" in report
+    limit = json.loads((out / "performance.json").read_text())["level_a_limit"]
+    assert limit["file"].endswith("level_a_limit.json") and [p[0] for p in limit["points"]] == [1, 2, 3, 4, 5, 6]
 
     # idempotent: a second run leaves the README and the report byte for byte as they were
     first, first_report = readme.read_bytes(), (out / "REPORT.md").read_bytes()
