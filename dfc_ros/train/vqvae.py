@@ -1,5 +1,6 @@
 """Train the VQ-VAE ensemble: encoder + decoder + 6-bit codebook jointly, then the 5-, 4-, 3-,
-2- and 1-bit codebooks on the frozen encoder (k-means on its latents).
+2- and 1-bit codebooks on the frozen encoder (k-means on its latents); with ``joint_levels`` all
+six codebooks are trained with the encoder and decoder.
 
 Data: frame pairs rendered from the states of random-policy episodes (``sim/episodes.py``),
 read from an MCAP bag written by ``dfc collect`` or generated from the same seed in memory.
