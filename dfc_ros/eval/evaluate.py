@@ -44,7 +44,7 @@ from dfc_ros.agents.observer import (
     VoIObserver,
 )
 from dfc_ros.agents.robot import Robot
-from dfc_ros.codec.vqvae import MAX_BITS, N_FEATURES, VQVAE
+from dfc_ros.codec.vqvae import MAX_BITS, N_FEATURES, load_vqvae
 from dfc_ros.envs.system import ImageRemoteSystem, RemoteSystem, StepResult, make_system
 from dfc_ros.eval import message_bytes
 
@@ -93,8 +93,7 @@ class StepProbe(Protocol):
 def evaluate(cfg: EvalConfig, probe: StepProbe | None = None) -> dict:
     checkpoint.set_threads(cfg.threads)
     torch.manual_seed(cfg.seed)
-    vq = VQVAE()
-    checkpoint.load(vq, Path(cfg.vqvae))
+    vq = load_vqvae(Path(cfg.vqvae))
     robot = Robot.load(Path(cfg.robot))
     n = cfg.episodes
     image_link = robot.spec.variant == "jpeg"  # the JPEG link: no estimator, no VoI (its replica reads VQ)
