@@ -12,7 +12,7 @@ import torch
 from dfc_ros import checkpoint, models_registry
 from dfc_ros.agents.observer import HeldCopy, Observer, ObserverRuntime, RobotReplica, VoIObserver
 from dfc_ros.agents.robot import Robot, RobotSpec
-from dfc_ros.codec.vqvae import VQVAE
+from dfc_ros.codec.vqvae import VQVAE, load_vqvae
 from dfc_ros.envs.erasure import Erasures, uniform
 from dfc_ros.envs.system import RemoteSystem
 from dfc_ros.nodes.cores import ChannelCore, ObserverCore, RobotCore, load_observer_models
@@ -23,9 +23,7 @@ REPLICA_C = models_registry.model_path("observer_C_beta0.1_robust_replica")
 
 @pytest.fixture(scope="module")
 def shipped() -> tuple[VQVAE, Robot]:
-    vq = VQVAE()
-    checkpoint.load(vq, models_registry.vqvae_path())
-    return vq.eval(), Robot.load(models_registry.robot_path("robust"))
+    return load_vqvae(models_registry.vqvae_path()).eval(), Robot.load(models_registry.robot_path("robust"))
 
 
 def test_erasure_pattern_is_keyed_by_message() -> None:

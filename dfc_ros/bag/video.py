@@ -185,12 +185,11 @@ def frames(path: str | os.PathLike[str], config: VideoConfig = VideoConfig()) ->
     if source == "render":
         import torch
 
-        from dfc_ros import checkpoint, models_registry
-        from dfc_ros.codec.vqvae import VQVAE
+        from dfc_ros import models_registry
+        from dfc_ros.codec.vqvae import load_vqvae
 
         torch.set_num_threads(1)  # batch-1 decodes: more threads only contend (the viewer node's setting)
-        vq = VQVAE()
-        checkpoint.load(vq, models_registry.require(config.vqvae_path or models_registry.vqvae_path(), "VQ-VAE"))
+        vq = load_vqvae(models_registry.require(config.vqvae_path or models_registry.vqvae_path(), "VQ-VAE"))
         recon = Reconstructor(vq, DEFAULT_CAMERA.height, DEFAULT_CAMERA.width)
     camera = DEFAULT_CAMERA
     state = np.zeros(4)

@@ -124,8 +124,7 @@ from dfc_ros.agents.observer import (
     observe_step,
 )
 from dfc_ros.agents.robot import FEATURE_DIM, N_LEVELS, Robot
-from dfc_ros.checkpoint import load as load_checkpoint
-from dfc_ros.codec.vqvae import VQVAE
+from dfc_ros.codec.vqvae import VQVAE, load_vqvae
 from dfc_ros.envs.system import DEFAULT_SURVIVAL, RemoteSystem, StepResult, level_reward
 from dfc_ros.sim import cartpole
 
@@ -193,8 +192,7 @@ class Models:
         def path(given: str, default: Path, what: str) -> Path:
             return models_registry.require(Path(given) if given else default, what)
 
-        vq = VQVAE()
-        load_checkpoint(vq, path(cfg.vqvae, models_registry.vqvae_path(), "VQ-VAE"))
+        vq = load_vqvae(path(cfg.vqvae, models_registry.vqvae_path(), "VQ-VAE"))
         robot = Robot.load(path(cfg.robot_path, models_registry.robot_path(cfg.robot), f"{cfg.robot} robot"))
         est = ref = None
         if cfg.level == "B":

@@ -40,7 +40,7 @@ from sensor_msgs.msg import Image
 
 from dfc_ros.bag.traffic import TrafficCounter
 from dfc_ros.codec.view import Reconstructor
-from dfc_ros.codec.vqvae import VQVAE
+from dfc_ros.codec.vqvae import load_vqvae
 from dfc_ros.nodes.auth import Kind
 from dfc_ros.nodes.process import TEARDOWN_LIMIT_S, SampleWindow, percentiles, wire_size
 from dfc_ros.nodes.qos import TOPIC_CAMERA, TOPIC_FEATURES, TOPIC_RECONSTRUCTION, TOPIC_SIM_STATE, qos_profile
@@ -78,13 +78,12 @@ class ViewerNode(DfcNode):
 
     def __init__(self, parameter_overrides: list[Any] | None = None, stop: ShutdownRequest | None = None) -> None:
         super().__init__(parameter_overrides, stop)
-        from dfc_ros import checkpoint, models_registry
+        from dfc_ros import models_registry
 
         p = self.params
         torch.set_num_threads(1)
         vq_p = models_registry.require(p["vqvae_path"] or models_registry.vqvae_path(), "VQ-VAE")
-        vq = VQVAE()
-        checkpoint.load(vq, vq_p)
+        vq = load_vqvae(vq_p)
         self.vqvae_path = str(vq_p)
         self.camera = DEFAULT_CAMERA
         self.reconstructor = Reconstructor(vq, self.camera.height, self.camera.width)
