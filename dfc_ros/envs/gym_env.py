@@ -125,6 +125,7 @@ from dfc_ros.agents.observer import (
 )
 from dfc_ros.agents.robot import FEATURE_DIM, N_LEVELS, Robot
 from dfc_ros.codec.vqvae import VQVAE, load_vqvae
+from dfc_ros.envs.erasure import check_loss
 from dfc_ros.envs.system import DEFAULT_SURVIVAL, RemoteSystem, StepResult, level_reward
 from dfc_ros.sim import cartpole
 
@@ -166,8 +167,7 @@ class RemoteCartPoleConfig:
             raise ValueError(f"beta must be >= 0, got {self.beta}")
         if self.robot not in models_registry.ROBOT_VARIANTS:
             raise ValueError(f"robot must be one of {models_registry.ROBOT_VARIANTS}, got {self.robot!r}")
-        if not 0.0 <= self.loss <= 1.0:
-            raise ValueError(f"channel loss probability must be in [0, 1], got {self.loss}")
+        check_loss(self.loss)
         if self.estimate and self.level != "B":
             raise ValueError("estimate inputs are Level B's (they read the Level B estimator): use level='B'")
         if not 0.0 <= self.rule_threshold <= 1.0:

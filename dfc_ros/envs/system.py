@@ -159,7 +159,6 @@ class RemoteSystem(_ObservedEpisodes):
         """``loss``: the erasure probability per message, or a range drawn per episode."""
         self.erasures = Erasures(loss, seed)  # checks ``loss`` first
         super().__init__(n, seed, vqvae)
-        self.loss = loss
         self.episode = np.arange(n)  # each slot's current episode id
         self._next_episode = n
         self.robot = RobotRuntime(robot, n, greedy=robot_greedy, seed=seed)
