@@ -10,7 +10,17 @@ import pytest
 import torch
 
 from dfc_ros import checkpoint, models_registry
-from dfc_ros.agents.observer import HeldCopy, Observer, ObserverRuntime, RobotReplica, VoIObserver
+from dfc_ros.agents.observer import (
+    HeldCopy,
+    Observer,
+    ObserverMemory,
+    ObserverRuntime,
+    ObserverSpec,
+    RobotReplica,
+    SideInputs,
+    VoIObserver,
+    input_dim,
+)
 from dfc_ros.agents.robot import Robot, RobotSpec
 from dfc_ros.codec.vqvae import VQVAE, load_vqvae
 from dfc_ros.envs.erasure import Erasures, uniform
@@ -157,7 +167,6 @@ def test_channel_sweep_covers_every_observer_of_each_level(tmp_path) -> None:
     """Random-weight models named as shipped ones: every observer kind of each level is a scheme,
     each evaluated at every loss with its level's own figure; the files and tables are written."""
     from dfc_ros.agents.estimator import Estimator, EstimatorSpec
-    from dfc_ros.agents.observer import ObserverSpec
     from dfc_ros.eval import channel_sweep
 
     torch.manual_seed(0)
@@ -182,3 +191,34 @@ def test_channel_sweep_covers_every_observer_of_each_level(tmp_path) -> None:
     assert png.stat().st_size > 0 and json.loads(js.read_text())["episodes"] == {"C": 2, "B": 2}
     table = (tmp_path / "out" / "channel_sweep.md").read_text()
     assert "Level C (mean episode length" in table and "Level B (state MSE" in table
+
+
+def test_loss_estimate_tracks_the_erasures_the_robot_reports(tmp_path) -> None:
+    """``ObserverMemory``'s loss estimate: moved only by messages sent, towards the fraction the
+    robot reported lost (two delivered ones assumed at the start), reset per episode; an observer
+    trained with it reads it as its last input and keeps the flag through its checkpoint."""
+    n, steps = 3, 2000
+    memory = ObserverMemory(n, loss_estimate=True)
+    rng = np.random.default_rng(0)
+    p_loss = torch.tensor([0.0, 0.1, 0.3])
+    memory.sent(torch.tensor([1, 1, 0]))  # slot 2 sends nothing: its estimate stays
+    memory.received(torch.tensor([1, 0, 0]))
+    assert torch.allclose(memory.loss, torch.tensor([0.0, 1 / 3, 0.0]))
+    for _ in range(steps):
+        sent = torch.as_tensor(rng.integers(0, 3, n))
+        erased = torch.as_tensor(rng.random(n)) < p_loss
+        memory.sent(sent)
+        memory.received(torch.where(erased, torch.zeros_like(sent), sent))
+    assert torch.all((memory.loss - p_loss).abs() < 0.15) and memory.loss[0] == 0.0
+    z = torch.zeros(n, 8, 8)
+    assert torch.equal(memory.features(z)[:, -1], memory.loss)
+    memory.reset(torch.tensor([False, True, False]))
+    assert memory.loss[1] == 0.0 and memory.messages[1] == 0 and memory.loss[2] > 0
+    plain = ObserverMemory(n)
+    assert plain.features(z).shape[1] == input_dim(False) == memory.features(z).shape[1] - 1
+    spec = ObserverSpec("C", 0.1, replica=True, loss_estimate=True)
+    observer = Observer(spec)
+    assert observer.net.trunk.in_dim == input_dim(True, loss_estimate=True) == input_dim(True) + 1
+    checkpoint.save(observer, tmp_path / "obs", spec)
+    loaded = Observer.load(tmp_path / "obs")
+    assert loaded.spec.loss_estimate and ObserverRuntime(loaded, 1, side=SideInputs()).memory.loss_estimate

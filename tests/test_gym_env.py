@@ -247,3 +247,18 @@ def test_shipped_observer_acts_on_it_as_in_evaluation() -> None:
             keep = (~mask).float().view(1, -1, 1)
             state = (state[0] * keep, state[1] * keep)
     assert 0 < sent < 150 * n  # it both sends and keeps silent
+
+
+def test_loss_estimate_observation_follows_the_erasures() -> None:
+    """With ``loss_estimate`` the observation's last entry is the observer's estimate of the
+    erasure probability from the robot's feedback: 0 on a clean link, near the loss on a lossy one."""
+    last = {}
+    for loss in (0.0, 0.5):
+        env = gym.make(ID, level="C", beta=0.1, loss=loss, loss_estimate=True)
+        obs, _ = env.reset(seed=3)
+        assert obs.shape == (76,) and obs in env.observation_space and obs[-1] == 0.0
+        for _ in range(60):
+            obs, _, terminated, truncated, _ = env.step(6)
+            assert obs in env.observation_space and not (terminated or truncated)
+        last[loss] = float(obs[-1])
+    assert last[0.0] == 0.0 and 0.25 < last[0.5] < 0.75

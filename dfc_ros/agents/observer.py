@@ -14,6 +14,11 @@ next choice (``robot_acted(action, received)``). Its memory and every copy of th
 the step again with what the robot received where that differs (``received``): a lost message
 is known one step later at no channel cost. On a lossless link the two are the same.
 
+With ``loss_estimate`` (ours): the input also gains the observer's estimate of the channel's
+erasure probability, from that feedback (``ObserverMemory``: the fraction of this episode's
+messages lost, recent ones weighted more), so one policy can be frugal on a clean link and
+resend on a lossy one instead of hedging between them.
+
 With ``replica`` (ours, beyond the paper): the observer also runs a copy of the robot
 (``RobotReplica``: it knows the robot's policy and what it has sent it) and its input gains
 what the replica predicts each possible message would do: |P(right | v) - P(right | 6 bits)|
@@ -69,12 +74,16 @@ INPUT_DIM = FEATURE_DIM + 3 + N_LEVELS + 1
 REPLICA_DIM = N_LEVELS  # what-if features of the robot replica
 DISTORTION_DIM = N_LEVELS  # what-if latent distortion of each message
 ESTIMATE_DIM = 2 * N_LEVELS  # what-if state-estimate distance of each message, the estimate rule's pick
+LOSS_DIM = 1  # the estimated erasure probability (loss_estimate)
+# Loss estimate: each message's weight 1 / (messages so far + 2) (two delivered ones assumed at the
+# start, so one early loss does not read as a dead link), never below this (~the last 20 messages).
+LOSS_WEIGHT_MIN = 0.05
 LEVEL_NAMES = ("A", "B", "C")
 
 
-def input_dim(replica: bool, distortion: bool = False, estimate: bool = False) -> int:
+def input_dim(replica: bool, distortion: bool = False, estimate: bool = False, loss_estimate: bool = False) -> int:
     return (INPUT_DIM + (REPLICA_DIM if replica else 0) + (DISTORTION_DIM if distortion else 0)
-            + (ESTIMATE_DIM if estimate else 0))
+            + (ESTIMATE_DIM if estimate else 0) + (LOSS_DIM if loss_estimate else 0))
 
 
 @dataclass
@@ -88,6 +97,7 @@ class ObserverSpec:
     estimate: bool = False  # input includes the what-if state-estimate distance of each message, the rule's pick (ours)
     rule_lambda: float = 0.0  # estimate: the rule's cost per bit (squared state units)
     rule_threshold: float = 1.0  # estimate: the rule's VoI threshold (with a replica)
+    loss_estimate: bool = False  # input includes the estimated erasure probability, from the feedback (ours)
 
 
 class Observer(nn.Module):
@@ -96,7 +106,8 @@ class Observer(nn.Module):
         if spec.level not in LEVEL_NAMES:
             raise ValueError(f"observer level must be one of {LEVEL_NAMES}, got {spec.level!r}")
         self.spec = spec
-        self.net = RecurrentActorCritic(input_dim(spec.replica, spec.distortion, spec.estimate), N_LEVELS, spec.hidden)
+        dim = input_dim(spec.replica, spec.distortion, spec.estimate, spec.loss_estimate)
+        self.net = RecurrentActorCritic(dim, N_LEVELS, spec.hidden)
         self.path: Path | None = None  # the checkpoint it was loaded from
 
     @classmethod
@@ -108,6 +119,7 @@ class Observer(nn.Module):
             distortion=bool(cfg.get("distortion", False)), estimate=bool(cfg.get("estimate", False)),
             rule_lambda=float(cfg.get("imitate_lambda") or cfg.get("beta", 0.0)),
             rule_threshold=float(cfg.get("imitate_threshold", 1.0)),
+            loss_estimate=bool(cfg.get("loss_estimate", False)),
         )
         obs = cls(spec)
         checkpoint.load(obs, path)
@@ -116,13 +128,18 @@ class Observer(nn.Module):
 
 
 class ObserverMemory:
-    """What the observer tracks besides its LSTM: the robot's last action, last sent level, AoI."""
+    """What the observer tracks besides its LSTM: the robot's last action, last sent level, AoI,
+    and (``loss_estimate``: an input too) the estimated erasure probability of the channel."""
 
-    def __init__(self, n: int):
+    def __init__(self, n: int, loss_estimate: bool = False):
         self.last_action = torch.zeros(n, dtype=torch.long)  # 0 = none yet, 1 = left, 2 = right
         self.last_bits = torch.zeros(n, dtype=torch.long)
         self.aoi = torch.zeros(n)
         self._aoi_before = self.aoi  # the AoI before the last message (received() recomputes it)
+        self._sent = torch.zeros(n, dtype=torch.long)  # the last level sent
+        self.loss_estimate = loss_estimate
+        self.loss = torch.zeros(n)  # estimated erasure probability (see LOSS_WEIGHT_MIN)
+        self.messages = torch.zeros(n)  # messages of this episode whose fate the robot reported
 
     def features(self, z: torch.Tensor, what_if: torch.Tensor | None = None) -> torch.Tensor:
         parts = [
@@ -133,18 +150,29 @@ class ObserverMemory:
         ]
         if what_if is not None:
             parts.append(what_if)
+        if self.loss_estimate:
+            parts.append(self.loss.unsqueeze(1))
         return torch.cat(parts, 1)
 
     def sent(self, bits: torch.Tensor) -> None:
         self._aoi_before = self.aoi
         self.last_bits = bits.clone()
+        self._sent = bits.clone()
         self.aoi = torch.where(bits > 0, torch.zeros_like(self.aoi), self.aoi + 1)
 
     def received(self, bits: torch.Tensor) -> None:
         """The robot's report of what it received of the last message sent (``bits``, 0 = none):
-        the last level and the AoI become the robot's, not what was sent."""
+        the last level and the AoI become the robot's, not what was sent; a message sent
+        updates the loss estimate (lost = received other than sent)."""
         self.last_bits = bits.long().clone()
         self.aoi = torch.where(self.last_bits > 0, torch.zeros_like(self.aoi), self._aoi_before + 1)
+        if not self.loss_estimate:
+            return
+        was_sent = self._sent > 0
+        self.messages = self.messages + was_sent.float()
+        weight = torch.where(was_sent, (1.0 / (self.messages + 2.0)).clamp(min=LOSS_WEIGHT_MIN),
+                             torch.zeros_like(self.loss))
+        self.loss = self.loss + weight * ((self.last_bits != self._sent).float() - self.loss)
 
     def robot_acted(self, action: torch.Tensor) -> None:
         self.last_action = action.long() + 1
@@ -153,6 +181,9 @@ class ObserverMemory:
         self.last_action[mask] = 0
         self.last_bits[mask] = 0
         self.aoi[mask] = 0.0
+        self._sent[mask] = 0
+        self.loss[mask] = 0.0
+        self.messages[mask] = 0.0
 
 
 def what_if_receiver(receiver: Receiver, link: FeatureLink, z: torch.Tensor, levels: torch.Tensor) -> Receiver:
@@ -612,7 +643,7 @@ class ObserverRuntime:
         self.seed = seed
         self.fused = fused
         self.side = side or SideInputs.for_spec(observer.spec, None, None, n, replica, held, estimate)
-        self.memory = ObserverMemory(n)
+        self.memory = ObserverMemory(n, observer.spec.loss_estimate)
         self.state: LSTMState = observer.net.initial_state(n)
         self.gen = torch.Generator().manual_seed(seed)
         self.step = FusedStep(observer.net) if fused else observer.net.step

@@ -45,6 +45,8 @@ this order:
 - ``estimate=True`` (+14, Level B only): the distance of the robot side's state estimate after
   each message to the observer's reference estimate, log-scaled ((log10(d + 1e-6) + 4) / 2,
   >= -1), then a one-hot of the estimate rule's pick.
+- ``loss_estimate=True`` (+1): the estimated erasure probability of the channel, from the robot's
+  feedback (the fraction of the episode's messages lost, recent ones weighted more), in [0, 1].
 
 The environment keeps only the memory above; a policy that wants more keeps its own (the
 shipped observers use an LSTM). The shipped observers standardise the 64 features with fixed
@@ -115,6 +117,7 @@ from dfc_ros.agents.observer import (
     DISTORTION_DIM,
     ESTIMATE_DIM,
     INPUT_DIM,
+    LOSS_DIM,
     REPLICA_DIM,
     EstimateCopy,
     ObserverMemory,
@@ -140,6 +143,7 @@ class RemoteCartPoleConfig:
     replica: bool = False  # observation gains the robot replica's what-if P(right) (+7)
     distortion: bool = False  # observation gains the what-if latent distortion of each message (+7)
     estimate: bool = False  # observation gains the what-if Level B estimate distances and the rule's pick (+14)
+    loss_estimate: bool = False  # observation gains the estimated erasure probability, from the feedback (+1)
     loss: float = 0.0  # probability that the channel erases a message (the bits are paid all the same)
     survival: float = -1.0  # reward per step the episode goes on (-1 = the level's default: B 0.1, A and C 0)
     rule_lambda: float = 0.0  # estimate inputs: the estimate rule's cost per bit, squared state units (0 = beta)
@@ -218,8 +222,12 @@ def observation_space(cfg: RemoteCartPoleConfig) -> gym.spaces.Box:
     if cfg.estimate:
         low += [np.full(N_LEVELS, -1.0), np.zeros(N_LEVELS)]
         high += [np.full(N_LEVELS, np.inf), np.ones(N_LEVELS)]
+    if cfg.loss_estimate:
+        low.append(np.zeros(LOSS_DIM))
+        high.append(np.ones(LOSS_DIM))
     lo, hi = np.concatenate(low).astype(np.float32), np.concatenate(high).astype(np.float32)
-    assert len(lo) == input_dim(cfg.replica, cfg.distortion, cfg.estimate) and ESTIMATE_DIM == 2 * N_LEVELS
+    assert len(lo) == input_dim(cfg.replica, cfg.distortion, cfg.estimate, cfg.loss_estimate)
+    assert ESTIMATE_DIM == 2 * N_LEVELS
     return gym.spaces.Box(lo, hi, dtype=np.float32)
 
 
@@ -236,14 +244,14 @@ class ObserverProblem:
                                    reconstruct=cfg.level == "A", loss=cfg.loss)
         spec = ObserverSpec(cfg.level, cfg.beta, cfg.robot, replica=cfg.replica, distortion=cfg.distortion,
                             estimate=cfg.estimate, rule_lambda=cfg.rule_lambda or cfg.beta,
-                            rule_threshold=cfg.rule_threshold)
+                            rule_threshold=cfg.rule_threshold, loss_estimate=cfg.loss_estimate)
         link = self.system.link
         estimate = None
         if cfg.estimate:
             assert models.estimator is not None and models.reference is not None
             estimate = EstimateCopy(models.estimator, models.reference, link, n)
         self.side = SideInputs.for_spec(spec, models.robot, link, n, estimate=estimate)
-        self.memory = ObserverMemory(n)
+        self.memory = ObserverMemory(n, cfg.loss_estimate)
         self.obs = self._observe()
 
     def _features(self, z: torch.Tensor) -> np.ndarray:

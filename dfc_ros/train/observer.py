@@ -108,6 +108,7 @@ class ObserverConfig:
     # erasures: each training and validation episode's probability drawn in [loss_min, loss_max] (envs/erasure.py)
     loss_min: float = 0.0
     loss_max: float = 0.0  # the top of that range (0: a lossless link)
+    loss_estimate: bool = False  # observer input includes the estimated erasure probability, from the feedback (ours)
     ppo: ppo.PPOConfig = field(default_factory=ppo.PPOConfig)
 
 
@@ -167,7 +168,8 @@ def train(cfg: ObserverConfig) -> dict:
     system = make_system(p.num_envs, cfg.seed + 100, vq, robot, est, reconstruct=cfg.level == "A",
                          loss=(cfg.loss_min, cfg.loss_max))
     observer = Observer(ObserverSpec(cfg.level, cfg.beta, cfg.robot, cfg.hidden, cfg.replica, cfg.distortion,
-                                     cfg.estimate, rule_lambda=lam, rule_threshold=cfg.imitate_threshold))
+                                     cfg.estimate, rule_lambda=lam, rule_threshold=cfg.imitate_threshold,
+                                     loss_estimate=cfg.loss_estimate))
     side = SideInputs.for_spec(observer.spec, robot, system.link, p.num_envs,
                                estimate=estimate_copy(cfg, est, system.link, p.num_envs))
     if cfg.imitate_steps and not side.parts:
@@ -188,7 +190,7 @@ def train(cfg: ObserverConfig) -> dict:
             raise ValueError(f"init {cfg.init}: its inputs / LSTM size differ from this observer's")
         net.load_state_dict(start.net.state_dict())
     opt = torch.optim.Adam(net.parameters(), lr=p.lr, eps=1e-5)
-    memory = ObserverMemory(p.num_envs)
+    memory = ObserverMemory(p.num_envs, cfg.loss_estimate)
     gen = torch.Generator().manual_seed(cfg.seed)
     state = net.initial_state(p.num_envs)
     first = np.ones(p.num_envs, bool)
