@@ -222,3 +222,23 @@ def test_loss_estimate_tracks_the_erasures_the_robot_reports(tmp_path) -> None:
     checkpoint.save(observer, tmp_path / "obs", spec)
     loaded = Observer.load(tmp_path / "obs")
     assert loaded.spec.loss_estimate and ObserverRuntime(loaded, 1, side=SideInputs()).memory.loss_estimate
+
+
+def test_fine_tuning_a_plain_observer_adds_the_loss_input_with_zero_weights() -> None:
+    """``init`` from an observer without the loss estimate: the new input starts at zero weight,
+    so the fine-tuning begins from exactly the old policy, whatever the estimate reads."""
+    from dfc_ros.train.observer import init_weights
+
+    torch.manual_seed(0)
+    start = Observer(ObserverSpec("C", 0.1, replica=True))
+    grown = Observer(ObserverSpec("C", 0.1, replica=True, loss_estimate=True))
+    grown.net.load_state_dict(init_weights(start, grown, "start"))
+    x = torch.randn(5, grown.net.trunk.in_dim)
+    state = start.net.initial_state(5)
+    with torch.no_grad():
+        logits, value, _ = start.net.step(x[:, :-1], state)
+        logits_grown, value_grown, _ = grown.net.step(x, state)
+    torch.testing.assert_close(logits_grown, logits)
+    torch.testing.assert_close(value_grown, value)
+    with pytest.raises(ValueError, match="differ"):
+        init_weights(grown, start, "grown")  # the other way round drops an input: refused

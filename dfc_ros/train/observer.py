@@ -58,6 +58,7 @@ from tqdm import tqdm
 from dfc_ros import checkpoint, models_registry
 from dfc_ros.agents.estimator import Estimator
 from dfc_ros.agents.observer import (
+    LOSS_DIM,
     EstimateCopy,
     Observer,
     ObserverMemory,
@@ -102,7 +103,8 @@ class ObserverConfig:
     # estimate inputs: the observer's own reference estimator
     reference_estimator: str = str(models_registry.model_path(models_registry.adapted_estimator_name(static_bits=6)))
     out: str = ""  # checkpoint path; default models/observer_<level>_beta<beta>_<robot>
-    init: str = ""  # start from this observer checkpoint's weights (fine-tuning; same inputs and size)
+    # start from this observer checkpoint's weights (fine-tuning; same inputs and size, or without loss_estimate)
+    init: str = ""
     select_every: int = 8  # validate the greedy policy every this many updates, keep the best (0 = keep the last)
     select_episodes: int = 32  # validation episodes per validation
     # erasures: each training and validation episode's probability drawn in [loss_min, loss_max] (envs/erasure.py)
@@ -153,6 +155,23 @@ def validate(cfg: ObserverConfig, observer: Observer, robot: Robot, vq: VQVAE, e
             "mean_len": float(run.length.mean()), "avg_bits": run.sums["bytes"] / run.steps}
 
 
+def init_weights(start: Observer, observer: Observer, name: str) -> dict[str, torch.Tensor]:
+    """``start``'s weights for ``observer`` (fine-tuning): the same inputs and LSTM size, or
+    ``start`` without the loss estimate input ``observer`` has: that input then starts with zero
+    weights, so the fine-tuning begins from exactly ``start``'s policy (a clean link reads 0)."""
+    weights = start.net.state_dict()
+    grow = observer.spec.loss_estimate and not start.spec.loss_estimate
+    if start.spec.hidden != observer.spec.hidden or \
+            start.net.trunk.in_dim + grow * LOSS_DIM != observer.net.trunk.in_dim:
+        raise ValueError(f"init {name}: its inputs / LSTM size differ from this observer's")
+    if grow:
+        w = weights["trunk.lstm.weight_ih_l0"]
+        weights["trunk.lstm.weight_ih_l0"] = torch.cat([w, w.new_zeros(len(w), LOSS_DIM)], 1)
+        weights["trunk.in_mean"] = torch.cat([weights["trunk.in_mean"], torch.zeros(LOSS_DIM)])
+        weights["trunk.in_std"] = torch.cat([weights["trunk.in_std"], torch.ones(LOSS_DIM)])
+    return weights
+
+
 def train(cfg: ObserverConfig) -> dict:
     checkpoint.set_threads(cfg.threads)
     torch.manual_seed(cfg.seed)
@@ -185,10 +204,7 @@ def train(cfg: ObserverConfig) -> dict:
     net = observer.net
     net.trunk.set_input_norm(*system.link.feature_stats(seed=cfg.seed))
     if cfg.init:
-        start = Observer.load(Path(cfg.init))
-        if start.net.trunk.in_dim != net.trunk.in_dim or start.spec.hidden != cfg.hidden:
-            raise ValueError(f"init {cfg.init}: its inputs / LSTM size differ from this observer's")
-        net.load_state_dict(start.net.state_dict())
+        net.load_state_dict(init_weights(Observer.load(Path(cfg.init)), observer, cfg.init))
     opt = torch.optim.Adam(net.parameters(), lr=p.lr, eps=1e-5)
     memory = ObserverMemory(p.num_envs, cfg.loss_estimate)
     gen = torch.Generator().manual_seed(cfg.seed)
