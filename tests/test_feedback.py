@@ -99,29 +99,50 @@ def test_voi_baseline_resends_what_was_lost(shipped: tuple[VQVAE, Robot]) -> Non
     assert sent_after_loss >= 29 * n * 0.9
 
 
+def _loss_estimate_observer(path) -> object:
+    """The shipped replica observer with the loss estimate input, its weights on it random and
+    large (so the estimate changes choices)."""
+    from dfc_ros.train.observer import init_weights
+
+    start = Observer.load(REPLICA_C)
+    spec = ObserverSpec(**{**start.spec.__dict__, "loss_estimate": True})
+    grown = Observer(spec)
+    weights = init_weights(start, grown, "shipped")
+    torch.manual_seed(0)
+    weights["trunk.lstm.weight_ih_l0"][:, -1] = 3.0 * torch.randn(len(weights["trunk.lstm.weight_ih_l0"]))
+    grown.net.load_state_dict(weights)
+    checkpoint.save(grown, path, spec)
+    return path
+
+
 @pytest.mark.skipif(not checkpoint.exists(REPLICA_C), reason="shipped replica observer missing")
-def test_node_core_and_batched_system_choose_alike_on_one_erasure_pattern(shipped: tuple[VQVAE, Robot]) -> None:
-    """The shipped Level C replica observer over a 30 % erasure channel: the batched system
-    (training / ``dfc eval``: one slot, its own encoder and batched what-ifs) and the nodes'
-    per-step code (``ObserverCore`` with the fast encoder, the relay's ``ChannelCore``,
-    ``RobotCore``) make the same choices and the robot the same actions, every step."""
+@pytest.mark.parametrize("which", ["shipped", "loss_estimate"])
+def test_node_core_and_batched_system_choose_alike_on_one_erasure_pattern(shipped: tuple[VQVAE, Robot], which: str,
+                                                                          tmp_path) -> None:
+    """The shipped Level C replica observer (and one with the loss estimate input) over a 30 %
+    erasure channel: the batched system (training / ``dfc eval``: one slot, its own encoder and
+    batched what-ifs) and the nodes' per-step code (``ObserverCore`` with the fast encoder, the
+    relay's ``ChannelCore``, ``RobotCore``) make the same choices and the robot the same
+    actions, every step."""
     vq, robot = shipped
     seed, loss = 21, 0.3
+    path = REPLICA_C if which == "shipped" else _loss_estimate_observer(tmp_path / "observer_le")
     system = RemoteSystem(1, seed=seed, vqvae=vq, robot=robot, loss=loss)
-    batched = ObserverRuntime.greedy_with(Observer.load(REPLICA_C), robot, system.link, 1)
+    batched = ObserverRuntime.greedy_with(Observer.load(path), robot, system.link, 1)
     state0 = system.env.state[0].copy()
-    choices, actions = [], []
+    choices, actions, loss_estimates = [], [], []
     for _ in range(cartpole.MAX_STEPS):
         bits = batched.choose(system.observe())
         res = system.transmit(bits)
         batched.robot_acted(res.action, res.delivered_bits)
         choices.append(int(bits[0]))
         actions.append(int(res.action[0]))
+        loss_estimates.append(batched.memory.loss.clone())
         if res.done[0]:
             break
     assert sum(choices) > 0 and (system.erasures.erased(0, np.arange(len(choices))) & (np.array(choices) > 0)).any()
 
-    _, policy, _ = load_observer_models("C", 0.1, "robust", None, REPLICA_C, -1)
+    _, policy, _ = load_observer_models("C", 0.1, "robust", None, path, -1)
     obs_core = ObserverCore(vq, policy)
     channel = ChannelCore(loss, 0.0, 0.0, seed=seed, lockstep=True)
     rob_core = RobotCore(vq, robot)
@@ -139,8 +160,12 @@ def test_node_core_and_batched_system_choose_alike_on_one_erasure_pattern(shippe
         applied = r.action
     assert node_choices == choices
     assert node_actions == actions
-    assert obs_core.lost_messages == int((system.erasures.erased(0, np.arange(len(choices)))
-                                          & (np.array(choices) > 0)).sum())
+    # the node learns of a loss at its next step: the last step's is never reported
+    lost = system.erasures.erased(0, np.arange(len(choices) - 1)) & (np.array(choices[:-1]) > 0)
+    assert obs_core.lost_messages == int(lost.sum()) > 0
+    assert isinstance(policy, ObserverRuntime)
+    torch.testing.assert_close(policy.memory.loss, loss_estimates[-2])
+    assert (float(policy.memory.loss[0]) > 0) == (which == "loss_estimate")
 
 
 def test_robot_runtime_is_what_the_replica_copies(shipped: tuple[VQVAE, Robot]) -> None:
