@@ -267,3 +267,20 @@ def test_fine_tuning_a_plain_observer_adds_the_loss_input_with_zero_weights() ->
     torch.testing.assert_close(value_grown, value)
     with pytest.raises(ValueError, match="differ"):
         init_weights(grown, start, "grown")  # the other way round drops an input: refused
+
+
+def test_channel_sweep_merge_keeps_the_other_levels() -> None:
+    """``dfc channel-sweep --update``: the levels swept now replace theirs, the others stay;
+    a sweep of other losses, seed or robot is refused."""
+    from dfc_ros.eval.channel_sweep import merge
+
+    def run(levels: list[str], tag: str, episodes: dict[str, int]) -> dict:
+        return {"losses": [0.0, 0.3], "seed": 7, "robot": "robust", "levels": levels, "episodes": episodes,
+                "seconds": 1.0, "rows": [{"level": lv, "scheme": tag} for lv in levels]}
+
+    merged = merge(run(["C", "B"], "old", {"C": 100, "B": 30}), run(["A", "B"], "new", {"A": 20, "B": 10}))
+    assert merged["levels"] == ["C", "B", "A"] and merged["episodes"] == {"C": 100, "B": 10, "A": 20}
+    assert sorted((r["level"], r["scheme"]) for r in merged["rows"]) == [("A", "new"), ("B", "new"), ("C", "old")]
+    assert merged["seconds"] == 2.0
+    with pytest.raises(ValueError, match="seed"):
+        merge(run(["C"], "old", {"C": 1}), {**run(["A"], "new", {"A": 1}), "seed": 8})

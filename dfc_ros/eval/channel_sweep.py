@@ -74,6 +74,21 @@ def sweep(losses: Sequence[float] = LOSSES, episodes: int | Mapping[str, int] = 
             "seconds": time.perf_counter() - t0, "rows": rows}
 
 
+def merge(old: dict[str, Any], new: dict[str, Any]) -> dict[str, Any]:
+    """``new``'s levels with ``old``'s other levels (one level re-swept after its observers
+    changed, or the levels swept by separate processes). Both must share losses, seed and robot."""
+    for key in ("losses", "seed", "robot"):
+        if old.get(key) != new.get(key):
+            raise ValueError(f"the existing sweep's {key} {old.get(key)!r} differs from this one's {new.get(key)!r}")
+    kept = [lv for lv in old.get("levels", []) if lv not in new["levels"]]
+    levels = [lv for lv in LEVELS if lv in kept or lv in new["levels"]]
+    old_episodes, new_episodes = (r["episodes"] if isinstance(r["episodes"], dict) else dict.fromkeys(r["levels"],
+                                  r["episodes"]) for r in (old, new))
+    return {**new, "levels": levels, "episodes": {lv: {**old_episodes, **new_episodes}[lv] for lv in levels},
+            "seconds": old.get("seconds", 0.0) + new["seconds"],
+            "rows": [r for r in old["rows"] if r.get("level", "C") in kept] + new["rows"]}
+
+
 def plot(result: dict[str, Any], path: Path) -> None:
     import matplotlib
 

@@ -258,6 +258,8 @@ def channel_sweep_cmd(
         min=1, help="episodes per Level A point (default: --episodes; each step decodes an image)")] = None,
     out: Annotated[Path, typer.Option(
         help="folder for channel_sweep.json / .md and channel_loss.png")] = Path("results"),
+    update: Annotated[bool, typer.Option(
+        help="keep the other levels of the channel_sweep.json in --out (same losses, seed, robot)")] = False,
 ):
     """Mean episode length and bits vs channel erasure probability, static and dynamic schemes."""
     from dfc_ros.checkpoint import CheckpointError
@@ -266,8 +268,15 @@ def channel_sweep_cmd(
     values: list[float] = losses  # type: ignore[assignment]  # as _losses parsed it
     try:
         per_level = {"C": episodes, "B": episodes_b or episodes, "A": episodes_a or episodes}
+        previous = None
+        if update and (out / "channel_sweep.json").exists():
+            previous = json.loads((out / "channel_sweep.json").read_text())
+            channel_sweep.merge(previous, {"losses": values, "seed": seed, "robot": robot, "levels": levels,
+                                           "episodes": per_level, "seconds": 0.0, "rows": []})  # fail before sweeping
         result = channel_sweep.sweep(values, per_level, seed, robot, levels=levels, echo=typer.echo)
-    except CheckpointError as e:
+        if previous is not None:
+            result = channel_sweep.merge(previous, result)
+    except (CheckpointError, ValueError) as e:
         typer.echo(f"error: {e}", err=True)
         raise typer.Exit(2) from None
     js, png = channel_sweep.write(result, out)
