@@ -272,7 +272,7 @@ def test_fine_tuning_a_plain_observer_adds_the_loss_input_with_zero_weights() ->
 def test_channel_sweep_merge_keeps_the_other_levels() -> None:
     """``dfc channel-sweep --update``: the levels swept now replace theirs, the others stay;
     a sweep of other losses, seed or robot is refused."""
-    from dfc_ros.eval.channel_sweep import merge
+    from dfc_ros.eval.channel_sweep import command, merge
 
     def run(levels: list[str], tag: str, episodes: dict[str, int]) -> dict:
         return {"losses": [0.0, 0.3], "seed": 7, "robot": "robust", "levels": levels, "episodes": episodes,
@@ -282,5 +282,7 @@ def test_channel_sweep_merge_keeps_the_other_levels() -> None:
     assert merged["levels"] == ["C", "B", "A"] and merged["episodes"] == {"C": 100, "B": 10, "A": 20}
     assert sorted((r["level"], r["scheme"]) for r in merged["rows"]) == [("A", "new"), ("B", "new"), ("C", "old")]
     assert merged["seconds"] == 2.0
+    assert command(merged) == ("dfc channel-sweep --levels C,B,A --losses 0,0.3 --seed 7 --episodes 100 "
+                               "--episodes-b 10 --episodes-a 20")  # the report's "Regenerate" line
     with pytest.raises(ValueError, match="seed"):
         merge(run(["C"], "old", {"C": 1}), {**run(["A"], "new", {"A": 1}), "seed": 8})

@@ -74,6 +74,21 @@ def sweep(losses: Sequence[float] = LOSSES, episodes: int | Mapping[str, int] = 
             "seconds": time.perf_counter() - t0, "rows": rows}
 
 
+def command(result: dict[str, Any]) -> str:
+    """The ``dfc channel-sweep`` command that makes ``result`` (one run of all its levels)."""
+    levels = result.get("levels", ["C"])
+    per_level = result["episodes"] if isinstance(result["episodes"], dict) else dict.fromkeys(levels,
+                                                                                          result["episodes"])
+    losses = ",".join(f"{x:g}" for x in result["losses"])
+    cmd = f"dfc channel-sweep --levels {','.join(levels)} --losses {losses} --seed {result['seed']}"
+    first = per_level[levels[0]]
+    cmd += f" --episodes {per_level.get('C', first)}"
+    for lv in ("B", "A"):
+        if lv in per_level and per_level[lv] != per_level.get("C", first):
+            cmd += f" --episodes-{lv.lower()} {per_level[lv]}"
+    return cmd + (f" --robot {result['robot']}" if result.get("robot", "robust") != "robust" else "")
+
+
 def merge(old: dict[str, Any], new: dict[str, Any]) -> dict[str, Any]:
     """``new``'s levels with ``old``'s other levels (one level re-swept after its observers
     changed, or the levels swept by separate processes). Both must share losses, seed and robot."""

@@ -1024,7 +1024,7 @@ def make_report(results_json: str | Path = RESULTS_FILE, out_dir: str | Path = "
 
         sweep = json.loads(sweep_json.read_text())
         channel_sweep.plot(sweep, out_dir / "channel_loss.png")
-        channel = channel_sweep.markdown_table(sweep)
+        channel = channel_sweep.markdown_table(sweep) + f"\nRegenerate: `{channel_sweep.command(sweep)}`\n"
         files["channel"] = {"png": str(out_dir / "channel_loss.png"), "json": str(sweep_json)}
 
     # table, Pareto
