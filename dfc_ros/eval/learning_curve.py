@@ -51,3 +51,28 @@ def plot(curves: Mapping[str, Sequence[Mapping]], path: str | Path, title: str =
     fig.savefig(path, dpi=110)
     plt.close(fig)
     return path
+
+
+def main(argv: Sequence[str] | None = None) -> None:
+    """``python -m dfc_ros.eval.learning_curve NAME=JSON [NAME=JSON ...] --out PNG [--title T]``."""
+    import argparse
+
+    ap = argparse.ArgumentParser(description="Plot VQ-VAE learning curves (held-out PSNR per codebook).")
+    ap.add_argument("curves", nargs="+", help="NAME=JSON: a learning-curve results JSON or a checkpoint's JSON")
+    ap.add_argument("--out", required=True, help="figure (PNG)")
+    ap.add_argument("--title", default="VQ-VAE learning curve")
+    a = ap.parse_args(argv)
+    curves = {}
+    for item in a.curves:
+        name, sep, path = item.partition("=")
+        if not sep or not name or not path:
+            ap.error(f"expected NAME=JSON, got {item!r}")
+        try:
+            curves[name] = load_curve(path)
+        except (OSError, ValueError) as e:
+            ap.error(str(e))
+    print(plot(curves, a.out, a.title))
+
+
+if __name__ == "__main__":
+    main()
