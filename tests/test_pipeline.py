@@ -2,6 +2,7 @@
 then the CLI's eval/models on its output, and config overrides."""
 
 import json
+import shutil
 import subprocess
 import sys
 from functools import partial
@@ -19,17 +20,20 @@ DFC = [sys.executable, "-m", "dfc_ros.cli"]
 
 
 @pytest.mark.slow
-def test_quick_pipeline_end_to_end(tmp_path):
-    results = tmp_path / "eval.json"
-    pipeline.run("quick", tmp_path, results)
+@pytest.mark.timeout(1200)  # the session's quick pipeline run (the quick_pipeline fixture) may be this test's
+def test_quick_pipeline_end_to_end(quick_pipeline: Path, tmp_path: Path):
+    """The session's ``dfc pipeline --quick`` run (``quick_pipeline``): every checkpoint and
+    evaluation; then, on a copy of its folder, resume, ``dfc eval --models`` and a partial run."""
+    out = quick_pipeline  # the checkpoints' configs name their inputs by this folder's paths
+    results = out / "eval.json"
     for name in ("vqvae", "robot_paper", "robot_robust", "robot_jpeg", "estimator", "observer_A_beta1_robust",
                  "observer_A_beta1_robust_distortion", "observer_B_beta0.005_robust",
                  "observer_B_beta0.001_robust_distortion", "observer_B_beta0.0001_robust_replica_estimate",
                  "estimator_for_static6", "observer_C_beta0.05_robust", "observer_C_beta0.05_robust_replica",
                  "neural_codec_lmbda0.004", "robot_neural", "robot_paper1bit", "robot_jpeg_dynamic",
                  "observer_C_beta0.001_jpeg_dynamic"):
-        assert (tmp_path / f"{name}.safetensors").is_file(), name
-        meta = json.loads((tmp_path / f"{name}.json").read_text())
+        assert (out / f"{name}.safetensors").is_file(), name
+        meta = json.loads((out / f"{name}.json").read_text())
         assert meta["config"] and "command" in meta
         if name.startswith("observer") or name in ("robot_robust", "robot_paper", "robot_paper1bit"):
             # checkpoint selection on validation episodes ran (train/observer.py, train/robot.py)
@@ -45,23 +49,23 @@ def test_quick_pipeline_end_to_end(tmp_path):
     adapted = [r for r in data["results"] if r.get("state_mse_adapted") is not None]
     assert {(r["scheme"], r.get("bits"), r["beta"]) for r in adapted} == (
         {("static", b, None) for b in range(1, 7)} | {("dynamic-B", None, 0.005)})
-    assert json.loads((tmp_path / "estimator.json").read_text())["config"]["actions"]  # knows the robot's actions
-    distortion = json.loads((tmp_path / "observer_B_beta0.001_robust_distortion.json").read_text())["config"]
+    assert json.loads((out / "estimator.json").read_text())["config"]["actions"]  # knows the robot's actions
+    distortion = json.loads((out / "observer_B_beta0.001_robust_distortion.json").read_text())["config"]
     assert distortion["distortion"] and distortion["imitate_lambda"] == pytest.approx(0.6)
     # the estimate observer: its reference is static 6-bit's adapted estimator, made once before
     # the groups and re-used by the statics group as that codebook's receiver
-    est_obs = json.loads((tmp_path / "observer_B_beta0.0001_robust_replica_estimate.json").read_text())["config"]
+    est_obs = json.loads((out / "observer_B_beta0.0001_robust_replica_estimate.json").read_text())["config"]
     assert est_obs["estimate"] and est_obs["replica"] and est_obs["imitate_threshold"] == pipeline.ESTIMATE_THRESHOLD
-    assert est_obs["reference_estimator"] == str(tmp_path / "estimator_for_static6")
+    assert est_obs["reference_estimator"] == str(out / "estimator_for_static6")
     assert "estimator_for_static6" in data["stage_seconds"]
     for r in adapted:
         meta = json.loads(Path(r["estimator_adapted"] + ".json").read_text())
-        assert meta["config"]["init"] == str(tmp_path / "estimator") and meta["config"]["actions"]
+        assert meta["config"]["init"] == str(out / "estimator") and meta["config"]["actions"]
         assert meta["config"]["static_bits"] == (r["bits"] if r["scheme"] == "static" else -1)
     # dynamic JPEG: the robot fine-tuned from robot_jpeg with per-step settings, the palette's
     # static points with it, and the observer; all priced in real JPEG bytes
-    dyn_robot = json.loads((tmp_path / "robot_jpeg_dynamic.json").read_text())["config"]
-    assert dyn_robot["image_schedule"] == "step" and dyn_robot["init"] == str(tmp_path / "robot_jpeg")
+    dyn_robot = json.loads((out / "robot_jpeg_dynamic.json").read_text())["config"]
+    assert dyn_robot["image_schedule"] == "step" and dyn_robot["init"] == str(out / "robot_jpeg")
     palette = [r for r in data["results"] if r["robot"] == "jpeg_dynamic" and r["scheme"] == "jpeg"]
     assert [r["setting"] for r in palette] == [s.name for s in jpeg.DYNAMIC_PALETTE]
     assert [r["level_histogram"].index(1.0) for r in palette] == [1, 2, 3, 4, 5, 6]
@@ -69,10 +73,10 @@ def test_quick_pipeline_end_to_end(tmp_path):
     assert dyn["beta"] == 0.001 and dyn["robot"] == "jpeg_dynamic" and dyn["state_mse"] is None
     sent = 1 - dyn["level_histogram"][0]
     assert (dyn["bytes_per_step"] > 100 * sent) if sent > 0 else dyn["bytes_per_step"] == 0
-    assert json.loads((tmp_path / "robot_neural.json").read_text())["config"]["init"] == str(tmp_path / "robot_jpeg")
+    assert json.loads((out / "robot_neural.json").read_text())["config"]["init"] == str(out / "robot_jpeg")
     assert {r["robot"] for r in data["results"] if r["scheme"] == "neural-codec"} == {"neural", "jpeg"}
     # the static baseline with a robot trained on its codebook (quick: 1 bit only)
-    assert json.loads((tmp_path / "robot_paper1bit.json").read_text())["config"]["paper_bits"] == 1
+    assert json.loads((out / "robot_paper1bit.json").read_text())["config"]["paper_bits"] == 1
     retrained = [r for r in data["results"] if r["robot"] == "paper-retrained"]
     assert [(r["scheme"], r["bits"], r["avg_bits_per_feature"]) for r in retrained] == [("static", 1, 1.0)]
     for r in data["results"]:
@@ -97,23 +101,25 @@ def test_quick_pipeline_end_to_end(tmp_path):
     # Training data went through MCAP and reads back with an independent reader.
     from rosbags.highlevel import AnyReader
 
-    with AnyReader([tmp_path / "bags" / "vqvae_train.mcap"]) as reader:
+    with AnyReader([out / "bags" / "vqvae_train.mcap"]) as reader:
         assert sum(1 for _ in reader.messages()) == 600
-    # Resume skips every finished stage.
-    again = pipeline.run("quick", tmp_path, results, resume=True)
+    # On a copy from here: resume skips every finished stage.
+    work = tmp_path / "run"
+    shutil.copytree(out, work)
+    again = pipeline.run("quick", work, work / "eval.json", resume=True)
     assert set(again["stage_seconds"]) == {"total"}
     # `dfc eval --models` on the run's folder reproduces the pipeline's own evaluation.
     (row,) = [r for r in data["results"] if r["scheme"] == "dynamic-C"]
-    out = tmp_path / "cli_eval.json"
-    subprocess.run(DFC + ["eval", "--models", str(tmp_path), "--level", "C", "--beta", "0.05", "--episodes", "4",
-                          "--json", str(out)], check=True, capture_output=True, timeout=300)
-    cli = json.loads(out.read_text())
-    assert cli["config"]["vqvae"] == str(tmp_path / "vqvae")
-    assert cli["config"]["robot"] == str(tmp_path / "robot_robust")
+    cli_json = tmp_path / "cli_eval.json"
+    subprocess.run(DFC + ["eval", "--models", str(work), "--level", "C", "--beta", "0.05", "--episodes", "4",
+                          "--json", str(cli_json)], check=True, capture_output=True, timeout=300)
+    cli = json.loads(cli_json.read_text())
+    assert cli["config"]["vqvae"] == str(work / "vqvae")
+    assert cli["config"]["robot"] == str(work / "robot_robust")
     for key in ("mean_episode_length", "avg_bits_per_feature", "psnr_db", "state_mse"):
         assert cli[key] == pytest.approx(row[key]), key
     # A run of some stage groups only (two such runs can share the machine)
-    part = pipeline.run("quick", tmp_path, tmp_path / "part.json", resume=True, only=["jpeg", "neural-codec"])
+    part = pipeline.run("quick", work, tmp_path / "part.json", resume=True, only=["jpeg", "neural-codec"])
     assert {r["scheme"] for r in part["results"]} == {"jpeg", "neural-codec"}
 
 

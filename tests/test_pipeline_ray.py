@@ -159,22 +159,19 @@ def _figures(out: Path) -> tuple[dict, dict]:
 
 
 @pytest.mark.slow
-@pytest.mark.timeout(1200)  # two quick runs: ~100 s here alone, more on a busy machine
-def test_quick_pipeline_identical_on_a_two_node_cluster(tmp_path):
-    """``dfc pipeline --quick`` on a local instance and on a two-node cluster (two raylets on
-    this machine, 1 CPU each, their own temp folders, 127.0.0.1, token authentication): the same
-    weights, bit for bit, and the same evaluation figures; the cluster ran stages on both nodes."""
+@pytest.mark.timeout(1200)  # two quick runs (one may be the session's quick_pipeline): ~100 s here alone
+def test_quick_pipeline_identical_on_a_two_node_cluster(quick_pipeline: Path, tmp_path: Path):
+    """``dfc pipeline --quick`` on a local instance (the session's ``quick_pipeline`` run) and on
+    a two-node cluster (two raylets on this machine, 1 CPU each, their own temp folders,
+    127.0.0.1, token authentication): the same weights, bit for bit, and the same evaluation
+    figures; the cluster ran stages on both nodes."""
     import ray
     from ray._private import ray_constants
     from ray.cluster_utils import Cluster
 
     env = {**os.environ, "RAY_USAGE_STATS_ENABLED": "0"}
-    local, remote = tmp_path / "local", tmp_path / "cluster"
-    t = time.perf_counter()
+    local, remote = quick_pipeline, tmp_path / "cluster"
     quick = ["pipeline", "--quick", "--threads", "1"]  # every stage fits a 1-CPU node
-    subprocess.run(DFC + quick + ["--cpus", "2", "--out", str(local)], check=True, env=env, capture_output=True,
-                   timeout=1800)
-    local_s = time.perf_counter() - t
     ray_constants.ENABLE_RAY_CLUSTER = False  # the nodes bind 127.0.0.1
     common = dict(num_cpus=1, node_ip_address="127.0.0.1", object_store_memory=200 * 2**20)
     temp = Path(tempfile.mkdtemp(prefix="dfc-ray-"))  # short: Ray's socket paths must fit in 107 bytes
@@ -202,4 +199,4 @@ def test_quick_pipeline_identical_on_a_two_node_cluster(tmp_path):
         for k in w1[name]:
             assert w1[name][k].tobytes() == w2[name][k].tobytes(), (name, k)
     assert e1 == e2
-    print(f"quick pipeline: local instance {local_s:.0f} s, two-node cluster {cluster_s:.0f} s")
+    print(f"quick pipeline on a two-node cluster: {cluster_s:.0f} s")
