@@ -38,6 +38,7 @@ def test_quick_pipeline_end_to_end(quick_pipeline: Path, tmp_path: Path):
         if name.startswith("observer") or name in ("robot_robust", "robot_paper", "robot_paper1bit"):
             # checkpoint selection on validation episodes ran (train/observer.py, train/robot.py)
             assert "selected_update" in meta["metrics"] and meta["config"]["select_episodes"] == 2, name
+    assert json.loads((out / "vqvae.json").read_text())["config"]["decoder"] == "scene"  # pipeline.SCENE_RECIPE
     data = json.loads(results.read_text())
     assert {"collect", "vqvae", "estimator", "total"} <= set(data["stage_seconds"])
     schemes = {r["scheme"] for r in data["results"]}
@@ -121,6 +122,14 @@ def test_quick_pipeline_end_to_end(quick_pipeline: Path, tmp_path: Path):
     # A run of some stage groups only (two such runs can share the machine)
     part = pipeline.run("quick", work, tmp_path / "part.json", resume=True, only=["jpeg", "neural-codec"])
     assert {r["scheme"] for r in part["results"]} == {"jpeg", "neural-codec"}
+
+
+def test_full_preset_trains_the_scene_recipe_vqvae(tmp_path):
+    """The full pipeline's VQ-VAE stage is the scene recipe by steps, not by a time budget (a run
+    is the same on any machine)."""
+    cfg = pipeline._Table(pipeline.PRESETS["full"], False, tmp_path, 0, 1).vq_cfg
+    assert (cfg.decoder, cfg.joint_levels, cfg.steps, cfg.time_budget_s) == ("scene", True, 20_000, 0.0)
+    assert {k: getattr(cfg, k) for k in pipeline.SCENE_RECIPE} == pipeline.SCENE_RECIPE
 
 
 def _pipeline_budget():

@@ -72,10 +72,18 @@ OBSERVER_LOSS = (0.0, 0.2)
 JPEG_DYNAMIC_GAMMA = 0.995  # as the replica observers: with 0.98 a fall 50+ steps ahead is barely seen
 
 
+# The VQ-VAE recipe (VQVAEConfig overrides; docs/pipeline.md, "The scene recipe"): the scene
+# decoder, the six codebooks trained jointly, the edge floor annealed. Its candidate run ended
+# at 19893 steps of a 75-minute budget: 33.9 dB held out at 6 bits.
+SCENE_RECIPE = {"decoder": "scene", "joint_levels": True, "top_level_share": 0.5, "scene_weight": 10.0,
+                "edge_start": 4.0, "edge_end": 0.1, "warmup_steps": 300}
+
+
 @dataclass
 class Preset:
     vqvae_transitions: int = 50_000
-    vqvae_steps: int = 2_000
+    vqvae_steps: int = 20_000
+    vqvae: dict = field(default_factory=lambda: dict(SCENE_RECIPE))  # VQVAEConfig overrides
     robot_steps: dict = field(default_factory=lambda: {"robust": 1_500_000, "paper": 1_000_000, "jpeg": 1_000_000,
                                                        "neural": NEURAL_ROBOT_STEPS,
                                                        "jpeg_dynamic": JPEG_DYNAMIC_ROBOT_STEPS})
@@ -228,8 +236,9 @@ class _Table:
 
     def __init__(self, pre: Preset, quick: bool, out_dir: Path, seed: int, threads: int):
         self.pre, self.out_dir, self.seed, self.threads = pre, out_dir, seed, threads
-        self.vq_cfg = vqvae.VQVAEConfig(seed=seed, n_transitions=pre.vqvae_transitions, steps=pre.vqvae_steps,
-                                        out=str(self.model(models_registry.VQVAE)), threads=threads)
+        self.vq_cfg = vqvae.VQVAEConfig(**{**pre.vqvae, "seed": seed, "n_transitions": pre.vqvae_transitions,
+                                           "steps": pre.vqvae_steps, "out": str(self.model(models_registry.VQVAE)),
+                                           "threads": threads})
         if quick:
             self.vq_cfg.warmup_steps, self.vq_cfg.batch_size, self.vq_cfg.kmeans_samples = 3, 8, 200
             self.vq_cfg.kmeans_iters, self.vq_cfg.test_transitions = 3, 100
