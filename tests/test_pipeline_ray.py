@@ -52,6 +52,25 @@ def _die(shared: str, always: bool, *args) -> None:
     _write(*args)
 
 
+def _timed(shared: str, out_dir: str, name: str) -> None:
+    """Work 2 s, noting when."""
+    start = time.time()
+    time.sleep(2.0)
+    (Path(shared) / f"{name}.ran").write_text(f"{start} {time.time()}")
+    (Path(out_dir) / name).write_text(name)
+
+
+@dataclass(frozen=True)
+class TwoFirstStages:
+    """g and h (1 CPU each), both ready at the start."""
+
+    shared: str
+
+    def __call__(self, out_dir: Path) -> list[pipeline.Stage]:
+        return [pipeline.Stage(n, (), (out_dir / n,), partial(_timed, self.shared, str(out_dir), n), groups=(g,))
+                for n, g in (("g", "B-distortion"), ("h", "B-estimate"))]
+
+
 @dataclass(frozen=True)
 class FakeTable:
     """scratch -> a -> (b, d at once) -> c; e dies once, f always (all need a)."""
@@ -69,6 +88,29 @@ class FakeTable:
                 stage("d", ("a",), partial(_rendezvous, sh, "d", "b"), groups=("B",)),
                 stage("e", ("a",), partial(_die, sh, False), groups=("A",)),
                 stage("f", ("a",), partial(_die, sh, True), groups=("jpeg",))]
+
+
+def test_one_cpu_runs_one_stage_at_a_time(tmp_path):
+    """On a fresh 1-CPU instance two stages of 1 CPU, both ready at the start, run one after the
+    other: a task blocked in ``ray.get`` (its start call, long on a fresh worker) lends its CPU
+    back, so the engine submits a stage only when the cluster has its CPUs free."""
+    from ray import cloudpickle
+    from rich.console import Console
+
+    cloudpickle.register_pickle_by_value(sys.modules[__name__])
+    out, shared = tmp_path / "out", tmp_path / "shared"
+    out.mkdir()
+    shared.mkdir()
+    table = TwoFirstStages(str(shared))
+    ray_engine.connect(cpus=1)
+    try:
+        runner = pipeline.Runner(table(out), out, out / "r.json", "quick", 0, Console(quiet=True),
+                                 only=["B-distortion", "B-estimate"])
+        assert set(ray_engine.execute(runner, table, Console(quiet=True))) == {"g", "h"}
+    finally:
+        ray_engine.shutdown()
+    (s1, e1), (s2, e2) = sorted(tuple(map(float, (shared / f"{n}.ran").read_text().split())) for n in "gh")
+    assert s2 >= e1, f"g and h ran at once on 1 CPU: {s1:.2f}-{e1:.2f} and {s2:.2f}-{e2:.2f}"
 
 
 def test_ray_engine_runs_fake_stages_by_their_needs(tmp_path):

@@ -116,6 +116,13 @@ def max_node_cpus() -> float:
     return max((n["Resources"].get("CPU", 0.0) for n in ray.nodes() if n["Alive"]), default=0.0)
 
 
+def total_cpus() -> float:
+    """The CPUs of the cluster's live nodes (it may grow while a run goes on)."""
+    import ray
+
+    return sum(n["Resources"].get("CPU", 0.0) for n in ray.nodes() if n["Alive"])
+
+
 # --- In a task ------------------------------------------------------------------------------
 
 
@@ -413,8 +420,13 @@ def execute(runner: Runner, make_table: MakeTable, console: Console, stages: Seq
         with live:
             while True:
                 if not failed:
+                    # A stage is submitted only when the cluster has its CPUs free: a task blocked in
+                    # ray.get (its start call to the progress actor: long on a fresh worker) lends its
+                    # CPUs back, and Ray would start a queued task on them beside it, for good.
+                    capacity = total_cpus()
                     for stage in runner.ready(pending, finished):
-                        if stage.name not in started:
+                        busy = sum(s.cpus for s in running.values())
+                        if stage.name not in started and (not running or busy + stage.cpus <= capacity):
                             start(stage)
                 if not running:
                     if failed or not [s for s in runner.ready(pending, finished) if s.name not in started]:
