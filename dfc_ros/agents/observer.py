@@ -156,8 +156,7 @@ class ObserverMemory:
 
     def sent(self, bits: torch.Tensor) -> None:
         self._aoi_before = self.aoi
-        self.last_bits = bits.clone()
-        self._sent = bits.clone()
+        self.last_bits = self._sent = bits.clone()  # received() rebinds last_bits: _sent stays what was sent
         self.aoi = torch.where(bits > 0, torch.zeros_like(self.aoi), self.aoi + 1)
 
     def received(self, bits: torch.Tensor) -> None:

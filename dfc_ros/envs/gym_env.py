@@ -164,6 +164,16 @@ class RemoteCartPoleConfig:
         cfg.check()
         return cfg
 
+    @classmethod
+    def given(cls, config: RemoteCartPoleConfig | None, options: dict[str, Any]) -> RemoteCartPoleConfig:
+        """The environments' ``config`` or ``options`` (not both), checked."""
+        if config is None:
+            return cls.from_options(**options)
+        if options:
+            raise ValueError("pass either config or options, not both")
+        config.check()
+        return config
+
     def check(self) -> None:
         if self.level not in models_registry.LEVELS:
             raise ValueError(f"level must be one of {models_registry.LEVELS}, got {self.level!r}")
@@ -316,10 +326,7 @@ class RemoteCartPoleEnv(gym.Env[np.ndarray, np.int64]):
         """``options``: ``RemoteCartPoleConfig``'s fields (or a whole ``config``)."""
         if render_mode is not None and render_mode not in self.metadata["render_modes"]:
             raise ValueError(f"render_mode must be one of {self.metadata['render_modes']} or None, got {render_mode!r}")
-        if config is not None and options:
-            raise ValueError("pass either config or options, not both")
-        self.config = config or RemoteCartPoleConfig.from_options(**options)
-        self.config.check()
+        self.config = RemoteCartPoleConfig.given(config, options)
         self.render_mode = render_mode
         self.models = Models.load(self.config)
         self.observation_space = observation_space(self.config)
@@ -364,10 +371,7 @@ class RemoteCartPoleVectorEnv(VectorEnv):
     def __init__(self, num_envs: int = 16, config: RemoteCartPoleConfig | None = None, **options: Any):
         if num_envs < 1:
             raise ValueError(f"num_envs must be >= 1, got {num_envs}")
-        if config is not None and options:
-            raise ValueError("pass either config or options, not both")
-        self.config = config or RemoteCartPoleConfig.from_options(**options)
-        self.config.check()
+        self.config = RemoteCartPoleConfig.given(config, options)
         self.num_envs = num_envs
         self.models = Models.load(self.config)
         self.single_observation_space = observation_space(self.config)

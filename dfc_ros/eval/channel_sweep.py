@@ -74,11 +74,23 @@ def sweep(losses: Sequence[float] = LOSSES, episodes: int | Mapping[str, int] = 
             "seconds": time.perf_counter() - t0, "rows": rows}
 
 
+def episodes_by_level(result: dict[str, Any]) -> dict[str, int]:
+    """A sweep's episodes per point of each level (older files hold one number for all)."""
+    episodes = result["episodes"]
+    return dict(episodes) if isinstance(episodes, dict) else dict.fromkeys(result.get("levels", ["C"]), episodes)
+
+
+def check_same_channel(old: dict[str, Any], losses: Sequence[float], seed: int, robot: str) -> None:
+    """A sweep of ``losses``, ``seed`` and ``robot`` can be merged into ``old`` (else ValueError)."""
+    for key, value in (("losses", list(losses)), ("seed", seed), ("robot", robot)):
+        if old.get(key) != value:
+            raise ValueError(f"the existing sweep's {key} {old.get(key)!r} differs from this one's {value!r}")
+
+
 def command(result: dict[str, Any]) -> str:
     """The ``dfc channel-sweep`` command that makes ``result`` (one run of all its levels)."""
     levels = result.get("levels", ["C"])
-    per_level = result["episodes"] if isinstance(result["episodes"], dict) else dict.fromkeys(levels,
-                                                                                          result["episodes"])
+    per_level = episodes_by_level(result)
     losses = ",".join(f"{x:g}" for x in result["losses"])
     cmd = f"dfc channel-sweep --levels {','.join(levels)} --losses {losses} --seed {result['seed']}"
     first = per_level[levels[0]]
@@ -92,14 +104,11 @@ def command(result: dict[str, Any]) -> str:
 def merge(old: dict[str, Any], new: dict[str, Any]) -> dict[str, Any]:
     """``new``'s levels with ``old``'s other levels (one level re-swept after its observers
     changed, or the levels swept by separate processes). Both must share losses, seed and robot."""
-    for key in ("losses", "seed", "robot"):
-        if old.get(key) != new.get(key):
-            raise ValueError(f"the existing sweep's {key} {old.get(key)!r} differs from this one's {new.get(key)!r}")
+    check_same_channel(old, new["losses"], new["seed"], new["robot"])
     kept = [lv for lv in old.get("levels", []) if lv not in new["levels"]]
     levels = [lv for lv in LEVELS if lv in kept or lv in new["levels"]]
-    old_episodes, new_episodes = (r["episodes"] if isinstance(r["episodes"], dict) else dict.fromkeys(r["levels"],
-                                  r["episodes"]) for r in (old, new))
-    return {**new, "levels": levels, "episodes": {lv: {**old_episodes, **new_episodes}[lv] for lv in levels},
+    episodes = {**episodes_by_level(old), **episodes_by_level(new)}
+    return {**new, "levels": levels, "episodes": {lv: episodes[lv] for lv in levels},
             "seconds": old.get("seconds", 0.0) + new["seconds"],
             "rows": [r for r in old["rows"] if r.get("level", "C") in kept] + new["rows"]}
 
@@ -128,7 +137,7 @@ def plot(result: dict[str, Any], path: Path) -> None:
             ax_bits.plot(loss, [r["avg_bits_per_feature"] for r in rows], style + "o", label=name)
         if level == "B":
             ax_q.set_yscale("log")
-        n = result["episodes"] if isinstance(result["episodes"], int) else result["episodes"][level]
+        n = episodes_by_level(result)[level]
         ax_q.set(title=f"Level {level} ({n} episodes per point)", xlabel="erasure probability (%)", ylabel=label)
         ax_bits.set(xlabel="erasure probability (%)", ylabel="bits per feature sent")
         ax_q.legend(fontsize=6)

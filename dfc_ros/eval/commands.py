@@ -271,8 +271,7 @@ def channel_sweep_cmd(
         previous = None
         if update and (out / "channel_sweep.json").exists():
             previous = json.loads((out / "channel_sweep.json").read_text())
-            channel_sweep.merge(previous, {"losses": values, "seed": seed, "robot": robot, "levels": levels,
-                                           "episodes": per_level, "seconds": 0.0, "rows": []})  # fail before sweeping
+            channel_sweep.check_same_channel(previous, values, seed, robot)  # fail before sweeping
         result = channel_sweep.sweep(values, per_level, seed, robot, levels=levels, echo=typer.echo)
         if previous is not None:
             result = channel_sweep.merge(previous, result)
