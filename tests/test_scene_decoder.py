@@ -12,7 +12,7 @@ from dfc_ros.codec.vqvae import VQVAE, load_vqvae, psnr
 from dfc_ros.eval import oracle
 from dfc_ros.sim.episodes import collect_random
 from dfc_ros.sim.render import DEFAULT_CAMERA, stack_observation
-from dfc_ros.train.vqvae import VQVAEConfig, train
+from dfc_ros.train.vqvae import StateHead, VQVAEConfig, observations, step_loss, train
 
 
 def _frames(states: np.ndarray) -> torch.Tensor:
@@ -107,6 +107,32 @@ def test_scene_training_writes_a_loadable_scene_checkpoint(tmp_path) -> None:
     assert [p["step"] for p in curve] == [0, 2, 4]
     assert all(f"psnr_db_{b}bit" in p for p in curve for b in range(1, 7))
     assert json.loads(out.with_suffix(".json").read_text())["curve"] == curve
+
+
+def test_state_all_levels_regresses_the_state_from_every_codebook() -> None:
+    """``state_all_levels``: the state loss is the mean of the state head's losses on each of the
+    six codebooks' features (not only the level the pair is decoded through), and its gradient
+    reaches the encoder through each of them (straight-through)."""
+    torch.manual_seed(0)
+    data = collect_random(40, 3)
+    obs = observations(data, np.arange(8))
+    target = torch.randn(8, 4)
+    model, head = VQVAE("scene"), StateHead()
+    cfg = VQVAEConfig(decoder="scene", joint_levels=True, state_all_levels=True, state_weight=1.0)
+    scene_target = torch.as_tensor(np.stack([data.prev_state[:8], data.state[:8]], 1)[..., [0, 2]], dtype=torch.float32)
+    _, _, idx, z, state_loss = step_loss(model, head, obs, target, cfg, False, scene_target)
+    assert idx.shape == (8, 6, 8) and state_loss is not None
+    with torch.no_grad():
+        per_level = [torch.nn.functional.mse_loss(head(cb.lookup(idx[:, b])), target)
+                     for b, cb in enumerate(model.levels)]
+    assert float(state_loss.detach()) == pytest.approx(float(torch.stack(per_level).mean()), rel=1e-5)
+    assert len(set(round(float(v), 6) for v in per_level)) > 1  # the levels' features differ
+    grads = torch.autograd.grad(state_loss, [*model.encoder.parameters()], allow_unused=True)
+    assert any(g is not None and float(g.abs().sum()) > 0 for g in grads)
+    picked = VQVAEConfig(decoder="scene", joint_levels=True, state_weight=1.0)
+    torch.manual_seed(1)
+    _, _, _, _, one = step_loss(model, head, obs, target, picked, False, scene_target)
+    assert one is not None and float(one.detach()) != pytest.approx(float(state_loss.detach()))
 
 
 def test_oracle_quantizes_and_redraws() -> None:

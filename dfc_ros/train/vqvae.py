@@ -56,6 +56,9 @@ class VQVAEConfig:
     # levels' decodes are trained); the lower codebooks are then not re-fitted at the end.
     joint_levels: bool = False
     top_level_share: float = 0.5  # joint_levels: share of pairs decoded through the 6-bit codebook (others: 1..5)
+    # joint_levels: the state regression reads every codebook's features (mean of the 6 losses), not
+    # only the one each pair is decoded through, so the 1- and 2-bit words carry the angle a robot needs.
+    state_all_levels: bool = False
     time_budget_s: float = 0.0  # >0: training also ends when this much wall time is spent (schedules follow it)
     eval_every: int = 0  # steps between learning-curve points (held-out PSNR per codebook; 0 = none)
     eval_transitions: int = 500  # held-out frame pairs of each learning-curve point
@@ -180,6 +183,7 @@ def step_loss(model: VQVAE, state_head: torch.nn.Module, obs: torch.Tensor, stat
     """One batch's loss (warm-up: a plain autoencoder; then through the 6-bit codebook with the
     straight-through estimator and commitment): (loss, reconstruction MSE, indices, latents, state
     loss). ``scene_target``: the frames' true (x, theta) ``(N, 2, 2)``, for the scene decoder."""
+    state_head_input: torch.Tensor | None = None  # state_all_levels: every level's features
     if warmup:
         z = model.encode(obs)
         zq_st, commit, idx = z, torch.zeros(()), model.codebook(MAX_BITS).indices(z.detach())
@@ -195,6 +199,10 @@ def step_loss(model: VQVAE, state_head: torch.nn.Module, obs: torch.Tensor, stat
         commit = cfg.commitment * F.mse_loss(z, zq)
         zq_st = z + (zq - z).detach()
         idx = idx_levels  # every level's indices: each codebook's EMA update
+        if cfg.state_all_levels and cfg.state_weight > 0:
+            zq_all = table[idx_levels + first.view(1, -1, 1)]  # (N, 6, F, D): every level's features
+            zq_all_st = z.unsqueeze(1) + (zq_all - z.unsqueeze(1)).detach()
+            state_head_input = zq_all_st.flatten(0, 1)  # (N * 6, F, D), the targets repeated per level
     else:
         zq_st, commit, idx, z = model.forward_train(obs, MAX_BITS, cfg.commitment)
     if isinstance(model.decoder, SceneDecoder):
@@ -210,7 +218,10 @@ def step_loss(model: VQVAE, state_head: torch.nn.Module, obs: torch.Tensor, stat
             recon_mse = F.mse_loss(torch.sigmoid(logits), obs)
     state_loss = None
     if cfg.state_weight > 0:
-        state_loss = F.mse_loss(state_head(zq_st), state_target)
+        if state_head_input is None:
+            state_loss = F.mse_loss(state_head(zq_st), state_target)
+        else:
+            state_loss = F.mse_loss(state_head(state_head_input), state_target.repeat_interleave(len(LEVELS), 0))
         loss = loss + cfg.state_weight * state_loss
     return loss, recon_mse, idx, z, state_loss
 
