@@ -73,10 +73,13 @@ JPEG_DYNAMIC_GAMMA = 0.995  # as the replica observers: with 0.98 a fall 50+ ste
 
 
 # The VQ-VAE recipe (VQVAEConfig overrides; docs/pipeline.md, "The scene recipe"): the scene
-# decoder, the six codebooks trained jointly, the edge floor annealed. Its candidate run ended
-# at 19893 steps of a 75-minute budget: 33.9 dB held out at 6 bits.
+# decoder, the six codebooks trained jointly, the edge floor annealed, the state regressed from
+# every codebook (without it the 1- and 2-bit words lose the velocities and a robot on them falls:
+# results/vqvae_scene_decoded_level_state/statics.json). Its candidate (results/vqvae_candidate,
+# 20000 steps, 62 min of one core): 33.5 dB held out at 6 bits.
 SCENE_RECIPE = {"decoder": "scene", "joint_levels": True, "top_level_share": 0.5, "scene_weight": 10.0,
-                "edge_start": 4.0, "edge_end": 0.1, "warmup_steps": 300}
+                "edge_start": 4.0, "edge_end": 0.1, "warmup_steps": 300, "state_all_levels": True,
+                "state_weight": 4.0}
 
 
 @dataclass
