@@ -57,7 +57,7 @@ class VQVAEConfig:
     joint_levels: bool = False
     top_level_share: float = 0.5  # joint_levels: share of pairs decoded through the 6-bit codebook (others: 1..5)
     # joint_levels: the state regression reads every codebook's features (mean of the 6 losses), not
-    # only the one each pair is decoded through, so the 1- and 2-bit words carry the angle a robot needs.
+    # only the one each pair is decoded through, so the 1- and 2-bit words keep the velocities a robot needs.
     state_all_levels: bool = False
     time_budget_s: float = 0.0  # >0: training also ends when this much wall time is spent (schedules follow it)
     eval_every: int = 0  # steps between learning-curve points (held-out PSNR per codebook; 0 = none)
