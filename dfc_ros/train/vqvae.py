@@ -192,17 +192,16 @@ def step_loss(model: VQVAE, state_head: torch.nn.Module, obs: torch.Tensor, stat
         idx_levels = torch.stack([cb.indices(z.detach()) for cb in model.levels], 1)  # (N, 6, F)
         lower = torch.randint(0, len(LEVELS) - 1, (len(z),))
         pick = torch.where(torch.rand(len(z)) < cfg.top_level_share, len(LEVELS) - 1, lower)
-        idx_pick = idx_levels[torch.arange(len(z)), pick]  # (N, F)
         table = torch.cat([cb.embedding for cb in model.levels])
         first = torch.tensor([0, *[cb.size for cb in model.levels]]).cumsum(0)[:-1]
-        zq = table[idx_pick + first[pick].unsqueeze(1)]
+        zq_all = table[idx_levels + first.view(1, -1, 1)]  # (N, 6, F, D): every level's features
+        zq = zq_all[torch.arange(len(z)), pick]  # (N, F, D): the level each pair is decoded through
         commit = cfg.commitment * F.mse_loss(z, zq)
         zq_st = z + (zq - z).detach()
         idx = idx_levels  # every level's indices: each codebook's EMA update
         if cfg.state_all_levels and cfg.state_weight > 0:
-            zq_all = table[idx_levels + first.view(1, -1, 1)]  # (N, 6, F, D): every level's features
-            zq_all_st = z.unsqueeze(1) + (zq_all - z.unsqueeze(1)).detach()
-            state_head_input = zq_all_st.flatten(0, 1)  # (N * 6, F, D), the targets repeated per level
+            # (N * 6, F, D), straight-through; the targets are repeated per level below
+            state_head_input = (z.unsqueeze(1) + (zq_all - z.unsqueeze(1)).detach()).flatten(0, 1)
     else:
         zq_st, commit, idx, z = model.forward_train(obs, MAX_BITS, cfg.commitment)
     if isinstance(model.decoder, SceneDecoder):
