@@ -451,12 +451,13 @@ def test_nobody_without_the_key_steers_the_run(tmp_path: Path, models: dict[str,
     assert set(sim) <= {"bad_tag", "no_tag"} and sim.get("no_tag", 0) > 0 and sim.get("bad_tag", 0) > 0, sim
     assert sim["no_tag"] <= sent[f"forge:{TOPIC_ACTION}"] and sim["bad_tag"] <= sent[f"replay:{TOPIC_ACTION}"]
     obs = json.loads((tmp_path / "observer.json").read_text())
-    states, actions = obs["rejected_by_topic"][TOPIC_SIM_STATE], obs["rejected_by_topic"][TOPIC_ACTION]
+    states = obs["rejected_by_topic"][TOPIC_SIM_STATE]
     # this run's own states echoed: out of order, or of an episode already over (stale)
     assert set(states) <= {"bad_tag", "out_of_order", "stale_episode"} and states["bad_tag"] > 0, states
     assert states["bad_tag"] <= sent[f"forge:{TOPIC_SIM_STATE}"] + sent[f"replay:{TOPIC_SIM_STATE}"]
     assert 0 < states.get("out_of_order", 0) + states.get("stale_episode", 0) <= sent[f"echo:{TOPIC_SIM_STATE}"]
-    assert set(actions) <= {"bad_tag", "no_tag"} and actions.get("no_tag", 0) > 0, actions
+    # in lockstep the observer's feedback is in the (checked) SimStates: it reads no /dfc/action at all
+    assert TOPIC_ACTION not in obs["rejected_by_topic"] and TOPIC_ACTION not in obs["received"]
     assert obs["decisions"] == s["steps"]
     assert obs["sim_restarts"] == 0
 

@@ -21,6 +21,7 @@ from rosbags.highlevel import AnyReader
 
 from dfc_ros.bag.reader import is_complete, iter_raw, read_messages
 from dfc_ros.nodes.qos import TOPIC_ACTION, TOPIC_FEATURES, TOPIC_SIM_STATE, qos_profile
+from dfc_ros.nodes.runtime import action_readers
 
 TOPICS = (TOPIC_SIM_STATE, TOPIC_FEATURES, TOPIC_ACTION)
 UP_S = 60.0  # start-up (imports + discovery) on a loaded 2-core machine
@@ -47,7 +48,7 @@ def _node_args(models: dict[str, Path], record: bool) -> dict[str, dict[str, Any
     rec = ["dfc_recorder"] if record else []
     return {
         "robot": {"robot_path": models["robot"], "vqvae_path": models["vqvae"],
-                  "action_subscribers": ",".join(["dfc_sim", "dfc_observer", *rec]), "match_timeout_s": UP_S},
+                  "action_subscribers": ",".join(action_readers("lockstep", *rec)), "match_timeout_s": UP_S},
         "observer": {"observer_path": models["observer"], "vqvae_path": models["vqvae"],
                      "features_subscribers": ",".join(["dfc_robot", *rec]), "match_timeout_s": UP_S},
         "sim": {"state_subscribers": ",".join(["dfc_observer", *rec]), "match_timeout_s": UP_S},
@@ -350,8 +351,7 @@ def test_unmatched_nodes_exit_with_a_clear_message(tmp_path: Path, ros_domain: i
         stop_all(procs)
     assert time.monotonic() - t0 < UP_S
     assert codes == {"robot": 3, "observer": 3, "sim": 3}
-    needles = {"robot": "peers did not match within 2 s: /dfc/action: subscribers dfc_sim, dfc_observer, "
-                        "dfc_recorder missing",
+    needles = {"robot": "peers did not match within 2 s: /dfc/action: subscribers dfc_sim, dfc_recorder missing",
                "observer": "peers did not match within 2 s: /dfc/features: subscribers dfc_robot, dfc_recorder missing",
                "sim": "peers did not match within 2 s: /dfc/sim_state: subscribers dfc_observer, dfc_recorder "
                       "missing; /dfc/action: publishers dfc_robot missing"}

@@ -275,6 +275,8 @@ def test_the_other_executor_runs_the_same_episodes(tmp_path: Path, tiny_models: 
     rt = run_system(mode="realtime", bag=None, domain_id=next_domain_id(), workdir=tmp_path / "realtime",
                     **{**common, "episodes": 2})
     assert rt["ok"] and rt["steps_per_second"] == pytest.approx(50.0, rel=0.2)
+    # The observer reads /dfc/action only in real time (in lockstep the next state carries it).
+    assert TOPIC_ACTION not in s["received"]["observer"] and rt["received"]["observer"][TOPIC_ACTION]["messages"] > 0
 
 
 def test_episodes_in_flight_run_the_same_episodes(tmp_path: Path, tiny_models: dict[str, Path],

@@ -175,7 +175,7 @@ def run(hosts: Hosts, workdir: Path, episodes: int = 2, seed: int = 0, static_bi
         "recorder": (hosts.ctl, {"domain_id": domain_id, "bag_path": workdir / "run.mcap",
                                  "received_features_topic": TOPIC_FEATURES_RX}),
         "robot": (hosts.ctl, {**common, "robot_path": robot, "vqvae_path": vq,
-                              "action_subscribers": "dfc_sim,dfc_observer,dfc_recorder",
+                              "action_subscribers": "dfc_sim,dfc_recorder",  # lockstep: action_readers
                               "features_topic": TOPIC_FEATURES_RX}),
         "channel": (hosts.ctl, {**common, "delay_ms": delay_ms, "jitter_ms": jitter_ms, "seed": seed,
                                 "output_subscribers": "dfc_robot,dfc_recorder"}),

@@ -289,7 +289,7 @@ def _run(cfg: RunConfig, print_summary: bool) -> dict[str, Any]:
     from dfc_ros import checkpoint, models_registry
     from dfc_ros.nodes.common import child_env
     from dfc_ros.nodes.qos import IMAGE_TOPICS, TOPIC_ACTION, TOPIC_FEATURES, TOPIC_FEATURES_RX, TOPIC_SIM_STATE
-    from dfc_ros.nodes.runtime import CHANNEL, LIVE, OBSERVER, RECORDER, ROBOT, SIM, VIEWER
+    from dfc_ros.nodes.runtime import CHANNEL, LIVE, OBSERVER, RECORDER, ROBOT, VIEWER, action_readers
 
     level, robot, mode, beta = cfg.level.value, cfg.robot.value, cfg.mode.value, cfg.beta
     record, use_channel, parallel_episodes = cfg.record, cfg.uses_channel, cfg.parallel_episodes
@@ -333,7 +333,7 @@ def _run(cfg: RunConfig, print_summary: bool) -> dict[str, Any]:
     lanes = {"parallel_episodes": parallel_episodes}
     node_args: dict[str, dict[str, Any]] = {
         "robot": {**common, **lanes, "mode": mode, "robot": robot, "robot_path": rb_p, "vqvae_path": vq_p,
-                  "action_subscribers": ",".join([SIM, OBSERVER, *rec]), "stats_json": stats_paths["robot"],
+                  "action_subscribers": ",".join(action_readers(mode, *rec)), "stats_json": stats_paths["robot"],
                   "features_topic": TOPIC_FEATURES_RX if use_channel else None},
         "observer": {**common, **lanes, "mode": mode, "level": level, "beta": beta, "robot": robot,
                      "vqvae_path": vq_p, "observer_path": ob_p, "static_bits": cfg.static_bits,

@@ -1,7 +1,7 @@
 """dfc observer node: camera -> VQ-VAE encoder -> codebook choice -> bit-packed Features.
 
-Subscribes ``/dfc/sim_state`` (the true state, for the camera) and ``/dfc/action`` (the
-robot's actions fed back into the policy's memory); publishes ``/dfc/features``.
+Subscribes ``/dfc/sim_state`` (the true state, for the camera) and, in real time, ``/dfc/action``
+(the robot's actions fed back into the policy's memory); publishes ``/dfc/features``.
 
 Per non-final SimState (episode e, step t), in ``cores.ObserverCore`` (a plain class the
 benchmark uses too):
@@ -11,11 +11,12 @@ benchmark uses too):
 3. feedback: before choosing for step t the policy is told the robot's action for step t-1
    and the codebook bits the robot reports it received for it (0 = the message was lost: the
    policy's copies of the robot side take that step again without it, ``agents/observer.py``).
-   That is the Action (e, t-1) from ``/dfc/action`` if it has already arrived, otherwise the
-   action and ``action_codebook_bits`` the SimState says were applied to reach step t (in
-   lockstep the two are the same Action by construction; the Action and the next SimState
-   come from different writers, so either may arrive first; in real time a fallback state
-   does not know the bits, and the message is taken as delivered);
+   In lockstep that is the action and ``action_codebook_bits`` the SimState says were applied
+   to reach step t: the robot's Action (e, t-1) by construction, so the node does not read
+   ``/dfc/action`` (``action_topic`` auto; one delivery and one callback fewer a step). In real
+   time it is the Action (e, t-1) from ``/dfc/action`` if it has already arrived (the Action
+   and the next SimState come from different writers, so either may arrive first), otherwise
+   the state's (a fallback state does not know the bits: the message is taken as delivered);
 4. choose the codebook bits v (``ObserverRuntime``, greedy by default, or a
    ``StaticObserver`` when ``static_bits`` >= 0), quantize with the 2**v-word codebook and
    ``wire.pack`` the 8 indices into v bytes;
@@ -75,6 +76,7 @@ from dfc_ros.nodes.runtime import (
     ROBOT,
     DfcNode,
     PeerNeed,
+    action_readers,
     peer_names,
     run_node_main,
     wait_acked,
@@ -103,6 +105,8 @@ class ObserverNode(DfcNode):
         "fast_encoder": (True, "batch-1 encoder that computes only where the frame differs from the background "
                                "(codec/fast_encoder.py: StepEncoder; same weights)"),
         "features_subscribers": (f"{ROBOT},{RECORDER}", "node names whose /dfc/features subscriptions to wait for"),
+        "action_topic": ("auto", "read the robot's actions on /dfc/action as feedback: auto = in realtime mode only "
+                                 "(in lockstep every SimState carries them) | on | off"),
         "parallel_episodes": PARALLEL_EPISODES_PARAMETER,
         **LINK_PARAMETERS,
     }
@@ -131,7 +135,12 @@ class ObserverNode(DfcNode):
         self._msg = Features()
         self._qos = qos_profile()
         self.features_pub = self.create_publisher(Features, TOPIC_FEATURES, self._qos)
-        self.action_sub = self.create_subscription(Action, TOPIC_ACTION, self._on_action, self._qos, raw=True)
+        action_topic = str(p["action_topic"])
+        if action_topic not in ("auto", "on", "off"):
+            raise ValueError(f"action_topic must be auto, on or off, got {action_topic!r}")
+        self.action_sub: Subscription | None = None
+        if action_topic == "on" or (action_topic == "auto" and OBSERVER in action_readers(self.mode)):
+            self.action_sub = self.create_subscription(Action, TOPIC_ACTION, self._on_action, self._qos, raw=True)
         self.state_sub: Subscription | None = None
         peers = peer_names(p["features_subscribers"])
         self.get_logger().info(f"{self.mode} mode, observer {self.model_info['observer']}; waiting for "

@@ -47,8 +47,9 @@ Episodes in flight (``parallel_episodes`` K > 1, lockstep; see ``sim_node``): on
 where episodes arrive in order as above.
 
 Start-up gate (no fixed sleeps): the features subscription is only created once the action
-publisher has matched the nodes named in ``action_subscribers`` (sim, observer feedback,
-recorder; a bystander does not count: ``runtime.PeerNeed``). The observer waits for the
+publisher has matched the nodes named in ``action_subscribers`` (sim, recorder, and in real
+time the observer, which reads its feedback there: ``runtime.action_readers``; a bystander does
+not count: ``runtime.PeerNeed``). The observer waits for the
 robot's features subscription before it subscribes to sim states, and the sim waits for that;
 so when the first state is published every link downstream of it is matched.
 """
@@ -76,13 +77,12 @@ from dfc_ros.nodes.process import SampleWindow, percentiles, wire_size
 from dfc_ros.nodes.qos import TOPIC_ACTION, TOPIC_FEATURES, qos_profile
 from dfc_ros.nodes.runtime import (
     LINK_PARAMETERS,
-    OBSERVER,
     PARALLEL_EPISODES_PARAMETER,
     RECORDER,
     ROBOT,
-    SIM,
     DfcNode,
     PeerNeed,
+    action_readers,
     peer_names,
     run_node_main,
     wait_acked,
@@ -105,8 +105,8 @@ class RobotNode(DfcNode):
         "greedy": (True, "act greedily (deterministic); false = sample with the seed"),
         "seed": (0, "sampling seed (only when not greedy)"),
         "features_topic": (TOPIC_FEATURES, "Features topic to act on (/dfc/features_rx behind a channel relay)"),
-        "action_subscribers": (f"{SIM},{OBSERVER},{RECORDER}",
-                               "node names whose /dfc/action subscriptions to wait for"),
+        "action_subscribers": ("auto", "node names whose /dfc/action subscriptions to wait for; auto: the sim and "
+                                       "the recorder, and in realtime mode the observer (its feedback)"),
         "rate_hz": (1.0 / TAU, "realtime mode: the sim's step rate"),
         "silence_grace": (0.6, "realtime mode: act on silence this fraction of a step after the expected state time"),
         "parallel_episodes": PARALLEL_EPISODES_PARAMETER,
@@ -140,7 +140,8 @@ class RobotNode(DfcNode):
         self.action_pub = self.create_publisher(Action, TOPIC_ACTION, self._qos)
         self.features_sub: Subscription | None = None
         self._silence_timer: Timer | None = None
-        peers = peer_names(p["action_subscribers"])
+        names = str(p["action_subscribers"])
+        peers = tuple(action_readers(self.mode, RECORDER)) if names == "auto" else peer_names(names)
         self.get_logger().info(f"{self.mode} mode, robot {self.model_paths['robot']}; waiting for "
                                f"{', '.join(peers)} on {TOPIC_ACTION}")
         self.wait_for_peers([PeerNeed(self.action_pub, peers)], "action subscribers", self._listen)

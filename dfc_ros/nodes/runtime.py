@@ -77,6 +77,14 @@ SIM, OBSERVER, ROBOT, CHANNEL, RECORDER = "dfc_sim", "dfc_observer", "dfc_robot"
 VIEWER, LIVE = "dfc_viewer", "dfc_live"
 
 
+def action_readers(mode: str, *others: str) -> list[str]:
+    """The link nodes that read ``/dfc/action`` in ``mode``, then ``others``: the sim, and in real
+    time the observer. In lockstep the observer takes its feedback from the SimState (the action
+    and codebook bits the robot sent for the step before); one reader fewer is one delivery and
+    one callback fewer per step."""
+    return [SIM, *([OBSERVER] if mode == "realtime" else []), *others]
+
+
 def parameter_overrides(args: argparse.Namespace, parameters: dict[str, tuple[Any, str]]) -> list[Any]:
     """rclpy ``Parameter`` overrides for the flags given on the command line."""
     from rclpy.parameter import Parameter
