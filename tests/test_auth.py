@@ -12,6 +12,7 @@ import json
 import os
 import random
 import threading
+import time
 from pathlib import Path
 from typing import Any
 
@@ -33,6 +34,7 @@ from dfc_ros.nodes.auth import (
     write_key_file,
 )
 from dfc_ros.nodes.qos import TOPIC_ACTION, TOPIC_FEATURES, TOPIC_SIM_STATE, qos_profile
+from dfc_ros.nodes.runtime import RECORDER, PeerNeed
 
 TOPIC_KIND = {TOPIC_SIM_STATE: Kind.SIM_STATE, TOPIC_FEATURES: Kind.FEATURES, TOPIC_ACTION: Kind.ACTION}
 
@@ -320,11 +322,14 @@ class Attacker:
         self.rng = random.Random(5)
         from dfc_msgs.msg import Action, Features, SimState
 
-        self.pubs = {t: self.peer.node.create_publisher(c, t, qos_profile())
-                     for t, c in ((TOPIC_SIM_STATE, SimState), (TOPIC_FEATURES, Features), (TOPIC_ACTION, Action))}
-        for topic, cls in ((TOPIC_SIM_STATE, SimState), (TOPIC_FEATURES, Features), (TOPIC_ACTION, Action)):
-            self.peer.node.create_subscription(cls, topic, lambda d, t=topic: self._heard(t, d), qos_profile(),
-                                               raw=True)
+        self.classes = ((TOPIC_SIM_STATE, SimState), (TOPIC_FEATURES, Features), (TOPIC_ACTION, Action))
+        self.pubs = {t: self.peer.node.create_publisher(c, t, qos_profile()) for t, c in self.classes}
+        # The attacker subscribes (and the run, whose gates wait for its subscriptions, starts)
+        # only once the recorder has matched its writers, so the bag holds what it sends from
+        # step 0 on. (The recorder subscribes before the link nodes' gates open; waiting for
+        # their readers here would deadlock with those gates.)
+        self.needs = [PeerNeed(pub, (RECORDER,)) for pub in self.pubs.values()]
+        self.subscribed = False
         self.error: Exception | None = None
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._spin, daemon=True)
@@ -342,8 +347,16 @@ class Attacker:
 
     def _spin(self) -> None:
         try:
+            give_up = time.monotonic() + 120
             while not self._stop.is_set():
                 self.peer.spin(0.01)
+                if not self.subscribed and all(n.check(self.peer.node)[0] for n in self.needs):
+                    for topic, cls in self.classes:
+                        self.peer.node.create_subscription(cls, topic, lambda d, t=topic: self._heard(t, d),
+                                                           qos_profile(), raw=True)
+                    self.subscribed = True
+                elif not self.subscribed and time.monotonic() > give_up:
+                    raise TimeoutError("the run's readers never matched the attacker's writers")
         except Exception as e:  # noqa: BLE001 - reported by __exit__
             self.error = e
 
