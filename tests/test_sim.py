@@ -2,9 +2,11 @@
 
 import gymnasium as gym
 import numpy as np
+import pytest
 
 from dfc_ros.envs.remote_pomdp import CameraCartPole, RemotePOMDPEnv
 from dfc_ros.sim import cartpole
+from dfc_ros.sim.episodes import collect_random, collect_training, collect_upright
 from dfc_ros.sim.render import DEFAULT_CAMERA
 
 
@@ -73,3 +75,21 @@ def test_gymnasium_api_env():
     assert env.observation_space.contains(obs)
     obs, reward, term, trunc, info = env.step(1)
     assert env.observation_space.contains(obs) and isinstance(reward, float)
+
+
+def test_upright_episodes_stay_near_upright_and_mix_into_the_training_set():
+    """The noisy balancing controller's episodes are long and near upright (what a robot sees);
+    ``collect_training`` takes the asked share of them, the rest random-policy, episodes
+    numbered apart and the same for the same seed."""
+    up, rnd = collect_upright(3000, seed=3), collect_random(3000, seed=3)
+    assert len(up) == 3000 and up.step.max() > 100 > rnd.step.max()
+    assert np.abs(up.state[:, 2]).mean() < 0.5 * np.abs(rnd.state[:, 2]).mean()  # theta
+    mixed = collect_training(4000, seed=3, upright_share=0.25)
+    assert len(mixed) == 4000
+    assert np.array_equal(mixed.state[:3000], collect_random(3000, 3).state)
+    assert np.array_equal(mixed.state[3000:], collect_upright(1000, 3 + 500).state)
+    assert mixed.episode[3000] == mixed.episode[2999] + 1
+    assert np.array_equal(collect_training(4000, 3, 0.25).state, mixed.state)
+    assert np.array_equal(collect_training(500, 3).state, collect_random(500, 3).state)
+    with pytest.raises(ValueError, match="upright_share"):
+        collect_training(100, 3, 1.5)

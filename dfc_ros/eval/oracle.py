@@ -23,11 +23,11 @@ import numpy as np
 
 from dfc_ros.codec.vqvae import LEVELS, N_FEATURES
 from dfc_ros.sim import cartpole
+from dfc_ros.sim.episodes import upright_action
 from dfc_ros.sim.render import DEFAULT_CAMERA, Camera
 
 X_RANGE = cartpole.X_THRESHOLD  # |x| quantized over [-X_RANGE, X_RANGE]
 THETA_RANGE = cartpole.THETA_THRESHOLD  # |theta| over [-THETA_RANGE, THETA_RANGE]
-UPRIGHT_GAINS = (0.1, 0.5, 10.0, 2.0)  # PD weights on (x, x_dot, theta, theta_dot): push right when positive
 
 
 @dataclass
@@ -36,11 +36,6 @@ class OracleConfig:
     seed: int = 0  # seed of their resets
     max_steps: int = cartpole.MAX_STEPS  # steps per episode
     out: str = "results/level_a_limit.json"  # results JSON
-
-
-def upright_action(state: np.ndarray) -> np.ndarray:
-    """Bang-bang PD law on the true states ``(N, 4)``: 1 (push right) where the weighted sum is positive."""
-    return (state @ np.asarray(UPRIGHT_GAINS) > 0).astype(np.int64)
 
 
 def quantize_state(state: np.ndarray, bits_per_feature: int) -> np.ndarray:

@@ -1,4 +1,5 @@
-"""Training data: the random-policy episodes of ``sim/episodes.py`` as bags.
+"""Training data: the episodes of ``sim/episodes.py`` (random-policy, optionally mixed with
+near-upright ones) as bags.
 
 Episodes are stored as MCAP bags in the project's own format (``dfc collect``); frames are
 not stored, they are re-rendered from the states by the one renderer.
@@ -11,9 +12,9 @@ from pathlib import Path
 import numpy as np
 
 from dfc_ros.sim import cartpole
-from dfc_ros.sim.episodes import Transitions, collect_random, from_episodes
+from dfc_ros.sim.episodes import Transitions, collect_random, collect_training, from_episodes
 
-__all__ = ["Transitions", "collect_random", "from_episodes", "read_bag", "write_bag"]
+__all__ = ["Transitions", "collect_random", "collect_training", "from_episodes", "read_bag", "write_bag"]
 
 
 def write_bag(data: Transitions, path: Path, tau_ns: int = 20_000_000) -> int:

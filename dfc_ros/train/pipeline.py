@@ -192,8 +192,9 @@ def _weights(path: Path) -> tuple[Path, ...]:
     return (checkpoint.weights_path(path),)
 
 
-def _collect(n_transitions: int, test_transitions: int, data_seed: int, train_bag: Path, test_bag: Path) -> None:
-    collect.write_bag(collect.collect_random(n_transitions, data_seed), train_bag)
+def _collect(n_transitions: int, test_transitions: int, data_seed: int, upright_share: float, train_bag: Path,
+             test_bag: Path) -> None:
+    collect.write_bag(collect.collect_training(n_transitions, data_seed, upright_share), train_bag)
     collect.write_bag(collect.collect_random(test_transitions, data_seed + 1000), test_bag)
 
 
@@ -282,7 +283,8 @@ class _Table:
                                       threads=self.threads, **pre.adapt)
         return [
             Stage("collect", (), bags, partial(_collect, pre.vqvae_transitions, vq_cfg.test_transitions,
-                                               vq_cfg.data_seed, *bags), shared=True, scratch=True),
+                                               vq_cfg.data_seed, vq_cfg.upright_share, *bags),
+                  shared=True, scratch=True),
             Stage(models_registry.VQVAE, ("collect",), _weights(Path(self.vq)), partial(_train_vqvae, vq_cfg, *bags),
                   shared=True, cpus=self.threads),
             self.robot("robust", (), shared=True, cpus=self.threads),  # the estimator and every observer work with it

@@ -24,7 +24,7 @@ from dfc_ros import checkpoint, models_registry
 from dfc_ros.codec.scene import SceneDecoder, window_mse
 from dfc_ros.codec.vqvae import DECODERS, EMBED_DIM, LEVELS, MAX_BITS, VQVAE, Codebook, fit_codebook, perplexity, psnr
 from dfc_ros.sim.cartpole import POLE_HALF_LENGTH
-from dfc_ros.sim.episodes import Transitions, collect_random
+from dfc_ros.sim.episodes import Transitions, collect_random, collect_training
 from dfc_ros.sim.render import DEFAULT_CAMERA, stack_observation
 
 
@@ -32,6 +32,9 @@ from dfc_ros.sim.render import DEFAULT_CAMERA, stack_observation
 class VQVAEConfig:
     seed: int = 0  # torch / sampling seed
     data_seed: int = 1  # seed of the random-policy episodes (when no bag is given)
+    # share of the training pairs from near-upright episodes of a noisy balancing controller
+    # (sim/episodes.py: collect_upright), so the coarse words resolve the states control needs; 0 = the paper's data
+    upright_share: float = 0.0
     n_transitions: int = 50_000  # frame pairs in the training set (the paper's D)
     test_transitions: int = 2_000  # held-out frame pairs (collected with data_seed + 1000)
     steps: int = 2_000  # optimizer steps in all (warm-up + joint 6-bit phase)
@@ -260,7 +263,7 @@ def train(cfg: VQVAEConfig, data: Transitions | None = None, test: Transitions |
     checkpoint.set_threads(cfg.threads)
     torch.manual_seed(cfg.seed)
     rng = np.random.default_rng(cfg.seed)
-    data = data if data is not None else collect_random(cfg.n_transitions, cfg.data_seed)
+    data = data if data is not None else collect_training(cfg.n_transitions, cfg.data_seed, cfg.upright_share)
     test = test if test is not None else collect_random(cfg.test_transitions, cfg.data_seed + 1000)
     model = VQVAE(cfg.decoder)
     layout = set_layout(model, cfg.channels_last)
