@@ -38,12 +38,14 @@ def ros_domain(monkeypatch: pytest.MonkeyPatch) -> Iterator[int]:
 
 @pytest.fixture(scope="session")
 def quick_pipeline(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    """``dfc pipeline --quick --threads 1`` run once per session on a local Ray instance (the
-    real CLI process): its output folder. Tests read it; one that changes it works on a copy."""
+    """``dfc pipeline --quick --baselines --threads 1`` run once per session on a local Ray instance
+    (the real CLI process): its output folder, every stage group in it. Tests read it; one that
+    changes it works on a copy."""
     import subprocess
 
     out = tmp_path_factory.mktemp("quick_pipeline") / "local"
-    p = subprocess.run([sys.executable, "-m", "dfc_ros.cli", "pipeline", "--quick", "--threads", "1", "--cpus", "2",
+    p = subprocess.run([sys.executable, "-m", "dfc_ros.cli", "pipeline", "--quick", "--baselines", "--threads", "1",
+                        "--cpus", "2",
                         "--out", str(out)], env={**os.environ, "RAY_USAGE_STATS_ENABLED": "0"},
                        capture_output=True, text=True, timeout=1800)
     assert p.returncode == 0, p.stdout[-3000:] + p.stderr[-3000:]

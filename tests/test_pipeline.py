@@ -210,6 +210,25 @@ def test_stage_table_declares_its_dependencies():
     assert "estimator_for_static6" in full["observer_B_beta0.0001_robust_replica_estimate"].needs
 
 
+def test_a_plain_run_trains_the_target_groups_and_baselines_on_request():
+    """``dfc pipeline`` without --only: the groups the targets need; --baselines adds the rest
+    (also to an --only list); a run that trains nothing takes every group unless --only narrows it."""
+    target = pipeline.run_groups(None, baselines=False, trains=True)
+    assert target == list(pipeline.TARGET_GROUPS) and set(target) < set(pipeline.STAGE_GROUPS)
+    assert {"jpeg", "neural-codec", "jpeg-dynamic", "paper-retrained", "action"} == set(pipeline.BASELINE_GROUPS)
+    assert pipeline.run_groups(None, baselines=True, trains=True) is None  # every group
+    assert pipeline.run_groups(None, baselines=False, trains=False) is None
+    assert pipeline.run_groups(["voi", "C"], baselines=False, trains=True) == ["C", "voi"]
+    assert pipeline.run_groups(["C"], baselines=True, trains=False) == ["C", *[
+        g for g in pipeline.STAGE_GROUPS if g in pipeline.BASELINE_GROUPS]]
+    with pytest.raises(ValueError, match="unknown stage group"):
+        pipeline.run_groups(["C", "nope"], baselines=False, trains=True)
+    runner = _runner(Path("/nonexistent"), pipeline.stage_table("full", Path("/nonexistent")),
+                     only=pipeline.run_groups(None, baselines=False, trains=True))
+    names = {s.name for s in runner.selected}
+    assert "robot_robust" in names and "robot_jpeg" not in names and "robot_paper" in names
+
+
 def _fake_table(tmp_path, made):
     """Stages that write a file each (no training): a -> b -> c, with a scratch stage before a."""
     def write(name):

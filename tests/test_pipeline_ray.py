@@ -213,7 +213,7 @@ def test_quick_pipeline_identical_on_a_two_node_cluster(quick_pipeline: Path, tm
 
     env = {**os.environ, "RAY_USAGE_STATS_ENABLED": "0"}
     local, remote = quick_pipeline, tmp_path / "cluster"
-    quick = ["pipeline", "--quick", "--threads", "1"]  # every stage fits a 1-CPU node
+    quick = ["pipeline", "--quick", "--baselines", "--threads", "1"]  # every stage fits a 1-CPU node
     ray_constants.ENABLE_RAY_CLUSTER = False  # the nodes bind 127.0.0.1
     common = dict(num_cpus=1, node_ip_address="127.0.0.1", object_store_memory=200 * 2**20)
     temp = Path(tempfile.mkdtemp(prefix="dfc-ray-"))  # short: Ray's socket paths must fit in 107 bytes

@@ -202,7 +202,11 @@ def pipeline_cmd(
         callback=_stage_groups,
         help="comma-separated stage groups after the estimator (see `dfc_ros/train/pipeline.py: STAGE_GROUPS`): "
              "C, statics, voi, action, B, C-replica, A-distortion, B-distortion, B-estimate, jpeg, A, paper, "
-             "neural-codec, jpeg-dynamic, paper-retrained")] = None,
+             "neural-codec, jpeg-dynamic, paper-retrained (default: those the targets need, see --baselines)")] = None,
+    baselines: Annotated[bool, typer.Option(
+        help="also the action, JPEG, neural-codec, dynamic-JPEG and paper-retrained baselines (default: only the "
+             "groups the targets need: C, statics, voi, B, C-replica, A-distortion, B-distortion, B-estimate, A, "
+             "paper)")] = False,
     threads: Annotated[int, typer.Option(
         min=1, help="torch threads (and Ray CPUs) of the shared stages (VQ-VAE, robust robot, estimator, "
                     "estimator_for_static6); every other stage takes 1")] = 2,
@@ -223,7 +227,8 @@ def pipeline_cmd(
         results = results or out / "eval.json"
     out = out or checkpoint.MODELS_DIR
     results = results or pipeline.RESULTS_FILE
-    groups: list[str] | None = only  # type: ignore[assignment]  # as _stage_groups parsed it
+    given: list[str] | None = only  # type: ignore[assignment]  # as _stage_groups parsed it
+    groups = pipeline.run_groups(given, baselines, trains=not (no_train or assemble_only))
     try:
         pipeline.run("quick" if quick else "full", out, results, seed, console, resume=resume,
                      assemble_only=assemble_only, no_train=no_train, only=groups, threads=threads, cpus=cpus,

@@ -58,6 +58,11 @@ NEURAL_ROBOT_STEPS = 40_000
 # What ``run(only=...)`` can select, in run order (the stages after the estimator).
 STAGE_GROUPS = ("C", "statics", "voi", "action", "B", "C-replica", "A-distortion", "B-distortion", "B-estimate",
                 "jpeg", "A", "paper", "neural-codec", "jpeg-dynamic", "paper-retrained")
+# What a plain `dfc pipeline` trains: the groups the targets and the report's claims against the
+# paper need. The other baselines (the action, image-codec and paper-retrained ones) are behind
+# `--baselines`: they cost about as much again and no target rests on them.
+TARGET_GROUPS = ("C", "statics", "voi", "B", "C-replica", "A-distortion", "B-distortion", "B-estimate", "A", "paper")
+BASELINE_GROUPS = tuple(g for g in STAGE_GROUPS if g not in TARGET_GROUPS)
 # The value-of-information baseline's one knob (agents/observer.py: VoIObserver), largest first.
 VOI_THRESHOLDS = [0.5, 0.3, 0.2, 0.1, 0.03]
 # Dynamic JPEG (beyond the paper): robot_jpeg fine-tuned on per-step palette settings and skips,
@@ -625,6 +630,19 @@ class Runner:
         self.results_file.parent.mkdir(parents=True, exist_ok=True)
         self.results_file.write_text(json.dumps(summary, indent=2, default=float) + "\n")
         return summary
+
+
+def run_groups(only: Sequence[str] | None, baselines: bool, trains: bool) -> list[str] | None:
+    """The stage groups a ``dfc pipeline`` run selects (None: every one): ``only`` if given, else
+    ``TARGET_GROUPS``; with ``baselines`` also ``BASELINE_GROUPS``. A run that trains nothing
+    (``--no-train``, ``--assemble-only``) takes every group unless ``only`` narrows it: it makes
+    or collects the evaluations of whatever is already trained."""
+    if only:
+        groups = stage_groups(only)
+        return [g for g in STAGE_GROUPS if g in groups or (baselines and g in BASELINE_GROUPS)]
+    if baselines or not trains:
+        return None
+    return list(TARGET_GROUPS)
 
 
 def stage_groups(names: Sequence[str]) -> list[str]:
