@@ -4,8 +4,11 @@ A robot can only balance the pole if the features it receives encode the pole an
 PSNR does not show that (the pole is ~1 % of the frame), so this fits, for each codebook (and the
 unquantized latents), an MLP from the 64 decoded feature numbers to the state (x, x_dot, theta,
 theta_dot) on random-policy frame pairs, and prints the held-out R^2 per state variable.
+``--data upright``: on near-upright episodes of a noisy balancing controller instead
+(``sim/episodes.py: collect_upright``), the states a balancing robot sees, where the angle and the
+velocities vary by a few percent of the random episodes' range.
 
-    python bench/latent_probe.py [--vqvae dfc_ros/models/vqvae] [--train 8000] [--test 2000]
+    python bench/latent_probe.py [--vqvae dfc_ros/models/vqvae] [--data random|upright] [--train 8000] [--test 2000]
 """
 
 from __future__ import annotations
@@ -20,7 +23,7 @@ from torch import nn
 
 from dfc_ros.codec.vqvae import LEVELS, load_vqvae
 from dfc_ros.models_registry import vqvae_path
-from dfc_ros.sim.episodes import collect_random
+from dfc_ros.sim.episodes import collect_random, collect_upright
 from dfc_ros.train.vqvae import latents
 
 STATE_NAMES = ("x", "x_dot", "theta", "theta_dot")
@@ -55,12 +58,15 @@ def main() -> None:
     ap.add_argument("--train", type=int, default=8000, help="frame pairs to fit the probe on")
     ap.add_argument("--test", type=int, default=2000, help="held-out frame pairs")
     ap.add_argument("--seed", type=int, default=500, help="seed of the random-policy episodes")
+    ap.add_argument("--data", choices=("random", "upright"), default="random",
+                    help="frame pairs of random-policy episodes or of a noisy balancing controller")
     ap.add_argument("--json", type=Path, default=None, help="also write the table here")
     args = ap.parse_args()
     torch.set_num_threads(2)
     model = load_vqvae(Path(args.vqvae))
     model.eval()
-    train_d, test_d = collect_random(args.train, args.seed), collect_random(args.test, args.seed + 1)
+    collect = collect_upright if args.data == "upright" else collect_random
+    train_d, test_d = collect(args.train, args.seed), collect(args.test, args.seed + 1)
     z_train, z_test = latents(model, train_d, args.train), latents(model, test_d, args.test)
     y_train = torch.as_tensor(train_d.state, dtype=torch.float32)
     y_test = torch.as_tensor(test_d.state, dtype=torch.float32)
@@ -75,7 +81,7 @@ def main() -> None:
         rows[name] = dict(zip(STATE_NAMES, map(float, r2)))
         print(f"{name:>7}  " + "  ".join(f"R2({n})={v:6.3f}" for n, v in rows[name].items()), flush=True)
     if args.json:
-        args.json.write_text(json.dumps({"vqvae": args.vqvae, "r2": rows}, indent=2) + "\n")
+        args.json.write_text(json.dumps({"vqvae": args.vqvae, "data": args.data, "r2": rows}, indent=2) + "\n")
 
 
 if __name__ == "__main__":
