@@ -10,9 +10,8 @@ It prints the makespan, the two lower bounds (the longest chain of needs; all CP
 and the stages on the critical chain. Process start-up and data collection are not in the
 stage times, so the result is a lower bound for a run at the recording machine's speed.
 
-    .venv/bin/python bench/pipeline_budget.py results/pipeline_core_shipped.json --cpus 2
-    .venv/bin/python bench/pipeline_budget.py results/pipeline_core_shipped.json \
-        --only C,statics,voi,B,C-replica,A,paper,A-distortion,B-distortion,B-estimate
+    .venv/bin/python bench/pipeline_budget.py results/pipeline_core_shipped.json --cpus 2  # a plain run
+    .venv/bin/python bench/pipeline_budget.py results/pipeline_core_shipped.json --baselines  # every group
 """
 
 from __future__ import annotations
@@ -25,7 +24,7 @@ import tempfile
 from collections.abc import Sequence
 from pathlib import Path
 
-from dfc_ros.train.pipeline import Stage, stage_groups, stage_table
+from dfc_ros.train.pipeline import Stage, run_groups, stage_table
 from dfc_ros.train.ray_engine import recorded_seconds
 
 
@@ -77,13 +76,14 @@ def critical_chain(stages: Sequence[Stage], seconds: dict[str, float]) -> tuple[
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("results", type=Path, help="a pipeline results file (train_seconds_by_model, eval_seconds_by_name)")
-    ap.add_argument("--only", default="", help="comma-separated stage groups (default: every group)")
+    ap.add_argument("--only", default="", help="comma-separated stage groups (default: a plain dfc pipeline's)")
+    ap.add_argument("--baselines", action="store_true", help="also the baseline groups, as dfc pipeline --baselines")
     ap.add_argument("--cpus", type=int, default=2, help="CPUs of the Ray instance")
     ap.add_argument("--threads", type=int, default=2, help="torch threads (and CPUs) of the shared stages")
     args = ap.parse_args(argv)
     try:
         run = json.loads(args.results.read_text())
-        only = stage_groups(args.only.split(","))
+        only = run_groups(args.only.split(",") if args.only else None, args.baselines, trains=True) or []
     except (OSError, ValueError) as e:
         print(f"pipeline_budget: {args.results}: {e}", file=sys.stderr)
         return 2

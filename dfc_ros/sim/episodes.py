@@ -20,6 +20,7 @@ as bags.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -48,17 +49,19 @@ class Transitions:
         return len(self.step)
 
 
-def collect_random(n_transitions: int, seed: int, max_len: int = 100) -> Transitions:
-    """Run random-policy episodes from random resets until ``n_transitions`` steps exist."""
-    rng = np.random.default_rng(seed)
+Policy = Callable[[np.ndarray], int]  # the action for a state ``(1, 4)``
+
+
+def _collect(n_transitions: int, max_len: int, start: Callable[[], tuple[np.ndarray, Policy]]) -> Transitions:
+    """Episodes until ``n_transitions`` steps exist; ``start()`` gives each one's first state and policy."""
     eps, steps, prevs, states, actions = [], [], [], [], []
     total, episode = 0, 0
     while total < n_transitions:
-        s = cartpole.random_states(rng, 1)
+        s, policy = start()
         prev = s
         for t in range(max_len):
             done = bool(cartpole.terminated(s)[0]) or t == max_len - 1 or total + 1 >= n_transitions
-            a = -1 if done else int(rng.integers(2))
+            a = -1 if done else policy(s)
             eps.append(episode)
             steps.append(t)
             prevs.append(prev[0])
@@ -73,6 +76,16 @@ def collect_random(n_transitions: int, seed: int, max_len: int = 100) -> Transit
         episode=np.array(eps), step=np.array(steps), prev_state=np.array(prevs), state=np.array(states),
         action=np.array(actions),
     )
+
+
+def collect_random(n_transitions: int, seed: int, max_len: int = 100) -> Transitions:
+    """Run random-policy episodes from random resets until ``n_transitions`` steps exist."""
+    rng = np.random.default_rng(seed)
+
+    def start() -> tuple[np.ndarray, Policy]:
+        return cartpole.random_states(rng, 1), lambda s: int(rng.integers(2))
+
+    return _collect(n_transitions, max_len, start)
 
 
 def collect_upright(n_transitions: int, seed: int, max_flip: float = 0.4,
@@ -81,28 +94,12 @@ def collect_upright(n_transitions: int, seed: int, max_flip: float = 0.4,
     action flipped with a per-episode probability ``U(0, max_flip)`` (from tight balancing to
     near falling), until ``n_transitions`` steps exist. Same layout as :func:`collect_random`."""
     rng = np.random.default_rng(seed)
-    eps, steps, prevs, states, actions = [], [], [], [], []
-    total, episode = 0, 0
-    while total < n_transitions:
-        s = cartpole.reset_states(rng, 1)
-        prev, flip = s, rng.uniform(0.0, max_flip)
-        for t in range(max_len):
-            done = bool(cartpole.terminated(s)[0]) or t == max_len - 1 or total + 1 >= n_transitions
-            a = -1 if done else int(upright_action(s)[0]) ^ int(rng.random() < flip)
-            eps.append(episode)
-            steps.append(t)
-            prevs.append(prev[0])
-            states.append(s[0])
-            actions.append(a)
-            total += 1
-            if done:
-                break
-            prev, s = s, cartpole.step_batch(s, np.array([a]))
-        episode += 1
-    return Transitions(
-        episode=np.array(eps), step=np.array(steps), prev_state=np.array(prevs), state=np.array(states),
-        action=np.array(actions),
-    )
+
+    def start() -> tuple[np.ndarray, Policy]:
+        s, flip = cartpole.reset_states(rng, 1), rng.uniform(0.0, max_flip)
+        return s, lambda s: int(upright_action(s)[0]) ^ int(rng.random() < flip)
+
+    return _collect(n_transitions, max_len, start)
 
 
 def concat(a: Transitions, b: Transitions) -> Transitions:
