@@ -10,7 +10,7 @@ from dfc_ros import checkpoint, models_registry
 from dfc_ros.codec import scene
 from dfc_ros.codec.vqvae import VQVAE, load_vqvae, psnr
 from dfc_ros.eval import oracle
-from dfc_ros.sim.episodes import collect_random
+from dfc_ros.sim.episodes import collect_random, upright_action
 from dfc_ros.sim.render import DEFAULT_CAMERA, stack_observation
 from dfc_ros.train.vqvae import StateHead, VQVAEConfig, observations, step_loss, train
 
@@ -133,6 +133,34 @@ def test_state_all_levels_regresses_the_state_from_every_codebook() -> None:
     torch.manual_seed(1)
     _, _, _, _, one = step_loss(model, head, obs, target, picked, False, scene_target)
     assert one is not None and float(one.detach()) != pytest.approx(float(state_loss.detach()))
+
+
+def test_control_weight_adds_the_pd_push_cross_entropy_on_every_codebook() -> None:
+    """``control_weight``: the state head's fifth output is trained by a binary cross-entropy to
+    the PD law's push (the target's fifth column), on every codebook's features with
+    ``state_all_levels``; the state loss it reports stays the regression's; weight 0 leaves the
+    loss as it was."""
+    torch.manual_seed(0)
+    data = collect_random(40, 3)
+    obs = observations(data, np.arange(8))
+    push = torch.as_tensor(upright_action(data.state[:8]), dtype=torch.float32)
+    target = torch.cat([torch.randn(8, 4), push[:, None]], 1)
+    model, head = VQVAE("scene"), StateHead(control=True)
+    scene_target = torch.as_tensor(np.stack([data.prev_state[:8], data.state[:8]], 1)[..., [0, 2]], dtype=torch.float32)
+    losses = {}
+    for w in (0.0, 2.0):
+        cfg = VQVAEConfig(decoder="scene", joint_levels=True, state_all_levels=True, state_weight=1.0,
+                          control_weight=w)
+        torch.manual_seed(1)  # the same pick of decoded levels
+        loss, _, idx, _, state_loss = step_loss(model, head, obs, target, cfg, False, scene_target)
+        losses[w] = (float(loss.detach()), float(state_loss.detach()), idx)
+    with torch.no_grad():
+        idx = losses[2.0][2]
+        bce = torch.stack([torch.nn.functional.binary_cross_entropy_with_logits(head(cb.lookup(idx[:, b]))[:, 4], push)
+                           for b, cb in enumerate(model.levels)]).mean()
+    assert losses[2.0][1] == pytest.approx(losses[0.0][1])  # the regression part alone
+    assert losses[2.0][0] - losses[0.0][0] == pytest.approx(2.0 * float(bce), rel=1e-4)
+    assert StateHead().net[-1].out_features == 4 and head.net[-1].out_features == 5
 
 
 def test_oracle_quantizes_and_redraws() -> None:

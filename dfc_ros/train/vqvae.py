@@ -24,7 +24,7 @@ from dfc_ros import checkpoint, models_registry
 from dfc_ros.codec.scene import SceneDecoder, window_mse
 from dfc_ros.codec.vqvae import DECODERS, EMBED_DIM, LEVELS, MAX_BITS, VQVAE, Codebook, fit_codebook, perplexity, psnr
 from dfc_ros.sim.cartpole import POLE_HALF_LENGTH
-from dfc_ros.sim.episodes import Transitions, collect_random, collect_training
+from dfc_ros.sim.episodes import Transitions, collect_random, collect_training, upright_action
 from dfc_ros.sim.render import DEFAULT_CAMERA, stack_observation
 
 
@@ -62,6 +62,11 @@ class VQVAEConfig:
     # joint_levels: the state regression reads every codebook's features (mean of the 6 losses), not
     # only the one each pair is decoded through, so the 1- and 2-bit words keep the velocities a robot needs.
     state_all_levels: bool = False
+    # weight of a binary cross-entropy from the same features (every codebook's with state_all_levels)
+    # to the balancing PD law's push on the true state (sim/episodes.py: upright_action): the sign a
+    # controller needs, which a regression of the state over the random episodes' range hardly weighs
+    # near upright (0 = none; a deviation: the paper has no state head)
+    control_weight: float = 0.0
     time_budget_s: float = 0.0  # >0: training also ends when this much wall time is spent (schedules follow it)
     eval_every: int = 0  # steps between learning-curve points (held-out PSNR per codebook; 0 = none)
     eval_transitions: int = 500  # held-out frame pairs of each learning-curve point
@@ -124,9 +129,11 @@ class StateHead(torch.nn.Module):
     the angle and the velocities into the codewords; the head itself is not shipped.
     """
 
-    def __init__(self, hidden: int = 128):
+    def __init__(self, hidden: int = 128, control: bool = False):
         super().__init__()
-        self.net = torch.nn.Sequential(torch.nn.Linear(64, hidden), torch.nn.ReLU(), torch.nn.Linear(hidden, 4))
+        # with ``control``, a fifth output: the logit of the PD law's push (VQVAEConfig.control_weight)
+        self.net = torch.nn.Sequential(torch.nn.Linear(64, hidden), torch.nn.ReLU(),
+                                       torch.nn.Linear(hidden, 5 if control else 4))
 
     def forward(self, zq: torch.Tensor) -> torch.Tensor:
         return self.net(zq.flatten(1))
@@ -185,7 +192,9 @@ def step_loss(model: VQVAE, state_head: torch.nn.Module, obs: torch.Tensor, stat
               ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor | None]:
     """One batch's loss (warm-up: a plain autoencoder; then through the 6-bit codebook with the
     straight-through estimator and commitment): (loss, reconstruction MSE, indices, latents, state
-    loss). ``scene_target``: the frames' true (x, theta) ``(N, 2, 2)``, for the scene decoder."""
+    loss). ``scene_target``: the frames' true (x, theta) ``(N, 2, 2)``, for the scene decoder.
+    ``state_target``: the standardised state ``(N, 4)``, with ``control_weight`` and a fifth column,
+    the PD law's push (0 / 1)."""
     state_head_input: torch.Tensor | None = None  # state_all_levels: every level's features
     if warmup:
         z = model.encode(obs)
@@ -202,7 +211,7 @@ def step_loss(model: VQVAE, state_head: torch.nn.Module, obs: torch.Tensor, stat
         commit = cfg.commitment * F.mse_loss(z, zq)
         zq_st = z + (zq - z).detach()
         idx = idx_levels  # every level's indices: each codebook's EMA update
-        if cfg.state_all_levels and cfg.state_weight > 0:
+        if cfg.state_all_levels and (cfg.state_weight > 0 or cfg.control_weight > 0):
             # (N * 6, F, D), straight-through; the targets are repeated per level below
             state_head_input = (z.unsqueeze(1) + (zq_all - z.unsqueeze(1)).detach()).flatten(0, 1)
     else:
@@ -219,12 +228,15 @@ def step_loss(model: VQVAE, state_head: torch.nn.Module, obs: torch.Tensor, stat
         with torch.no_grad():
             recon_mse = F.mse_loss(torch.sigmoid(logits), obs)
     state_loss = None
-    if cfg.state_weight > 0:
+    if cfg.state_weight > 0 or cfg.control_weight > 0:
         if state_head_input is None:
-            state_loss = F.mse_loss(state_head(zq_st), state_target)
+            pred, target = state_head(zq_st), state_target
         else:
-            state_loss = F.mse_loss(state_head(state_head_input), state_target.repeat_interleave(len(LEVELS), 0))
+            pred, target = state_head(state_head_input), state_target.repeat_interleave(len(LEVELS), 0)
+        state_loss = F.mse_loss(pred[:, :4], target[:, :4])
         loss = loss + cfg.state_weight * state_loss
+        if cfg.control_weight > 0:
+            loss = loss + cfg.control_weight * F.binary_cross_entropy_with_logits(pred[:, 4], target[:, 4])
     return loss, recon_mse, idx, z, state_loss
 
 
@@ -269,7 +281,7 @@ def train(cfg: VQVAEConfig, data: Transitions | None = None, test: Transitions |
     layout = set_layout(model, cfg.channels_last)
     cb = model.codebook(MAX_BITS)
     cb.decay = cfg.ema_decay
-    state_head = StateHead()
+    state_head = StateHead(control=cfg.control_weight > 0)
     state_mean = torch.as_tensor(data.state.mean(0), dtype=torch.float32)
     state_std = torch.as_tensor(data.state.std(0), dtype=torch.float32)
     params = [*model.encoder.parameters(), *model.decoder.parameters(), *state_head.parameters()]
@@ -320,6 +332,9 @@ def train(cfg: VQVAEConfig, data: Transitions | None = None, test: Transitions |
                 model.codebook(b).decay = cfg.ema_decay
             model.train()
         target = (torch.as_tensor(data.state[batch], dtype=torch.float32) - state_mean) / state_std
+        if cfg.control_weight > 0:
+            push = torch.as_tensor(upright_action(data.state[batch]), dtype=torch.float32)
+            target = torch.cat([target, push[:, None]], 1)
         scene_target = torch.as_tensor(np.stack([data.prev_state[batch], data.state[batch]], 1)[..., [0, 2]],
                                        dtype=torch.float32)
         if isinstance(model.decoder, SceneDecoder):
