@@ -97,7 +97,7 @@ def collect_upright(n_transitions: int, seed: int, max_flip: float = 0.4,
 
     def start() -> tuple[np.ndarray, Policy]:
         s, flip = cartpole.reset_states(rng, 1), rng.uniform(0.0, max_flip)
-        return s, lambda s: int(upright_action(s)[0]) ^ int(rng.random() < flip)
+        return s, lambda state: int(upright_action(state)[0]) ^ int(rng.random() < flip)
 
     return _collect(n_transitions, max_len, start)
 
