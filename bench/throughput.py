@@ -143,6 +143,16 @@ def processes(episodes: int, seed: int, vq_p: Path, rb_p: Path, ob_p: Path | Non
             "latency_ms_p99": s["latency_ms"].get("p99", 0.0)}
 
 
+def add_cpu_per_step(row: dict[str, Any], short: dict[str, Any]) -> None:
+    """Each process's CPU ms per step of ``row``, less a 1-episode run's of the same setup
+    (start-up, imports, model loading and discovery cancel out)."""
+    d_steps = row["steps"] - short["steps"]
+    by_proc = ({n: 1e3 * (row["cpu_s"][n] - short["cpu_s"].get(n, 0.0)) / d_steps for n in row["cpu_s"]}
+               if d_steps else {})
+    row["cpu_ms_per_step_by_process"] = by_proc
+    row["cpu_ms_per_step"] = sum(by_proc.values())
+
+
 def median_run(runs: list[dict[str, Any]]) -> dict[str, Any]:
     """The run with the median steps/s (the lower middle one of an even count), with every
     run's steps/s listed under ``steps_per_second_runs``."""
@@ -208,6 +218,7 @@ def main(argv: list[str] | None = None) -> int:
     shorts: dict[tuple[str, int], dict[str, Any]] = {}
     in_process_runs: list[dict[str, Any]] = []
     default_runs: list[dict[str, Any]] = []
+    default_short: dict[str, Any] | None = None
     for _ in range(a.repeat):
         for ex, k in runs:
             if (ex, k) not in shorts:
@@ -218,17 +229,15 @@ def main(argv: list[str] | None = None) -> int:
             runs[ex, k].append(processes(*common, a.level, a.beta, a.robot, a.static_bits, False,
                                          a.domain_id, None, k, ex))
         # `dfc run` as a user starts it: its default executor and episodes in flight, recording.
+        if default_short is None:
+            default_short = processes(1, *common[1:], a.level, a.beta, a.robot, a.static_bits, True, a.domain_id,
+                                      a.bag, None, None)
         default_runs.append(processes(*common, a.level, a.beta, a.robot, a.static_bits, True, a.domain_id,
                                       a.bag, None, None))
         in_process_runs.append(in_process(*common, a.level, a.beta, a.robot, a.static_bits))
     for (ex, k), done in runs.items():
-        short = shorts[ex, k]
         for row in done:
-            d_steps = row["steps"] - short["steps"]
-            by_proc = ({n: 1e3 * (row["cpu_s"][n] - short["cpu_s"][n]) / d_steps for n in row["cpu_s"]}
-                       if d_steps else {})
-            row["cpu_ms_per_step_by_process"] = by_proc
-            row["cpu_ms_per_step"] = sum(by_proc.values())
+            add_cpu_per_step(row, shorts[ex, k])
             row["executor"], row["parallel_episodes"] = ex, k
         row = median_run(done)
         in_flight = "" if k == 1 else f", {k} episodes in flight"
@@ -238,6 +247,9 @@ def main(argv: list[str] | None = None) -> int:
             rows[f"processes + recorder, {ex} executor"] = processes(*common, a.level, a.beta, a.robot,
                                                                      a.static_bits, True, a.domain_id, a.bag,
                                                                      1, ex)
+    for row in default_runs:
+        assert default_short is not None
+        add_cpu_per_step(row, default_short)  # the recorder's share included
     default_row = rows["dfc run defaults (+ recorder)"] = median_run(default_runs)
     inp = rows["in-process (same per-step code)"] = median_run(in_process_runs)
     rows["RemoteSystem n=1"] = remote_system(*common, a.static_bits)
