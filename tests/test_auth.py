@@ -356,7 +356,7 @@ class Attacker:
                                                            qos_profile(), raw=True)
                     self.subscribed = True
                 elif not self.subscribed and time.monotonic() > give_up:
-                    raise TimeoutError("the run's readers never matched the attacker's writers")
+                    raise TimeoutError("the recorder never matched the attacker's writers")
         except Exception as e:  # noqa: BLE001 - reported by __exit__
             self.error = e
 
