@@ -76,6 +76,11 @@ class VQVAEConfig:
     channels_last: bool = True
     out: str = str(models_registry.vqvae_path())  # checkpoint path (without suffix)
 
+    @property
+    def state_head_trained(self) -> bool:
+        """Whether the auxiliary state head has a loss (its regression or the PD push's)."""
+        return self.state_weight > 0 or self.control_weight > 0
+
 
 def observations(data: Transitions, idx: np.ndarray) -> torch.Tensor:
     cam = DEFAULT_CAMERA
@@ -211,7 +216,7 @@ def step_loss(model: VQVAE, state_head: torch.nn.Module, obs: torch.Tensor, stat
         commit = cfg.commitment * F.mse_loss(z, zq)
         zq_st = z + (zq - z).detach()
         idx = idx_levels  # every level's indices: each codebook's EMA update
-        if cfg.state_all_levels and (cfg.state_weight > 0 or cfg.control_weight > 0):
+        if cfg.state_all_levels and cfg.state_head_trained:
             # (N * 6, F, D), straight-through; the targets are repeated per level below
             state_head_input = (z.unsqueeze(1) + (zq_all - z.unsqueeze(1)).detach()).flatten(0, 1)
     else:
@@ -228,7 +233,7 @@ def step_loss(model: VQVAE, state_head: torch.nn.Module, obs: torch.Tensor, stat
         with torch.no_grad():
             recon_mse = F.mse_loss(torch.sigmoid(logits), obs)
     state_loss = None
-    if cfg.state_weight > 0 or cfg.control_weight > 0:
+    if cfg.state_head_trained:
         if state_head_input is None:
             pred, target = state_head(zq_st), state_target
         else:
