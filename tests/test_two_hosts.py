@@ -103,6 +103,9 @@ def test_two_hosts_lossy_link(tmp_path: Path, profile: Path | None):
     nodes = r["nodes"]
     steps = nodes["sim"]["steps"]
     assert nodes["sim"]["episodes"] == 2 and steps > 0
+    # No step waited out the sim's action timeout (a repair that slow would end its episode as
+    # interrupted, and that step's features would count in no step).
+    assert nodes["sim"]["interrupted"] == [], nodes["sim"]["interrupted"]
     # The writers whose messages cross the link drained before they exited: the sim's last state
     # of an episode and the far recorder's copies are needed by nobody to go on, so only this
     # drain repairs their losses.

@@ -134,7 +134,7 @@ def _spawn(cmd: list[str], log: Path, env: dict[str, str]) -> subprocess.Popen[b
 def run(hosts: Hosts, workdir: Path, episodes: int = 2, seed: int = 0, static_bits: int = 3,
         drop_percent: float = 5.0, delay_ms: float = 3.0, jitter_ms: float = 2.0, domain_id: int = 42,
         models: dict[str, Path] | None = None, timeout_s: float = 240.0, ack_timeout_s: float = 30.0,
-        dds_profile: Path | None = None, auth: bool = True) -> dict[str, Any]:
+        dds_profile: Path | None = None, auth: bool = True, action_timeout_s: float = 120.0) -> dict[str, Any]:
     """Run ``episodes`` lockstep episodes across the link; returns every node's stats, the
     recorder's counts, the capture's per-topic wire bytes and the drop counters.
 
@@ -144,6 +144,12 @@ def run(hosts: Hosts, workdir: Path, episodes: int = 2, seed: int = 0, static_bi
     sample is only repaired after one of the writer's heartbeats (~3 s apart by default), each
     round lossy again; so the nodes stop in the order data flows (sim, observer, relay and robot,
     recorder), each draining its writer before the next is stopped.
+
+    ``action_timeout_s``: the sim's lockstep action timeout (an unanswered step ends its episode
+    as interrupted). Each step crosses the link twice (state out, features back), and with the
+    default profile a lost sample waits for a heartbeat, each repair round lossy again: several
+    rounds (over the sim's 10 s default) happen in a run now and then, so the default here is
+    long enough that only a dead node, not a slow repair, interrupts an episode.
 
     ``dds_profile``: a Fast DDS XML profile for every process on both hosts (e.g.
     :data:`LOSSY_LINK_PROFILE`, short heartbeats so losses are repaired in milliseconds).
@@ -181,7 +187,7 @@ def run(hosts: Hosts, workdir: Path, episodes: int = 2, seed: int = 0, static_bi
                                 "output_subscribers": "dfc_robot,dfc_recorder"}),
         "observer": (hosts.obs, {**common, "vqvae_path": vq, "static_bits": static_bits, "seed": seed,
                                  "features_subscribers": "dfc_channel,dfc_recorder"}),
-        "sim": (hosts.ctl, {**common, "episodes": episodes, "seed": seed,
+        "sim": (hosts.ctl, {**common, "episodes": episodes, "seed": seed, "action_timeout_s": action_timeout_s,
                             "state_subscribers": "dfc_observer,dfc_recorder"}),
     }
     if drop_percent > 0:
