@@ -138,7 +138,7 @@ def test_state_all_levels_regresses_the_state_from_every_codebook() -> None:
 def test_control_weight_adds_the_pd_push_cross_entropy_on_every_codebook() -> None:
     """``control_weight``: the state head's fifth output is trained by a binary cross-entropy to
     the PD law's push (the target's fifth column), on every codebook's features with
-    ``state_all_levels``; the state loss it reports stays the regression's; weight 0 leaves the
+    ``state_all_levels`` (those up to ``control_max_bits`` bits); the state loss it reports stays the regression's; weight 0 leaves the
     loss as it was."""
     torch.manual_seed(0)
     data = collect_random(40, 3)
@@ -160,6 +160,16 @@ def test_control_weight_adds_the_pd_push_cross_entropy_on_every_codebook() -> No
                            for b, cb in enumerate(model.levels)]).mean()
     assert losses[2.0][1] == pytest.approx(losses[0.0][1])  # the regression part alone
     assert losses[2.0][0] - losses[0.0][0] == pytest.approx(2.0 * float(bce), rel=1e-4)
+    # control_max_bits: the cross-entropy of the 1- and 2-bit codebooks' features only
+    coarse = VQVAEConfig(decoder="scene", joint_levels=True, state_all_levels=True, state_weight=1.0,
+                         control_weight=2.0, control_max_bits=2)
+    torch.manual_seed(1)
+    loss_coarse = float(step_loss(model, head, obs, target, coarse, False, scene_target)[0].detach())
+    with torch.no_grad():
+        bce2 = torch.stack([torch.nn.functional.binary_cross_entropy_with_logits(head(cb.lookup(idx[:, b]))[:, 4], push)
+                            for b, cb in enumerate(model.levels[:2])]).mean()
+    assert loss_coarse - losses[0.0][0] == pytest.approx(2.0 * float(bce2), rel=1e-4)
+    assert float(bce2) != pytest.approx(float(bce))
     assert StateHead().net[-1].out_features == 4 and head.net[-1].out_features == 5
 
 

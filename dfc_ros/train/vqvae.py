@@ -67,6 +67,9 @@ class VQVAEConfig:
     # controller needs, which a regression of the state over the random episodes' range hardly weighs
     # near upright (0 = none; a deviation: the paper has no state head)
     control_weight: float = 0.0
+    # the PD-push cross-entropy reads the features of the codebooks up to this many bits only (the
+    # 6-bit words carry the state anyway; the coarse ones are where a controller lacks the sign)
+    control_max_bits: int = MAX_BITS
     time_budget_s: float = 0.0  # >0: training also ends when this much wall time is spent (schedules follow it)
     eval_every: int = 0  # steps between learning-curve points (held-out PSNR per codebook; 0 = none)
     eval_transitions: int = 500  # held-out frame pairs of each learning-curve point
@@ -201,6 +204,7 @@ def step_loss(model: VQVAE, state_head: torch.nn.Module, obs: torch.Tensor, stat
     ``state_target``: the standardised state ``(N, 4)``, with ``control_weight`` and a fifth column,
     the PD law's push (0 / 1)."""
     state_head_input: torch.Tensor | None = None  # state_all_levels: every level's features
+    row_bits: torch.Tensor | None = None  # the codebook bits of each state-head input row (None: 6 bits)
     if warmup:
         z = model.encode(obs)
         zq_st, commit, idx = z, torch.zeros(()), model.codebook(MAX_BITS).indices(z.detach())
@@ -216,9 +220,11 @@ def step_loss(model: VQVAE, state_head: torch.nn.Module, obs: torch.Tensor, stat
         commit = cfg.commitment * F.mse_loss(z, zq)
         zq_st = z + (zq - z).detach()
         idx = idx_levels  # every level's indices: each codebook's EMA update
+        row_bits = pick + 1
         if cfg.state_all_levels and cfg.state_head_trained:
             # (N * 6, F, D), straight-through; the targets are repeated per level below
             state_head_input = (z.unsqueeze(1) + (zq_all - z.unsqueeze(1)).detach()).flatten(0, 1)
+            row_bits = torch.arange(1, len(LEVELS) + 1).repeat(len(z))
     else:
         zq_st, commit, idx, z = model.forward_train(obs, MAX_BITS, cfg.commitment)
     if isinstance(model.decoder, SceneDecoder):
@@ -241,7 +247,12 @@ def step_loss(model: VQVAE, state_head: torch.nn.Module, obs: torch.Tensor, stat
         state_loss = F.mse_loss(pred[:, :4], target[:, :4])
         loss = loss + cfg.state_weight * state_loss
         if cfg.control_weight > 0:
-            loss = loss + cfg.control_weight * F.binary_cross_entropy_with_logits(pred[:, 4], target[:, 4])
+            bce = F.binary_cross_entropy_with_logits(pred[:, 4], target[:, 4], reduction="none")
+            if row_bits is not None:
+                bce = bce[row_bits <= cfg.control_max_bits]
+            elif cfg.control_max_bits < MAX_BITS:
+                bce = bce[:0]  # every row is the 6-bit codebook's
+            loss = loss + cfg.control_weight * (bce.mean() if len(bce) else bce.sum())
     return loss, recon_mse, idx, z, state_loss
 
 
@@ -277,6 +288,8 @@ def write_curve(path: str, cfg: VQVAEConfig, curve: list[dict]) -> None:
 def train(cfg: VQVAEConfig, data: Transitions | None = None, test: Transitions | None = None) -> dict:
     if cfg.decoder not in DECODERS:
         raise ValueError(f"decoder must be one of {', '.join(DECODERS)}, got {cfg.decoder!r}")
+    if not 1 <= cfg.control_max_bits <= MAX_BITS:
+        raise ValueError(f"control_max_bits must be in 1..{MAX_BITS}, got {cfg.control_max_bits}")
     checkpoint.set_threads(cfg.threads)
     torch.manual_seed(cfg.seed)
     rng = np.random.default_rng(cfg.seed)
