@@ -138,8 +138,8 @@ def test_state_all_levels_regresses_the_state_from_every_codebook() -> None:
 def test_control_weight_adds_the_pd_push_cross_entropy_on_every_codebook() -> None:
     """``control_weight``: the state head's fifth output is trained by a binary cross-entropy to
     the PD law's push (the target's fifth column), on every codebook's features with
-    ``state_all_levels`` (those up to ``control_max_bits`` bits); the state loss it reports stays the regression's; weight 0 leaves the
-    loss as it was."""
+    ``state_all_levels`` (those up to ``control_max_bits`` bits); the state loss it reports stays
+    the regression's; weight 0 leaves the loss as it was."""
     torch.manual_seed(0)
     data = collect_random(40, 3)
     obs = observations(data, np.arange(8))
