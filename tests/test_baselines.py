@@ -278,8 +278,9 @@ def test_replica_one_episode_path_gives_the_general_what_ifs() -> None:
 
     torch.manual_seed(2)
     link = FeatureLink(VQVAE().eval())
-    for variant in ("robust", "paper"):
-        robot = Robot(RobotSpec(variant)).eval()
+    for spec in (RobotSpec("robust"), RobotSpec("paper"), RobotSpec("robust", action_input=True),
+                 RobotSpec("paper", action_input=True)):
+        robot = Robot(spec).eval()
         fast, general = RobotReplica(robot, link, 1, fused=True), RobotReplica(robot, link, 1, fused=True)
         with torch.no_grad():
             for t in range(40):
@@ -288,12 +289,15 @@ def test_replica_one_episode_path_gives_the_general_what_ifs() -> None:
                 rt = general.runtime
                 what_if = what_if_receiver(rt.receiver, link, z, torch.arange(N_LEVELS))
                 state = (rt.state[0].repeat(1, N_LEVELS, 1), rt.state[1].repeat(1, N_LEVELS, 1))
-                logits, _, new_state = rt.step(what_if.features(robot.spec.with_level), state)
+                logits, _, new_state = rt.step(what_if.features(spec.with_level, spec.action_input), state)
                 general._pending = (what_if, new_state)
-                assert torch.equal(p_fast, torch.softmax(logits, -1)[:, 1].view(N_LEVELS, 1)), (variant, t)
+                assert torch.equal(p_fast, torch.softmax(logits, -1)[:, 1].view(N_LEVELS, 1)), (spec, t)
                 bits = torch.tensor([t % N_LEVELS])
                 fast.commit(bits)
                 general.commit(bits)
+                action = torch.tensor([(t // 3) % 2])
+                fast.acted(action)
+                general.acted(action)
                 if t == 20:
                     fast.reset()
                     general.reset()

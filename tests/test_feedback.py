@@ -168,9 +168,14 @@ def test_node_core_and_batched_system_choose_alike_on_one_erasure_pattern(shippe
     assert (float(policy.memory.loss[0]) > 0) == (which == "loss_estimate")
 
 
-def test_robot_runtime_is_what_the_replica_copies(shipped: tuple[VQVAE, Robot]) -> None:
-    """The replica's P(right) for the level the robot received is the robot's own."""
+@pytest.mark.parametrize("action_input", [False, True], ids=["shipped", "action-input"])
+def test_robot_runtime_is_what_the_replica_copies(shipped: tuple[VQVAE, Robot], action_input: bool) -> None:
+    """The replica's P(right) for the level the robot received is the robot's own; a robot that
+    reads its previous action (random weights here) too, its replica told the robot's actions."""
     vq, robot = shipped
+    if action_input:
+        torch.manual_seed(5)
+        robot = Robot(RobotSpec("robust", action_input=True)).eval()
     n = 4
     system = RemoteSystem(n, seed=3, vqvae=vq, robot=robot, loss=0.5)
     replica = RobotReplica(robot, system.link, n)
@@ -181,6 +186,7 @@ def test_robot_runtime_is_what_the_replica_copies(shipped: tuple[VQVAE, Robot]) 
         replica.commit(bits)
         res = system.transmit(bits.numpy())
         replica.received(torch.as_tensor(res.delivered_bits))
+        replica.acted(res.action)
         got = torch.as_tensor(res.delivered_bits)
         live = torch.as_tensor(~res.done)
         np.testing.assert_allclose(p[got, torch.arange(n)][live].numpy(), res.prob_right[live.numpy()], atol=1e-5)

@@ -126,3 +126,20 @@ def test_robot_saves_its_best_validated_weights(tmp_path: Path, monkeypatch: pyt
     assert all(entry["validation"]["bits"] == 1 for entry in log if "validation" in entry)  # robust: 1-bit messages
     assert metrics["selected_update"] == 3 and metrics["validation_mean_len"] == 9.0
     assert _same(Robot.load(tmp_path / "robot").net.state_dict(), seen[1]) and not _same(seen[1], seen[2])
+
+
+def test_robot_with_its_previous_action_trains_saves_and_loads(tmp_path: Path) -> None:
+    """``action_input``: the robot's input gains the one-hot of its previous action (3 numbers),
+    the checkpoint says so and loads as such; ``select_loss`` erases the validation messages."""
+    from dfc_ros.agents.robot import ACTION_CODES, input_dim
+
+    _models(tmp_path)
+    cfg = robot_train.RobotConfig(
+        variant="robust", total_steps=3 * 4 * 16, curriculum=0.0, select_every=1, select_episodes=2, threads=1,
+        action_input=True, select_loss=0.3, vqvae=str(tmp_path / "vqvae"), out=str(tmp_path / "robot"),
+        ppo=PPOConfig(**PPO))
+    robot_train.train(cfg)
+    robot = Robot.load(tmp_path / "robot")
+    assert robot.spec.action_input and robot.net.trunk.in_dim == input_dim("robust") + ACTION_CODES
+    log = checkpoint.load_meta(tmp_path / "robot")["log"]
+    assert [e["validation"]["loss"] for e in log if "validation" in e] == [0.3, 0.3]  # updates 1 and 2

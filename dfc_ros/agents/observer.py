@@ -64,7 +64,7 @@ from torch import nn
 from dfc_ros import checkpoint
 from dfc_ros.agents.estimator import Estimator, EstimatorInput
 from dfc_ros.agents.recurrent import FusedStep, LSTMState, RecurrentActorCritic
-from dfc_ros.agents.robot import AOI_SCALE, FEATURE_DIM, N_LEVELS, Receiver, Robot, RobotRuntime
+from dfc_ros.agents.robot import ACTION_CODES, AOI_SCALE, FEATURE_DIM, N_LEVELS, Receiver, Robot, RobotRuntime
 
 if TYPE_CHECKING:  # pragma: no cover - typing only
     from dfc_ros.codec.vqvae import VQVAE
@@ -196,6 +196,7 @@ def what_if_receiver(receiver: Receiver, link: FeatureLink, z: torch.Tensor, lev
     what_if = Receiver(k * n)
     what_if.held = receiver.held.repeat(k, 1)
     what_if.aoi = receiver.aoi.repeat(k)
+    what_if.last_action = receiver.last_action.repeat(k)
     what_if.receive(zq, rows_levels)
     return what_if
 
@@ -241,7 +242,7 @@ class RobotReplica:
             what_if, x = self._what_if_one(z)
         else:
             what_if = what_if_receiver(rt.receiver, self.link, z, torch.arange(N_LEVELS))
-            x = what_if.features(rt.robot.spec.with_level)
+            x = what_if.features(rt.robot.spec.with_level, rt.robot.spec.action_input)
         state = (rt.state[0].repeat(1, N_LEVELS, 1), rt.state[1].repeat(1, N_LEVELS, 1))
         logits, _, new_state = rt.step(x, state)
         self._pending = (what_if, new_state)
@@ -257,10 +258,13 @@ class RobotReplica:
         what_if.held = torch.cat([rt.receiver.held, zq_all.reshape(N_LEVELS - 1, FEATURE_DIM)])
         what_if.aoi = torch.cat([rt.receiver.aoi + 1, _ZEROS_6])
         what_if.bits = _LEVELS
-        if not rt.robot.spec.with_level:
-            return what_if, what_if.held
-        aoi = (what_if.aoi / AOI_SCALE).clamp(max=1.0).unsqueeze(1)
-        return what_if, torch.cat([what_if.held, _LEVELS_ONE_HOT, aoi], 1)
+        spec = rt.robot.spec
+        parts = [what_if.held]
+        if spec.with_level:
+            parts += [_LEVELS_ONE_HOT, (what_if.aoi / AOI_SCALE).clamp(max=1.0).unsqueeze(1)]
+        if spec.action_input:
+            parts.append(F.one_hot(rt.receiver.last_action, ACTION_CODES).float().expand(N_LEVELS, -1))
+        return what_if, parts[0] if len(parts) == 1 else torch.cat(parts, 1)
 
     def commit(self, bits: torch.Tensor) -> None:
         assert self._pending is not None, "predict() first"
@@ -287,7 +291,10 @@ class RobotReplica:
             self._last = (what_if, new_state, bits.clone())
 
     def acted(self, action: torch.Tensor | np.ndarray) -> None:
-        pass  # the copy is greedy on what it was sent: the real robot's action tells it nothing
+        """The robot's action: an ``action_input`` robot reads it at its next step (the copy's
+        own greedy pick is the same action wherever the copy holds what the robot holds)."""
+        if self.runtime.robot.spec.action_input:
+            self.runtime.receiver.acted(action)
 
 
 def voi_choice(p_right: torch.Tensor, threshold: float) -> torch.Tensor:

@@ -9,6 +9,9 @@ Variants:
 - ``robust`` (ours): input = held features + one-hot of this step's codebook bits (0 = none)
   + AoI/10 (clipped at 1); trained on random coarse and skipped messages, so an observer can
   save bits without confusing it.
+- ``action_input`` (ours, with any VQ variant): the input also has the one-hot of the robot's
+  own previous action (none / left / right), so between messages it can carry the state forward
+  by what it did (in training the sampled action, which the LSTM cannot read from its own state).
 - ``jpeg`` (the digital-compression baseline, ``envs/image_link.py``): input = the frozen
   VQ-VAE encoder's 64 unquantized features of the two last decoded JPEG frames + the JPEG
   setting (``codec/jpeg.py: JpegSetting.descriptor``); trained on the decoded frames of random
@@ -47,6 +50,7 @@ class Receiver:
         self.held = torch.zeros(n, FEATURE_DIM)
         self.bits = torch.zeros(n, dtype=torch.long)  # bits of this step's message (0 = none)
         self.aoi = torch.zeros(n)
+        self.last_action = torch.zeros(n, dtype=torch.long)  # 0 = none yet, 1 = left, 2 = right
 
     def receive(self, zq: torch.Tensor, bits: torch.Tensor) -> None:
         """``zq (N, 64)`` is used where ``bits > 0``; elsewhere the held features stay."""
@@ -59,24 +63,37 @@ class Receiver:
         self.held[mask] = 0.0
         self.bits[mask] = 0
         self.aoi[mask] = 0.0
+        self.last_action[mask] = 0
 
-    def features(self, with_level: bool) -> torch.Tensor:
-        if not with_level:
+    def acted(self, action: torch.Tensor | np.ndarray) -> None:
+        """The action (0 / 1) the robot applied this step: the next step's ``last_action``."""
+        self.last_action = torch.as_tensor(action).long() + 1
+
+    def features(self, with_level: bool, with_action: bool = False) -> torch.Tensor:
+        if not with_level and not with_action:
             return self.held
-        onehot = torch.nn.functional.one_hot(self.bits, N_LEVELS).float()
-        aoi = (self.aoi / AOI_SCALE).clamp(max=1.0).unsqueeze(1)
-        return torch.cat([self.held, onehot, aoi], 1)
+        parts = [self.held]
+        if with_level:
+            parts += [torch.nn.functional.one_hot(self.bits, N_LEVELS).float(),
+                      (self.aoi / AOI_SCALE).clamp(max=1.0).unsqueeze(1)]
+        if with_action:
+            parts.append(torch.nn.functional.one_hot(self.last_action, ACTION_CODES).float())
+        return torch.cat(parts, 1)
 
 
-def input_dim(variant: str) -> int:
+ACTION_CODES = 3  # the previous action input: none yet / left / right
+
+
+def input_dim(variant: str, action_input: bool = False) -> int:
     extra = {"paper": 0, "robust": N_LEVELS + 1, "jpeg": JPEG_SETTING_DIM}
-    return FEATURE_DIM + extra[variant]
+    return FEATURE_DIM + extra[variant] + ACTION_CODES * action_input
 
 
 @dataclass
 class RobotSpec:
     variant: str = "robust"  # "paper" (6-bit trained, features only), "robust" or "jpeg"
     hidden: int = 64  # LSTM size
+    action_input: bool = False  # the input has the robot's previous action (the module doc)
 
     @property
     def with_level(self) -> bool:
@@ -88,14 +105,17 @@ class Robot(nn.Module):
         super().__init__()
         if spec.variant not in VARIANTS:
             raise ValueError(f"robot variant must be one of {VARIANTS}, got {spec.variant!r}")
+        if spec.action_input and spec.variant == "jpeg":
+            raise ValueError("action_input is for the VQ robots (paper, robust), not the JPEG one")
         self.spec = spec
-        self.net = RecurrentActorCritic(input_dim(spec.variant), 2, spec.hidden)
+        self.net = RecurrentActorCritic(input_dim(spec.variant, spec.action_input), 2, spec.hidden)
 
     @classmethod
     def load(cls, path: Path) -> Robot:
         meta = checkpoint.load_meta(path)
         cfg = meta.get("config", {})
-        robot = cls(RobotSpec(variant=cfg.get("variant", "robust"), hidden=cfg.get("hidden", 64)))
+        robot = cls(RobotSpec(variant=cfg.get("variant", "robust"), hidden=cfg.get("hidden", 64),
+                              action_input=bool(cfg.get("action_input", False))))
         checkpoint.load(robot, path)
         return robot.eval()
 
@@ -133,9 +153,12 @@ class RobotRuntime:
 
         Returns (actions, P(right), values) as numpy arrays of length ``n``.
         """
+        spec = self.robot.spec
         self.receiver.receive(zq, bits)
-        logits, value, self.state = self.step(self.receiver.features(self.robot.spec.with_level), self.state)
+        logits, value, self.state = self.step(self.receiver.features(spec.with_level, spec.action_input), self.state)
         action, probs = pick_actions(logits, self.greedy, self.gen)
+        if spec.action_input:
+            self.receiver.acted(action)
         return action.numpy(), probs[:, 1].numpy(), value.numpy()
 
 

@@ -283,7 +283,7 @@ class RobotCore:
         self.episode: int | None = None
         self.last_step = -1  # the last step acted for (on a message or on silence)
         self.last_message_step = -1  # the last step acted for on a message
-        # Memory after the last message (LSTM state, held features, bits, AoI): where a
+        # Memory after the last message (LSTM state, held features, bits, AoI, last action): where a
         # message for a step already acted on in silence takes the robot back to.
         self._after_message: tuple[Any, ...] | None = None
         self.bridged_steps = 0  # "no transmission" steps inserted for gaps
@@ -350,7 +350,8 @@ class RobotCore:
 
     def _save(self) -> None:
         rt = self.runtime
-        self._after_message = (rt.state, rt.receiver.held, rt.receiver.bits, rt.receiver.aoi)
+        r = rt.receiver
+        self._after_message = (rt.state, r.held, r.bits, r.aoi, r.last_action)
 
     def _restore(self) -> None:
         """Back to the memory after the last message (or the episode's start)."""
@@ -358,7 +359,8 @@ class RobotCore:
         if self._after_message is None:
             rt.reset()
         else:  # the tensors are never modified in place, so the saved ones are as they were
-            rt.state, rt.receiver.held, rt.receiver.bits, rt.receiver.aoi = self._after_message
+            r = rt.receiver
+            rt.state, r.held, r.bits, r.aoi, r.last_action = self._after_message
         self.last_step = self.last_message_step
 
     def _act(self, zq: torch.Tensor, bits: int) -> tuple[int, float, float]:

@@ -23,9 +23,13 @@ Checkpoint selection (VQ variants, ``select_every``): once the curriculum is ove
 ``select_every`` updates and at the end the greedy robot plays ``select_episodes`` validation
 episodes (seed stream ``eval/evaluate.py: VALIDATION_SEED + seed``) with every message at
 ``select_bits`` bits (default: 1 for ``robust``, the coarsest codebook, which the bit-saving
-observers lean on; ``paper_bits`` for ``paper``); the longest-lasting is what is saved. The
-training figure does not tell robots apart there: two robust robots of the same recipe, both
-at ~340 steps on the training channel, lasted 430 and 252 steps on 1-bit messages.
+observers lean on; ``paper_bits`` for ``paper``), each erased with probability ``select_loss``;
+the longest-lasting is what is saved. The training figure does not tell robots apart there: two
+robust robots of the same recipe, both at ~340 steps on the training channel, lasted 430 and 252
+steps on 1-bit messages.
+
+``action_input`` (VQ variants): the robot's input also has its own previous action
+(``agents/robot.py``); in training that is the sampled action.
 """
 
 from __future__ import annotations
@@ -41,7 +45,7 @@ from tqdm import tqdm
 
 from dfc_ros import checkpoint, models_registry
 from dfc_ros.agents.observer import StaticObserver
-from dfc_ros.agents.robot import JPEG_SETTING_DIM, Receiver, Robot, RobotSpec
+from dfc_ros.agents.robot import ACTION_CODES, JPEG_SETTING_DIM, Receiver, Robot, RobotSpec
 from dfc_ros.codec import jpeg
 from dfc_ros.codec.neural import NeuralSetting
 from dfc_ros.codec.vqvae import MAX_BITS, VQVAE, load_vqvae
@@ -72,6 +76,9 @@ class RobotConfig:
     select_every: int = 10
     select_episodes: int = 32  # validation episodes per validation
     select_bits: int = 0  # codebook of the validation messages; 0 = 1 for robust, paper_bits for paper
+    select_loss: float = 0.0  # erasure probability of the validation messages (envs/system.py; 0 = none)
+    # VQ variants: the input also has the robot's own previous action (agents/robot.py; ours)
+    action_input: bool = False
     ppo: ppo.PPOConfig = field(default_factory=ppo.PPOConfig)
 
 
@@ -111,8 +118,8 @@ class Channel:
 class VQMessages:
     """What the robot gets each step over the VQ-VAE link, under the training ``Channel``."""
 
-    def __init__(self, link: FeatureLink, channel: Channel, n: int, with_level: bool):
-        self.link, self.channel, self.with_level = link, channel, with_level
+    def __init__(self, link: FeatureLink, channel: Channel, n: int, with_level: bool, with_action: bool = False):
+        self.link, self.channel, self.with_level, self.with_action = link, channel, with_level, with_action
         self.receiver = Receiver(n)
 
     def step(self, env: CameraCartPole, first: np.ndarray, commit: bool = True) -> torch.Tensor:
@@ -123,8 +130,13 @@ class VQMessages:
         if not commit:  # look ahead without advancing the real receiver
             receiver = Receiver(len(z))
             receiver.held, receiver.aoi = self.receiver.held.clone(), self.receiver.aoi.clone()
+            receiver.last_action = self.receiver.last_action.clone()
         receiver.receive(zq, bits)
-        return receiver.features(self.with_level)
+        return receiver.features(self.with_level, self.with_action)
+
+    def acted(self, action: torch.Tensor) -> None:
+        """The actions taken (sampled) this step: an ``action_input`` robot's next input."""
+        self.receiver.acted(action)
 
     def reset(self, done: np.ndarray) -> None:
         self.receiver.reset(torch.as_tensor(done))
@@ -165,8 +177,9 @@ def validate(cfg: RobotConfig, robot: Robot, vq: VQVAE) -> dict:
     """The greedy ``robot`` on ``cfg.select_episodes`` validation episodes (the same ones every
     call), every message at the validation codebook: its mean episode length."""
     n, bits = cfg.select_episodes, cfg.select_bits or (1 if cfg.variant == "robust" else cfg.paper_bits)
-    run = run_episodes(RemoteSystem(n, VALIDATION_SEED + cfg.seed, vq, robot), StaticObserver(bits, n), n)
-    return {"mean_len": float(run.length.mean()), "bits": bits}
+    system = RemoteSystem(n, VALIDATION_SEED + cfg.seed, vq, robot, loss=cfg.select_loss)
+    run = run_episodes(system, StaticObserver(bits, n), n)
+    return {"mean_len": float(run.length.mean()), "bits": bits, "loss": cfg.select_loss}
 
 
 def train(cfg: RobotConfig) -> dict:
@@ -184,7 +197,7 @@ def train(cfg: RobotConfig) -> dict:
     p = cfg.ppo
     if cfg.neural_codecs and cfg.variant != "jpeg":
         raise ValueError("neural_codecs needs the 'jpeg' (image-link) robot variant")
-    robot = Robot(RobotSpec(cfg.variant, cfg.hidden))
+    robot = Robot(RobotSpec(cfg.variant, cfg.hidden, cfg.action_input))
     if cfg.init:
         init = Robot.load(Path(cfg.init))
         if init.spec != robot.spec:
@@ -203,7 +216,9 @@ def train(cfg: RobotConfig) -> dict:
                                  jpeg.DYNAMIC_PALETTE if per_step else grid, per_step, cfg.max_skip)
     else:
         channel = Channel(cfg.variant, p.num_envs, cfg.max_skip, rng, difficulty=0.0, paper_bits=cfg.paper_bits)
-        messages = VQMessages(link, channel, p.num_envs, robot.spec.with_level)
+        messages = VQMessages(link, channel, p.num_envs, robot.spec.with_level, cfg.action_input)
+        if cfg.action_input:  # a one-hot: no standardisation for it
+            mean, std = torch.cat([mean, torch.zeros(ACTION_CODES)]), torch.cat([std, torch.ones(ACTION_CODES)])
     if not cfg.init:  # a warm start keeps the normalisation it was trained with
         net.trunk.set_input_norm(mean, std)
     opt = torch.optim.Adam(net.parameters(), lr=p.lr, eps=1e-5)
@@ -231,6 +246,8 @@ def train(cfg: RobotConfig) -> dict:
             action, logprob, value, state = ppo.act(net, x, state, gen)
             reward, term, trunc = env.step(action.numpy())
             done = term | trunc
+            if isinstance(messages, VQMessages):
+                messages.acted(action)
             buf.x[t], buf.actions[t], buf.logprobs[t], buf.values[t] = x, action, logprob, value
             buf.rewards[t] = torch.as_tensor(normalize(reward, done), dtype=torch.float32)
             buf.starts[t] = torch.as_tensor(first, dtype=torch.float32)
