@@ -87,6 +87,12 @@ SCENE_RECIPE = {"decoder": "scene", "joint_levels": True, "top_level_share": 0.5
                 "state_weight": 4.0}
 
 
+# The robust robot's recipe (RobotConfig overrides; docs/pipeline.md, "A robot that knows what it
+# did"): its own previous action as input, and checkpoints selected on 1-bit messages with 30 %
+# erased, so it coasts through what an observer leaves out or the channel loses.
+ROBUST_ROBOT_RECIPE = {"action_input": True, "select_loss": 0.3}
+
+
 @dataclass
 class Preset:
     vqvae_transitions: int = 50_000
@@ -95,6 +101,7 @@ class Preset:
     robot_steps: dict = field(default_factory=lambda: {"robust": 1_500_000, "paper": 1_000_000, "jpeg": 1_000_000,
                                                        "neural": NEURAL_ROBOT_STEPS,
                                                        "jpeg_dynamic": JPEG_DYNAMIC_ROBOT_STEPS})
+    robust_robot: dict = field(default_factory=lambda: dict(ROBUST_ROBOT_RECIPE))  # its RobotConfig overrides
     estimator_chunks: int = 40
     estimator_epochs: int = 30
     adapt: dict = field(default_factory=dict)  # AdaptConfig overrides (estimators adapted to each sender)
@@ -273,9 +280,11 @@ class _Table:
 
     def robot(self, variant: str, groups: tuple[str, ...], paper_bits: int = MAX_BITS, **kw: Any) -> Stage:
         path = self.model(models_registry.robot_name(variant, paper_bits))
+        recipe = self.pre.robust_robot if variant == "robust" else {}
         cfg = robot.RobotConfig(variant=variant, seed=self.seed, total_steps=self.pre.robot_steps[variant],
                                 paper_bits=paper_bits, vqvae=self.vq, out=str(path),
-                                select_episodes=self.pre.select_episodes, threads=self.threads, ppo=self.ppo())
+                                select_episodes=self.pre.select_episodes, threads=self.threads, ppo=self.ppo(),
+                                **recipe)
         return Stage(path.name, (models_registry.VQVAE,), _weights(path), partial(robot.train, cfg), groups=groups,
                      **kw)
 
