@@ -39,6 +39,9 @@ def test_quick_pipeline_end_to_end(quick_pipeline: Path, tmp_path: Path):
             # checkpoint selection on validation episodes ran (train/observer.py, train/robot.py)
             assert "selected_update" in meta["metrics"] and meta["config"]["select_episodes"] == 2, name
     assert json.loads((out / "vqvae.json").read_text())["config"]["decoder"] == "scene"  # pipeline.SCENE_RECIPE
+    robust = json.loads((out / "robot_robust.json").read_text())["config"]  # pipeline.ROBUST_ROBOT_RECIPE
+    assert robust["action_input"] and robust["select_loss"] == 0.3
+    assert not json.loads((out / "robot_paper.json").read_text())["config"]["action_input"]  # the paper's robot
     data = json.loads(results.read_text())
     assert {"collect", "vqvae", "estimator", "total"} <= set(data["stage_seconds"])
     schemes = {r["scheme"] for r in data["results"]}
