@@ -116,17 +116,33 @@ def _loss_estimate_observer(path) -> object:
 
 
 @pytest.mark.skipif(not checkpoint.exists(REPLICA_C), reason="shipped replica observer missing")
-@pytest.mark.parametrize("which", ["shipped", "loss_estimate"])
+@pytest.mark.parametrize("which", ["shipped", "loss_estimate", "action_input_robot"])
 def test_node_core_and_batched_system_choose_alike_on_one_erasure_pattern(shipped: tuple[VQVAE, Robot], which: str,
                                                                           tmp_path) -> None:
-    """The shipped Level C replica observer (and one with the loss estimate input) over a 30 %
-    erasure channel: the batched system (training / ``dfc eval``: one slot, its own encoder and
-    batched what-ifs) and the nodes' per-step code (``ObserverCore`` with the fast encoder, the
-    relay's ``ChannelCore``, ``RobotCore``) make the same choices and the robot the same
-    actions, every step."""
+    """The shipped Level C replica observer (and one with the loss estimate input, and one whose
+    robot reads its previous action) over a 30 % erasure channel: the batched system (training /
+    ``dfc eval``: one slot, its own encoder and batched what-ifs) and the nodes' per-step code
+    (``ObserverCore`` with the fast encoder, the relay's ``ChannelCore``, ``RobotCore``) make the
+    same choices and the robot the same actions, every step."""
     vq, robot = shipped
     seed, loss = 21, 0.3
-    path = REPLICA_C if which == "shipped" else _loss_estimate_observer(tmp_path / "observer_le")
+    path = REPLICA_C if which != "loss_estimate" else _loss_estimate_observer(tmp_path / "observer_le")
+    robot_path = None
+    if which == "action_input_robot":  # the shipped robot's weights, its action input's random
+        from dfc_ros.agents.robot import ACTION_CODES
+
+        grown = Robot(RobotSpec("robust", action_input=True))
+        weights = dict(robot.net.state_dict())
+        torch.manual_seed(3)
+        w = weights["trunk.lstm.weight_ih_l0"]
+        weights["trunk.lstm.weight_ih_l0"] = torch.cat([w, 0.5 * torch.randn(len(w), ACTION_CODES)], 1)
+        weights["trunk.in_mean"] = torch.cat([weights["trunk.in_mean"], torch.zeros(ACTION_CODES)])
+        weights["trunk.in_std"] = torch.cat([weights["trunk.in_std"], torch.ones(ACTION_CODES)])
+        grown.net.load_state_dict(weights)
+        robot = grown.eval()
+        robot_path = tmp_path / "robot_action_input"
+        checkpoint.save(robot, robot_path, robot.spec)
+        robot = Robot.load(robot_path)
     system = RemoteSystem(1, seed=seed, vqvae=vq, robot=robot, loss=loss)
     batched = ObserverRuntime.greedy_with(Observer.load(path), robot, system.link, 1)
     state0 = system.env.state[0].copy()
@@ -142,7 +158,7 @@ def test_node_core_and_batched_system_choose_alike_on_one_erasure_pattern(shippe
             break
     assert sum(choices) > 0 and (system.erasures.erased(0, np.arange(len(choices))) & (np.array(choices) > 0)).any()
 
-    _, policy, _ = load_observer_models("C", 0.1, "robust", None, path, -1)
+    _, policy, _ = load_observer_models("C", 0.1, "robust", None, path, -1, robot_path=robot_path)
     obs_core = ObserverCore(vq, policy)
     channel = ChannelCore(loss, 0.0, 0.0, seed=seed, lockstep=True)
     rob_core = RobotCore(vq, robot)
