@@ -80,11 +80,13 @@ JPEG_DYNAMIC_GAMMA = 0.995  # as the replica observers: with 0.98 a fall 50+ ste
 # The VQ-VAE recipe (VQVAEConfig overrides; docs/pipeline.md, "The scene recipe"): the scene
 # decoder, the six codebooks trained jointly, the edge floor annealed, the state regressed from
 # every codebook (without it the 1- and 2-bit words lose the velocities and a robot on them falls:
-# results/vqvae_scene_decoded_level_state/statics.json). Its candidate (results/vqvae_candidate,
-# 20000 steps, 62 min of one core): 33.5 dB held out at 6 bits.
+# results/vqvae_scene_decoded_level_state/statics.json), and the balancing PD law's push learnt
+# from the 1- and 2-bit words (without it the 1-bit words lose the lean near upright: a robot on
+# them alone lasts 200 steps instead of 500, results/robot_1bit_specialists.json). Trained alone
+# (results/vqvae_control_coarse, 20000 steps): 33.2 dB held out at 6 bits.
 SCENE_RECIPE = {"decoder": "scene", "joint_levels": True, "top_level_share": 0.5, "scene_weight": 10.0,
                 "edge_start": 4.0, "edge_end": 0.1, "warmup_steps": 300, "state_all_levels": True,
-                "state_weight": 4.0}
+                "state_weight": 4.0, "control_weight": 1.0, "control_max_bits": 2}
 
 
 # The robust robot's recipe (RobotConfig overrides; docs/pipeline.md, "A robot that knows what it
