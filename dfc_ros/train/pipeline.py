@@ -82,7 +82,7 @@ JPEG_DYNAMIC_GAMMA = 0.995  # as the replica observers: with 0.98 a fall 50+ ste
 # every codebook (without it the 1- and 2-bit words lose the velocities and a robot on them falls:
 # results/vqvae_scene_decoded_level_state/statics.json), and the balancing PD law's push learnt
 # from the 1- and 2-bit words (without it the 1-bit words lose the lean near upright: a robot on
-# them alone lasts 200 steps instead of 500, results/robot_1bit_specialists.json). Trained alone
+# them alone lasts 200 steps instead of 500, results/robot_1bit_specialists.json). Trained standalone
 # (results/vqvae_control_coarse, 20000 steps): 33.2 dB held out at 6 bits.
 SCENE_RECIPE = {"decoder": "scene", "joint_levels": True, "top_level_share": 0.5, "scene_weight": 10.0,
                 "edge_start": 4.0, "edge_end": 0.1, "warmup_steps": 300, "state_all_levels": True,

@@ -175,7 +175,8 @@ class ImageMessages:
 
 def validate(cfg: RobotConfig, robot: Robot, vq: VQVAE) -> dict:
     """The greedy ``robot`` on ``cfg.select_episodes`` validation episodes (the same ones every
-    call), every message at the validation codebook: its mean episode length."""
+    call), every message at the validation codebook and erased with ``select_loss``: its mean
+    episode length."""
     n, bits = cfg.select_episodes, cfg.select_bits or (1 if cfg.variant == "robust" else cfg.paper_bits)
     system = RemoteSystem(n, VALIDATION_SEED + cfg.seed, vq, robot, loss=cfg.select_loss)
     run = run_episodes(system, StaticObserver(bits, n), n)
