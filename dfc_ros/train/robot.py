@@ -136,7 +136,8 @@ class VQMessages:
 
     def acted(self, action: torch.Tensor) -> None:
         """The actions taken (sampled) this step: an ``action_input`` robot's next input."""
-        self.receiver.acted(action)
+        if self.with_action:
+            self.receiver.acted(action)
 
     def reset(self, done: np.ndarray) -> None:
         self.receiver.reset(torch.as_tensor(done))

@@ -246,13 +246,11 @@ def step_loss(model: VQVAE, state_head: torch.nn.Module, obs: torch.Tensor, stat
             pred, target = state_head(state_head_input), state_target.repeat_interleave(len(LEVELS), 0)
         state_loss = F.mse_loss(pred[:, :4], target[:, :4])
         loss = loss + cfg.state_weight * state_loss
-        if cfg.control_weight > 0:
-            bce = F.binary_cross_entropy_with_logits(pred[:, 4], target[:, 4], reduction="none")
-            if row_bits is not None:
-                bce = bce[row_bits <= cfg.control_max_bits]
-            elif cfg.control_max_bits < MAX_BITS:
-                bce = bce[:0]  # every row is the 6-bit codebook's
-            loss = loss + cfg.control_weight * (bce.mean() if len(bce) else bce.sum())
+        if cfg.control_weight > 0:  # the mean over the rows of codebooks up to control_max_bits (0 if none)
+            bits = row_bits if row_bits is not None else torch.full((len(pred),), MAX_BITS)
+            use = (bits <= cfg.control_max_bits).float()
+            bce = F.binary_cross_entropy_with_logits(pred[:, 4], target[:, 4], weight=use, reduction="sum")
+            loss = loss + cfg.control_weight * bce / use.sum().clamp(min=1.0)
     return loss, recon_mse, idx, z, state_loss
 
 
