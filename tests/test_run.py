@@ -118,6 +118,54 @@ def test_replay_robot_reproduces_the_recorded_actions(run: dict[str, Any], tiny_
     assert out["max_abs_prob_right_diff"] == 0.0
 
 
+def test_replay_robot_compares_a_revised_step_twice(tmp_path: Path, tiny_models: dict[str, Path]) -> None:
+    """Real time: a step acted on in silence and then revised by its late message has two
+    actions; the replay compares each with its own (and an altered one is caught)."""
+    from dfc_ros.bag.writer import BagWriter
+    from dfc_ros.nodes.cores import RobotCore, load_robot_models
+    from dfc_ros.nodes.qos import TYPE_ACTION, TYPE_FEATURES
+    from dfc_ros.nodes.replay import replay_robot
+
+    vq, robot, _ = load_robot_models(tiny_models["vqvae"], tiny_models["robot"])
+    core = RobotCore(vq, robot, greedy=True)
+    payload = {1: bytes([1]), 3: bytes([5, 0, 2])}
+    # (kind, step, bits): messages for steps 0 and 1, silence for 2 and 3, step 2's message
+    # late (a revision, then step 3 again in silence), then step 4's.
+    script = [("msg", 0, 1), ("msg", 1, 3), ("silence", 2, 0), ("silence", 3, 0), ("msg", 2, 1), ("msg", 4, 3)]
+    features, actions = [], []
+    for kind, step, bits in script:
+        if kind == "silence":
+            actions.append(core.silence(0, step))
+            continue
+        features.append((step, bits))
+        acted_until = core.last_step
+        actions.append(core.receive(0, step, bits, payload[bits]))
+        later = core.catch_up(acted_until)
+        if later is not None:
+            actions.append(later)
+    assert [(a.step, a.codebook_bits) for a in actions] == [(0, 1), (1, 3), (2, 0), (3, 0), (2, 1), (3, 0), (4, 3)]
+
+    def write(path: Path, flip: int | None = None) -> Path:
+        with BagWriter(path, flush_interval_s=None) as w:
+            w.add_topic(TOPIC_FEATURES, TYPE_FEATURES)
+            w.add_topic(TOPIC_ACTION, TYPE_ACTION)
+            for i, (step, bits) in enumerate(features):
+                w.write_msg(TOPIC_FEATURES, {"header": {"stamp": {"sec": 1, "nanosec": i}, "frame_id": ""},
+                                             "episode": 0, "step": step, "codebook_bits": bits,
+                                             "payload": payload[bits]}, 1_000 + i)
+            for i, a in enumerate(actions):
+                w.write_msg(TOPIC_ACTION, {"header": {"stamp": {"sec": 2, "nanosec": i}, "frame_id": ""},
+                                           "episode": 0, "step": a.step, "action": a.action ^ (i == flip),
+                                           "prob_right": a.prob_right, "value": a.value,
+                                           "codebook_bits": a.codebook_bits, "tag": bytes(8)}, 2_000 + i)
+        return path
+
+    out = replay_robot(write(tmp_path / "revised.mcap"), tiny_models["robot"], tiny_models["vqvae"])
+    assert out["exact"] and out["recorded_actions"] == out["replayed_actions"] == out["matched"] == 7, out
+    out = replay_robot(write(tmp_path / "altered.mcap", flip=2), tiny_models["robot"], tiny_models["vqvae"])
+    assert not out["exact"] and out["mismatched"] == 1 and out["mismatches"][0]["step"] == 2, out
+
+
 def test_cli_errors_are_one_line(tmp_path: Path, python_exe: str, repo_root: Path) -> None:
     """Bad arguments: exit 2 with a reason, no traceback (through the real `dfc` app)."""
     import typer

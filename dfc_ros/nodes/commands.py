@@ -172,7 +172,7 @@ def replay_robot_cmd(
         console.print(
             f"{out['replayed_actions']} actions replayed from {out['features_messages']} feature messages; "
             f"{out['matched']} match the {out['recorded_actions']} recorded, {out['mismatched']} differ, "
-            f"{out['missing_recorded']} not recorded; max |dP(right)| {out['max_abs_prob_right_diff']:.2e}"
+            f"{out['unreplayable']} unreplayable; max |dP(right)| {out['max_abs_prob_right_diff']:.2e}"
         )
         for m in out["mismatches"]:
             console.print(f"  episode {m['episode']} step {m['step']}: recorded {m['recorded']}, "

@@ -147,8 +147,12 @@ def replay_robot(
 
     threads = torch.get_num_threads()
     torch.set_num_threads(1)  # as in the node
-    replayed: dict[tuple[int, int], Any] = {}
-    recorded: dict[tuple[int, int], Any] = {}
+    # Each recorded action is compared with its own replay: a step acted on in silence and then
+    # revised (real time) has two actions, the provisional one and the revision.
+    replayed = 0
+    matched = 0
+    mismatches: list[dict[str, Any]] = []
+    max_dp = 0.0
     unreplayable = 0
     try:
         cores: dict[int, RobotCore] = {}  # per episode; the oldest dropped past _MAX_OPEN_EPISODES
@@ -159,7 +163,6 @@ def replay_robot(
                 core = cores[key[0]] = RobotCore(vq, robot, greedy=True)
                 if len(cores) > _MAX_OPEN_EPISODES:
                     del cores[min(cores)]
-            recorded[key] = a
             # The message the robot acted on: the first well-formed one of this step with the
             # action's bit width (malformed ones and duplicates were rejected). None: the
             # robot acted on silence (real time: provisionally, or again after a revision).
@@ -173,44 +176,36 @@ def replay_robot(
                 if int(a.codebook_bits) != 0:
                     unreplayable += 1
                     continue
-                replayed[key] = core.silence(key[0], key[1])
-                continue
-            if core.reason(key[0], key[1], message[0], len(message[1])) is not None:
+                r = core.silence(key[0], key[1])
+            elif core.reason(key[0], key[1], message[0], len(message[1])) is not None:
                 unreplayable += 1
                 continue
-            replayed[key] = core.receive(key[0], key[1], *message)
+            else:
+                r = core.receive(key[0], key[1], *message)
+            replayed += 1
+            max_dp = max(max_dp, abs(float(a.prob_right) - r.prob_right))
+            if int(a.action) == r.action:
+                matched += 1
+            else:
+                mismatches.append({"episode": key[0], "step": key[1], "recorded": int(a.action),
+                                   "replayed": r.action, "recorded_p": float(a.prob_right),
+                                   "replayed_p": r.prob_right})
     finally:
         torch.set_num_threads(threads)
 
-    matched = 0
-    mismatches: list[dict[str, Any]] = []
-    missing = 0
-    max_dp = 0.0
-    for key, r in replayed.items():
-        rec = recorded.get(key)
-        if rec is None:
-            missing += 1
-            continue
-        max_dp = max(max_dp, abs(float(rec.prob_right) - r.prob_right))
-        if int(rec.action) == r.action:
-            matched += 1
-        else:
-            mismatches.append({"episode": key[0], "step": key[1], "recorded": int(rec.action),
-                               "replayed": r.action, "recorded_p": float(rec.prob_right),
-                               "replayed_p": r.prob_right})
+    acted = {(int(a.episode), int(a.step)) for _s, _l, a in actions}
     return {
         "bag": str(path),
         "models": models,
         "features_messages": n_features,
-        "unanswered_features": sum(1 for k in features if k not in recorded),
+        "unanswered_features": sum(1 for k in features if k not in acted),
         "recorded_actions": len(actions),
-        "replayed_actions": len(replayed),
+        "replayed_actions": replayed,
         "matched": matched,
         "mismatched": len(mismatches),
-        "missing_recorded": missing,
         "unreplayable": unreplayable,
         "max_abs_prob_right_diff": max_dp,
-        "exact": not mismatches and missing == 0 and unreplayable == 0 and len(replayed) == len(actions),
+        "exact": not mismatches and unreplayable == 0 and replayed == len(actions),
         "mismatches": mismatches[:max_mismatches_listed],
         "types": {"features": TYPE_FEATURES, "action": TYPE_ACTION},
     }
