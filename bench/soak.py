@@ -5,9 +5,10 @@ node's resident memory once a second, then checking the bag's counts against the
 
 (Real time runs 10 s per 500-step episode: 180 episodes are 30 minutes.)
 
-Prints per node: RSS half-way through the run (model loading and discovery are over), at the
-end, the peak, and the growth rate over the second half (a least-squares slope, MB per 1000 steps); plus deadline
-misses, rejected messages and recorded-vs-sent counts per topic.
+Prints per node: RSS half-way through the episodes (model loading and discovery are over), at their
+end, the peak, and the growth rate over their second half (a least-squares slope, MB per 1000 steps;
+start-up and shutdown left out); plus deadline misses, rejected messages and recorded-vs-sent counts
+per topic.
 """
 
 from __future__ import annotations
@@ -42,13 +43,14 @@ def main() -> int:
     sampler = RssSampler(a.domain_id)
     sampler.start()
     with tempfile.TemporaryDirectory(prefix="dfc_soak_") as tmp:
-        summary = run_system(a.episodes, a.level, a.beta, "robust", a.mode, Path(tmp) / "soak.mcap",
+        summary = run_system(episodes=a.episodes, level=a.level, beta=a.beta, mode=a.mode, bag=Path(tmp) / "soak.mcap",
                              static_bits=a.static, domain_id=a.domain_id, vqvae_path=a.vqvae_path,
                              robot_path=a.robot_path, observer_path=a.observer_path, workdir=Path(tmp) / "work",
                              print_summary=False)
     sampler.stop.set()
     sampler.join()
-    mem = {n: growth(s, summary["wall_s"], summary["steps"]) for n, s in sorted(sampler.samples.items())}
+    window = sampler.window(summary)
+    mem = {n: growth(s, summary["steps"], window) for n, s in sorted(sampler.samples.items())}
     counts = {t: {"sent": v["messages"], "recorded": summary["recorded"].get(t, {}).get("messages")}
               for t, v in summary["topics"].items()}
     result = {"episodes": summary["episodes"], "steps": summary["steps"], "mode": a.mode, "wall_s": summary["wall_s"],

@@ -522,6 +522,7 @@ def summarize(stats: dict[str, dict[str, Any] | None], bag: Path | None, wall_s:
         "cpu_s": {n: float(s["cpu_s"]) for n, s in stats.items() if s and "cpu_s" in s},
         "bag": str(bag) if bag is not None else None,
         "wall_s": wall_s,
+        "episodes_unix_s": sim.get("episodes_unix_s", [None, None]),  # the sim's first state .. last episode
         "exit_codes": codes,
         "shutdowns_cut_short": sorted(n for n, p in logs.items() if _log_has(p, CUT_SHORT_MARK)),
         "logs": {n: str(p) for n, p in logs.items()},

@@ -10,6 +10,7 @@ import os
 import threading
 import time
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -45,12 +46,16 @@ def rss_mb(pid: int) -> float | None:
 
 
 class RssSampler(threading.Thread):
+    """Every ``period_s``, the RSS of each node process of ``domain``: ``samples[node]`` is a
+    list of (seconds since the sampler started, MB)."""
+
     def __init__(self, domain: int, period_s: float = 1.0):
         super().__init__(daemon=True)
         self.domain, self.period_s = domain, period_s
         self.samples: dict[str, list[tuple[float, float]]] = {}
         self.stop = threading.Event()
         self.t0 = time.monotonic()
+        self.unix_t0 = time.time()  # the same instant on the wall clock, which the sim's stats use
 
     def run(self) -> None:
         while not self.stop.wait(self.period_s):
@@ -59,13 +64,24 @@ class RssSampler(threading.Thread):
                 if mb is not None:
                     self.samples.setdefault(name, []).append((time.monotonic() - self.t0, mb))
 
+    def window(self, summary: dict[str, Any]) -> tuple[float, float]:
+        """The run's episodes (its summary's ``episodes_unix_s``) in this sampler's seconds."""
+        start, end = summary["episodes_unix_s"]
+        if start is None or end is None:
+            raise ValueError("the run summary has no episode window (the sim did not finish)")
+        return start - self.unix_t0, end - self.unix_t0
 
-def growth(samples: list[tuple[float, float]], wall_s: float, steps: int) -> dict[str, float]:
+
+def growth(samples: list[tuple[float, float]], steps: int, window: tuple[float, float]) -> dict[str, float]:
+    """Memory growth while the episodes ran: the slope of a line fitted to the RSS samples of
+    the second half of ``window`` (start, end; the first half holds the last of the model
+    loading and DDS discovery, and nothing of the shutdown), per 1000 of the run's ``steps``."""
+    start, end = window
     t = np.array([s[0] for s in samples])
     mb = np.array([s[1] for s in samples])
-    half = t >= 0.5 * t.max()  # the first half holds model loading and DDS discovery
+    half = (t >= 0.5 * (start + end)) & (t <= end)
     slope = float(np.polyfit(t[half], mb[half], 1)[0]) if half.sum() >= 3 else 0.0  # MB/s
-    steps_per_s = steps / wall_s if wall_s > 0 else 0.0
-    return {"rss_mid_mb": float(mb[half][0]) if half.any() else 0.0, "rss_end_mb": float(mb[-1]),
-            "rss_peak_mb": float(mb.max()), "mb_per_1000_steps": 1000 * slope / steps_per_s if steps_per_s else 0.0,
-            "samples": len(mb)}
+    steps_per_s = steps / (end - start) if end > start else 0.0
+    return {"rss_mid_mb": float(mb[half][0]) if half.any() else 0.0, "rss_end_mb": float(mb[half][-1]) if half.any()
+            else 0.0, "rss_peak_mb": float(mb.max()), "mb_per_1000_steps": 1000 * slope / steps_per_s
+            if steps_per_s else 0.0, "samples": int(half.sum())}

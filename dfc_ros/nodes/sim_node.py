@@ -129,6 +129,8 @@ class SimNode(DfcNode):
                             self.mode == "realtime", self._publish_state, self._finish)
         self.t_start: float | None = None
         self.t_end: float | None = None
+        self.unix_start: float | None = None  # time.time() at t_start / t_end: other processes' clock
+        self.unix_end: float | None = None
         self.traffic = TrafficCounter()
         self.received = TrafficCounter()
         self._msg = SimState()
@@ -144,7 +146,7 @@ class SimNode(DfcNode):
         self.wait_for_peers([PeerNeed(self.state_pub, subs), PeerNeed(self.action_sub, pubs)], "peers", self._start)
 
     def _start(self) -> None:
-        self.t_start = time.perf_counter()
+        self.t_start, self.unix_start = time.perf_counter(), time.time()
         self.core.start()
         if self.mode == "realtime":
             self._timer = self.create_timer(self.period_s, self.core.tick)
@@ -170,7 +172,7 @@ class SimNode(DfcNode):
         self.traffic.add(TOPIC_SIM_STATE, wire_size(data))
 
     def _finish(self) -> None:
-        self.t_end = time.perf_counter()
+        self.t_end, self.unix_end = time.perf_counter(), time.time()
         if self._timer is not None:
             self._timer.cancel()
         lengths = self.core.lengths
@@ -211,6 +213,7 @@ class SimNode(DfcNode):
             **self.core.stats(),
             **self.rejection_stats(),
             "wall_s": wall,
+            "episodes_unix_s": [self.unix_start, self.unix_end],  # first state .. last episode done
             "steps_per_second": steps / wall if wall > 0 else 0.0,
             "completed": self.core.done,
             "sent": self.traffic.as_dict(),
