@@ -75,4 +75,6 @@ def test_real_time_keeps_the_lockstep_episodes(tmp_path):
     assert robot["episodes_seen"] == 3, robot
     for e, (real_time, lockstep) in enumerate(zip(rt["episode_lengths"], ls["episode_lengths"], strict=True)):
         assert real_time == lockstep or str(e) in faults, (e, rt["episode_lengths"], ls["episode_lengths"], faults)
-    assert rt["deadline_misses"] <= 0.01 * rt["steps"], (rt["deadline_misses"], faults)
+    # Rare, not none: a loaded 2-core CI has missed 1.5 % of the steps; a robot that stopped
+    # acting on silence (its clock lock) would miss most of them (the observer skips most steps).
+    assert rt["deadline_misses"] <= 0.05 * rt["steps"], (rt["deadline_misses"], faults)
