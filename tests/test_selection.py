@@ -128,6 +128,32 @@ def test_robot_saves_its_best_validated_weights(tmp_path: Path, monkeypatch: pyt
     assert _same(Robot.load(tmp_path / "robot").net.state_dict(), seen[1]) and not _same(seen[1], seen[2])
 
 
+def test_robot_stops_at_a_validation_that_lasts_every_episode(tmp_path: Path,
+                                                                monkeypatch: pytest.MonkeyPatch) -> None:
+    """``stop_at_cap``: a validation at the episode cap can never be beaten (ties keep the
+    earliest), so training ends there with those weights; off, it trains on and keeps the same."""
+    from dfc_ros.sim.cartpole import MAX_STEPS
+
+    _models(tmp_path)
+    saved, real = {}, robot_train.validate
+    for stop in (True, False):
+        monkeypatch.setattr(robot_train, "validate", real)
+        cfg = robot_train.RobotConfig(
+            variant="robust", total_steps=6 * 4 * 16, curriculum=0.0, select_every=1, select_episodes=2, threads=1,
+            stop_at_cap=stop, vqvae=str(tmp_path / "vqvae"), out=str(tmp_path / f"robot_{stop}"),
+            ppo=PPOConfig(**PPO))
+        seen = _scripted(monkeypatch, robot_train, lambda r: r.net, [300.0, MAX_STEPS, 420.0, MAX_STEPS, 1.0, 2.0],
+                         "mean_len")
+        metrics = robot_train.train(cfg)
+        # Validations from update 1 (the first ends the curriculum's clean start).
+        assert metrics["selected_update"] == 2 and metrics["validation_mean_len"] == MAX_STEPS
+        assert metrics["updates"] == (3 if stop else 6) and metrics["planned_updates"] == 6
+        assert len(seen) == metrics["updates"] - 1
+        saved[stop] = Robot.load(tmp_path / f"robot_{stop}").net.state_dict()
+        assert _same(saved[stop], seen[1])
+    assert _same(saved[True], saved[False])
+
+
 def test_robot_with_its_previous_action_trains_saves_and_loads(tmp_path: Path) -> None:
     """``action_input``: the robot's input gains the one-hot of its previous action (3 numbers),
     the checkpoint says so and loads as such; ``select_loss`` erases the validation messages."""

@@ -105,7 +105,9 @@ class ObserverConfig:
     out: str = ""  # checkpoint path; default models/observer_<level>_beta<beta>_<robot>
     # start from this observer checkpoint's weights (fine-tuning; same inputs and size, or without loss_estimate)
     init: str = ""
-    select_every: int = 8  # validate the greedy policy every this many updates, keep the best (0 = keep the last)
+    # validate the greedy policy every this many updates, keep the best (0 = keep the last); 16 keeps what 8
+    # kept within 1 % at half the validations (results/observer_selection_every.json)
+    select_every: int = 16
     select_episodes: int = 32  # validation episodes per validation
     # erasures: each training and validation episode's probability drawn in [loss_min, loss_max] (envs/erasure.py)
     loss_min: float = 0.0

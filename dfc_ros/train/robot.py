@@ -24,7 +24,8 @@ Checkpoint selection (VQ variants, ``select_every``): once the curriculum is ove
 episodes (seed stream ``eval/evaluate.py: VALIDATION_SEED + seed``) with every message at
 ``select_bits`` bits (default: 1 for ``robust``, the coarsest codebook, which the bit-saving
 observers lean on; ``paper_bits`` for ``paper``), each erased with probability ``select_loss``;
-the longest-lasting is what is saved. The training figure does not tell robots apart there: two
+the longest-lasting is what is saved (``stop_at_cap``: training ends at a validation where every
+episode lasts ``MAX_STEPS``, which no later one can beat). The training figure does not tell robots apart there: two
 robust robots of the same recipe, both at ~340 steps on the training channel, lasted 430 and 252
 steps on 1-bit messages.
 
@@ -53,6 +54,7 @@ from dfc_ros.envs.image_link import ImageLink, ImageSetting
 from dfc_ros.envs.remote_pomdp import CameraCartPole, FeatureLink
 from dfc_ros.envs.system import RemoteSystem
 from dfc_ros.eval.evaluate import VALIDATION_SEED, run_episodes
+from dfc_ros.sim.cartpole import MAX_STEPS
 from dfc_ros.train import ppo
 
 
@@ -77,6 +79,8 @@ class RobotConfig:
     select_episodes: int = 32  # validation episodes per validation
     select_bits: int = 0  # codebook of the validation messages; 0 = 1 for robust, paper_bits for paper
     select_loss: float = 0.0  # erasure probability of the validation messages (envs/system.py; 0 = none)
+    # stop at a validation where every episode lasts the full MAX_STEPS: no later one could be kept over it
+    stop_at_cap: bool = True
     # VQ variants: the input also has the robot's own previous action (agents/robot.py; ours)
     action_input: bool = False
     ppo: ppo.PPOConfig = field(default_factory=ppo.PPOConfig)
@@ -272,8 +276,12 @@ def train(cfg: RobotConfig) -> dict:
         if select and difficulty >= 1.0 and ((update + 1) % cfg.select_every == 0 or update == n_updates - 1):
             log[-1]["validation"] = v = validate(cfg, robot, vq)
             best.offer(update, net, v, v["mean_len"])
+            if cfg.stop_at_cap and v["mean_len"] >= MAX_STEPS:
+                break  # ties keep the earliest: the weights saved are those of a full training
         bar.set_postfix(len=f"{mean_len:.0f}", ent=f"{stats['entropy']:.2f}")
-    metrics = {"train_seconds": time.perf_counter() - t0, "train_mean_episode_length_last100": log[-1]["mean_len"]}
+    bar.close()
+    metrics = {"train_seconds": time.perf_counter() - t0, "train_mean_episode_length_last100": log[-1]["mean_len"],
+               "updates": len(log), "planned_updates": n_updates}
     metrics.update(best.restore(net))
     checkpoint.save(robot, out, {**asdict(cfg), "out": str(out)}, metrics, log=log)
     return metrics
