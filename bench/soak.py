@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 import tempfile
 from pathlib import Path
@@ -40,6 +41,7 @@ def main() -> int:
     a = ap.parse_args()
     if a.episodes < 1:
         ap.error("--episodes must be >= 1")
+    load_before = os.getloadavg()  # other jobs on the machine (they matter for real time's misses)
     sampler = RssSampler(a.domain_id)
     sampler.start()
     with tempfile.TemporaryDirectory(prefix="dfc_soak_") as tmp:
@@ -57,6 +59,7 @@ def main() -> int:
               "mean_episode_length": summary["mean_episode_length"], "deadline_misses": summary["deadline_misses"],
               "rejected_messages": summary["rejected_messages"], "memory": mem, "counts": counts,
               "all_recorded": all(c["sent"] == c["recorded"] for c in counts.values()),
+              "load_average_1min": {"before": load_before[0], "after": os.getloadavg()[0]},
               "config": vars(a) | {"json": str(a.json) if a.json else None}}
     print(f"{result['episodes']} episodes, {result['steps']} steps in {result['wall_s']:.0f} s ({a.mode}); "
           f"deadline misses {result['deadline_misses']}, rejected {result['rejected_messages']}")
