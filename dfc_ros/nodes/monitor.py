@@ -82,6 +82,6 @@ def growth(samples: list[tuple[float, float]], steps: int, window: tuple[float, 
     half = (t >= 0.5 * (start + end)) & (t <= end)
     slope = float(np.polyfit(t[half], mb[half], 1)[0]) if half.sum() >= 3 else 0.0  # MB/s
     steps_per_s = steps / (end - start) if end > start else 0.0
-    return {"rss_mid_mb": float(mb[half][0]) if half.any() else 0.0, "rss_end_mb": float(mb[half][-1]) if half.any()
-            else 0.0, "rss_peak_mb": float(mb.max()), "mb_per_1000_steps": 1000 * slope / steps_per_s
-            if steps_per_s else 0.0, "samples": int(half.sum())}
+    fitted = mb[half] if half.any() else np.zeros(1)
+    return {"rss_mid_mb": float(fitted[0]), "rss_end_mb": float(fitted[-1]), "rss_peak_mb": float(mb.max()),
+            "mb_per_1000_steps": 1000 * slope / steps_per_s if steps_per_s else 0.0, "samples": int(half.sum())}
