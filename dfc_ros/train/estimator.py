@@ -63,9 +63,11 @@ class AdaptConfig:
     seed: int = 2000  # data seed (evaluation uses 10000; the general estimator 0 and 1000)
     num_envs: int = 32  # parallel episodes while collecting
     chunk_steps: int = 128  # steps per training sequence
-    chunks: int = 40  # sequences collected (164k steps)
+    # sequences collected (82k steps) and passes over them: half the traffic of 40 x 8, the same held-out
+    # MSE within ~1 % at half the cost (collecting is ~90 % of it; results/adapt_budget.json)
+    chunks: int = 20
     test_chunks: int = 4  # held-out sequences
-    epochs: int = 8  # passes over the collected data
+    epochs: int = 16
     lr: float = 3e-4  # Adam learning rate (cosine-decayed)
     threads: int = 2  # torch threads
     vqvae: str = str(models_registry.vqvae_path())  # VQ-VAE checkpoint
