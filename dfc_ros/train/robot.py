@@ -25,9 +25,9 @@ episodes (seed stream ``eval/evaluate.py: VALIDATION_SEED + seed``) with every m
 ``select_bits`` bits (default: 1 for ``robust``, the coarsest codebook, which the bit-saving
 observers lean on; ``paper_bits`` for ``paper``), each erased with probability ``select_loss``;
 the longest-lasting is what is saved (``stop_at_cap``: training ends at a validation where every
-episode lasts ``MAX_STEPS``, which no later one can beat). The training figure does not tell robots apart there: two
-robust robots of the same recipe, both at ~340 steps on the training channel, lasted 430 and 252
-steps on 1-bit messages.
+episode lasts ``MAX_STEPS``, which no later one can beat). The training figure does not tell
+robots apart there: two robust robots of the same recipe, both at ~340 steps on the training
+channel, lasted 430 and 252 steps on 1-bit messages.
 
 ``action_input`` (VQ variants): the robot's input also has its own previous action
 (``agents/robot.py``); in training that is the sampled action.
