@@ -162,9 +162,9 @@ def test_pipeline_budget_replays_the_ray_engine():
     run = json.loads((Path(__file__).parents[1] / "results" / "pipeline_core_shipped.json").read_text())
     stages = pipeline.stage_table("full", Path("unused"))
     secs = ray_engine.recorded_seconds(stages, run)
-    # (but the action baselines' evaluations and the beta 0.2 replica observer, added after that run)
+    # (but the action baselines' evaluations and the beta 0.2 and 0.4 replica observers, added after that run)
     unrecorded = {s.name for s in stages if s.train is not None or s.evaluations} - set(secs)
-    assert unrecorded == {"collect", "observer_C_beta0.2_robust_replica"} | {
+    assert unrecorded == {"collect", "observer_C_beta0.2_robust_replica", "observer_C_beta0.4_robust_replica"} | {
         s.name for s in stages if "action" in s.groups}
     span, _ = budget.replay(stages, secs, 2)
     assert sum(secs[s.name] * min(s.cpus, 2) for s in stages if s.name in secs) / 2 <= span

@@ -37,7 +37,7 @@ RESULTS_FILE = REPO_ROOT / "results" / "eval.json"
 BETAS = {"C": [0.15, 0.1, 0.05, 0.01], "A": [2.0, 1.0, 0.3], "B": [0.01, 0.003, 0.001, 0.0003, 0.0001]}
 # Observers that also run a robot replica (agents/observer.py, ours): Level C only; 0.2 for the
 # sparsest traffic (the Level C target at <= 0.25 bits/feature, docs/pipeline.md).
-REPLICA_BETAS = {"C": [0.1, 0.2, 0.05]}
+REPLICA_BETAS = {"C": [0.1, 0.2, 0.05, 0.4]}
 # Observers with distortion inputs, warm-started on distortion_choice (agents/observer.py, ours),
 # whose cost per bit in latent dB is beta x the level's scale: Level A's reward is in dB already;
 # Level B's MSE differences between messages are ~1/600 of the latent dB ones. Level B's betas sit
