@@ -231,6 +231,7 @@ def test_channel_sweep_covers_every_observer_of_each_level(tmp_path) -> None:
                              "dynamic-C beta=0.1 replica"}
     assert by_level["B"] == {"static-1", "static-2", "static-6", "dynamic-B beta=0.001 distortion"}
     assert len(result["rows"]) == 6 + 4
+    assert channel_sweep.command(result).endswith(f" --models {tmp_path}")  # not the shipped models
     assert all(r["state_mse"] is not None for r in result["rows"] if r["level"] == "B")
     lossy = [r for r in result["rows"] if r["loss"] == 0.5 and r["scheme"] == "static-6"]
     assert all(r["delivered_fraction"] < 1.0 for r in lossy)

@@ -70,8 +70,9 @@ def sweep(losses: Sequence[float] = LOSSES, episodes: int | Mapping[str, int] = 
                     "state_mse", "psnr_db", "rmsd_angle", "episodes", "seed")}, "config": r["config"]})
                 echo(f"{level} {sch['scheme']:>40s}  loss {loss:4.2f}: {key} {r[key]:.4g}, "
                      f"{r['mean_episode_length']:6.1f} steps, {r['avg_bits_per_feature']:.2f} bits/feature")
+    where = {} if Path(models_dir).resolve() == checkpoint.MODELS_DIR.resolve() else {"models": str(models_dir)}
     return {"episodes": per_level, "seed": seed, "robot": robot, "losses": list(losses), "levels": list(levels),
-            "seconds": time.perf_counter() - t0, "rows": rows}
+            **where, "seconds": time.perf_counter() - t0, "rows": rows}
 
 
 def episodes_by_level(result: dict[str, Any]) -> dict[str, int]:
@@ -98,7 +99,8 @@ def command(result: dict[str, Any]) -> str:
     for lv in ("B", "A"):
         if lv in per_level and per_level[lv] != per_level.get("C", first):
             cmd += f" --episodes-{lv.lower()} {per_level[lv]}"
-    return cmd + (f" --robot {result['robot']}" if result.get("robot", "robust") != "robust" else "")
+    cmd += f" --robot {result['robot']}" if result.get("robot", "robust") != "robust" else ""
+    return cmd + (f" --models {result['models']}" if "models" in result else "")
 
 
 def merge(old: dict[str, Any], new: dict[str, Any]) -> dict[str, Any]:

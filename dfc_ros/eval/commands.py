@@ -260,6 +260,10 @@ def channel_sweep_cmd(
         help="folder for channel_sweep.json / .md and channel_loss.png")] = Path("results"),
     update: Annotated[bool, typer.Option(
         help="keep the other levels of the channel_sweep.json in --out (same losses, seed, robot)")] = False,
+    models: Annotated[Path | None, typer.Option(
+        exists=True, file_okay=False,
+        help="folder of the models to sweep (default: the shipped models), e.g. a `dfc pipeline --out` folder")
+                      ] = None,
 ):
     """Mean episode length and bits vs channel erasure probability, static and dynamic schemes."""
     from dfc_ros.checkpoint import CheckpointError
@@ -272,7 +276,8 @@ def channel_sweep_cmd(
         if update and (out / "channel_sweep.json").exists():
             previous = json.loads((out / "channel_sweep.json").read_text())
             channel_sweep.check_same_channel(previous, values, seed, robot)  # fail before sweeping
-        result = channel_sweep.sweep(values, per_level, seed, robot, levels=levels, echo=typer.echo)
+        result = channel_sweep.sweep(values, per_level, seed, robot, models or checkpoint.MODELS_DIR, levels,
+                                     echo=typer.echo)
         if previous is not None:
             result = channel_sweep.merge(previous, result)
     except (CheckpointError, ValueError) as e:
