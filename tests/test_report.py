@@ -24,6 +24,8 @@ from dfc_ros.eval.report import (
     load_results,
     make_report,
     replace_section,
+    target_rows,
+    targets_markdown,
 )
 
 torch.set_num_threads(1)
@@ -206,6 +208,35 @@ def test_headline_picks_the_best_point_within_each_levels_budget():
             "24.00 dB at 1.20 b (428.0 steps, dynamic-A-distortion beta 1) |") in table
     assert "| B: state MSE (lower is better) | <= 3 b | 0.002 at 3.00 b (dynamic-B beta 0.001) |" in table
     assert len(table.splitlines()) == 2 + 3
+
+
+def test_targets_take_the_best_dynamic_point_within_the_budget_against_the_bar():
+    def row(scheme, bits_pf, length, psnr=None, mse=None, adapted=None, robot="robust", beta=None, **kw):
+        return {"scheme": scheme, "robot": robot, "beta": beta, "avg_bits_per_feature": bits_pf,
+                "mean_episode_length": length, "psnr_db": psnr, "state_mse": mse, "state_mse_adapted": adapted, **kw}
+
+    rows = [
+        row("dynamic-C-replica", 0.43, 494.9, beta=0.2), row("dynamic-C-replica", 0.53, 500.0, beta=0.1),
+        row("dynamic-C-replica", 0.2, 400.0, beta=0.4), row("dynamic-C-replica", 0.1, 500.0, robot="paper"),
+        row("static", 6.0, 500.0, psnr=37.6, mse=0.001, adapted=0.00037, bits=6),
+        row("static", 6.0, 480.0, psnr=30.0, robot="paper", bits=6),
+        row("dynamic-A", 1.5, 100.0, psnr=36.0, beta=1.0), row("dynamic-A-distortion", 1.9, 500.0, psnr=37.2, beta=0.3),
+        row("dynamic-A", 2.5, 500.0, psnr=37.5, beta=0.1),
+        row("dynamic-B", 1.8, 500.0, mse=0.002, adapted=0.0004, beta=0.001),
+        row("dynamic-B-estimate", 1.5, 500.0, mse=0.0003, beta=0.0001),  # no adapted estimator: not a candidate
+        row("dynamic-B", 3.0, 500.0, mse=0.001, adapted=0.00035, beta=0.0001),
+    ]
+    t = {x["level"]: x for x in target_rows(rows)}
+    assert t["C"]["bar"] == 495.0 and t["C"]["best"]["value"] == 400.0 and t["C"]["met"] is False
+    assert t["C"]["cheapest"]["beta"] == 0.1  # the paper robot's 500 at 0.1 bits does not count
+    assert t["A"]["bar"] == pytest.approx(37.1) and t["A"]["best"]["scheme"] == "dynamic-A-distortion"
+    assert t["A"]["met"] is True and t["A"]["cheapest"]["bits"] == 1.9
+    assert t["B"]["metric"] == "state_mse_adapted" and t["B"]["bar"] == 0.00037
+    assert t["B"]["best"]["value"] == 0.0004 and t["B"]["met"] is False and t["B"]["cheapest"]["bits"] == 3.0
+    table = targets_markdown(list(t.values()))
+    assert "| C | >= 495 steps at <= 0.25 bits/feature | 495.0 steps | 400.0 steps at 0.20 b" in table
+    assert "| **no** |" in table and "| yes |" in table
+    assert target_rows([])[0]["met"] is None  # no rows: nothing to judge
 
 
 def test_readme_markers_are_appended_when_missing(tmp_path: Path):

@@ -40,6 +40,7 @@ import os
 import time
 from collections import defaultdict
 from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -51,9 +52,32 @@ LIMIT_FILE = REPO_ROOT / "results" / "level_a_limit.json"  # bench/level_a_limit
 MARK_START = "<!-- results:start -->"
 MARK_END = "<!-- results:end -->"
 REPORT_NAME = "REPORT.md"
-# The headline table's bit budget per level (bits/feature): the learning pipeline's targets
+# The headline table's bit budget per level (bits/feature), where the authors' dynamic points sit
 # (Level A and B at <= 3 bits, Level C at <= 1.5 bits).
 HEADLINE_BUDGET = {"A": 3.0, "B": 3.0, "C": 1.5}
+
+
+@dataclass(frozen=True)
+class Target:
+    """A model set's bar at one level: the best dynamic observer (``dynamic-<level>*``, robust
+    robot) at or under ``budget`` bits/feature, by ``objective`` (``pareto.LEVEL_OBJECTIVES``),
+    against ``bar`` or, without one, the robust robot's static 6-bit value plus ``offset``."""
+
+    level: str
+    objective: str
+    budget: float
+    text: str
+    bar: float | None = None
+    offset: float = 0.0
+
+
+# The set's targets (docs/pipeline.md, "Targets"), harder than the headline's budgets.
+TARGETS = (
+    Target("C", "C", 0.25, ">= 495 steps at <= 0.25 bits/feature", bar=495.0),
+    Target("A", "A", 2.0, "PSNR within 0.5 dB of static 6-bit's at <= 2 bits/feature", offset=-0.5),
+    Target("B", "B-adapted", 2.0, "state MSE no worse than static 6-bit's at <= 2 bits/feature, each "
+           "with the estimator adapted to its own traffic"),
+)
 
 SCHEME_ORDER = ("dynamic-A", "dynamic-A-distortion", "dynamic-B", "dynamic-B-distortion", "dynamic-B-estimate",
                 "dynamic-C", "dynamic-C-replica", "static", "jpeg", "neural-codec", "voi", "action",
@@ -567,7 +591,7 @@ def _rel(path: str | Path, readme: Path) -> str:
 def report_markdown(data: Mapping, prov: Mapping, table: str, dominance: Mapping[str, Sequence[pareto.Dominance]],
                     claims: Sequence[Mapping], files: Mapping[str, Mapping[str, str] | None], report: Path,
                     results_path: str, notes: Sequence[str], bound: Mapping | None = None,
-                    channel: str | None = None) -> str:
+                    channel: str | None = None, targets: Sequence[Mapping] = ()) -> str:
     """The full report (``REPORT.md``), links relative to ``report``; ``channel``: the lossy-channel
     tables (``eval/channel_sweep.py``). A pure function of its inputs."""
     link = {k: {kind: _rel(p, report) for kind, p in v.items()} for k, v in files.items() if v}
@@ -614,6 +638,11 @@ def report_markdown(data: Mapping, prov: Mapping, table: str, dominance: Mapping
             f"mode (lockstep adds an empty {message_bytes.features_bytes(0)}-byte message on every silent step); "
             "for rows evaluated before "
             "evaluations recorded it, computed from their level histogram.", ""]
+    if targets:
+        out += ["## Targets (computed)", "",
+                "Each level's bar for this model set against the best dynamic observer (robust robot) within "
+                "its bit budget; static 6-bit: the robust robot's (Level B: with its own adapted estimator).", "",
+                targets_markdown(targets), ""]
     if bound is not None:
         out += ["## Level C's lower bound: sending the action (computed)", "", *(
             line for para in action_bound_text(bound) for line in (para, ""))]
@@ -686,6 +715,51 @@ def _best(points: Sequence[tuple[float, float]], budget: float, sense: str) -> t
     return min(inside, key=lambda p: (sign * p[1], p[0]))
 
 
+def target_rows(rows: Sequence[Mapping], targets: Sequence[Target] = TARGETS) -> list[dict]:
+    """Each target against the results rows: its bar, the best dynamic observer at or under its
+    budget (``best``), whether that meets the bar (``met``; None without a bar or a point), and
+    the dynamic observer with the fewest bits that meets the bar at any rate (``cheapest``)."""
+    return [_target_row(rows, t) for t in targets]
+
+
+def _target_row(rows: Sequence[Mapping], t: Target) -> dict:
+    key, sense, name, _ = pareto.LEVEL_OBJECTIVES[t.objective]
+    robust = [r for r in rows if r.get(key) is not None and r.get("robot") in (None, "robust")]
+    static6 = next((float(r[key]) for r in robust if r["scheme"] == "static" and r.get("bits") == 6), None)
+    bar = t.bar if t.bar is not None else None if static6 is None else static6 + t.offset
+    scheme = f"dynamic-{t.level}"
+    dyn = [r for r in robust if r["scheme"] == scheme or r["scheme"].startswith(scheme + "-")]
+
+    def point(r: Mapping) -> dict:
+        return {"bits": float(r["avg_bits_per_feature"]), "value": float(r[key]), "scheme": r["scheme"],
+                "beta": r.get("beta"), "episode_length": float(r["mean_episode_length"])}
+
+    def meets(v: float) -> bool:
+        return bar is not None and (v >= bar if sense == "max" else v <= bar)
+
+    best = _best([(float(r["avg_bits_per_feature"]), float(r[key])) for r in dyn], t.budget, sense)
+    best_row = None if best is None else point(next(
+        r for r in dyn if (float(r["avg_bits_per_feature"]), float(r[key])) == best))
+    meeting = sorted((point(r) for r in dyn if meets(float(r[key]))), key=lambda p: p["bits"])
+    return {"level": t.level, "metric": key, "metric_name": name, "sense": sense, "budget": t.budget,
+            "target": t.text, "static6": static6, "bar": bar, "best": best_row,
+            "met": None if best_row is None or bar is None else meets(best_row["value"]),
+            "cheapest": meeting[0] if meeting else None}
+
+
+def targets_markdown(targets: Sequence[Mapping]) -> str:
+    """The REPORT.md table of ``target_rows``."""
+    lines = ["| level | target | bar | best dynamic observer within the budget | met | fewest bits meeting the bar |",
+             "|---|---|---|---|---|---|"]
+    for t in targets:
+        m = t["metric"].removesuffix("_adapted")
+        bar = "–" if t["bar"] is None else _value_text(t["bar"], m)
+        met = {None: "–", True: "yes", False: "**no**"}[t["met"]]
+        lines.append(f"| {t['level']} | {t['target']} | {bar} | {_point(t['best'], m, True)} | {met} "
+                     f"| {_point(t['cheapest'], m, True)} |")
+    return "\n".join(lines)
+
+
 def headline_rows(rows: Sequence[Mapping], budgets: Mapping[str, float] = HEADLINE_BUDGET) -> list[dict]:
     """One entry per level: at that level's bit budget, the best point of the paper's observer
     (``dynamic-<L>``), of our observer recipes (``dynamic-<L>-*``), our static 6-bit codebook
@@ -727,13 +801,15 @@ def _headline_row(rows: Sequence[Mapping], level: str, budget: float) -> dict:
     }
 
 
+def _value_text(v: float, metric: str) -> str:
+    return {"psnr_db": f"{v:.2f} dB", "state_mse": f"{v:.3g}", "mean_episode_length": f"{v:.1f} steps"}.get(
+        metric, f"{v:.4g}")
+
+
 def _point(p: Mapping | None, metric: str, named: bool) -> str:
     if p is None:
         return "–"
-    v = p["value"]
-    value = {"psnr_db": f"{v:.2f} dB", "state_mse": f"{v:.3g}", "mean_episode_length": f"{v:.1f} steps"}.get(
-        metric, f"{v:.4g}")
-    text = f"{value} at {p['bits']:.2f} b"
+    text = f"{_value_text(p['value'], metric)} at {p['bits']:.2f} b"
     extra = []
     if metric != "mean_episode_length" and p.get("episode_length") is not None and p["episode_length"] < 500:
         extra.append(f"{p['episode_length']:.1f} steps")
@@ -1052,8 +1128,9 @@ def make_report(results_json: str | Path = RESULTS_FILE, out_dir: str | Path = "
         results_name = str(results_json)
     report_path = out_dir / REPORT_NAME  # names the results file as the README does (from the checkout)
     bound = action_bound(rows)
+    targets = target_rows(rows)
     report_path.write_text(report_markdown(data, prov, table, dominance, claims, files, report_path,
-                                           results_name, notes, bound, channel))
+                                           results_name, notes, bound, channel, targets))
     levels = headline_rows(rows)
     section = headline_markdown(prov, levels, files, readme, report_path, results_name)
     (out_dir / "README-section.md").write_text(section)
@@ -1063,6 +1140,7 @@ def make_report(results_json: str | Path = RESULTS_FILE, out_dir: str | Path = "
                "headline": levels,
                "figures": files, "table": str(out_dir / "table.md"), "pareto": statements,
                "paper_claims": claims, "policy_maps": map_summary, "notes": notes, "action_bound": bound,
+               "targets": targets,
                "seconds": time.perf_counter() - t0}
     _write_json(out_dir / "report.json", summary)
     echo(f"report written to {report_path} in {summary['seconds']:.1f} s; README section "
