@@ -49,10 +49,11 @@ def test_quick_pipeline_end_to_end(quick_pipeline: Path, tmp_path: Path):
                        "dynamic-C", "dynamic-C-replica", "static", "voi", "action", "action-on-change", "jpeg",
                        "neural-codec", "dynamic-jpeg"}
     # Level B with each sender's own estimator (the general one fine-tuned on its traffic): the
-    # robust robot's static rows and the Level B observer.
+    # robust robot's static rows and every Level B observer.
     adapted = [r for r in data["results"] if r.get("state_mse_adapted") is not None]
     assert {(r["scheme"], r.get("bits"), r["beta"]) for r in adapted} == (
-        {("static", b, None) for b in range(1, 7)} | {("dynamic-B", None, 0.005)})
+        {("static", b, None) for b in range(1, 7)} | {("dynamic-B", None, 0.005), ("dynamic-B-distortion", None, 0.001),
+                                                      ("dynamic-B-estimate", None, 0.0001)})
     assert json.loads((out / "estimator.json").read_text())["config"]["actions"]  # knows the robot's actions
     distortion = json.loads((out / "observer_B_beta0.001_robust_distortion.json").read_text())["config"]
     assert distortion["distortion"] and distortion["imitate_lambda"] == pytest.approx(0.6)

@@ -42,7 +42,7 @@ REPLICA_BETAS = {"C": [0.1, 0.2, 0.05, 0.4]}
 # whose cost per bit in latent dB is beta x the level's scale: Level A's reward is in dB already;
 # Level B's MSE differences between messages are ~1/600 of the latent dB ones. Level B's betas sit
 # close together because lambda sets its rate steeply (docs/pipeline.md, "Observer with distortion
-# inputs"). Their receiver is the general estimator only (no adapted one).
+# inputs"). Like every Level B sender they are also evaluated with the estimator adapted to their traffic.
 DISTORTION_BETAS = {"A": [2.0, 1.0, 0.3], "B": [0.003, 0.001, 0.0009]}
 DISTORTION_LAMBDA_SCALE = {"A": 1.0, "B": 600.0}
 # Level B observers with estimate inputs (agents/observer.py: EstimateCopy, ours), warm-started
@@ -355,7 +355,7 @@ class _Table:
                             metrics_of=str(path))
             stages.append(Stage(path.name, (*self.core, *([self.reference.name] if estimate else [])), _weights(path),
                                 partial(observer.train, cfg), (ev,), (group,)))
-            if level == "B" and not replica and not distortion:
+            if level == "B":  # every Level B sender gets its own receiver too, as the static codebooks do
                 stages.append(self.adapted(path.name, eval_cfg, (group,)))
         return stages
 
