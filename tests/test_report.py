@@ -237,6 +237,8 @@ def test_targets_take_the_best_dynamic_point_within_the_budget_against_the_bar()
     assert "| C | >= 495 steps at <= 0.25 bits/feature | 495.0 steps | 400.0 steps at 0.20 b" in table
     assert "| **no** |" in table and "| yes |" in table
     assert target_rows([])[0]["met"] is None  # no rows: nothing to judge
+    over = target_rows([r for r in rows if r["beta"] != 0.4])[0]  # no Level C observer within 0.25 bits
+    assert over["best"] is None and over["met"] is False and over["cheapest"]["bits"] == 0.53
 
 
 def test_readme_markers_are_appended_when_missing(tmp_path: Path):

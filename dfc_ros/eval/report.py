@@ -717,7 +717,8 @@ def _best(points: Sequence[tuple[float, float]], budget: float, sense: str) -> t
 
 def target_rows(rows: Sequence[Mapping], targets: Sequence[Target] = TARGETS) -> list[dict]:
     """Each target against the results rows: its bar, the best dynamic observer at or under its
-    budget (``best``), whether that meets the bar (``met``; None without a bar or a point), and
+    budget (``best``), whether that meets the bar (``met``: False with no observer within the
+    budget, None without a bar or any dynamic observer), and
     the dynamic observer with the fewest bits that meets the bar at any rate (``cheapest``)."""
     return [_target_row(rows, t) for t in targets]
 
@@ -743,7 +744,7 @@ def _target_row(rows: Sequence[Mapping], t: Target) -> dict:
     meeting = sorted((point(r) for r in dyn if meets(float(r[key]))), key=lambda p: p["bits"])
     return {"level": t.level, "metric": key, "metric_name": name, "sense": sense, "budget": t.budget,
             "target": t.text, "static6": static6, "bar": bar, "best": best_row,
-            "met": None if best_row is None or bar is None else meets(best_row["value"]),
+            "met": None if bar is None or not dyn else best_row is not None and meets(best_row["value"]),
             "cheapest": meeting[0] if meeting else None}
 
 
