@@ -10,8 +10,8 @@ It prints the makespan, the two lower bounds (the longest chain of needs; all CP
 and the stages on the critical chain. Process start-up and data collection are not in the
 stage times, so the result is a lower bound for a run at the recording machine's speed.
 
-    .venv/bin/python bench/pipeline_budget.py results/pipeline_core_shipped.json --cpus 2  # a plain run
-    .venv/bin/python bench/pipeline_budget.py results/pipeline_core_shipped.json --baselines  # every group
+    .venv/bin/python bench/pipeline_budget.py results/eval.json --cpus 2  # a plain run
+    .venv/bin/python bench/pipeline_budget.py results/eval.json --baselines  # every group
 """
 
 from __future__ import annotations

@@ -158,18 +158,19 @@ def test_pipeline_budget_replays_the_ray_engine():
     span, start = budget.replay([a, c, wide], {**seconds, "w": 4.0}, 2)
     assert start["w"] == 10.0 and span == 14.0
     assert budget.critical_chain([a, b, c], seconds) == (15.0, ["a", "b"])
-    # the shipped set's run recorded a time for every stage of the full table that trains or evaluates
-    # (data collection aside), and its two-CPU replay is at least its CPU-seconds / 2
-    run = json.loads((Path(__file__).parents[1] / "results" / "pipeline_core_shipped.json").read_text())
+    # the shipped set's results recorded a time for every stage of the full table's target groups and
+    # action baselines (data collection aside: the set has none of the baselines that need a robot on
+    # the VQ-VAE's features, docs/pipeline.md), and its two-CPU replay is at least its CPU-seconds / 2
+    run = json.loads((Path(__file__).parents[1] / "results" / "eval.json").read_text())
     stages = pipeline.stage_table("full", Path("unused"))
     secs = ray_engine.recorded_seconds(stages, run)
-    # (but the action baselines' evaluations and the beta 0.2 and 0.4 replica observers, added after that run)
     unrecorded = {s.name for s in stages if s.train is not None or s.evaluations} - set(secs)
-    assert unrecorded == {"collect", "observer_C_beta0.2_robust_replica", "observer_C_beta0.4_robust_replica"} | {
-        s.name for s in stages if "action" in s.groups}
+    not_made = {s.name for s in stages if s.groups and set(s.groups) <= {"jpeg", "neural-codec", "jpeg-dynamic",
+                                                                          "paper-retrained"}}
+    assert unrecorded == {"collect"} | (not_made - {f"neural_codec_lmbda{lm:g}" for lm in pipeline.NEURAL_LAMBDAS})
     span, _ = budget.replay(stages, secs, 2)
     assert sum(secs[s.name] * min(s.cpus, 2) for s in stages if s.name in secs) / 2 <= span
-    shipped = str(Path(__file__).parents[1] / "results" / "pipeline_core_shipped.json")
+    shipped = str(Path(__file__).parents[1] / "results" / "eval.json")
     assert budget.main([shipped, "--only", "C,nope"]) == 2
 
 
