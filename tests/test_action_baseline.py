@@ -12,7 +12,7 @@ from dfc_ros import checkpoint, models_registry
 from dfc_ros.agents.observer import ActionObserver, StaticObserver
 from dfc_ros.agents.robot import ActionReceiver, Robot, RobotSpec
 from dfc_ros.codec import wire
-from dfc_ros.codec.vqvae import VQVAE
+from dfc_ros.codec.vqvae import VQVAE, load_vqvae
 from dfc_ros.envs.system import RemoteSystem
 from dfc_ros.eval import message_bytes
 from dfc_ros.eval.evaluate import run_episodes
@@ -123,8 +123,7 @@ def test_shipped_models_short_episodes():
     step is the static 6-bit run action for action at 1 bit a step; on-change keeps every action
     and sends on fewer steps."""
     checkpoint.set_threads(1)
-    vq = VQVAE()
-    checkpoint.load(vq, models_registry.vqvae_path())
+    vq = load_vqvae(models_registry.vqvae_path())
     robot = Robot.load(SHIPPED_ROBOT)
 
     def run(make):

@@ -8,7 +8,15 @@ from hypothesis import strategies as st
 
 from dfc_ros import checkpoint
 from dfc_ros.codec import wire
-from dfc_ros.codec.vqvae import VQVAE, blocks_fit, conv_transpose_by_blocks, fit_codebook, perplexity, psnr
+from dfc_ros.codec.vqvae import (
+    VQVAE,
+    blocks_fit,
+    conv_transpose_by_blocks,
+    fit_codebook,
+    load_vqvae,
+    perplexity,
+    psnr,
+)
 from dfc_ros.envs.remote_pomdp import FeatureLink
 from dfc_ros.sim.episodes import collect_random
 from dfc_ros.train.vqvae import VQVAEConfig, observations, train
@@ -69,10 +77,9 @@ def test_decoder_by_blocks_matches_the_transposed_conv() -> None:
     """The evaluation decoder (last transposed conv as blocks) gives the trained decoder's
     images, and the block form equals nn.ConvTranspose2d on every kernel/stride/padding it
     accepts (overhangs of 1 .. stride, odd and even sizes, with and without padding and bias)."""
-    from dfc_ros import checkpoint, models_registry
 
-    vq = VQVAE()
-    checkpoint.load(vq, models_registry.vqvae_path())
+    torch.manual_seed(0)
+    vq = VQVAE()  # the conv decoder's block form (the shipped VQ-VAE has the scene decoder)
     zq = vq.codebook(6).lookup(torch.randint(0, 64, (7, 8), generator=torch.Generator().manual_seed(0)))
     with torch.no_grad():
         plain, blocks = torch.sigmoid(vq.decoder(zq)), vq.decode(zq)
@@ -124,7 +131,6 @@ def test_vqvae_train_smoke(tmp_path):
     float rounding)."""
     import json
 
-    from dfc_ros import checkpoint
 
     first_loss = {}
     for channels_last in (False, True):
@@ -147,13 +153,12 @@ def test_background_encoder_matches_the_encoder_on_a_batch() -> None:
     a batch of camera episodes (cart and pole anywhere, the track's ends), the empty scene,
     pixels changed at the frame's corners (the padded path) and frames of noise; and it
     refuses frames of the wrong size."""
-    from dfc_ros import checkpoint, models_registry
+    from dfc_ros import models_registry
     from dfc_ros.codec.fast_encoder import BackgroundEncoder
     from dfc_ros.envs.remote_pomdp import CameraCartPole
     from dfc_ros.sim.render import DEFAULT_CAMERA
 
-    vq = VQVAE()
-    checkpoint.load(vq, models_registry.vqvae_path())
+    vq = load_vqvae(models_registry.vqvae_path())
     vq.eval()
     background = DEFAULT_CAMERA.background()
     enc = BackgroundEncoder(vq.encoder, background)
@@ -196,12 +201,11 @@ def test_decoded_frames_cache_and_measured_episodes_keep_the_psnr() -> None:
     """The robot-side images from the message cache give the PSNR of decoding every message
     (a cache of size 0), coarse messages do repeat (cache hits), and leaving episodes out of
     the measurement changes nothing for the others (theirs is NaN)."""
-    from dfc_ros import checkpoint, models_registry
+    from dfc_ros import models_registry
     from dfc_ros.agents.robot import Robot
     from dfc_ros.envs.system import DecodedFrames, RemoteSystem
 
-    vq = VQVAE()
-    checkpoint.load(vq, models_registry.vqvae_path())
+    vq = load_vqvae(models_registry.vqvae_path())
     robot = Robot.load(models_registry.robot_path("robust"))
     n = 6
     systems = [RemoteSystem(n, 3, vq, robot, reconstruct=True) for _ in range(3)]
@@ -266,8 +270,7 @@ def test_background_step_encoder_matches_the_encoder_on_camera_frames() -> None:
     from dfc_ros.codec.fast_encoder import StepEncoder
     from dfc_ros.sim.render import DEFAULT_CAMERA
 
-    vq = VQVAE()
-    checkpoint.load(vq, models_registry.vqvae_path())
+    vq = load_vqvae(models_registry.vqvae_path())
     vq.eval()
     enc = StepEncoder(vq.encoder, DEFAULT_CAMERA.background())
     rng = np.random.default_rng(0)
