@@ -165,8 +165,8 @@ def test_distortion_observer_knows_what_the_robot_holds(tmp_path) -> None:
 
 def test_distortion_rule_baseline_on_the_shipped_models():
     """The distortion rule (no learning) through ``evaluate``: its one knob spans silence to
-    6 bits, and at lambda 1 it reconstructs far better than 1 bit every step with under 3 bits
-    per feature on average (it sends full messages when the scene has moved)."""
+    6 bits, and at lambda 2 it reconstructs far better than 1 bit every step with under 3 bits
+    per feature on average (it sends fine messages when the scene has moved)."""
     from dfc_ros import checkpoint
     from dfc_ros.agents.observer import DistortionRule
     from dfc_ros.eval.evaluate import EvalConfig, evaluate
@@ -176,10 +176,10 @@ def test_distortion_rule_baseline_on_the_shipped_models():
     with pytest.raises(ValueError, match="lambda"):
         DistortionRule(VQVAE(), 1, -0.5)
     common = dict(episodes=4, seed=10_000, estimator="")
-    rule = evaluate(EvalConfig(distortion_lambda=1.0, **common))
+    rule = evaluate(EvalConfig(distortion_lambda=2.0, **common))
     one_bit = evaluate(EvalConfig(static_bits=1, **common))
     hist = rule["level_histogram"]
-    assert hist[0] > 0.3 and hist[6] > 0.05 and rule["avg_bits_per_feature"] < 3.0, rule
+    assert hist[0] > 0.3 and sum(hist[4:]) > 0.05 and rule["avg_bits_per_feature"] < 3.0, rule
     assert rule["psnr_db"] > one_bit["psnr_db"] + 2.0
     silent = evaluate(EvalConfig(distortion_lambda=1e6, **dict(common, episodes=1)))
     assert silent["avg_bits_per_feature"] == 0.0

@@ -12,7 +12,7 @@ import torch
 from dfc_ros import checkpoint
 from dfc_ros.agents.estimator import Estimator
 from dfc_ros.agents.robot import Robot
-from dfc_ros.codec.vqvae import VQVAE
+from dfc_ros.codec.vqvae import VQVAE, load_vqvae
 from dfc_ros.train import estimator
 
 M = checkpoint.MODELS_DIR
@@ -21,9 +21,7 @@ TINY = dict(num_envs=4, chunk_steps=32, chunks=2, test_chunks=1, threads=1)
 
 
 def _models() -> tuple[VQVAE, Robot]:
-    vq = VQVAE()
-    checkpoint.load(vq, M / "vqvae")
-    return vq, Robot.load(M / "robot_robust")
+    return load_vqvae(M / "vqvae"), Robot.load(M / "robot_robust")
 
 
 def test_sender_traffic_is_the_senders_codebook():

@@ -116,11 +116,11 @@ def _loss_estimate_observer(path) -> object:
 
 
 @pytest.mark.skipif(not checkpoint.exists(REPLICA_C), reason="shipped replica observer missing")
-@pytest.mark.parametrize("which", ["shipped", "loss_estimate", "action_input_robot"])
+@pytest.mark.parametrize("which", ["shipped", "loss_estimate", "action_input_toggled"])
 def test_node_core_and_batched_system_choose_alike_on_one_erasure_pattern(shipped: tuple[VQVAE, Robot], which: str,
                                                                           tmp_path) -> None:
-    """The shipped Level C replica observer (and one with the loss estimate input, and one whose
-    robot reads its previous action) over a 30 % erasure channel: the batched system (training /
+    """The shipped Level C replica observer (and one with the loss estimate input, and the shipped
+    robot with and without its previous action as input) over a 30 % erasure channel: the batched system (training /
     ``dfc eval``: one slot, its own encoder and batched what-ifs) and the nodes' per-step code
     (``ObserverCore`` with the fast encoder, the relay's ``ChannelCore``, ``RobotCore``) make the
     same choices and the robot the same actions, every step."""
@@ -128,19 +128,23 @@ def test_node_core_and_batched_system_choose_alike_on_one_erasure_pattern(shippe
     seed, loss = 21, 0.3
     path = REPLICA_C if which != "loss_estimate" else _loss_estimate_observer(tmp_path / "observer_le")
     robot_path = None
-    if which == "action_input_robot":  # the shipped robot's weights, its action input's random
-        from dfc_ros.agents.robot import ACTION_CODES
+    if which == "action_input_toggled":  # the shipped robot's weights with its action input (the
+        from dfc_ros.agents.robot import ACTION_CODES  # last inputs) dropped, or added at random
 
-        grown = Robot(RobotSpec("robust", action_input=True))
+        has = robot.spec.action_input
+        other = Robot(RobotSpec("robust", action_input=not has))
         weights = dict(robot.net.state_dict())
         torch.manual_seed(3)
-        w = weights["trunk.lstm.weight_ih_l0"]
-        weights["trunk.lstm.weight_ih_l0"] = torch.cat([w, 0.5 * torch.randn(len(w), ACTION_CODES)], 1)
-        weights["trunk.in_mean"] = torch.cat([weights["trunk.in_mean"], torch.zeros(ACTION_CODES)])
-        weights["trunk.in_std"] = torch.cat([weights["trunk.in_std"], torch.ones(ACTION_CODES)])
-        grown.net.load_state_dict(weights)
-        robot = grown.eval()
-        robot_path = tmp_path / "robot_action_input"
+        w, mean, std = (weights[k] for k in ("trunk.lstm.weight_ih_l0", "trunk.in_mean", "trunk.in_std"))
+        if has:
+            w, mean, std = w[:, :-ACTION_CODES], mean[:-ACTION_CODES], std[:-ACTION_CODES]
+        else:
+            w = torch.cat([w, 0.5 * torch.randn(len(w), ACTION_CODES)], 1)
+            mean, std = torch.cat([mean, torch.zeros(ACTION_CODES)]), torch.cat([std, torch.ones(ACTION_CODES)])
+        weights.update({"trunk.lstm.weight_ih_l0": w, "trunk.in_mean": mean, "trunk.in_std": std})
+        other.net.load_state_dict(weights)
+        robot = other.eval()
+        robot_path = tmp_path / "robot_action_input_toggled"
         checkpoint.save(robot, robot_path, robot.spec)
         robot = Robot.load(robot_path)
     system = RemoteSystem(1, seed=seed, vqvae=vq, robot=robot, loss=loss)

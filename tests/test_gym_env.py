@@ -151,8 +151,10 @@ def test_vector_env_of_one_matches_the_single_env() -> None:
     np.testing.assert_array_equal(obs, vobs[0])
     rng = np.random.default_rng(0)
     ends = 0
-    for _ in range(300):
-        bits = int(rng.choice([0, 0, 0, 1, 6]))
+    for _ in range(3000):  # until two episodes have ended (mostly silence: the robot falls)
+        if ends >= 2:
+            break
+        bits = int(rng.choice([0] * 9 + [1, 6]))
         obs, reward, terminated, truncated, _ = single.step(bits)
         vobs, vreward, vterm, vtrunc, info = vector.step(np.array([bits]))
         assert reward == vreward[0] and terminated == vterm[0] and truncated == vtrunc[0]

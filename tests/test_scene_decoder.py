@@ -68,29 +68,42 @@ def test_scene_vqvae_shapes_and_gradients() -> None:
         VQVAE("deconv")
 
 
-def test_shipped_checkpoint_loads_and_decodes_as_before() -> None:
-    """The shipped checkpoint names no decoder: it loads as the conv decoder and gives the codeword
-    indices and pixels it gave before the scene decoder existed (values from that code)."""
+def test_shipped_checkpoint_decodes_as_pinned() -> None:
+    """The shipped checkpoint names the scene decoder and gives these codeword indices and pixels
+    (pinned from the code that made the set: a change to the encoder, the codebooks or the scene
+    decoder shows here)."""
     torch.set_num_threads(1)
     path = models_registry.vqvae_path()
-    assert "decoder" not in checkpoint.load_meta(path)["config"]
+    assert checkpoint.load_meta(path)["config"]["decoder"] == "scene"
     vq = load_vqvae(path).eval()
-    assert vq.decoder_kind == "conv"
+    assert vq.decoder_kind == "scene"
     states = np.array([[0.0, 0, 0.0, 0], [1.5, 0, 0.1, 0], [-2.0, 0, -0.15, 0]])
     prev = states.copy()
     prev[:, 0] -= 0.02
     obs = torch.from_numpy(stack_observation(DEFAULT_CAMERA.render_batch(prev), DEFAULT_CAMERA.render_batch(states)))
     with torch.no_grad():
         z = vq.encode(obs)
-        idx1, zq1 = vq.quantize(z, 1)
+        idx1, _ = vq.quantize(z, 1)
         idx6, zq6 = vq.quantize(z, 6)
         rec6 = vq.decode(zq6)
-    assert idx1.tolist() == [[1, 0, 1, 0, 0, 1, 1, 1], [1, 1, 0, 1, 0, 0, 0, 0], [1, 1, 0, 0, 1, 1, 1, 1]]
-    assert idx6.tolist() == [[59, 23, 32, 41, 5, 39, 26, 12], [3, 15, 46, 51, 19, 4, 4, 60],
-                             [10, 25, 18, 56, 51, 48, 24, 11]]
-    assert rec6.mean((1, 2, 3)).tolist() == pytest.approx([0.0154214, 0.0160442, 0.0129121], abs=1e-5)
-    assert rec6[0, 1, 100, 170:175].tolist() == pytest.approx([0.032277, 0.079655, 0.290342, 0.308491, 0.354641],
-                                                              abs=1e-4)
+    assert idx1.tolist() == [[1, 0, 0, 1, 1, 0, 1, 0], [1, 0, 0, 1, 0, 1, 1, 1], [1, 0, 0, 0, 0, 0, 1, 1]]
+    assert idx6.tolist() == [[14, 47, 53, 59, 27, 44, 13, 4], [17, 10, 61, 13, 22, 13, 59, 57],
+                             [13, 6, 24, 16, 10, 10, 38, 13]]
+    assert rec6.mean((1, 2, 3)).tolist() == pytest.approx([0.0190816, 0.0190308, 0.0190411], abs=1e-5)
+    assert rec6[0, 1, 60:100:8, 176].tolist() == pytest.approx([0.005, 0.008, 0.012, 0.019, 0.028], abs=2e-3)
+
+
+def test_a_checkpoint_naming_no_decoder_loads_as_conv(tmp_path) -> None:
+    """Checkpoints from before the scene decoder name none in their config: they load as the conv
+    decoder, every tensor as saved."""
+    torch.manual_seed(0)
+    vq = VQVAE()
+    checkpoint.save(vq, tmp_path / "vq", {})
+    assert "decoder" not in checkpoint.load_meta(tmp_path / "vq")["config"]
+    loaded = load_vqvae(tmp_path / "vq")
+    assert loaded.decoder_kind == "conv"
+    for k, v in vq.state_dict().items():
+        assert torch.equal(loaded.state_dict()[k], v), k
 
 
 def test_scene_training_writes_a_loadable_scene_checkpoint(tmp_path) -> None:
