@@ -14,7 +14,7 @@ import sys
 import threading
 from collections.abc import Sequence
 from pathlib import Path
-from typing import Any
+from typing import Any, NoReturn
 
 from dfc_ros.bag.traffic import wire_size as wire_size  # the nodes' traffic counters' size
 
@@ -198,6 +198,20 @@ class ExitWatchdog:
         faulthandler.dump_traceback(sys.stderr, all_threads=True)
         sys.stderr.flush()
         os._exit(self.exit_code)
+
+
+def exit_process(code: int) -> NoReturn:
+    """End a node process whose work and ROS shutdown are done, without the interpreter's
+    finalization: Fast DDS's static destructors have hung processes at exit
+    (eProsima/Fast-DDS#1921), which the backstop's SIGALRM then ended with status -14 although
+    the node had finished. Everything a node writes is written and closed by then (stats,
+    bag); stdout and stderr are flushed here."""
+    for stream in (sys.stdout, sys.stderr):
+        try:
+            stream.flush()
+        except (OSError, ValueError):  # closed or broken pipe: nothing left to lose
+            pass
+    os._exit(code)
 
 
 def enable_stack_dumps() -> None:

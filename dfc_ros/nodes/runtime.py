@@ -33,6 +33,7 @@ from dfc_ros.nodes.process import (
     TEARDOWN_LIMIT_S,
     ExitWatchdog,
     enable_stack_dumps,
+    exit_process,
     parse_node_args,
     write_json_atomic,
 )
@@ -268,7 +269,9 @@ class DfcNode(Node):
 
 
 def run_node_main(node_class: type[DfcNode], argv: Sequence[str] | None = None) -> int:
-    """The ``main`` of a node process (every dfc console script).
+    """The ``main`` of a node process (every dfc console script): runs the node and ends the
+    process with its exit code (``process.exit_process``: no interpreter finalization, whose
+    Fast DDS destructors can hang).
 
     SIGINT/SIGTERM at any time (model loading included) end the process cleanly: stats JSON
     written, exit code 0 unless the node itself failed. Bad parameters / missing models: one
@@ -276,6 +279,10 @@ def run_node_main(node_class: type[DfcNode], argv: Sequence[str] | None = None) 
     the stop: the spin's end after a signal (TEARDOWN_LIMIT_S), the stats and ``finalize``
     (``finalize_limit_s()`` + TEARDOWN_LIMIT_S), the teardown (TEARDOWN_LIMIT_S).
     """
+    exit_process(_run_node(node_class, argv))
+
+
+def _run_node(node_class: type[DfcNode], argv: Sequence[str] | None) -> int:
     prog = node_class.PROG
     args, ros_args = parse_node_args(prog, node_class.SUMMARY, node_class.PARAMETERS, argv)
     from rclpy.exceptions import ParameterException
