@@ -58,17 +58,20 @@ def main(argv: list[str] | None = None) -> int:
                          "realtime_observer_compute_ms": rt["observer_compute_ms"],
                          "realtime_latency_ms": rt["latency_ms"],
                          "lockstep_observer_compute_ms": ls["observer_compute_ms"]})
+            write(a.json, rows, argv)  # after each observer: an interrupted run keeps what it measured
             r = rows[-1]
             same = r["lockstep_episode_lengths"] == r["realtime_episode_lengths"]
             print(f"{name:28s} same lengths {same}, misses {r['realtime_deadline_misses']}, "
                   f"compute p50 {r['realtime_observer_compute_ms']['p50']:.2f} ms, "
                   f"latency p50/p99 {r['realtime_latency_ms']['p50']:.1f}/{r['realtime_latency_ms']['p99']:.1f} ms")
-    a.json.write_text(json.dumps({
-        "what": "every shipped Level C observer in real time (50 Hz) and lockstep on the same seeds, one after "
-                "the other (bench/realtime_observers.py)", "command": " ".join(["bench/realtime_observers.py",
-                                                                                  *(argv or sys.argv[1:])]),
-        "rows": rows}, indent=2) + "\n")
     return 0
+
+
+def write(path: Path, rows: list[dict], argv: list[str] | None) -> None:
+    path.write_text(json.dumps({
+        "what": "every shipped Level C observer in real time (50 Hz) and lockstep on the same seeds, one after "
+                "the other (bench/realtime_observers.py)",
+        "command": " ".join(["bench/realtime_observers.py", *(argv or sys.argv[1:])]), "rows": rows}, indent=2) + "\n")
 
 
 if __name__ == "__main__":
