@@ -22,10 +22,12 @@ from dfc_ros import checkpoint, models_registry
 DFC = str(Path(sys.executable).with_name("dfc"))
 
 
-def observer_args(path: Path) -> list[str]:
-    """The ``dfc run`` flags that load the observer checkpoint at ``path``."""
+def observer_args(path: Path) -> tuple[str, list[str]]:
+    """A name for the Level C observer checkpoint at ``path`` and the ``dfc run`` flags that load it."""
     spec = checkpoint.load_meta(path)["config"]
-    return ["--level", "C", "--beta", f"{spec['beta']:g}", *(["--replica"] if spec.get("replica") else [])]
+    replica = bool(spec.get("replica"))
+    return (f"Level C beta {spec['beta']:g}{' replica' if replica else ''}",
+            ["--level", "C", "--beta", f"{spec['beta']:g}", *(["--replica"] if replica else [])])
 
 
 def run(args: list[str], json_path: Path) -> dict:
@@ -42,11 +44,10 @@ def main(argv: list[str] | None = None) -> int:
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
         for path in models_registry.observers("C", "robust"):
-            flags = ["--episodes", str(a.episodes), *observer_args(path)]
+            name, observer_flags = observer_args(path)
+            flags = ["--episodes", str(a.episodes), *observer_flags]
             ls = run(flags, Path(tmp) / "ls.json")
             rt = run([*flags, "--mode", "realtime"], Path(tmp) / "rt.json")
-            name = f"Level C beta {checkpoint.load_meta(path)['config']['beta']:g}" + (
-                " replica" if "--replica" in flags else "")
             rows.append({"observer": name, "models": rt["models"],
                          "lockstep_command": " ".join(["dfc", "run", *flags, "--no-bag", "--json", "F"]),
                          "realtime_command": " ".join(["dfc", "run", *flags, "--mode", "realtime", "--no-bag",

@@ -715,6 +715,26 @@ def _best(points: Sequence[tuple[float, float]], budget: float, sense: str) -> t
     return min(inside, key=lambda p: (sign * p[1], p[0]))
 
 
+def _point_row(r: Mapping, key: str) -> dict:
+    return {"bits": float(r["avg_bits_per_feature"]), "value": float(r[key]), "scheme": r["scheme"],
+            "beta": r.get("beta"), "episode_length": float(r["mean_episode_length"])}
+
+
+def _best_ours(rows: Sequence[Mapping], key: str, sense: str, pred: Callable[[Mapping], bool],
+               budget: float) -> dict | None:
+    """The best of our robust-robot rows that satisfy ``pred`` at or under ``budget`` bits/feature
+    (``_best``), as a point (``_point_row``), or None."""
+    cands = [r for r in rows if pred(r) and r.get(key) is not None and r.get("robot") in (None, "robust")]
+    best = _best([(float(r["avg_bits_per_feature"]), float(r[key])) for r in cands], budget, sense)
+    if best is None:
+        return None
+    return _point_row(next(r for r in cands if (float(r["avg_bits_per_feature"]), float(r[key])) == best), key)
+
+
+def _is_static6(r: Mapping) -> bool:
+    return r["scheme"] == "static" and r.get("bits") == 6
+
+
 def target_rows(rows: Sequence[Mapping], targets: Sequence[Target] = TARGETS) -> list[dict]:
     """Each target against the results rows: its bar, the best dynamic observer at or under its
     budget (``best``), whether that meets the bar (``met``: False with no observer within the
@@ -725,26 +745,22 @@ def target_rows(rows: Sequence[Mapping], targets: Sequence[Target] = TARGETS) ->
 
 def _target_row(rows: Sequence[Mapping], t: Target) -> dict:
     key, sense, name, _ = pareto.LEVEL_OBJECTIVES[t.objective]
-    robust = [r for r in rows if r.get(key) is not None and r.get("robot") in (None, "robust")]
-    static6 = next((float(r[key]) for r in robust if r["scheme"] == "static" and r.get("bits") == 6), None)
-    bar = t.bar if t.bar is not None else None if static6 is None else static6 + t.offset
+    static6 = _best_ours(rows, key, sense, _is_static6, math.inf)
+    bar = t.bar if t.bar is not None else None if static6 is None else static6["value"] + t.offset
     scheme = f"dynamic-{t.level}"
-    dyn = [r for r in robust if r["scheme"] == scheme or r["scheme"].startswith(scheme + "-")]
 
-    def point(r: Mapping) -> dict:
-        return {"bits": float(r["avg_bits_per_feature"]), "value": float(r[key]), "scheme": r["scheme"],
-                "beta": r.get("beta"), "episode_length": float(r["mean_episode_length"])}
+    def dynamic(r: Mapping) -> bool:
+        return r["scheme"] == scheme or r["scheme"].startswith(scheme + "-")
 
     def meets(v: float) -> bool:
         return bar is not None and (v >= bar if sense == "max" else v <= bar)
 
-    best = _best([(float(r["avg_bits_per_feature"]), float(r[key])) for r in dyn], t.budget, sense)
-    best_row = None if best is None else point(next(
-        r for r in dyn if (float(r["avg_bits_per_feature"]), float(r[key])) == best))
-    meeting = sorted((point(r) for r in dyn if meets(float(r[key]))), key=lambda p: p["bits"])
+    dyn = [r for r in rows if dynamic(r) and r.get(key) is not None and r.get("robot") in (None, "robust")]
+    best = _best_ours(rows, key, sense, dynamic, t.budget)
+    meeting = sorted((_point_row(r, key) for r in dyn if meets(float(r[key]))), key=lambda p: p["bits"])
     return {"level": t.level, "metric": key, "metric_name": name, "sense": sense, "budget": t.budget,
-            "target": t.text, "static6": static6, "bar": bar, "best": best_row,
-            "met": None if bar is None or not dyn else best_row is not None and meets(best_row["value"]),
+            "target": t.text, "static6": None if static6 is None else static6["value"], "bar": bar, "best": best,
+            "met": None if bar is None or not dyn else best is not None and meets(best["value"]),
             "cheapest": meeting[0] if meeting else None}
 
 
@@ -774,13 +790,7 @@ def _headline_row(rows: Sequence[Mapping], level: str, budget: float) -> dict:
     key, sense, name, _ = pareto.LEVEL_OBJECTIVES[level]
 
     def ours(pred: Callable[[Mapping], bool], limit: float = budget) -> dict | None:
-        cands = [r for r in rows if pred(r) and r.get(key) is not None and r.get("robot") in (None, "robust")]
-        best = _best([(float(r["avg_bits_per_feature"]), float(r[key])) for r in cands], limit, sense)
-        if best is None:
-            return None
-        r = next(r for r in cands if (float(r["avg_bits_per_feature"]), float(r[key])) == best)
-        return {"bits": best[0], "value": best[1], "scheme": r["scheme"], "beta": r.get("beta"),
-                "episode_length": float(r["mean_episode_length"])}
+        return _best_ours(rows, key, sense, pred, limit)
 
     def theirs(scheme: str, at_bits: float | None) -> dict | None:
         pts = [p for s in reference.series_for(key) if s.scheme == scheme for p in s.points]
@@ -796,7 +806,7 @@ def _headline_row(rows: Sequence[Mapping], level: str, budget: float) -> dict:
         "level": level, "metric": key, "metric_name": name, "sense": sense, "budget": budget,
         "paper_observer": ours(lambda r: r["scheme"] == scheme),
         "our_observer": ours(lambda r: r["scheme"].startswith(scheme + "-")),
-        "static6": ours(lambda r: r["scheme"] == "static" and r.get("bits") == 6, math.inf),
+        "static6": ours(_is_static6, math.inf),
         "their_dynamic": theirs(scheme, None),
         "their_static6": theirs("static", 6.0),
     }

@@ -196,8 +196,7 @@ class ExitWatchdog:
         print(f"{self.prog}: {phase}{CUT_SHORT_MARK}{seconds:g} s; exiting "
               f"(code {self.exit_code}). Where each thread was:", file=sys.stderr, flush=True)
         faulthandler.dump_traceback(sys.stderr, all_threads=True)
-        sys.stderr.flush()
-        os._exit(self.exit_code)
+        exit_process(self.exit_code)
 
 
 def exit_process(code: int) -> NoReturn:

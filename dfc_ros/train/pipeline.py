@@ -35,8 +35,8 @@ RESULTS_FILE = REPO_ROOT / "results" / "eval.json"
 # The observers' betas per level. Level B's reach down to 0.0001 because the estimator that knows
 # the robot's actions (agents/estimator.py) errs ~7x less, so a bit buys less MSE (docs/pipeline.md).
 BETAS = {"C": [0.15, 0.1, 0.05, 0.01], "A": [2.0, 1.0, 0.3], "B": [0.01, 0.003, 0.001, 0.0003, 0.0001]}
-# Observers that also run a robot replica (agents/observer.py, ours): Level C only; 0.2 for the
-# sparsest traffic (the Level C target at <= 0.25 bits/feature, docs/pipeline.md).
+# Observers that also run a robot replica (agents/observer.py, ours): Level C only; 0.2 and 0.4 for
+# the sparsest traffic (the Level C target at <= 0.25 bits/feature, docs/pipeline.md).
 REPLICA_BETAS = {"C": [0.1, 0.2, 0.05, 0.4]}
 # Observers with distortion inputs, warm-started on distortion_choice (agents/observer.py, ours),
 # whose cost per bit in latent dB is beta x the level's scale: Level A's reward is in dB already;
