@@ -261,3 +261,50 @@ def test_every_node_prints_its_help(module: str) -> None:
     with pytest.raises(SystemExit) as done:
         parse_node_args(cls.PROG, cls.SUMMARY, cls.PARAMETERS, ["--help"])
     assert done.value.code == 0
+
+
+@pytest.mark.parametrize("kind", ["single", "events"])
+def test_message_info_callbacks_work_under_either_executor(ros_domain: int, kind: str) -> None:
+    """``WithMessageInfo`` (the recorder's raw callbacks): under both rclpy executors the callback
+    gets the serialized message and its info (publication sequence numbers 1, 2, ...); a plain
+    two-argument callback fails under the EventsExecutor of these wheels (why the wrapper exists)."""
+    import rclpy
+    from dfc_msgs.msg import Action
+    from rclpy.context import Context
+    from rclpy.signals import SignalHandlerOptions
+
+    from dfc_ros.nodes.common import WithMessageInfo, make_executor
+
+    ctx = Context()
+    rclpy.init(context=ctx, domain_id=ros_domain, signal_handler_options=SignalHandlerOptions.NO)
+    try:
+        node = rclpy.create_node("info_peer", context=ctx)
+        got: list[tuple[bytes, dict[str, Any]]] = []
+        node.create_subscription(Action, "/info_test", WithMessageInfo(lambda m, i: got.append((m, i))),
+                                 qos_profile(), raw=True)
+        pub = node.create_publisher(Action, "/info_test", qos_profile())
+        executor = make_executor(ctx, kind)
+        executor.add_node(node)
+        end = time.monotonic() + 10
+        while time.monotonic() < end and pub.get_subscription_count() == 0:
+            executor.spin_once(timeout_sec=0.05)
+        for step in range(3):
+            pub.publish(Action(episode=0, step=step, action=1))
+        while time.monotonic() < end and len(got) < 3:
+            executor.spin_once(timeout_sec=0.05)
+        assert [type(m) for m, _ in got] == [bytes] * 3
+        assert [i["publication_sequence_number"] for _, i in got] == [1, 2, 3]
+        assert all(i["source_timestamp"] > 0 for _, i in got)
+        if kind == "events":  # the wheels' behaviour the wrapper works around
+            node.create_subscription(Action, "/info_test2", lambda m, i: None, qos_profile(), raw=True)
+            pub2 = node.create_publisher(Action, "/info_test2", qos_profile())
+            while time.monotonic() < end and pub2.get_subscription_count() == 0:
+                executor.spin_once(timeout_sec=0.05)
+            pub2.publish(Action(episode=0, step=0, action=1))
+            with pytest.raises(Exception):  # noqa: B017, PT011 - SystemError here; any error will do
+                while time.monotonic() < end:
+                    executor.spin_once(timeout_sec=0.05)
+        executor.shutdown()
+        node.destroy_node()
+    finally:
+        rclpy.shutdown(context=ctx)

@@ -63,7 +63,7 @@ def run_cmd(
         help="lockstep: episodes in flight at once (same episodes, higher throughput; default 3, at most "
              "--episodes)")] = None,
     executor: Annotated[str, typer.Option(
-        help="rclpy executor of the sim, observer, robot: events | single")] = DEFAULT_EXECUTOR,
+        help="rclpy executor of the node processes: events | single")] = DEFAULT_EXECUTOR,
     action_timeout: Annotated[float | None, typer.Option(
         help="lockstep: an unanswered step ends its episode as interrupted after this many s (0 = wait "
              "forever)")] = None,

@@ -7,6 +7,7 @@ multicast out of the machine's real network interface.
 
 from __future__ import annotations
 
+import inspect
 import os
 import signal
 import threading
@@ -46,6 +47,30 @@ def make_executor(context: Context, kind: str | None = None) -> Executor:
 
         return SingleThreadedExecutor(context=context)
     raise ValueError(f"DFC_EXECUTOR must be one of {EXECUTORS}, got {kind!r}")
+
+
+class WithMessageInfo:
+    """A subscription callback ``fn(msg, info)`` that both rclpy executors call correctly.
+
+    rclpy picks "message and info" for a callback that cannot be called with one argument
+    (``Subscription.callback``'s signature check); the Python executor then calls it with two
+    arguments, but the ``EventsExecutor`` of rclpy 7.1 (Jazzy) passes the ``(msg, info)`` tuple
+    as one, so a plain two-argument callback raises there ("SystemError: null argument to
+    internal routine" from ``spin_once``). This wrapper shows rclpy a two-parameter signature and
+    accepts both calls.
+    """
+
+    __signature__ = inspect.Signature([inspect.Parameter("msg", inspect.Parameter.POSITIONAL_ONLY),
+                                       inspect.Parameter("info", inspect.Parameter.POSITIONAL_ONLY)])
+
+    def __init__(self, fn: Callable[[Any, dict[str, Any]], None]) -> None:
+        self.fn = fn
+
+    def __call__(self, *args: Any) -> None:
+        if len(args) == 1:  # EventsExecutor: one (msg, info) tuple
+            args = tuple(args[0])
+        msg, info = args
+        self.fn(msg, info)
 
 
 def ros_env_defaults(domain_id: int | None = None) -> dict[str, str]:

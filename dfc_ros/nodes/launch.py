@@ -66,8 +66,7 @@ class Mode(str, Enum):
 # Lockstep episodes in flight when the run has several: sim, observer and robot then work at the
 # same time instead of taking turns (bench/throughput.py measures the setups side by side).
 DEFAULT_PARALLEL_EPISODES: int = 3
-# The rclpy executor the sim, observer, robot and channel relay spin (nodes/common.py); the
-# recorder keeps the Python one (see recorder_node).
+# The rclpy executor every node process of a run spins (nodes/common.py: make_executor).
 DEFAULT_EXECUTOR: str = "events"
 
 
@@ -99,7 +98,7 @@ class RunConfig:
     channel_jitter_ms: float = 0.0  # channel relay: extra uniform delay 0..J ms
     channel_seed: int = 0  # channel relay: seed of its draws
     parallel_episodes: int | None = None  # lockstep episodes in flight (None: DEFAULT_PARALLEL_EPISODES, <= episodes)
-    executor: str = DEFAULT_EXECUTOR  # rclpy executor of the sim, observer, robot, channel: events | single
+    executor: str = DEFAULT_EXECUTOR  # rclpy executor of the node processes: events | single
     auth: bool = True  # tag every message with the run key and reject what fails (nodes/auth.py)
     key_file: str | os.PathLike[str] | None = None  # the run key (created if missing); None: a fresh one in workdir
     # Node names (a monitor, a bridge, a test's peer) whose subscriptions on every dfc topic the

@@ -15,7 +15,7 @@ delivered, close the bag (summary + index), write the stats JSON, exit 0.
 from __future__ import annotations
 
 # Network safety first: sets ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST before rclpy loads.
-from dfc_ros.nodes.common import ShutdownRequest, spin_until_idle  # isort: skip
+from dfc_ros.nodes.common import ShutdownRequest, WithMessageInfo, spin_until_idle  # isort: skip
 
 import os
 import time
@@ -53,11 +53,6 @@ class RecorderNode(DfcNode):
     PROG = "dfc-recorder"
     SUMMARY = ("dfc recorder: every message on the dfc topics, as the CDR bytes DDS delivered, into an\n"
                "MCAP bag; SIGINT/SIGTERM close the bag (summary + index).")
-    # rclpy's EventsExecutor (rclpy.experimental, Jazzy) fails in spin_once ("SystemError: null
-    # argument to internal routine") on any subscription whose callback takes the message info,
-    # raw or not (reproduced with a plain one); the recorder needs that info (source stamp,
-    # publication sequence number), so it spins the Python executor.
-    EXECUTOR = "single"
     PARAMETERS = {
         "sim_state_topic": (TOPIC_SIM_STATE, "SimState topic to record"),
         "features_topic": (TOPIC_FEATURES, "Features topic to record"),
@@ -98,7 +93,10 @@ class RecorderNode(DfcNode):
         qos = recorder_qos_profile()
         for topic, msgtype in self.topics.items():
             self.writer.add_topic(topic, msgtype)
-            self.create_subscription(MSG_CLASSES[msgtype], topic, partial(self._on_message, topic), qos, raw=True)
+            # The callback takes the message info (source stamp, sequence number): WithMessageInfo
+            # makes that work under the EventsExecutor too.
+            self.create_subscription(MSG_CLASSES[msgtype], topic, WithMessageInfo(partial(self._on_message, topic)),
+                                     qos, raw=True)
         # Idle periods must not keep received messages in an unflushed chunk.
         self.create_timer(max(0.1, float(p["flush_interval_s"]) / 2), self.writer.maybe_flush)
         self.get_logger().info(f"recording {sorted(self.topics)} to {self.bag_path}")
