@@ -4,10 +4,11 @@ A resumed run's wall time says little (it skips what is made), but its results f
 model's own training time (``train_seconds_by_model``) and every evaluation's
 (``eval_seconds_by_name``): ``ray_engine.recorded_seconds`` turns them into seconds per stage
 of the stage table. This replays what the Ray engine does with those durations
-(``ray_engine.execute``): every stage is submitted, in table order, once the stages it needs are
-done, and starts when the CPUs it asks for (``Stage.cpus``) are free, first submitted first.
-It prints the makespan, the two lower bounds (the longest chain of needs; all CPU-seconds / N)
-and the stages on the critical chain. Process start-up and data collection are not in the
+(``ray_engine.execute``): every stage is submitted once the stages it needs are done, the ready
+ones longest chain of recorded time first (``ray_engine.priorities``), and starts when the CPUs
+it asks for (``Stage.cpus``) are free. It prints the makespan (and, to compare, the makespan
+with the ready stages in table order), the two lower bounds (the longest chain of needs; all
+CPU-seconds / N) and the stages on the critical chain. Process start-up and data collection are not in the
 stage times, so the result is a lower bound for a run at the recording machine's speed.
 
     .venv/bin/python bench/pipeline_budget.py results/eval.json --cpus 2  # a plain run
@@ -25,7 +26,7 @@ from collections.abc import Sequence
 from pathlib import Path
 
 from dfc_ros.train.pipeline import Stage, run_groups, stage_table
-from dfc_ros.train.ray_engine import recorded_seconds
+from dfc_ros.train.ray_engine import by_priority, priorities, recorded_seconds
 
 
 def selected(stages: Sequence[Stage], only: Sequence[str]) -> list[Stage]:
@@ -33,10 +34,13 @@ def selected(stages: Sequence[Stage], only: Sequence[str]) -> list[Stage]:
     return [s for s in stages if not only or not s.groups or set(s.groups) & set(only)]
 
 
-def replay(stages: Sequence[Stage], seconds: dict[str, float], cpus: int) -> tuple[float, dict[str, float]]:
+def replay(stages: Sequence[Stage], seconds: dict[str, float], cpus: int,
+           prioritized: bool = True) -> tuple[float, dict[str, float]]:
     """Makespan (s) of ``stages`` on ``cpus`` CPUs as the Ray engine schedules them, and each
-    stage's start time. A stage without a recorded time takes 0 s."""
+    stage's start time. A stage without a recorded time takes 0 s. ``prioritized=False``: the
+    ready stages in table order instead of longest chain first."""
     names = {s.name for s in stages}
+    chain = priorities(stages, seconds) if prioritized else {}
     needs = {s.name: [n for n in s.needs if n in names] for s in stages}
     done: set[str] = set()
     submitted: list[Stage] = []  # ready, waiting for CPUs, in submission order
@@ -48,7 +52,8 @@ def replay(stages: Sequence[Stage], seconds: dict[str, float], cpus: int) -> tup
         for s in [s for s in todo if all(n in done for n in needs[s.name])]:
             todo.remove(s)
             submitted.append(s)
-        for s in list(submitted):  # first submitted first, as CPUs allow
+        submitted = by_priority(submitted, chain)
+        for s in list(submitted):  # in that order, as CPUs allow
             if min(s.cpus, cpus) <= free:
                 submitted.remove(s)
                 free -= min(s.cpus, cpus)
@@ -102,7 +107,9 @@ def main(argv: list[str] | None = None) -> int:
         print(f"no recorded time (taken as 0 s): {', '.join(missing)}")
     print(f"critical chain {chain_s / 60:.1f} min: {' -> '.join(chain)}")
     print(f"lower bounds: chain {chain_s / 60:.1f} min, CPU-seconds / {args.cpus} {cpu_s / args.cpus / 60:.1f} min")
-    print(f"replayed on {args.cpus} CPU(s): {span / 60:.1f} min ({span / 3600:.2f} h)")
+    table_order, _ = replay(stages, seconds, args.cpus, prioritized=False)
+    print(f"replayed on {args.cpus} CPU(s): {span / 60:.1f} min ({span / 3600:.2f} h); "
+          f"ready stages in table order: {table_order / 60:.1f} min")
     return 0
 
 

@@ -158,6 +158,14 @@ def test_pipeline_budget_replays_the_ray_engine():
     span, start = budget.replay([a, c, wide], {**seconds, "w": 4.0}, 2)
     assert start["w"] == 10.0 and span == 14.0
     assert budget.critical_chain([a, b, c], seconds) == (15.0, ["a", "b"])
+    # ready stages go longest chain first: z (and what needs it) before the short x and y
+    x, y, z, z2 = Stage("x"), Stage("y"), Stage("z"), Stage("z2", needs=("z",))
+    times = {"x": 1.0, "y": 1.0, "z": 6.0, "z2": 4.0}
+    assert ray_engine.priorities([x, y, z, z2], times) == {"x": 1.0, "y": 1.0, "z": 10.0, "z2": 4.0}
+    assert [s.name for s in ray_engine.by_priority([x, y, z], ray_engine.priorities([x, y, z, z2], times))] == \
+        ["z", "x", "y"]
+    assert budget.replay([x, y, z, z2], times, 2)[0] == 10.0
+    assert budget.replay([x, y, z, z2], times, 2, prioritized=False)[0] == 11.0
     # the shipped set's results recorded a time for every stage of the full table's target groups and
     # action baselines (data collection aside: the set has none of the baselines that need a robot on
     # the VQ-VAE's features, docs/pipeline.md), and its two-CPU replay is at least its CPU-seconds / 2

@@ -679,6 +679,22 @@ class TableSpec:
         return stage_table(self.preset_name, out_dir, self.seed, self.threads)
 
 
+def _recorded_seconds(stages: Sequence[Stage], preset_name: str, files: Sequence[Path]) -> dict[str, float]:
+    """Each stage's time in the first of ``files`` that records a run of ``preset_name`` (this
+    run's results file from an earlier try, else the shipped set's record): the live table's ETA
+    and the engine's submission order. None: no ETA, table order."""
+    from dfc_ros.train import ray_engine
+
+    for f in files:
+        try:
+            earlier = json.loads(f.read_text())
+        except (OSError, ValueError):
+            continue
+        if isinstance(earlier, dict) and earlier.get("preset") == preset_name:
+            return ray_engine.recorded_seconds(stages, earlier)
+    return {}
+
+
 def run(preset_name: str, out_dir: Path, results_file: Path, seed: int = 0, console: Console | None = None,
         resume: bool = False, assemble_only: bool = False, no_train: bool = False,
         only: Sequence[str] | None = None, threads: int = 2, cpus: int | None = None,
@@ -704,11 +720,7 @@ def run(preset_name: str, out_dir: Path, results_file: Path, seed: int = 0, cons
     if assemble_only:
         runner.run(runner.selected)
     else:
-        try:  # an earlier run's record: the live table's ETA
-            earlier = json.loads(results_file.read_text())
-        except (OSError, ValueError):
-            earlier = {}
-        expected = ray_engine.recorded_seconds(runner.selected, earlier) if earlier.get("preset") == preset_name else {}
+        expected = _recorded_seconds(runner.selected, preset_name, (results_file, RESULTS_FILE))
         address = ray_engine.connect(address, cpus or os.cpu_count())
         try:
             nodes = ray_engine.execute(runner, spec, console, expected=expected)

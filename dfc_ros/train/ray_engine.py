@@ -318,6 +318,28 @@ def recorded_seconds(stages: Sequence[Stage], results: dict) -> dict[str, float]
     return out
 
 
+def priorities(stages: Sequence[Stage], seconds: dict[str, float]) -> dict[str, float]:
+    """Each stage's longest chain of ``seconds`` from its start to the end of the run (its own
+    time and that of the stages after it that need it; a stage with no time counts 0 s). The
+    engine submits the ready stages longest chain first (table order among equals), so what sets
+    the run's length starts early and the short stages fill the CPUs at the end."""
+    names = {s.name for s in stages}
+    after: dict[str, list[str]] = {s.name: [] for s in stages}
+    for s in stages:
+        for n in s.needs:
+            if n in names:
+                after[n].append(s.name)
+    chain: dict[str, float] = {}
+    for s in reversed(stages):  # table order puts every stage after the stages it needs
+        chain[s.name] = seconds.get(s.name, 0.0) + max((chain[n] for n in after[s.name]), default=0.0)
+    return chain
+
+
+def by_priority(ready: Sequence[Stage], chain: dict[str, float]) -> list[Stage]:
+    """``ready`` longest chain first (``priorities``), table order among equals."""
+    return sorted(ready, key=lambda s: -chain.get(s.name, 0.0))
+
+
 class StageFailed(RuntimeError):
     pass
 
@@ -328,7 +350,8 @@ def execute(runner: Runner, make_table: MakeTable, console: Console, stages: Seq
     cluster, each once the stages it needs are done (``Runner.ready``); returns the node id
     each task ran on. The runner's rules say what each stage does (``Runner.plan``); the
     driver writes each task's files, evaluation rows and log (``OUT/logs/``) as it ends.
-    ``expected``: seconds per stage for the live table's ETA (``recorded_seconds``)."""
+    ``expected``: seconds per stage (``recorded_seconds``) for the live table's ETA and the
+    order in which ready stages are submitted (``priorities``)."""
     import ray
 
     pending = list(runner.selected if stages is None else stages)
@@ -342,6 +365,7 @@ def execute(runner: Runner, make_table: MakeTable, console: Console, stages: Seq
         if s.cpus > largest:  # it would wait for ever
             raise StageFailed(f"{s.name} needs {s.cpus} CPUs (--threads); the largest Ray node has {largest:g}")
     view = Progress({s.name: _Row(expected=(expected or {}).get(s.name)) for s in pending})
+    chain = priorities(pending, expected or {})
     finished: set[str] = set()
     started: set[str] = set()
     running: dict[Any, Stage] = {}
@@ -424,7 +448,7 @@ def execute(runner: Runner, make_table: MakeTable, console: Console, stages: Seq
                     # ray.get (its start call to the progress actor: long on a fresh worker) lends its
                     # CPUs back, and Ray would start a queued task on them beside it, for good.
                     capacity = total_cpus()
-                    for stage in runner.ready(pending, finished):
+                    for stage in by_priority(runner.ready(pending, finished), chain):
                         busy = sum(s.cpus for s in running.values())
                         if stage.name not in started and (not running or busy + stage.cpus <= capacity):
                             start(stage)
