@@ -682,7 +682,7 @@ class TableSpec:
 def _recorded_seconds(stages: Sequence[Stage], preset_name: str, files: Sequence[Path]) -> dict[str, float]:
     """Each stage's time in the first of ``files`` that records a run of ``preset_name`` (this
     run's results file from an earlier try, else the shipped set's record): the live table's ETA
-    and the engine's submission order. None: no ETA, table order."""
+    and the engine's submission order; {} if none does (no ETA, table order)."""
     from dfc_ros.train import ray_engine
 
     for f in files:
