@@ -720,11 +720,16 @@ def _point_row(r: Mapping, key: str) -> dict:
             "beta": r.get("beta"), "episode_length": float(r["mean_episode_length"])}
 
 
+def _ours(rows: Sequence[Mapping], key: str, pred: Callable[[Mapping], bool]) -> list[Mapping]:
+    """Our robust-robot rows that satisfy ``pred`` and have ``key``."""
+    return [r for r in rows if pred(r) and r.get(key) is not None and r.get("robot") in (None, "robust")]
+
+
 def _best_ours(rows: Sequence[Mapping], key: str, sense: str, pred: Callable[[Mapping], bool],
                budget: float) -> dict | None:
     """The best of our robust-robot rows that satisfy ``pred`` at or under ``budget`` bits/feature
     (``_best``), as a point (``_point_row``), or None."""
-    cands = [r for r in rows if pred(r) and r.get(key) is not None and r.get("robot") in (None, "robust")]
+    cands = _ours(rows, key, pred)
     best = _best([(float(r["avg_bits_per_feature"]), float(r[key])) for r in cands], budget, sense)
     if best is None:
         return None
@@ -755,7 +760,7 @@ def _target_row(rows: Sequence[Mapping], t: Target) -> dict:
     def meets(v: float) -> bool:
         return bar is not None and (v >= bar if sense == "max" else v <= bar)
 
-    dyn = [r for r in rows if dynamic(r) and r.get(key) is not None and r.get("robot") in (None, "robust")]
+    dyn = _ours(rows, key, dynamic)
     best = _best_ours(rows, key, sense, dynamic, t.budget)
     meeting = sorted((_point_row(r, key) for r in dyn if meets(float(r[key]))), key=lambda p: p["bits"])
     return {"level": t.level, "metric": key, "metric_name": name, "sense": sense, "budget": t.budget,

@@ -679,19 +679,17 @@ class TableSpec:
         return stage_table(self.preset_name, out_dir, self.seed, self.threads)
 
 
-def _recorded_seconds(stages: Sequence[Stage], preset_name: str, files: Sequence[Path]) -> dict[str, float]:
-    """Each stage's time in the first of ``files`` that records a run of ``preset_name`` (this
-    run's results file from an earlier try, else the shipped set's record): the live table's ETA
-    and the engine's submission order; {} if none does (no ETA, table order)."""
-    from dfc_ros.train import ray_engine
-
+def _earlier_record(preset_name: str, files: Sequence[Path]) -> dict:
+    """The first of ``files`` that records a run of ``preset_name`` (this run's results file from
+    an earlier try, else the shipped set's record), or {}: its stage times give the live table's
+    ETA and the engine's submission order (none: no ETA, table order)."""
     for f in files:
         try:
             earlier = json.loads(f.read_text())
         except (OSError, ValueError):
             continue
         if isinstance(earlier, dict) and earlier.get("preset") == preset_name:
-            return ray_engine.recorded_seconds(stages, earlier)
+            return earlier
     return {}
 
 
@@ -720,7 +718,8 @@ def run(preset_name: str, out_dir: Path, results_file: Path, seed: int = 0, cons
     if assemble_only:
         runner.run(runner.selected)
     else:
-        expected = _recorded_seconds(runner.selected, preset_name, (results_file, RESULTS_FILE))
+        expected = ray_engine.recorded_seconds(runner.selected,
+                                               _earlier_record(preset_name, (results_file, RESULTS_FILE)))
         address = ray_engine.connect(address, cpus or os.cpu_count())
         try:
             nodes = ray_engine.execute(runner, spec, console, expected=expected)
