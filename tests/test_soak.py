@@ -37,7 +37,9 @@ def test_growth_reads_the_episodes_not_start_up_or_shutdown():
 def test_soak_memory_flat_and_counts_equal(tmp_path: Path):
     models = make_tiny_models(tmp_path / "models")
     domain = next_domain_id()
-    sampler = RssSampler(domain, period_s=0.5)
+    # 5 samples a second: with every node on the EventsExecutor the 300 episodes take ~7 s on a
+    # quiet machine, so the fit's half of the run holds ~18 samples (every 0.5 s: 7, under the 8).
+    sampler = RssSampler(domain, period_s=0.2)
     sampler.start()
     try:
         s = run_system(episodes=300, mode="lockstep", static_bits=3, parallel_episodes=3,
