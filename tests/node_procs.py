@@ -123,10 +123,10 @@ class NodeProc:
     def warn_if_cut_short(self) -> None:
         """A node whose shutdown its ExitWatchdog had to cut short passes (its work was done),
         but the test run says so, with the stacks, so that a stuck teardown stays visible."""
-        from dfc_ros.nodes.process import CUT_SHORT_MARK
+        from dfc_ros.nodes.process import cut_short_at
 
         text = self.text()
-        at = text.find(CUT_SHORT_MARK)
+        at = cut_short_at(text)
         if at >= 0:
             warnings.warn(f"{self.name}: {text[max(0, at - 200):][:4000]}", stacklevel=3)
 
@@ -141,6 +141,12 @@ def stop_together(procs: list[NodeProc], sig: int = signal.SIGTERM, timeout: flo
         if p.alive():
             p.proc.send_signal(sig)
     return {p.name: p.wait(timeout) for p in procs}
+
+
+def exit_report(codes: dict[str, int], procs: list[NodeProc]) -> str:
+    """An assertion message for ``codes``: each non-zero exit's code and its log's tail."""
+    return f"{codes}" + "".join(f"\n--- {p.name} (exit {codes[p.name]}), end of its log:\n{p.text()[-3000:]}"
+                                for p in procs if codes.get(p.name, 0) != 0)
 
 
 def stop_all(procs: list[NodeProc], timeout: float = 20.0) -> None:

@@ -16,7 +16,7 @@ from typing import Any
 
 import pytest
 from conftest import next_domain_id
-from node_procs import NodeProc, Peer, make_tiny_models, stop_all, stop_together, wait_until
+from node_procs import NodeProc, Peer, exit_report, make_tiny_models, stop_all, stop_together, wait_until
 from rosbags.highlevel import AnyReader
 
 from dfc_ros.bag.reader import is_complete, iter_raw, read_messages
@@ -94,7 +94,7 @@ def test_recorder_kill9_leaves_a_recoverable_bag(tmp_path: Path, ros_domain: int
         time.sleep(0.5)
         assert robot.alive() and observer.alive() and sim.alive()
         codes = stop_together([sim, observer, robot])
-        assert codes == {"sim": 0, "observer": 0, "robot": 0}, codes
+        assert codes == {"sim": 0, "observer": 0, "robot": 0}, exit_report(codes, procs)
     finally:
         stop_all(procs)
 
@@ -202,7 +202,7 @@ def test_kill9_and_restart_resumes(tmp_path: Path, ros_domain: int, models: dict
         assert sim.wait(5) == 0, sim.text()[-3000:]
         peer.spin_for(0.5)
         codes = stop_together([survivor, restarted])
-        assert codes == {survivor.name: 0, restarted.name: 0}, codes
+        assert codes == {survivor.name: 0, restarted.name: 0}, exit_report(codes, procs)
         assert stop_together([recorder]) == {"recorder": 0}
     finally:
         stop_all(procs)
@@ -319,7 +319,7 @@ def test_sim_kill9_and_restart_starts_a_new_run(tmp_path: Path, ros_domain: int,
         assert sim2.wait(5) == 0, sim2.text()[-3000:]
         peer.spin_for(0.5)
         codes = stop_together([observer, robot])
-        assert codes == {"observer": 0, "robot": 0}, codes
+        assert codes == {"observer": 0, "robot": 0}, exit_report(codes, procs)
     finally:
         stop_all(procs)
         peer.close()
@@ -387,7 +387,7 @@ def test_start_order_does_not_matter(tmp_path: Path, models: dict[str, Path],
         assert procs["sim"].wait(120) == 0, procs["sim"].text()[-3000:]
         codes = stop_together([procs["robot"], procs["observer"]])
         codes.update(stop_together([procs["recorder"]]))
-        assert codes == {"robot": 0, "observer": 0, "recorder": 0}, codes
+        assert codes == {"robot": 0, "observer": 0, "recorder": 0}, exit_report(codes, list(procs.values()))
     finally:
         stop_all(list(procs.values()))
     s = procs["sim"].stats()
@@ -484,15 +484,21 @@ def test_exit_watchdog_ends_a_stuck_shutdown_and_shows_where(arm: str) -> None:
 
 
 def test_exit_watchdog_backstop_ends_a_process_whose_exit_hangs() -> None:
-    """The last resort armed for the DDS teardown: SIGALRM ends the process even where no
-    Python code runs any more (here: a process that never exits)."""
-    code = ("import time\n"
+    """The last resort armed for the DDS teardown ends the process with the node's own exit
+    code even while C code holds the GIL (no Python thread, the watchdog's included, can run:
+    a call through ``ctypes.PyDLL`` keeps the GIL), and prints the stacks first."""
+    code = ("import ctypes\n"
             "from dfc_ros.nodes.process import ExitWatchdog\n"
-            "ExitWatchdog.backstop(1.0)\n"
-            "time.sleep(30)\n")
+            "ExitWatchdog.backstop(1.5, 3)\n"
+            "def stuck_holding_the_gil():\n"
+            "    ctypes.PyDLL(None).sleep(30)\n"
+            "stuck_holding_the_gil()\n")
     t0 = time.monotonic()
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=20)
-    assert out.returncode == -signal.SIGALRM and time.monotonic() - t0 < 15, out
+    assert out.returncode == 3 and time.monotonic() - t0 < 15, out
+    from dfc_ros.nodes.process import cut_short_at
+
+    assert cut_short_at(out.stderr) >= 0 and "stuck_holding_the_gil" in out.stderr, out.stderr
 
 
 def test_run_summary_names_a_node_whose_shutdown_was_cut_short(tmp_path: Path) -> None:
@@ -501,7 +507,8 @@ def test_run_summary_names_a_node_whose_shutdown_was_cut_short(tmp_path: Path) -
 
     from rich.console import Console
 
-    from dfc_ros.nodes.launch import CUT_SHORT_MARK, print_run_summary, summarize
+    from dfc_ros.nodes.launch import print_run_summary, summarize
+    from dfc_ros.nodes.process import CUT_SHORT_MARK
 
     logs = {"robot": tmp_path / "robot.log", "sim": tmp_path / "sim.log"}
     logs["robot"].write_text(f"dfc-robot: the DDS teardown{CUT_SHORT_MARK}6 s; exiting (code 0).\n")

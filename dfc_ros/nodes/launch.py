@@ -35,7 +35,7 @@ from pathlib import Path
 from typing import Any
 
 from dfc_ros.nodes.auth import SCHEME, TAG_BYTES
-from dfc_ros.nodes.process import CUT_SHORT_MARK, is_loopback, write_json_atomic
+from dfc_ros.nodes.process import cut_short_at, is_loopback, write_json_atomic
 
 # Network safety: the launcher's own environment (and so its children's) is localhost-only.
 os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
@@ -424,8 +424,6 @@ def _run(cfg: RunConfig, print_summary: bool) -> dict[str, Any]:
     for name, code in codes.items():
         if failure is None and code != 0:
             failure = f"{name} node exited with code {code}"
-            if code == -signal.SIGALRM:
-                failure += " (SIGALRM: its exit hung after the DDS teardown; see ExitWatchdog.backstop)"
         if failure is None and stats.get(name) is None:
             failure = f"{name} node wrote no stats ({stats_paths[name]})"
     summary = summarize(stats, bag_path, wall, codes, logs)
@@ -523,7 +521,7 @@ def summarize(stats: dict[str, dict[str, Any] | None], bag: Path | None, wall_s:
         "wall_s": wall_s,
         "episodes_unix_s": sim.get("episodes_unix_s", [None, None]),  # the sim's first state .. last episode
         "exit_codes": codes,
-        "shutdowns_cut_short": sorted(n for n, p in logs.items() if _log_has(p, CUT_SHORT_MARK)),
+        "shutdowns_cut_short": sorted(n for n, p in logs.items() if _log_cut_short(p)),
         "logs": {n: str(p) for n, p in logs.items()},
     }
 
@@ -534,9 +532,9 @@ def _auth_line(auth: dict[str, Any]) -> str:
     return f"{auth['scheme']}, +{auth['tag_bytes']} B/msg"
 
 
-def _log_has(path: Path, text: str) -> bool:
+def _log_cut_short(path: Path) -> bool:
     try:
-        return text in path.read_text(errors="replace")
+        return cut_short_at(path.read_text(errors="replace")) >= 0
     except OSError:
         return False
 

@@ -5,9 +5,9 @@ samples, and the watchdog that bounds its shutdown. Importing this module does n
 from __future__ import annotations
 
 import argparse
+import ctypes
 import faulthandler
 import json
-import math
 import os
 import signal
 import sys
@@ -120,6 +120,15 @@ class SampleWindow:
 TEARDOWN_LIMIT_S: float = 6.0
 # What ExitWatchdog prints when it fires (the run summary and the tests look for it in the logs).
 CUT_SHORT_MARK: str = " did not finish within "
+# What faulthandler prints when the exit backstop's stack dump fires (dump_traceback_later).
+BACKSTOP_MARK: str = "Timeout (0:"
+
+
+def cut_short_at(log: str) -> int:
+    """Where in a node's log its shutdown was cut short (the watchdog's or the backstop's
+    mark), else -1."""
+    found = [i for i in (log.find(CUT_SHORT_MARK), log.find(BACKSTOP_MARK)) if i >= 0]
+    return min(found, default=-1)
 
 
 class ExitWatchdog:
@@ -180,17 +189,21 @@ class ExitWatchdog:
         """The node's work is done (stats written, exit code known): bound what is left, the
         DDS teardown (TEARDOWN_LIMIT_S) and the process exit (:meth:`backstop`, 2 s later)."""
         self.exit_code = int(exit_code)
+        for stream in (sys.stdout, sys.stderr):  # the backstop's _exit flushes nothing
+            stream.flush()
         self.arm(TEARDOWN_LIMIT_S, "the DDS teardown")
-        self.backstop(TEARDOWN_LIMIT_S + 2.0)
+        self.backstop(TEARDOWN_LIMIT_S + 2.0, self.exit_code)
 
     @staticmethod
-    def backstop(seconds: float) -> None:
-        """The kernel ends the process (SIGALRM's default action, exit status -14) if it still
-        runs ``seconds`` from now: this also covers the exit itself, after Python's finalization
-        stopped the watchdog's thread (Fast DDS's static destructors have hung processes at
-        exit, e.g. eProsima/Fast-DDS#1921). Main thread only."""
-        signal.signal(signal.SIGALRM, signal.SIG_DFL)
-        signal.alarm(max(1, math.ceil(seconds)))
+    def backstop(seconds: float, exit_code: int) -> None:
+        """End the process with ``exit_code`` if it still runs ``seconds`` from now, even
+        where no Python thread can run: the DDS teardown's C++ calls hold the GIL (a Fast DDS
+        teardown once hung so after a peer was killed), and Python's finalization stops the
+        watchdog's thread (Fast DDS's static destructors have hung processes at exit,
+        eProsima/Fast-DDS#1921). A POSIX timer's own thread calls ``_exit(exit_code)``;
+        ``faulthandler``'s C thread prints every Python stack half a second before."""
+        faulthandler.dump_traceback_later(max(0.5, seconds - 0.5))
+        _native_exit_timer(seconds, exit_code)
 
     def _fire(self, seconds: float, phase: str) -> None:
         print(f"{self.prog}: {phase}{CUT_SHORT_MARK}{seconds:g} s; exiting "
@@ -199,11 +212,51 @@ class ExitWatchdog:
         exit_process(self.exit_code)
 
 
+class _Timespec(ctypes.Structure):
+    _fields_ = [("tv_sec", ctypes.c_long), ("tv_nsec", ctypes.c_long)]
+
+
+class _Itimerspec(ctypes.Structure):
+    _fields_ = [("it_interval", _Timespec), ("it_value", _Timespec)]
+
+
+class _SigevThread(ctypes.Structure):
+    _fields_ = [("function", ctypes.c_void_p), ("attribute", ctypes.c_void_p)]
+
+
+class _SigevUnion(ctypes.Union):
+    _fields_ = [("pad", ctypes.c_int * 12), ("tid", ctypes.c_int), ("thread", _SigevThread)]
+
+
+class _Sigevent(ctypes.Structure):  # Linux's struct sigevent (64 bytes)
+    _fields_ = [("value", ctypes.c_void_p), ("signo", ctypes.c_int), ("notify", ctypes.c_int),
+                ("un", _SigevUnion)]
+
+
+_SIGEV_THREAD = 2
+_CLOCK_MONOTONIC = 1
+
+
+def _native_exit_timer(seconds: float, exit_code: int) -> None:
+    """``timer_create(SIGEV_THREAD)`` whose notification function is libc's ``_exit`` and
+    whose value is ``exit_code``: on expiry a new native thread calls ``_exit(exit_code)``,
+    which needs neither the GIL nor a live interpreter. Once per process (the last teardown)."""
+    libc = ctypes.CDLL(None, use_errno=True)
+    event = _Sigevent(value=int(exit_code), notify=_SIGEV_THREAD)
+    event.un.thread.function = ctypes.cast(libc._exit, ctypes.c_void_p).value
+    timer = ctypes.c_void_p()
+    if libc.timer_create(_CLOCK_MONOTONIC, ctypes.byref(event), ctypes.byref(timer)) != 0:
+        raise OSError(ctypes.get_errno(), "timer_create for the exit backstop failed")
+    whole = int(seconds)
+    when = _Itimerspec(it_value=_Timespec(whole, int((seconds - whole) * 1e9)))
+    if libc.timer_settime(timer, 0, ctypes.byref(when), None) != 0:
+        raise OSError(ctypes.get_errno(), "timer_settime for the exit backstop failed")
+
+
 def exit_process(code: int) -> NoReturn:
     """End a node process whose work and ROS shutdown are done, without the interpreter's
     finalization: Fast DDS's static destructors have hung processes at exit
-    (eProsima/Fast-DDS#1921), which the backstop's SIGALRM then ended with status -14 although
-    the node had finished. Everything a node writes is written and closed by then (stats,
+    (eProsima/Fast-DDS#1921). Everything a node writes is written and closed by then (stats,
     bag); stdout and stderr are flushed here."""
     for stream in (sys.stdout, sys.stderr):
         try:
