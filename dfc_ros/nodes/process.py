@@ -189,8 +189,7 @@ class ExitWatchdog:
         """The node's work is done (stats written, exit code known): bound what is left, the
         DDS teardown (TEARDOWN_LIMIT_S) and the process exit (:meth:`backstop`, 2 s later)."""
         self.exit_code = int(exit_code)
-        for stream in (sys.stdout, sys.stderr):  # the backstop's _exit flushes nothing
-            stream.flush()
+        _flush_std_streams()  # the backstop's _exit flushes nothing
         self.arm(TEARDOWN_LIMIT_S, "the DDS teardown")
         self.backstop(TEARDOWN_LIMIT_S + 2.0, self.exit_code)
 
@@ -242,14 +241,15 @@ def _native_exit_timer(seconds: float, exit_code: int) -> None:
     whose value is ``exit_code``: on expiry a new native thread calls ``_exit(exit_code)``,
     which needs neither the GIL nor a live interpreter. Once per process (the last teardown)."""
     libc = ctypes.CDLL(None, use_errno=True)
+    rt = libc if hasattr(libc, "timer_create") else ctypes.CDLL("librt.so.1", use_errno=True)  # glibc < 2.34
     event = _Sigevent(value=int(exit_code), notify=_SIGEV_THREAD)
     event.un.thread.function = ctypes.cast(libc._exit, ctypes.c_void_p).value
     timer = ctypes.c_void_p()
-    if libc.timer_create(_CLOCK_MONOTONIC, ctypes.byref(event), ctypes.byref(timer)) != 0:
+    if rt.timer_create(_CLOCK_MONOTONIC, ctypes.byref(event), ctypes.byref(timer)) != 0:
         raise OSError(ctypes.get_errno(), "timer_create for the exit backstop failed")
     whole = int(seconds)
     when = _Itimerspec(it_value=_Timespec(whole, int((seconds - whole) * 1e9)))
-    if libc.timer_settime(timer, 0, ctypes.byref(when), None) != 0:
+    if rt.timer_settime(timer, 0, ctypes.byref(when), None) != 0:
         raise OSError(ctypes.get_errno(), "timer_settime for the exit backstop failed")
 
 
@@ -258,12 +258,16 @@ def exit_process(code: int) -> NoReturn:
     finalization: Fast DDS's static destructors have hung processes at exit
     (eProsima/Fast-DDS#1921). Everything a node writes is written and closed by then (stats,
     bag); stdout and stderr are flushed here."""
+    _flush_std_streams()
+    os._exit(code)
+
+
+def _flush_std_streams() -> None:
     for stream in (sys.stdout, sys.stderr):
         try:
             stream.flush()
         except (OSError, ValueError):  # closed or broken pipe: nothing left to lose
             pass
-    os._exit(code)
 
 
 def enable_stack_dumps() -> None:
