@@ -200,7 +200,8 @@ def test_psnr_into_the_target_buffer_is_the_same_psnr() -> None:
 def test_decoded_frames_cache_and_measured_episodes_keep_the_psnr() -> None:
     """The robot-side images from the message cache give the PSNR of decoding every message
     (a cache of size 0), coarse messages do repeat (cache hits), and leaving episodes out of
-    the measurement changes nothing for the others (theirs is NaN)."""
+    the measurement changes nothing for the others (theirs is NaN), also when an episode left
+    out at some steps is measured again (its image catches up with what arrived meanwhile)."""
     from dfc_ros import models_registry
     from dfc_ros.agents.robot import Robot
     from dfc_ros.envs.system import DecodedFrames, RemoteSystem
@@ -208,19 +209,22 @@ def test_decoded_frames_cache_and_measured_episodes_keep_the_psnr() -> None:
     vq = load_vqvae(models_registry.vqvae_path())
     robot = Robot.load(models_registry.robot_path("robust"))
     n = 6
-    systems = [RemoteSystem(n, 3, vq, robot, reconstruct=True) for _ in range(3)]
+    systems = [RemoteSystem(n, 3, vq, robot, reconstruct=True) for _ in range(4)]
     systems[0].decoded = DecodedFrames(vq, size=0)  # decodes every message
     measured = np.array([True, False, True, True, False, True])
     rng = np.random.default_rng(0)
     for _ in range(15):
         bits = rng.choice([0, 1, 1, 1, 2, 6], n)
+        sampled = rng.random(n) < 0.3  # as psnr_every > 1 measures: some steps of each episode
         results = []
         for k, system in enumerate(systems):
             system.observe()
             if k == 0:  # what the camera saw this step (transmit then steps the env)
                 camera = np.stack([system.env.prev_frame, system.env.frame], 1) / 255.0
-            results.append(system.transmit(bits, measured=measured if k == 2 else None))
-        ref, cached, part = results
+            results.append(system.transmit(bits, measured={2: measured, 3: sampled}.get(k)))
+        ref, cached, part, sample = results
+        assert np.allclose(sample.psnr_db[sampled], ref.psnr_db[sampled], atol=1e-4)
+        assert np.isnan(sample.psnr_db[~sampled]).all()
         live = ~ref.done  # an ended episode's image is reset after the measurement
         recon = systems[0].recon.numpy().astype(np.float64)[live]  # the definition, in numpy
         want = -10 * np.log10(((recon - camera[live]) ** 2).reshape(int(live.sum()), -1).mean(1))

@@ -51,14 +51,16 @@ def _same(a: dict, b: dict) -> bool:
 
 def test_validation_score_is_each_levels_objective() -> None:
     run = EpisodeSums(length=np.array([10, 30]), steps=40, hist=np.zeros(7), with_psnr=True,
-                      sums={"reward": 24.0, "bytes": 80.0, "psnr": 800.0, "mse": 2.0})
+                      sums={"reward": 24.0, "bytes": 80.0, "psnr": 800.0, "mse": 2.0},
+                      psnr_sum=np.array([200.0, 600.0]), psnr_steps=np.array([10, 30]))
     assert observer_train.validation_score("C", 0.1, run) == pytest.approx((24.0 - 8.0) / 2)  # per episode
     assert observer_train.validation_score("A", 0.1, run) == pytest.approx((800.0 - 8.0) / 40)  # per step
     assert observer_train.validation_score("B", 0.01, run) == pytest.approx((-2.0 - 0.8) / 40)
     # With Level B's survival reward, the return per episode: a fall costs the steps it cuts off.
     assert observer_train.validation_score("B", 0.01, run, 0.1) == pytest.approx((-2.0 + 0.1 * 40 - 0.8) / 2)
     short = EpisodeSums(length=np.array([5, 5]), steps=10, hist=np.zeros(7), with_psnr=True,
-                        sums={"reward": 6.0, "bytes": 0.0, "psnr": 200.0, "mse": 0.1})
+                        sums={"reward": 6.0, "bytes": 0.0, "psnr": 200.0, "mse": 0.1},
+                        psnr_sum=np.array([100.0, 100.0]), psnr_steps=np.array([5, 5]))
     assert observer_train.validation_score("B", 0.01, short) > observer_train.validation_score("B", 0.01, run)
     assert observer_train.validation_score("B", 0.01, short, 0.1) < observer_train.validation_score("B", 0.01, run, 0.1)
 

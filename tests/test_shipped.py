@@ -78,3 +78,19 @@ def test_real_time_keeps_the_lockstep_episodes(tmp_path):
     # Rare, not none: a loaded 2-core CI has missed 1.5 % of the steps; a robot that stopped
     # acting on silence (its clock lock) would miss most of them (the observer skips most steps).
     assert rt["deadline_misses"] <= 0.05 * rt["steps"], (rt["deadline_misses"], faults)
+
+
+def test_psnr_on_a_sample_of_steps_estimates_the_full_measure() -> None:
+    """``psnr_every=4`` (the shipped Level A observer): the same run (lengths, bits, levels),
+    the PSNR of about a quarter of the steps, within a few of its standard errors of the PSNR
+    of every step."""
+    observer = models_registry.observer_path("A", 2.0, "robust", distortion=True)
+    common = dict(episodes=6, seed=777, robot=str(ROBOT), estimator="", observer=str(observer))
+    full = evaluate(EvalConfig(**common))
+    part = evaluate(EvalConfig(psnr_every=4, **common))
+    for key in ("mean_episode_length", "avg_bits_per_feature", "level_histogram"):
+        assert part[key] == full[key], key
+    steps = round(full["mean_episode_length"] * 6)
+    assert full["psnr_steps"] == steps
+    assert abs(part["psnr_steps"] - steps / 4) < 4 * (steps * 0.25 * 0.75) ** 0.5, part["psnr_steps"]
+    assert 0 < part["psnr_sem_db"] and abs(part["psnr_db"] - full["psnr_db"]) < 4 * part["psnr_sem_db"]

@@ -168,6 +168,11 @@ class RemoteSystem(_ObservedEpisodes):
         self.recon: torch.Tensor | None = None
         self.decoded = DecodedFrames(vqvae) if reconstruct else None
         self._camera_images: torch.Tensor | None = None  # psnr_db's buffer, kept across steps
+        # Each slot's last delivered message (codebook bits, indices) and whether its image lags
+        # it (a message arrived while its PSNR was not measured): decoded when next measured.
+        self._last_bits = torch.zeros(n, dtype=torch.long)
+        self._last_idx = torch.zeros(n, N_FEATURES, dtype=torch.long)
+        self._stale = np.zeros(n, bool)
 
     def _psnr(self, wanted: np.ndarray) -> np.ndarray:
         """PSNR of the robot side's images against the camera's observations, for the
@@ -188,9 +193,10 @@ class RemoteSystem(_ObservedEpisodes):
 
     @torch.no_grad()
     def transmit(self, bits: np.ndarray, measured: np.ndarray | None = None) -> StepResult:
-        """``measured``: the episodes whose PSNR is wanted (evaluation: the unfinished ones;
-        default all). The others' robot-side image is not kept up to date and their
-        ``psnr_db`` is NaN: leave an episode out from some step on, never put it back."""
+        """``measured``: the episodes whose PSNR is wanted this step (default all); the others'
+        ``psnr_db`` is NaN and their robot-side image is only decoded the next time they are
+        measured (evaluation leaves finished episodes out, and with ``psnr_every`` > 1 the
+        steps not sampled)."""
         assert self._observed, "observe() first"
         sent = np.asarray(bits)
         delivered = sent
@@ -206,11 +212,19 @@ class RemoteSystem(_ObservedEpisodes):
             if self.recon is None:
                 self.recon = self.vqvae.decode(self.robot.receiver.held.reshape(self.n, 8, 8))
             wanted = self._measured(measured)
-            wanted_t = torch.from_numpy(wanted)
-            got = (bits_t > 0) & wanted_t
+            got = bits_t > 0
             if got.any():
+                self._last_bits[got] = bits_t[got]
+                self._last_idx[got] = idx[got].long()
+                self._stale |= got.numpy()
+            refresh = self._stale & wanted
+            if refresh.any():
                 assert self.decoded is not None  # made with reconstruct=True
-                self.recon[got] = self.decoded.decode(bits_t[got], idx[got], zq[got])
+                r = torch.from_numpy(refresh)
+                # The robot side's held features are its last delivered message's.
+                self.recon[r] = self.decoded.decode(self._last_bits[r], self._last_idx[r],
+                                                    self.robot.receiver.held[r])
+                self._stale &= ~refresh
             psnr_db = np.full(self.n, np.nan)
             psnr_db[wanted] = self._psnr(wanted)
         if self.estimator is not None:
@@ -228,6 +242,7 @@ class RemoteSystem(_ObservedEpisodes):
                 self.estimator.reset(mask)
             if self.recon is not None:
                 self.recon[mask] = self.vqvae.decode(torch.zeros(int(mask.sum()), 8, 8))
+                self._stale &= ~done
         self._observed = False
         return StepResult(sent, delivered, state, action, prob_right, reward, term, trunc, psnr_db, state_mse,
                           payload_bytes=sent.astype(np.float64))

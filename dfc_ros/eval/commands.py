@@ -67,6 +67,8 @@ def eval_cmd(
     episodes: Annotated[int, typer.Option(min=1, help="test episodes")] = 100,
     seed: Annotated[int, typer.Option(help="test seed (training seeds are < 1000)")] = 10_000,
     psnr: Annotated[bool, typer.Option(help="measure robot-side reconstruction PSNR")] = True,
+    psnr_every: Annotated[int, typer.Option(
+        min=1, help="PSNR on a random 1/N of the steps (fewer decodes; psnr_sem_db is its standard error)")] = 1,
     loss: Annotated[float, typer.Option(min=0.0, max=1.0, help="channel erasure probability per message")] = 0.0,
     feedback: Annotated[bool, typer.Option(
         help="the observer's copies of the robot side follow what the robot reports it received "
@@ -87,7 +89,7 @@ def eval_cmd(
     if jpeg is not None or neural_codec is not None:
         _eval_image_codec(jpeg, neural_codec, episodes, seed, json_path, models)  # type: ignore[arg-type]
         return
-    cfg = EvalConfig(episodes=episodes, seed=seed, psnr=psnr, loss=loss, feedback=feedback,
+    cfg = EvalConfig(episodes=episodes, seed=seed, psnr=psnr, psnr_every=psnr_every, loss=loss, feedback=feedback,
                      robot=str(models_registry.model_path(models_registry.robot_name(robot), models)),
                      vqvae=str(models_registry.vqvae_path(models)),
                      estimator=str(models_registry.estimator_path(models)))

@@ -45,6 +45,7 @@ from dfc_ros.agents.observer import (
 )
 from dfc_ros.agents.robot import Robot
 from dfc_ros.codec.vqvae import MAX_BITS, N_FEATURES, load_vqvae
+from dfc_ros.envs.erasure import uniform
 from dfc_ros.envs.system import ImageRemoteSystem, RemoteSystem, StepResult, make_system
 from dfc_ros.eval import message_bytes
 
@@ -74,6 +75,8 @@ class EvalConfig:
     vqvae: str = str(models_registry.vqvae_path())  # VQ-VAE checkpoint
     estimator: str = str(models_registry.estimator_path())  # Level B estimator ("" = skip MSE)
     psnr: bool = True  # measure the robot-side reconstruction PSNR (costs a decode per message)
+    # PSNR on a random 1/psnr_every of the steps (decodes only for those; psnr_sem_db is its standard error)
+    psnr_every: int = 1
     loss: float = 0.0  # channel erasure probability per sent message (see envs/system.py)
     # observers' copies of the robot side follow what the robot reports it received (False: open loop)
     feedback: bool = True
@@ -128,7 +131,9 @@ def evaluate(cfg: EvalConfig, probe: StepProbe | None = None) -> dict:
             raise ValueError("step probes read the VQ-VAE link: not over the JPEG link")
         probe.attach(system)
     t0 = time.perf_counter()
-    run = run_episodes(system, chooser, n, probe, feedback=cfg.feedback)
+    run = run_episodes(system, chooser, n, probe, feedback=cfg.feedback, psnr_every=cfg.psnr_every,
+                       psnr_seed=cfg.seed)
+    psnr_db, psnr_sem = run.psnr_mean_sem() if run.with_psnr else (None, None)
     steps, sums, length = run.steps, run.sums, run.length
     hist = run.hist / run.hist.sum()
     sent_fraction = 1.0 - float(hist[0])
@@ -148,7 +153,10 @@ def evaluate(cfg: EvalConfig, probe: StepProbe | None = None) -> dict:
         "bytes_per_step": sums["bytes"] / steps,
         "cdr_bytes_per_step": cdr["realtime"],
         "cdr_bytes_per_step_lockstep": cdr["lockstep"],
-        "psnr_db": sums["psnr"] / steps if run.with_psnr else None,
+        "psnr_db": psnr_db,
+        "psnr_sem_db": psnr_sem,
+        "psnr_every": cfg.psnr_every,
+        "psnr_steps": int(run.psnr_steps.sum()) if run.with_psnr else None,
         "state_mse": sums["mse"] / steps if est is not None else None,
         "rmsd_angle": float(np.sqrt(sums["th2"] / steps)),
         "rmsd_position": float(np.sqrt(sums["x2"] / steps)),
@@ -171,17 +179,50 @@ class EpisodeSums:
     sums: dict[str, float]  # bits, bytes, reward, psnr, mse, x2, th2 (squared x, theta), sent, delivered
     hist: np.ndarray  # (MAX_BITS + 1,) steps at each codebook level 0..6 (action baselines: 0 none, 1 sent)
     with_psnr: bool  # whether the system measured PSNR
+    # per episode: the PSNR summed over its measured steps, and how many (all its steps at psnr_every 1)
+    psnr_sum: np.ndarray
+    psnr_steps: np.ndarray
+
+    def psnr_mean_sem(self) -> tuple[float, float]:
+        """The mean PSNR per measured step and its standard error over episodes (the ratio
+        estimator's, episodes as clusters: it counts the episode-to-episode spread and, with
+        ``psnr_every`` > 1, the sampling of steps)."""
+        n_steps = self.psnr_steps.astype(np.float64)
+        if n_steps.sum() == 0:  # a sample too sparse for these episodes
+            return float("nan"), float("nan")
+        mean = self.sums["psnr"] / float(n_steps.sum())  # summed step by step, as before the sample existed
+        e = len(n_steps)
+        if e < 2:
+            return mean, 0.0
+        resid = self.psnr_sum - mean * n_steps
+        return mean, float(np.sqrt((resid ** 2).sum() / (e * (e - 1))) / n_steps.mean())
 
 
 Chooser = ObserverRuntime | StaticObserver | VoIObserver | DistortionRule | EstimateRule | ActionObserver
 
 
+_PSNR_STREAM = 0x5053_4E52  # "PSNR": the PSNR sample's hash stream, apart from the erasures' (same seed)
+
+
+def psnr_sample(seed: int, episode: np.ndarray, step: np.ndarray, every: int) -> np.ndarray:
+    """Whether the PSNR of (episode, step) is measured: a random ``1 / every`` of the steps,
+    drawn per step from a hash of (seed, episode, step) (``envs/erasure.uniform``, a stream of
+    its own), so the sample does not depend on what the observer sends (unbiased even for a
+    periodic sender, which every-k-th-step sampling is not)."""
+    if every <= 1:
+        return np.ones(np.shape(episode), bool)
+    return uniform(seed ^ _PSNR_STREAM, episode, step) < 1.0 / every
+
+
 def run_episodes(system: RemoteSystem | ImageRemoteSystem, chooser: Chooser, n: int,
-                 probe: StepProbe | None = None, feedback: bool = True) -> EpisodeSums:
+                 probe: StepProbe | None = None, feedback: bool = True, psnr_every: int = 1,
+                 psnr_seed: int = 0) -> EpisodeSums:
     """One episode in each of the ``n`` slots of a fresh ``system`` (a slot idles once its
     episode ends), ``chooser`` picking the codebook each step (an ``ActionObserver``: the action
     message, ``RemoteSystem.transmit_action``) and told the robot's action and (``feedback``)
-    what it received; the sums of what evaluation reports.
+    what it received; the sums of what evaluation reports. ``psnr_every`` > 1: the PSNR of a
+    random ``1 / psnr_every`` of the steps (``psnr_sample`` with ``psnr_seed``; slot k runs
+    episode k), which saves the decodes of the others.
     Also the observers' and robots' validation during training (train/observer.py, train/robot.py)."""
     active = np.ones(n, bool)
     length = np.zeros(n, np.int64)
@@ -190,6 +231,8 @@ def run_episodes(system: RemoteSystem | ImageRemoteSystem, chooser: Chooser, n: 
     hist = np.zeros(MAX_BITS + 1)
     steps = 0
     with_psnr = False
+    psnr_sum, psnr_steps = np.zeros(n), np.zeros(n, np.int64)
+    slots = np.arange(n)
     while active.any():
         z = system.observe()
         if isinstance(chooser, ActionObserver):
@@ -197,7 +240,8 @@ def run_episodes(system: RemoteSystem | ImageRemoteSystem, chooser: Chooser, n: 
                 raise ValueError("the action baselines run over the VQ-VAE link's system")
             res = system.transmit_action(*chooser.command(z))
         else:
-            res = system.transmit(chooser.choose(z), measured=active)
+            res = system.transmit(chooser.choose(z),
+                                  measured=active & psnr_sample(psnr_seed, slots, length, psnr_every))
         chooser.robot_acted(res.action, res.delivered_bits if feedback else None)
         a = active
         if probe is not None:
@@ -214,7 +258,10 @@ def run_episodes(system: RemoteSystem | ImageRemoteSystem, chooser: Chooser, n: 
         sums["th2"] += float((res.state[a, 2] ** 2).sum())
         with_psnr = res.psnr_db is not None
         if res.psnr_db is not None:
-            sums["psnr"] += float(res.psnr_db[a].sum())
+            m = a & ~np.isnan(res.psnr_db)
+            psnr_sum[m] += res.psnr_db[m]
+            psnr_steps[m] += 1
+            sums["psnr"] += float(res.psnr_db[m].sum())
         if res.state_mse is not None:
             sums["mse"] += float(res.state_mse[a].sum())
         done = res.done
@@ -223,4 +270,4 @@ def run_episodes(system: RemoteSystem | ImageRemoteSystem, chooser: Chooser, n: 
             if probe is not None:
                 probe.reset(done)
         active = active & ~done
-    return EpisodeSums(length, steps, sums, hist, with_psnr)
+    return EpisodeSums(length, steps, sums, hist, with_psnr, psnr_sum, psnr_steps)
