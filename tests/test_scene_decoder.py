@@ -48,6 +48,12 @@ def test_window_mse_is_the_full_frames_mse() -> None:
     full = scene.paste(dec.geo, win, col0)
     want = (full - obs).square().flatten(1).mean(1)
     assert torch.allclose(scene.window_mse(dec.geo, win, col0, obs), want, rtol=1e-4, atol=1e-8)
+    # Training's channels-last batches (stacked so directly): the same values, the same MSE.
+    data = collect_random(5, seed=2)
+    last = observations(data, np.arange(5), torch.channels_last)
+    assert last.is_contiguous(memory_format=torch.channels_last)
+    assert torch.equal(last, observations(data, np.arange(5))) and torch.equal(last, obs)
+    assert torch.allclose(scene.window_mse(dec.geo, win, col0, last), want, rtol=1e-4, atol=1e-8)
 
 
 def test_scene_vqvae_shapes_and_gradients() -> None:

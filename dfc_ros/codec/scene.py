@@ -165,7 +165,7 @@ def window_mse(geo: Geometry, win: torch.Tensor, col0: torch.Tensor, obs: torch.
     ``(N, 2, H, W)``, without making them: outside the windows the frames are the background."""
     r0, r1 = WINDOW_ROWS
     bg = background(geo).to(obs)
-    outside = (obs - bg).square().flatten(1).sum(1)  # everything as background ...
+    outside = (obs - bg).square_().sum((1, 2, 3))  # everything as background ... (no flatten: obs may be channels-last)
     idx = (col0.unsqueeze(-1) + torch.arange(WINDOW_COLS, device=obs.device)).unsqueeze(-2).expand_as(win)
     target = obs[:, :, r0:r1].gather(3, idx)
     bg_win = bg[r0:r1].expand(*win.shape[:2], -1, -1).gather(3, idx)

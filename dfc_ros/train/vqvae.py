@@ -85,10 +85,17 @@ class VQVAEConfig:
         return self.state_weight > 0 or self.control_weight > 0
 
 
-def observations(data: Transitions, idx: np.ndarray) -> torch.Tensor:
+def observations(data: Transitions, idx: np.ndarray,
+                 layout: torch.memory_format = torch.contiguous_format) -> torch.Tensor:
+    """The frame pairs of transitions ``idx`` as ``(N, 2, H, W)`` in [0, 1], stored in ``layout``
+    (channels-last is stacked so directly: the same values without a conversion copy)."""
     cam = DEFAULT_CAMERA
     prev, cur = cam.render_batch(data.prev_state[idx]), cam.render_batch(data.state[idx])
-    return torch.from_numpy(stack_observation(prev, cur))
+    if layout != torch.channels_last:
+        return torch.from_numpy(stack_observation(prev, cur))
+    pairs = np.stack([prev, cur], axis=-1).astype(np.float32)  # (N, H, W, 2)
+    pairs *= 1.0 / 255.0  # as stack_observation scales
+    return torch.from_numpy(pairs).permute(0, 3, 1, 2)
 
 
 @torch.no_grad()
@@ -337,7 +344,7 @@ def train(cfg: VQVAEConfig, data: Transitions | None = None, test: Transitions |
             steps_done = step
             break
         batch = rng.integers(0, len(data), cfg.batch_size)
-        obs = observations(data, batch).contiguous(memory_format=layout)
+        obs = observations(data, batch, layout)
         if step == cfg.warmup_steps:
             # Codewords start on the k-means centres of the warmed-up latents: a VQ trained from
             # scratch on these sparse frames collapses onto two codewords.
