@@ -1,0 +1,198 @@
+"""Level C with a model-based receiver: how few bits keep the pole up when the robot side knows
+CartPole's dynamics (a feasibility measurement for the Level C bar, not a shipped scheme).
+
+Sender: a fixed schedule, a message of ``v`` bits per feature every ``k`` steps from each
+episode's first step (no policy). Receiver (the robot side): an extended Kalman filter over the
+state ``(x, x_dot, theta, theta_dot)``: on every step it predicts through the exact CartPole
+step with the action it applied (``sim/cartpole.step_batch``; its Jacobian by central
+differences), and on a message it updates with the VQ-VAE scene decoder's cart position and pole
+angle of the current frame (``SceneDecoder.params``), whose error covariance per codebook is
+measured first on other episodes (random pushes). Controller: the sign of an LQR force on the
+filtered state (discrete Riccati on CartPole's linearization at upright). Baselines in the same
+run: the same controller on the true state (the controller's own limit), and on the general
+Level B estimator's output (an LSTM over the messages and actions, no physics).
+
+    .venv/bin/python bench/model_receiver.py [--episodes 100] [--seeds 10000,20000] \
+        [--schedules 2x8,3x12,6x24,1x4,6x1] [--json results/model_receiver.json]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from dfc_ros import models_registry
+from dfc_ros.agents.estimator import Estimator, EstimatorRuntime
+from dfc_ros.agents.robot import Receiver
+from dfc_ros.codec.scene import SceneDecoder
+from dfc_ros.codec.vqvae import MAX_BITS, VQVAE, load_vqvae
+from dfc_ros.envs.remote_pomdp import CameraCartPole, FeatureLink
+from dfc_ros.sim import cartpole as cp
+
+H = np.array([[1.0, 0.0, 0.0, 0.0], [0.0, 0.0, 1.0, 0.0]])  # the decoder measures x and theta
+P0 = np.diag([0.1, 0.5, 0.01, 0.5])  # prior covariance at an episode's start (reset states are within +-0.05)
+Q = np.diag([1e-8, 1e-6, 1e-8, 1e-6])  # process noise: the sim is deterministic; a floor for the linearization
+
+
+def lqr_gain() -> np.ndarray:
+    """The LQR gain of CartPole's Euler step linearized at upright (force as input)."""
+    eps = 1e-5
+
+    def step(s: np.ndarray, force: float) -> np.ndarray:
+        x, xd, th, thd = s
+        temp = (force + cp.POLE_MASS_LENGTH * thd ** 2 * np.sin(th)) / cp.TOTAL_MASS
+        tha = (cp.GRAVITY * np.sin(th) - np.cos(th) * temp) / (
+            cp.POLE_HALF_LENGTH * (4.0 / 3.0 - cp.MASS_POLE * np.cos(th) ** 2 / cp.TOTAL_MASS))
+        xa = temp - cp.POLE_MASS_LENGTH * tha * np.cos(th) / cp.TOTAL_MASS
+        return np.array([x + cp.TAU * xd, xd + cp.TAU * xa, th + cp.TAU * thd, thd + cp.TAU * tha])
+
+    s0 = np.zeros(4)
+    a = np.stack([(step(s0 + eps * e, 0.0) - step(s0 - eps * e, 0.0)) / (2 * eps) for e in np.eye(4)], 1)
+    b = ((step(s0, eps) - step(s0, -eps)) / (2 * eps)).reshape(4, 1)
+    q, r = np.diag([1.0, 1.0, 100.0, 10.0]), np.array([[0.01]])
+    p = q.copy()
+    for _ in range(5000):
+        k = np.linalg.solve(r + b.T @ p @ b, b.T @ p @ a)
+        p = q + a.T @ p @ (a - b @ k)
+    return k[0]
+
+
+def jacobians(s: np.ndarray, action: np.ndarray, eps: float = 1e-6) -> np.ndarray:
+    """``d step_batch / d state`` at each row of ``s`` ``(N, 4)`` -> ``(N, 4, 4)``."""
+    n = len(s)
+    plus = (s[:, None, :] + eps * np.eye(4)[None]).reshape(-1, 4)
+    minus = (s[:, None, :] - eps * np.eye(4)[None]).reshape(-1, 4)
+    a = np.repeat(action, 4)
+    d = (cp.step_batch(plus, a) - cp.step_batch(minus, a)).reshape(n, 4, 4) / (2 * eps)
+    return d.transpose(0, 2, 1)  # rows: outputs, columns: the perturbed input
+
+
+def decoded_positions(vq: VQVAE, link: FeatureLink, env: CameraCartPole, bits: np.ndarray) -> np.ndarray:
+    """The scene decoder's (x, theta) of the current frame from each episode's ``bits`` message."""
+    z = link.encode_frames(env.prev_frame, env.frame)
+    _, zq = link.quantize(z, torch.as_tensor(np.maximum(bits, 1)))
+    decoder = vq.decoder
+    assert isinstance(decoder, SceneDecoder), "the measurement is the scene decoder's"
+    with torch.no_grad():
+        return decoder.params(zq.reshape(len(bits), 8, -1)).numpy().astype(np.float64)[:, 1, :2]
+
+
+def measurement_noise(vq: VQVAE, n: int = 400, steps: int = 15, seed: int = 777) -> dict[int, np.ndarray]:
+    """Per codebook, the covariance of the decoded (x, theta) error on random-push episodes."""
+    env = CameraCartPole(n, seed)
+    link = FeatureLink(vq, env.camera)
+    rng = np.random.default_rng(seed)
+    errs: dict[int, list[np.ndarray]] = {b: [] for b in range(1, MAX_BITS + 1)}
+    for _ in range(steps):
+        for b in errs:
+            errs[b].append(decoded_positions(vq, link, env, np.full(n, b)) - env.state[:, [0, 2]])
+        env.step(rng.integers(0, 2, n))
+    return {b: np.cov(np.concatenate(e).T) for b, e in errs.items()}
+
+
+def run(vq: VQVAE, estimator: Estimator, gain: np.ndarray, noise: dict[int, np.ndarray], n: int, seed: int,
+        bits_per: int, every: int, receiver: str) -> dict:
+    """``n`` episodes (one per slot) with the schedule ``bits_per`` every ``every`` steps, the
+    controller acting on ``receiver``'s state: "ekf", "estimator" or "truth" (nothing sent)."""
+    env = CameraCartPole(n, seed)
+    link = FeatureLink(vq, env.camera)
+    held, est = Receiver(n), EstimatorRuntime(estimator, n)
+    s, p = np.zeros((n, 4)), np.tile(P0, (n, 1, 1))
+    active, length, t = np.ones(n, bool), np.zeros(n, np.int64), np.zeros(n, np.int64)
+    bits_sent, sq_err, steps = 0.0, 0.0, 0
+    while active.any():
+        bits = np.where(t % every == 0, bits_per, 0) if receiver != "truth" else np.zeros(n, np.int64)
+        if receiver == "ekf":
+            got = np.nonzero(bits > 0)[0]
+            if len(got):
+                zpos = decoded_positions(vq, link, env, bits)[got]
+                r = np.stack([noise[int(b)] for b in bits[got]])
+                hp = H @ p[got]  # (k, 2, 4)
+                gain_k = np.linalg.solve(hp @ H.T + r, hp).transpose(0, 2, 1)  # (k, 4, 2)
+                s[got] += np.einsum("kij,kj->ki", gain_k, zpos - s[got] @ H.T)
+                p[got] = p[got] - gain_k @ hp
+            use = s
+        elif receiver == "estimator":
+            z = link.encode_frames(env.prev_frame, env.frame)
+            bt = torch.as_tensor(bits)
+            held.receive(link.quantize(z, bt)[1], bt)
+            use = est.estimate(held).numpy().astype(np.float64)
+        else:
+            use = env.state.copy()
+        action = ((-(use @ gain)) > 0).astype(np.int64)
+        sq_err += float(((use - env.state) ** 2).mean(1)[active].sum())
+        bits_sent += float(bits[active].sum())
+        steps += int(active.sum())
+        if receiver == "ekf":
+            jac = jacobians(s, action)
+            p = jac @ p @ jac.transpose(0, 2, 1) + Q
+            s = cp.step_batch(s, action)
+        held.acted(action)
+        _, term, trunc = env.step(action)
+        done = term | trunc
+        est.acted(action, done)
+        length[active] += 1
+        t += 1
+        if done.any():
+            t[done] = 0
+            s[done], p[done] = 0.0, P0
+            held.reset(torch.as_tensor(done))
+            est.reset(torch.as_tensor(done))
+        active &= ~done
+    return {"mean_episode_length": float(length.mean()), "sem_episode_length": float(length.std(ddof=1) / np.sqrt(n)),
+            "min_episode_length": int(length.min()), "avg_bits_per_feature": bits_sent / steps,
+            "state_mse": sq_err / steps}
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--episodes", type=int, default=100, help="test episodes per seed")
+    ap.add_argument("--seeds", default="10000,20000", help="episode seeds (the test stream and a second one)")
+    ap.add_argument("--schedules", default="2x8,3x12,6x24,1x4,6x1",
+                    help="VxK: a V-bit message every K steps (V*8/K payload bits a step, V/K bits per feature)")
+    ap.add_argument("--baselines", action=argparse.BooleanOptionalAction, default=True,
+                    help="also the controller on the true state and on the Level B estimator")
+    ap.add_argument("--json", type=Path, default=None, help="write the rows here")
+    args = ap.parse_args()
+    try:
+        seeds = [int(x) for x in args.seeds.split(",")]
+        schedules = [tuple(int(v) for v in s.split("x")) for s in args.schedules.split(",")]
+    except ValueError:
+        ap.error("--seeds: integers; --schedules: VxK items such as 2x8")
+    if args.episodes < 2 or any(len(s) != 2 or not 1 <= s[0] <= MAX_BITS or s[1] < 1 for s in schedules):
+        ap.error(f"--episodes >= 2; each schedule VxK with 1 <= V <= {MAX_BITS} and K >= 1")
+    torch.set_num_threads(2)
+    vq = load_vqvae(models_registry.vqvae_path())
+    estimator = Estimator.load(models_registry.estimator_path())
+    gain = lqr_gain()
+    t0 = time.perf_counter()
+    noise = measurement_noise(vq)
+    rows = []
+    for seed in seeds:
+        cases = [(v, k, "ekf") for v, k in schedules]
+        if args.baselines:
+            cases = [(0, 1, "truth")] + cases + [(v, k, "estimator") for v, k in schedules]
+        for v, k, receiver in cases:
+            r = run(vq, estimator, gain, noise, args.episodes, seed, v, k, receiver)
+            rows.append({"seed": seed, "bits": v, "every": k, "receiver": receiver, **r})
+            print(f"seed {seed} {receiver:9s} {v}-bit every {k:2d}: {r['mean_episode_length']:6.1f} steps "
+                  f"(min {r['min_episode_length']}) at {r['avg_bits_per_feature']:.3f} bits/feature, "
+                  f"state MSE {r['state_mse']:.2e}", flush=True)
+    if args.json:
+        args.json.write_text(json.dumps({
+            "what": "Level C, fixed schedules, a model-based receiver (EKF on the scene decoder's x/theta, CartPole "
+                    "dynamics) and an LQR-sign controller; baselines: the true state, the Level B estimator",
+            "command": f"bench/model_receiver.py --episodes {args.episodes} --seeds {args.seeds} "
+                       f"--schedules {args.schedules}" + ("" if args.baselines else " --no-baselines"),
+            "lqr_gain": gain.tolist(), "measurement_std": {b: np.sqrt(np.diag(c)).tolist() for b, c in noise.items()},
+            "seconds": time.perf_counter() - t0, "rows": rows}, indent=2) + "\n")
+        print(f"wrote {args.json}")
+
+
+if __name__ == "__main__":
+    main()
