@@ -2,18 +2,22 @@
 CartPole's dynamics (a feasibility measurement for the Level C bar, not a shipped scheme).
 
 Sender: a fixed schedule, a message of ``v`` bits per feature every ``k`` steps from each
-episode's first step (no policy). Receiver (the robot side): an extended Kalman filter over the
-state ``(x, x_dot, theta, theta_dot)``: on every step it predicts through the exact CartPole
-step with the action it applied (``sim/cartpole.step_batch``; its Jacobian by central
-differences), and on a message it updates with the VQ-VAE scene decoder's cart position and pole
-angle of the current frame (``SceneDecoder.params``), whose error covariance per codebook is
-measured first on other episodes (random pushes). Controller: the sign of an LQR force on the
-filtered state (discrete Riccati on CartPole's linearization at upright). Baselines in the same
-run: the same controller on the true state (the controller's own limit), and on the general
+episode's first step (no policy), or an event rule: a message whenever the LQR force computed
+from the robot's filter differs by more than ``--trigger`` newtons from the one computed from the
+sender's own filter (which decodes every frame at 6 bits; the sender can hold an exact copy of
+the robot's filter, as it knows what was delivered).
+Receiver (the robot side): an extended Kalman filter over the state ``(x, x_dot, theta,
+theta_dot)``: on every step it predicts through the exact CartPole step with the action it
+applied (``sim/cartpole.step_batch``; its Jacobian by central differences), and on a message it
+updates with the VQ-VAE scene decoder's cart position and pole angle of the current frame
+(``SceneDecoder.params``), whose error covariance per codebook is measured first on other
+episodes (random pushes). Controller: the sign of an LQR force on the filtered state (discrete
+Riccati on CartPole's linearization at upright). Baselines in the same run: the same controller
+on the true state (the controller's own limit), and, on the fixed schedules, on the general
 Level B estimator's output (an LSTM over the messages and actions, no physics).
 
     .venv/bin/python bench/model_receiver.py [--episodes 100] [--seeds 10000,20000] \
-        [--schedules 2x8,3x12,6x24,1x4,6x1] [--json results/model_receiver.json]
+        [--schedules 3x12,6x25,3xe,4xe] [--trigger 15] [--json results/model_receiver.json]
 """
 
 from __future__ import annotations
@@ -37,6 +41,9 @@ from dfc_ros.sim import cartpole as cp
 H = np.array([[1.0, 0.0, 0.0, 0.0], [0.0, 0.0, 1.0, 0.0]])  # the decoder measures x and theta
 P0 = np.diag([0.1, 0.5, 0.01, 0.5])  # prior covariance at an episode's start (reset states are within +-0.05)
 Q = np.diag([1e-8, 1e-6, 1e-8, 1e-6])  # process noise: the sim is deterministic; a floor for the linearization
+# The filter's state is kept in a box around what a running episode can reach (|x| <= 2.4 m, |theta| <= 12 deg
+# before it ends): an estimate far outside it only comes from a diverging linearization.
+BOX = np.array([3.0, 5.0, 0.5, 5.0])
 
 
 def lqr_gain() -> np.ndarray:
@@ -72,6 +79,33 @@ def jacobians(s: np.ndarray, action: np.ndarray, eps: float = 1e-6) -> np.ndarra
     return d.transpose(0, 2, 1)  # rows: outputs, columns: the perturbed input
 
 
+class Filter:
+    """The EKF of ``n`` episodes (see the module doc); ``noise``: the measurement covariance per codebook."""
+
+    def __init__(self, n: int, noise: dict[int, np.ndarray]):
+        self.noise = noise
+        self.s, self.p = np.zeros((n, 4)), np.tile(P0, (n, 1, 1))
+
+    def update(self, zpos: np.ndarray, bits: np.ndarray) -> None:
+        """The decoded (x, theta) ``zpos (N, 2)`` of the episodes where ``bits > 0``."""
+        got = np.nonzero(bits > 0)[0]
+        if not len(got):
+            return
+        r = np.stack([self.noise[int(b)] for b in bits[got]])
+        hp = H @ self.p[got]  # (k, 2, 4)
+        gain = np.linalg.solve(hp @ H.T + r, hp).transpose(0, 2, 1)  # (k, 4, 2)
+        self.s[got] = np.clip(self.s[got] + np.einsum("kij,kj->ki", gain, zpos[got] - self.s[got] @ H.T), -BOX, BOX)
+        self.p[got] = self.p[got] - gain @ hp
+
+    def predict(self, action: np.ndarray) -> None:
+        jac = jacobians(self.s, action)
+        self.p = jac @ self.p @ jac.transpose(0, 2, 1) + Q
+        self.s = np.clip(cp.step_batch(self.s, action), -BOX, BOX)
+
+    def reset(self, done: np.ndarray) -> None:
+        self.s[done], self.p[done] = 0.0, P0
+
+
 def decoded_positions(vq: VQVAE, link: FeatureLink, env: CameraCartPole, bits: np.ndarray) -> np.ndarray:
     """The scene decoder's (x, theta) of the current frame from each episode's ``bits`` message."""
     z = link.encode_frames(env.prev_frame, env.frame)
@@ -96,27 +130,34 @@ def measurement_noise(vq: VQVAE, n: int = 400, steps: int = 15, seed: int = 777)
 
 
 def run(vq: VQVAE, estimator: Estimator, gain: np.ndarray, noise: dict[int, np.ndarray], n: int, seed: int,
-        bits_per: int, every: int, receiver: str) -> dict:
-    """``n`` episodes (one per slot) with the schedule ``bits_per`` every ``every`` steps, the
-    controller acting on ``receiver``'s state: "ekf", "estimator" or "truth" (nothing sent)."""
+        bits_per: int, every: int, receiver: str, trigger: float = 15.0) -> dict:
+    """``n`` episodes (one per slot), the controller acting on ``receiver``'s state: "ekf",
+    "estimator" or "truth" (nothing sent). The sender: a ``bits_per``-bit message every ``every``
+    steps, or with ``every`` 0 whenever the robot's filter's LQR force is more than ``trigger``
+    N from the sender's own filter's (an EKF on a 6-bit decode of every frame; it holds an exact
+    copy of the robot's filter, which only depends on what was delivered) and on each episode's
+    first step."""
     env = CameraCartPole(n, seed)
     link = FeatureLink(vq, env.camera)
     held, est = Receiver(n), EstimatorRuntime(estimator, n)
-    s, p = np.zeros((n, 4)), np.tile(P0, (n, 1, 1))
+    robot, own = Filter(n, noise), Filter(n, noise)
     active, length, t = np.ones(n, bool), np.zeros(n, np.int64), np.zeros(n, np.int64)
     bits_sent, sq_err, steps = 0.0, 0.0, 0
+
+    def push(state: np.ndarray) -> np.ndarray:
+        return ((-(state @ gain)) > 0).astype(np.int64)
+
     while active.any():
-        bits = np.where(t % every == 0, bits_per, 0) if receiver != "truth" else np.zeros(n, np.int64)
+        if receiver == "truth":
+            bits = np.zeros(n, np.int64)
+        elif every > 0:
+            bits = np.where(t % every == 0, bits_per, 0)
+        else:
+            own.update(decoded_positions(vq, link, env, np.full(n, MAX_BITS)), np.full(n, MAX_BITS))
+            bits = np.where((t == 0) | (np.abs((robot.s - own.s) @ gain) > trigger), bits_per, 0)
         if receiver == "ekf":
-            got = np.nonzero(bits > 0)[0]
-            if len(got):
-                zpos = decoded_positions(vq, link, env, bits)[got]
-                r = np.stack([noise[int(b)] for b in bits[got]])
-                hp = H @ p[got]  # (k, 2, 4)
-                gain_k = np.linalg.solve(hp @ H.T + r, hp).transpose(0, 2, 1)  # (k, 4, 2)
-                s[got] += np.einsum("kij,kj->ki", gain_k, zpos - s[got] @ H.T)
-                p[got] = p[got] - gain_k @ hp
-            use = s
+            robot.update(decoded_positions(vq, link, env, bits), bits)
+            use = robot.s
         elif receiver == "estimator":
             z = link.encode_frames(env.prev_frame, env.frame)
             bt = torch.as_tensor(bits)
@@ -124,14 +165,13 @@ def run(vq: VQVAE, estimator: Estimator, gain: np.ndarray, noise: dict[int, np.n
             use = est.estimate(held).numpy().astype(np.float64)
         else:
             use = env.state.copy()
-        action = ((-(use @ gain)) > 0).astype(np.int64)
+        action = push(use)
         sq_err += float(((use - env.state) ** 2).mean(1)[active].sum())
         bits_sent += float(bits[active].sum())
         steps += int(active.sum())
-        if receiver == "ekf":
-            jac = jacobians(s, action)
-            p = jac @ p @ jac.transpose(0, 2, 1) + Q
-            s = cp.step_batch(s, action)
+        robot.predict(action)
+        if every == 0:
+            own.predict(action)
         held.acted(action)
         _, term, trunc = env.step(action)
         done = term | trunc
@@ -140,7 +180,8 @@ def run(vq: VQVAE, estimator: Estimator, gain: np.ndarray, noise: dict[int, np.n
         t += 1
         if done.any():
             t[done] = 0
-            s[done], p[done] = 0.0, P0
+            robot.reset(done)
+            own.reset(done)
             held.reset(torch.as_tensor(done))
             est.reset(torch.as_tensor(done))
         active &= ~done
@@ -153,19 +194,21 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--episodes", type=int, default=100, help="test episodes per seed")
     ap.add_argument("--seeds", default="10000,20000", help="episode seeds (the test stream and a second one)")
-    ap.add_argument("--schedules", default="2x8,3x12,6x24,1x4,6x1",
-                    help="VxK: a V-bit message every K steps (V*8/K payload bits a step, V/K bits per feature)")
+    ap.add_argument("--schedules", default="3x12,6x25,3xe,4xe",
+                    help="VxK: a V-bit message every K steps (V/K bits per feature); Vxe: a V-bit message when "
+                         "the robot's filter's LQR force is more than --trigger N from the sender's")
+    ap.add_argument("--trigger", type=float, default=15.0, help="the event rule's force difference (N)")
     ap.add_argument("--baselines", action=argparse.BooleanOptionalAction, default=True,
                     help="also the controller on the true state and on the Level B estimator")
     ap.add_argument("--json", type=Path, default=None, help="write the rows here")
     args = ap.parse_args()
     try:
         seeds = [int(x) for x in args.seeds.split(",")]
-        schedules = [tuple(int(v) for v in s.split("x")) for s in args.schedules.split(",")]
+        schedules = [tuple(int(v) if v != "e" else 0 for v in s.split("x")) for s in args.schedules.split(",")]
     except ValueError:
         ap.error("--seeds: integers; --schedules: VxK items such as 2x8")
-    if args.episodes < 2 or any(len(s) != 2 or not 1 <= s[0] <= MAX_BITS or s[1] < 1 for s in schedules):
-        ap.error(f"--episodes >= 2; each schedule VxK with 1 <= V <= {MAX_BITS} and K >= 1")
+    if args.episodes < 2 or any(len(s) != 2 or not 1 <= s[0] <= MAX_BITS or s[1] < 0 for s in schedules):
+        ap.error(f"--episodes >= 2; each schedule VxK (K >= 1) or Vxe with 1 <= V <= {MAX_BITS}")
     torch.set_num_threads(2)
     vq = load_vqvae(models_registry.vqvae_path())
     estimator = Estimator.load(models_registry.estimator_path())
@@ -176,11 +219,13 @@ def main() -> None:
     for seed in seeds:
         cases = [(v, k, "ekf") for v, k in schedules]
         if args.baselines:
-            cases = [(0, 1, "truth")] + cases + [(v, k, "estimator") for v, k in schedules]
+            cases = [(0, 1, "truth")] + cases + [(v, k, "estimator") for v, k in schedules if k > 0]
         for v, k, receiver in cases:
-            r = run(vq, estimator, gain, noise, args.episodes, seed, v, k, receiver)
-            rows.append({"seed": seed, "bits": v, "every": k, "receiver": receiver, **r})
-            print(f"seed {seed} {receiver:9s} {v}-bit every {k:2d}: {r['mean_episode_length']:6.1f} steps "
+            r = run(vq, estimator, gain, noise, args.episodes, seed, v, k, receiver, args.trigger)
+            rows.append({"seed": seed, "bits": v, "every": k or None, "trigger": None if k else args.trigger,
+                         "receiver": receiver, **r})
+            when = f"every {k:2d}" if k else "on event"
+            print(f"seed {seed} {receiver:9s} {v}-bit {when}: {r['mean_episode_length']:6.1f} steps "
                   f"(min {r['min_episode_length']}) at {r['avg_bits_per_feature']:.3f} bits/feature, "
                   f"state MSE {r['state_mse']:.2e}", flush=True)
     if args.json:
@@ -188,7 +233,8 @@ def main() -> None:
             "what": "Level C, fixed schedules, a model-based receiver (EKF on the scene decoder's x/theta, CartPole "
                     "dynamics) and an LQR-sign controller; baselines: the true state, the Level B estimator",
             "command": f"bench/model_receiver.py --episodes {args.episodes} --seeds {args.seeds} "
-                       f"--schedules {args.schedules}" + ("" if args.baselines else " --no-baselines"),
+                       f"--schedules {args.schedules} --trigger {args.trigger:g}"
+                       + ("" if args.baselines else " --no-baselines"),
             "lqr_gain": gain.tolist(), "measurement_std": {b: np.sqrt(np.diag(c)).tolist() for b, c in noise.items()},
             "seconds": time.perf_counter() - t0, "rows": rows}, indent=2) + "\n")
         print(f"wrote {args.json}")
