@@ -47,20 +47,12 @@ BOX = np.array([3.0, 5.0, 0.5, 5.0])
 
 
 def lqr_gain() -> np.ndarray:
-    """The LQR gain of CartPole's Euler step linearized at upright (force as input)."""
-    eps = 1e-5
-
-    def step(s: np.ndarray, force: float) -> np.ndarray:
-        x, xd, th, thd = s
-        temp = (force + cp.POLE_MASS_LENGTH * thd ** 2 * np.sin(th)) / cp.TOTAL_MASS
-        tha = (cp.GRAVITY * np.sin(th) - np.cos(th) * temp) / (
-            cp.POLE_HALF_LENGTH * (4.0 / 3.0 - cp.MASS_POLE * np.cos(th) ** 2 / cp.TOTAL_MASS))
-        xa = temp - cp.POLE_MASS_LENGTH * tha * np.cos(th) / cp.TOTAL_MASS
-        return np.array([x + cp.TAU * xd, xd + cp.TAU * xa, th + cp.TAU * thd, thd + cp.TAU * tha])
-
-    s0 = np.zeros(4)
-    a = np.stack([(step(s0 + eps * e, 0.0) - step(s0 - eps * e, 0.0)) / (2 * eps) for e in np.eye(4)], 1)
-    b = ((step(s0, eps) - step(s0, -eps)) / (2 * eps)).reshape(4, 1)
+    """The LQR gain of CartPole's Euler step (``cartpole.step_batch``) linearized at upright,
+    the force as input: the step is affine in the force, so the Jacobian at zero force is the
+    mean of those at the two pushes and the input column their difference over 2 x the push."""
+    s0, left, right = np.zeros((1, 4)), np.array([0]), np.array([1])
+    a = (jacobians(s0, left)[0] + jacobians(s0, right)[0]) / 2
+    b = ((cp.step_batch(s0, right) - cp.step_batch(s0, left))[0] / (2 * cp.FORCE_MAG)).reshape(4, 1)
     q, r = np.diag([1.0, 1.0, 100.0, 10.0]), np.array([[0.01]])
     p = q.copy()
     for _ in range(5000):

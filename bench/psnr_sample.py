@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import argparse
 import json
+from dataclasses import replace
 from pathlib import Path
 
 import torch
@@ -72,7 +73,7 @@ def main() -> None:
                "difference_db": diff, "difference_in_sem": diff / part["psnr_sem_db"],
                "steps": full["psnr_steps"], "sampled_steps": part["psnr_steps"],
                "eval_seconds_every_step": full["eval_seconds"], "eval_seconds_sample": part["eval_seconds"],
-               "shipped_psnr_db": shipped_psnr(record, EvalConfig(**{**cfg.__dict__, "psnr_every": 1})),
+               "shipped_psnr_db": shipped_psnr(record, replace(cfg, psnr_every=1)),
                "avg_bits_per_feature": full["avg_bits_per_feature"]}
         rows.append(row)
         shipped = row["shipped_psnr_db"]
